@@ -1,0 +1,196 @@
+"""Trajectory datasets: the on-disk format shared by collection, training and diagnostics.
+
+Notation: ``N`` episodes of ``T`` control steps, ``D`` sensor values, ``A`` actions.
+``observations[n, t]`` is the sensor reading x_t; ``actions[n, t]`` is the action u_t applied
+after x_t was observed (so x_{t+1} is its consequence); ``contact[n, t]`` says whether the
+hand touched the target while producing x_t.
+
+Format (version 1): one ``.npz`` file (a zip of ``.npy`` arrays, loaded with
+``allow_pickle=False`` so a file can never run code) holding
+
+  observations   float32 [N, T, D]
+  actions        float32 [N, T, A]
+  contact        bool    [N, T]
+  label/<name>   [N, ...] hidden target properties, at least ``label/shape_class`` int32 [N]
+  sensor_names   unicode [D]
+  meta           unicode scalar: JSON with format_version, env_config, policy, seed, ...
+
+Writes go to a temporary file in the same directory followed by ``os.replace``, so a reader
+sees either the old file or the complete new one, never a partial write.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import tempfile
+import zipfile
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+
+FORMAT_VERSION = 1
+_REQUIRED = ("observations", "actions", "contact", "sensor_names", "meta", "label/shape_class")
+
+
+class DatasetError(ValueError):
+    """A dataset file or object is malformed; the message names the problem."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Dataset:
+    """A batch of episodes. Shapes as in the module docstring."""
+
+    observations: np.ndarray
+    actions: np.ndarray
+    contact: np.ndarray
+    labels: Mapping[str, np.ndarray]
+    sensor_names: tuple[str, ...]
+    meta: Mapping[str, Any] = dataclasses.field(default_factory=dict)
+
+    @property
+    def num_episodes(self) -> int:
+        return int(self.observations.shape[0])
+
+    @property
+    def episode_length(self) -> int:
+        return int(self.observations.shape[1])
+
+    def select(self, index: np.ndarray) -> Dataset:
+        """The episodes at ``index`` (an int array or boolean mask over N)."""
+        return dataclasses.replace(
+            self,
+            observations=self.observations[index],
+            actions=self.actions[index],
+            contact=self.contact[index],
+            labels={k: v[index] for k, v in self.labels.items()},
+        )
+
+
+def validate(ds: Dataset, where: str = "dataset") -> Dataset:
+    """Checks shapes, dtypes, finiteness and metadata; raises DatasetError naming the problem."""
+    obs, act, con = ds.observations, ds.actions, ds.contact
+    if obs.ndim != 3:
+        raise DatasetError(f"{where}: observations must be [N, T, D], got shape {obs.shape}")
+    n, t, d = obs.shape
+    if act.ndim != 3 or act.shape[:2] != (n, t):
+        raise DatasetError(f"{where}: actions must be [{n}, {t}, A], got shape {act.shape}")
+    if con.shape != (n, t):
+        raise DatasetError(f"{where}: contact must be [{n}, {t}], got shape {con.shape}")
+    for name, arr in (("observations", obs), ("actions", act)):
+        if not np.issubdtype(arr.dtype, np.floating):
+            raise DatasetError(f"{where}: {name} must be floating point, got {arr.dtype}")
+        if not np.all(np.isfinite(arr)):
+            bad = np.argwhere(~np.isfinite(arr))[0]
+            raise DatasetError(f"{where}: {name} has a non-finite value at index {tuple(bad)}")
+    if con.dtype != np.bool_:
+        raise DatasetError(f"{where}: contact must be bool, got {con.dtype}")
+    if "shape_class" not in ds.labels:
+        raise DatasetError(f"{where}: labels lack the required 'shape_class'")
+    for k, v in ds.labels.items():
+        if v.shape[:1] != (n,):
+            raise DatasetError(f"{where}: label '{k}' must have leading size {n}, got {v.shape}")
+        if np.issubdtype(v.dtype, np.floating) and not np.all(np.isfinite(v)):
+            raise DatasetError(f"{where}: label '{k}' has a non-finite value")
+    if not np.issubdtype(ds.labels["shape_class"].dtype, np.integer):
+        raise DatasetError(f"{where}: label 'shape_class' must be integer")
+    if len(ds.sensor_names) != d:
+        raise DatasetError(f"{where}: {len(ds.sensor_names)} sensor_names for {d} sensor values")
+    version = ds.meta.get("format_version", FORMAT_VERSION)
+    if version != FORMAT_VERSION:
+        raise DatasetError(f"{where}: format_version {version} unsupported (expected {FORMAT_VERSION})")
+    return ds
+
+
+def save(path: str | os.PathLike, ds: Dataset) -> None:
+    """Validates ``ds`` and writes it to ``path`` atomically."""
+    path = os.fspath(path)
+    validate(ds, where=path)
+    meta = {**ds.meta, "format_version": FORMAT_VERSION}
+    arrays = {
+        "observations": np.asarray(ds.observations, np.float32),
+        "actions": np.asarray(ds.actions, np.float32),
+        "contact": np.asarray(ds.contact, np.bool_),
+        "sensor_names": np.asarray(ds.sensor_names, dtype=np.str_),
+        "meta": np.asarray(json.dumps(meta, sort_keys=True)),
+    }
+    arrays.update({f"label/{k}": np.asarray(v) for k, v in ds.labels.items()})
+    directory = os.path.dirname(os.path.abspath(path))
+    os.makedirs(directory, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=directory, prefix=".tmp-", suffix=".npz")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            np.savez(f, **arrays)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def load(path: str | os.PathLike) -> Dataset:
+    """Reads and validates a dataset; raises DatasetError on any malformed or truncated file."""
+    path = os.fspath(path)
+    if not os.path.exists(path):
+        raise DatasetError(f"{path}: no such dataset file")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            missing = [k for k in _REQUIRED if k not in z.files]
+            if missing:
+                raise DatasetError(f"{path}: missing required key(s) {', '.join(missing)}")
+            arrays = {k: z[k] for k in z.files}
+    except DatasetError:
+        raise
+    except (zipfile.BadZipFile, OSError, EOFError, ValueError) as e:
+        raise DatasetError(f"{path}: not a readable dataset (truncated or corrupt): {e}") from None
+    try:
+        meta = json.loads(str(arrays["meta"]))
+    except json.JSONDecodeError as e:
+        raise DatasetError(f"{path}: meta is not valid JSON: {e}") from None
+    if not isinstance(meta, dict):
+        raise DatasetError(f"{path}: meta must be a JSON object")
+    if "format_version" not in meta:
+        raise DatasetError(f"{path}: meta lacks format_version")
+    ds = Dataset(
+        observations=arrays["observations"],
+        actions=arrays["actions"],
+        contact=arrays["contact"],
+        labels={k[len("label/") :]: v for k, v in arrays.items() if k.startswith("label/")},
+        sensor_names=tuple(str(s) for s in arrays["sensor_names"]),
+        meta=meta,
+    )
+    return validate(ds, where=path)
+
+
+def concatenate(parts: list[Dataset]) -> Dataset:
+    """Joins datasets with the same sensors, episode length and label keys along N."""
+    if not parts:
+        raise DatasetError("concatenate: no datasets given")
+    first = parts[0]
+    for p in parts[1:]:
+        if p.sensor_names != first.sensor_names or set(p.labels) != set(first.labels):
+            raise DatasetError("concatenate: datasets differ in sensor_names or label keys")
+    return Dataset(
+        observations=np.concatenate([p.observations for p in parts]),
+        actions=np.concatenate([p.actions for p in parts]),
+        contact=np.concatenate([p.contact for p in parts]),
+        labels={k: np.concatenate([p.labels[k] for p in parts]) for k in first.labels},
+        sensor_names=first.sensor_names,
+        meta=dict(first.meta),
+    )
+
+
+def split(ds: Dataset, test_fraction: float, seed: int) -> tuple[Dataset, Dataset]:
+    """Train/test split by whole episodes, deterministic in ``seed``."""
+    if not 0.0 < test_fraction < 1.0:
+        raise DatasetError(f"split: test_fraction must be in (0, 1), got {test_fraction}")
+    n = ds.num_episodes
+    n_test = max(1, int(round(n * test_fraction)))
+    if n_test >= n:
+        raise DatasetError(f"split: {n} episodes are too few for a test fraction of {test_fraction}")
+    perm = np.random.default_rng(seed).permutation(n)
+    return ds.select(np.sort(perm[n_test:])), ds.select(np.sort(perm[:n_test]))
