@@ -1,0 +1,218 @@
+"""The simulated MPL hand over a random target, in MJX (MuJoCo Playground's contract).
+
+``MplHand`` holds only the static model and a frozen config. ``reset(rng) -> State`` and
+``step(state, action) -> State`` are pure and jit/vmap-able; batch them with ``jax.vmap``.
+
+Timing: the physics step is ``config.geometry.timestep`` (5 ms) and one control step runs
+``config.substeps`` (4) physics steps with the control held, so the control period is
+20 ms (50 Hz). Actions are normalised: ``u`` in [-1, 1]^13 maps affinely onto each
+actuator's control range (-1 -> low end, +1 -> high end); values outside are clipped.
+
+Observations are the 132 sensor values in the documented order (``sensor_names``, grouped
+by ``sensor_slices``); the target's properties stay in ``state.target`` and never enter
+``obs``. ``state.contact`` is true when any touch sensor reads a positive force, i.e. the
+hand feels the target (the hand collides with nothing else: no self or table contact).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from flax import struct
+from mujoco import mjx
+
+from envs import mpl_hand_model as hm
+from envs.target import Target, TargetRanges, model_fields, sample_target, target_qpos
+
+_GROUPS = (
+    ("jointpos", 22), ("jointvel", 22), ("actuatorpos", 13), ("actuatorvel", 13),
+    ("actuatorfrc", 13), ("accelerometer", 15), ("gyro", 15), ("touch", 19),
+)  # fmt: skip
+
+
+@dataclasses.dataclass(frozen=True)
+class MplHandConfig:
+    geometry: hm.HandGeometry = hm.HandGeometry()
+    target: TargetRanges = TargetRanges()
+    substeps: int = 4
+
+
+def default_config() -> MplHandConfig:
+    return MplHandConfig()
+
+
+def sensor_names() -> tuple[str, ...]:
+    """The 132 sensor names in observation order."""
+    names = [f"jointpos_{j}" for j in hm.JOINTS] + [f"jointvel_{j}" for j in hm.JOINTS]
+    for kind in ("actuatorpos", "actuatorvel", "actuatorfrc"):
+        names += [f"{kind}_{a}" for a in hm.ACTUATORS]
+    for kind in ("accel", "gyro"):
+        names += [f"{kind}_{d}_{ax}" for d in hm.DIGITS for ax in "xyz"]
+    names += [f"touch_{s}" for s in hm.TOUCH_SITES]
+    return tuple(names)
+
+
+def sensor_slices() -> dict[str, slice]:
+    """Observation slice of each sensor group (plus ``fingertip_touch`` indices helper)."""
+    out, start = {}, 0
+    for name, n in _GROUPS:
+        out[name] = slice(start, start + n)
+        start += n
+    return out
+
+
+def fingertip_touch_indices() -> np.ndarray:
+    """Observation indices of the five distal touch sensors (thumb, index, ..., pinky)."""
+    names = sensor_names()
+    return np.array([names.index(f"touch_{d}_distal") for d in hm.DIGITS])
+
+
+def digit_touch_indices() -> dict[str, np.ndarray]:
+    """Observation indices of each digit's three touch sensors."""
+    names = sensor_names()
+    return {
+        d: np.array([names.index(f"touch_{d}_{s}") for s in ("proximal", "medial", "distal")])
+        for d in hm.DIGITS
+    }
+
+
+@struct.dataclass
+class State:
+    data: mjx.Data
+    obs: jax.Array  # [132]
+    target: Target
+    contact: jax.Array  # bool []
+    rng: jax.Array
+    step_count: jax.Array  # int32 []
+
+
+class MplHand:
+    """The MPL hand environment: static model and config, pure reset/step."""
+
+    observation_size = 132
+    action_size = 13
+
+    def __init__(self, config: MplHandConfig = MplHandConfig()):
+        self.config = config
+        self.mj_model = mujoco.MjModel.from_xml_string(hm.hand_xml(config.geometry))
+        m = self.mj_model
+        if m.nsensordata != self.observation_size or m.nu != self.action_size:
+            raise ValueError(f"model has {m.nsensordata} sensors / {m.nu} actuators")
+        self.mjx_model = mjx.put_model(m, impl="jax")
+        self.sensor_names = sensor_names()
+        self.sensor_slices = sensor_slices()
+        ctrl = np.asarray(m.actuator_ctrlrange, np.float32)
+        self._ctrl_lo, self._ctrl_hi = ctrl[:, 0], ctrl[:, 1]
+        self.target_body = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "target")
+        self.target_geoms = {
+            k: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, f"target_{hm.SHAPE_NAMES[k]}")
+            for k in config.geometry.shape_classes
+        }
+        self.target_qposadr = int(m.jnt_qposadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, "target")])
+        self._base_np = {
+            "geom_size": np.array(m.geom_size), "geom_rbound": np.array(m.geom_rbound),
+            "geom_aabb": np.array(m.geom_aabb), "body_mass": np.array(m.body_mass),
+            "body_inertia": np.array(m.body_inertia),
+        }  # fmt: skip
+        self._touch = jnp.asarray(self.sensor_slices["touch"].start)
+
+    @property
+    def dt(self) -> float:
+        """Control period, seconds."""
+        return self.config.geometry.timestep * self.config.substeps
+
+    def action_to_ctrl(self, xp, action):
+        u = xp.clip(action, -1.0, 1.0)
+        return self._ctrl_lo + (u + 1.0) * 0.5 * (self._ctrl_hi - self._ctrl_lo)
+
+    def sample_target(self, rng: jax.Array) -> Target:
+        return sample_target(rng, self.config.geometry.shape_classes, self.config.target)
+
+    def model_for(self, target: Target) -> mjx.Model:
+        """The MJX model with ``target``'s geometry and inertia (no recompilation)."""
+        base = {k: jnp.asarray(v, jnp.float32) for k, v in self._base_np.items()}
+        fields = model_fields(jnp, target, base, self.target_geoms, self.target_body, self.config.target.density)
+        return self.mjx_model.tree_replace(fields)
+
+    def mj_model_for(self, target) -> mujoco.MjModel:
+        """A C MuJoCo model copy with ``target``'s geometry (numpy leaves, unbatched)."""
+        t = jax.tree.map(np.asarray, target)
+        fields = model_fields(np, t, self._base_np, self.target_geoms, self.target_body, self.config.target.density)
+        m = mujoco.MjModel.__copy__(self.mj_model)
+        for k, v in fields.items():
+            getattr(m, k)[:] = v
+        return m
+
+    def initial_qpos(self, xp, target: Target):
+        qpos = xp.zeros(self.mj_model.nq, xp.float32)
+        a = self.target_qposadr
+        q = target_qpos(xp, target)
+        if xp is np:
+            qpos[a : a + 7] = q
+            return qpos
+        return qpos.at[a : a + 7].set(q)
+
+    def reset(self, rng: jax.Array) -> State:
+        rng, k_target = jax.random.split(rng)
+        target = self.sample_target(k_target)
+        model = self.model_for(target)
+        data = mjx.make_data(model).replace(qpos=self.initial_qpos(jnp, target))
+        data = data.replace(ctrl=self.action_to_ctrl(jnp, -jnp.ones(self.action_size)))
+        data = mjx.forward(model, data)
+        return self._observe(data, target, rng, jnp.zeros((), jnp.int32))
+
+    def step(self, state: State, action: jax.Array) -> State:
+        model = self.model_for(state.target)
+        data = state.data.replace(ctrl=self.action_to_ctrl(jnp, action))
+
+        def substep(d, _):
+            return mjx.step(model, d), None
+
+        data, _ = jax.lax.scan(substep, data, None, length=self.config.substeps)
+        return self._observe(data, state.target, state.rng, state.step_count + 1)
+
+    def _observe(self, data, target, rng, step_count) -> State:
+        obs = data.sensordata
+        contact = jnp.any(obs[self.sensor_slices["touch"]] > 0)
+        return State(data=data, obs=obs, target=target, contact=contact, rng=rng, step_count=step_count)
+
+
+@functools.cache
+def _cached(config: MplHandConfig) -> MplHand:
+    return MplHand(config)
+
+
+def make_mpl_hand(**overrides) -> MplHand:
+    """``MplHand`` with ``default_config()`` fields replaced by ``overrides``.
+
+    Keys may name ``MplHandConfig`` fields (``substeps``) or fields of its ``geometry``
+    (``timestep``, ``shape_classes``, ...) and ``target`` ranges (``centre_x``, ...).
+    """
+    cfg = default_config()
+    geo, tgt, top = {}, {}, {}
+    geo_fields = {f.name for f in dataclasses.fields(hm.HandGeometry)}
+    tgt_fields = {f.name for f in dataclasses.fields(TargetRanges)}
+    for k, v in overrides.items():
+        if k in geo_fields:
+            geo[k] = tuple(v) if isinstance(v, list) else v
+        elif k in tgt_fields:
+            tgt[k] = tuple(v) if isinstance(v, list) else v
+        elif k in {f.name for f in dataclasses.fields(MplHandConfig)}:
+            top[k] = v
+        else:
+            raise ValueError(f"mpl_hand: unknown config key {k!r}")
+    cfg = dataclasses.replace(
+        cfg,
+        geometry=dataclasses.replace(cfg.geometry, **geo),
+        target=dataclasses.replace(cfg.target, **tgt),
+        **top,
+    )
+    bad = set(cfg.geometry.shape_classes) - {0, 1, 2}
+    if bad or not cfg.geometry.shape_classes:
+        raise ValueError(f"mpl_hand: shape_classes must be a non-empty subset of (0, 1, 2), got {cfg.geometry.shape_classes}")
+    return _cached(cfg)

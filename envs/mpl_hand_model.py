@@ -1,0 +1,261 @@
+"""MJCF of an MPL-like hand built from capsules, over a table with one target body.
+
+Frames: world z is up, the table is the plane z = 0. The hand's palm frame has x pointing
+from the wrist to the fingers, y towards the thumb (a right hand, palm down) and z out of
+the back of the hand, so the palmar side faces -z, towards the table. Finger flexion
+joints turn about +y, which curls a finger towards -z.
+
+Kinematics follow ``shared/reference/mpl_hand_facts.md`` (segment lengths, joint ranges,
+actuator ranges, 22 joints, 13 actuators, 132 sensors in the original order). Every
+collision geom on the hand is a capsule because MJX has no box-cylinder or
+box-ellipsoid collision. The target body carries one geom per shape class in
+``shape_classes``; at reset all but the drawn class are shrunk to a point at the body
+centre, where they can touch nothing.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+SHAPE_NAMES = ("box", "cylinder", "ellipsoid")
+FINGERS = ("index", "middle", "ring", "pinky")
+DIGITS = ("thumb",) + FINGERS
+
+JOINTS = (
+    "wrist_PRO", "wrist_UDEV", "wrist_FLEX",
+    "thumb_ABD", "thumb_MCP", "thumb_PIP", "thumb_DIP",
+    "index_ABD", "index_MCP", "index_PIP", "index_DIP",
+    "middle_MCP", "middle_PIP", "middle_DIP",
+    "ring_ABD", "ring_MCP", "ring_PIP", "ring_DIP",
+    "pinky_ABD", "pinky_MCP", "pinky_PIP", "pinky_DIP",
+)  # fmt: skip
+ACTUATORS = (
+    "wrist_PRO", "wrist_UDEV", "wrist_FLEX",
+    "thumb_ABD", "thumb_MCP", "thumb_PIP", "thumb_DIP",
+    "index_ABD", "index_MCP", "middle_MCP", "ring_MCP", "pinky_ABD", "pinky_MCP",
+)  # fmt: skip
+ACTUATOR_RANGES = (
+    (-1.57, 1.57), (-0.26, 0.79), (-1.0, 1.0),
+    (0.0, 2.1), (0.0, 1.0), (0.0, 1.0), (-0.82, 1.3),
+    (0.0, 0.34), (0.0, 1.6), (0.0, 1.6), (0.0, 1.6), (0.0, 0.34), (0.0, 1.6),
+)  # fmt: skip
+TOUCH_SITES = ("palm_thumb", "palm_pinky", "palm_side", "palm_back") + tuple(
+    f"{d}_{seg}" for d in DIGITS for seg in ("proximal", "medial", "distal")
+)
+
+
+@dataclasses.dataclass(frozen=True)
+class HandGeometry:
+    """Static parameters of the model that set compiled shapes or physics constants."""
+
+    palm_height: float = 0.075  # world z of the wrist / palm frame origin
+    timestep: float = 0.005  # physics step, seconds
+    solver_iterations: int = 4
+    ls_iterations: int = 8
+    finger_kp: float = 1.0  # position-servo gain, N m / rad
+    wrist_kp: float = 5.0
+    thumb_kp: float = 1.0
+    shape_classes: tuple[int, ...] = (0, 1, 2)
+
+
+# Finger base (MCP) positions in the palm frame and segment lengths
+# (proximal, medial, distal), from the MPL's body offsets.
+_FINGER_BASE = {
+    "index": (0.090, 0.026, 0.0),
+    "middle": (0.095, 0.004, 0.0),
+    "ring": (0.090, -0.018, 0.0),
+    "pinky": (0.082, -0.039, 0.0),
+}
+_FINGER_LEN = {
+    "index": (0.0435, 0.0245, 0.021),
+    "middle": (0.0435, 0.0245, 0.021),
+    "ring": (0.0435, 0.0245, 0.021),
+    "pinky": (0.033, 0.0175, 0.016),
+}
+_FINGER_RADIUS = {"index": 0.009, "middle": 0.009, "ring": 0.0088, "pinky": 0.008}
+# Flexion axes lean so the fingers converge on the middle finger as they close.
+_FLEX_AXIS = {"index": "0 1 -0.3", "middle": "0 1 -0.05", "ring": "0 1 0.2", "pinky": "0 1 0.45"}
+_ABD_AXIS = {"index": "0 0 1", "ring": "0 0 -1", "pinky": "0 0 -1"}
+_THUMB_LEN = (0.0335, 0.0335, 0.024)
+_THUMB_RADIUS = 0.0095
+# Thumb flexion axis in the thumb frame (thumb along +y before abduction): curls the thumb
+# to the palmar side and forward, so after abduction it closes towards the fingers.
+_THUMB_FLEX_AXIS = "-1 0 -0.7"
+_SEG_MASS = (0.0048, 0.0034, 0.0027)
+_SEG_NAME = {"MCP": "proximal", "PIP": "medial", "DIP": "distal"}
+
+
+def _segment(name, length, radius, axis, rng_, touch_dir, child="", imu=False):
+    """One phalanx along local +x (fingers) or +y (thumb), with its touch site."""
+    along = np.array([1.0, 0, 0]) if axis[1] == "x" else np.array([0, 1.0, 0])
+    end = along * length
+    mid = end / 2
+    tdir = np.asarray(touch_dir, float)
+    tdir = tdir / np.linalg.norm(tdir)
+    tpos = mid + tdir * 0.35 * radius
+    half = length / 2 + radius
+    tsize = (half, 1.35 * radius, 1.2 * radius) if axis[1] == "x" else (1.35 * radius, half, 1.2 * radius)
+    f = lambda v: " ".join(f"{x:.5f}" for x in v)  # noqa: E731
+    imu_site = (
+        f'<site name="{name.split("_")[0]}_imu" pos="{f(along * min(0.009, length * 0.6))}" size="0.003"/>'
+        if imu
+        else ""
+    )
+    return f"""
+      <joint name="{name}" axis="{axis[0]}" range="{rng_[0]} {rng_[1]}"/>
+      <geom name="{name}_geom" type="capsule" fromto="0 0 0 {f(end)}" size="{radius}" mass="{axis[2]}" class="hand"/>
+      <site name="{name.split("_")[0]}_{_SEG_NAME[name.split("_")[1]]}_touch" type="ellipsoid" pos="{f(tpos)}" size="{f(tsize)}" rgba="0.9 0.3 0.3 0.25"/>
+      {imu_site}
+      {child}"""
+
+
+def _finger(finger: str) -> str:
+    lp, lm, ld = _FINGER_LEN[finger]
+    r = _FINGER_RADIUS[finger]
+    flex = _FLEX_AXIS[finger]
+    down = (0, 0, -1)
+    distal = _segment(f"{finger}_DIP", ld, r * 0.9, (flex, "x", _SEG_MASS[2]), (0, 1.38), down, imu=True)
+    medial = _segment(
+        f"{finger}_PIP", lm, r * 0.95, (flex, "x", _SEG_MASS[1]), (0, 1.72), down,
+        child=f'<body name="{finger}3" pos="{lm} 0 0">{distal}</body>',
+    )  # fmt: skip
+    proximal = _segment(
+        f"{finger}_MCP", lp, r, (flex, "x", _SEG_MASS[0]), (-0.785, 1.57), down,
+        child=f'<body name="{finger}2" pos="{lp} 0 0">{medial}</body>',
+    )  # fmt: skip
+    abd = ""
+    if finger in _ABD_AXIS:
+        abd = f'<joint name="{finger}_ABD" axis="{_ABD_AXIS[finger]}" range="0 0.345"/>'
+    x, y, z = _FINGER_BASE[finger]
+    return f'<body name="{finger}1" pos="{x} {y} {z}">{abd}{proximal}</body>'
+
+
+def _thumb() -> str:
+    l1, l2, l3 = _THUMB_LEN
+    r = _THUMB_RADIUS
+    ax = _THUMB_FLEX_AXIS
+    a = np.array([float(v) for v in ax.split()])
+    touch = np.cross(a, [0, 1.0, 0])  # the direction the segment moves when it flexes
+    distal = _segment("thumb_DIP", l3, r * 0.9, (ax, "y", _SEG_MASS[2]), (-0.819, 1.28), touch, imu=True)
+    medial = _segment(
+        "thumb_PIP", l2, r * 0.95, (ax, "y", _SEG_MASS[1]), (0, 1.03), touch,
+        child=f'<body name="thumb3" pos="0 {l2} 0">{distal}</body>',
+    )  # fmt: skip
+    proximal = _segment(
+        "thumb_MCP", l1, r, (ax, "y", _SEG_MASS[0]), (0, 1.03), touch,
+        child=f'<body name="thumb2" pos="0 {l1} 0">{medial}</body>',
+    )  # fmt: skip
+    # Abduction swings the thumb from the palm plane (pointing +y) down under the palm.
+    return f"""
+    <body name="thumb0" pos="0.036 0.036 -0.010">
+      <joint name="thumb_ABD" axis="-1 0 0" range="0 2.07"/>
+      <inertial pos="0 0 0" mass="0.005" diaginertia="1e-7 1e-7 1e-7"/>
+      <body name="thumb1" pos="0 0.004 0">{proximal}</body>
+    </body>"""
+
+
+def _target_geoms(shape_classes) -> str:
+    geoms = []
+    for k in shape_classes:
+        # Sizes are overwritten at reset; these are placeholders of a graspable size.
+        size = {0: "0.03 0.03 0.03", 1: "0.03 0.03", 2: "0.03 0.03 0.03"}[k]
+        geoms.append(
+            f'<geom name="target_{SHAPE_NAMES[k]}" type="{SHAPE_NAMES[k]}" size="{size}" '
+            f'contype="1" conaffinity="6" rgba="0.2 0.5 0.9 1" friction="1.0 0.005 0.0001"/>'
+        )
+    return "\n        ".join(geoms)
+
+
+def hand_xml(geom: HandGeometry = HandGeometry()) -> str:
+    """The MJCF string for the hand, table and target."""
+    g = geom
+    fingers = "\n".join(_finger(f) for f in FINGERS)
+    acts = []
+    for name, (lo, hi) in zip(ACTUATORS, ACTUATOR_RANGES, strict=True):
+        kp = g.wrist_kp if name.startswith("wrist") else (g.thumb_kp if name.startswith("thumb") else g.finger_kp)
+        acts.append(
+            f'<position name="{name}" joint="{name}" kp="{kp}" ctrlrange="{lo} {hi}" '
+            f'forcerange="{-3 * kp} {3 * kp}"/>'
+        )
+    acts = "\n    ".join(acts)
+    coupling = []
+    for f in FINGERS:
+        coupling.append(f'<joint joint1="{f}_PIP" joint2="{f}_MCP" polycoef="0 1 0 0 0"/>')
+        coupling.append(f'<joint joint1="{f}_DIP" joint2="{f}_PIP" polycoef="0 1.14 0 0 0"/>')
+    coupling.append('<joint joint1="ring_ABD" joint2="pinky_ABD" polycoef="0 0.5 0 0 0"/>')
+    coupling = "\n    ".join(coupling)
+    sensors = []
+    sensors += [f'<jointpos name="jointpos_{j}" joint="{j}"/>' for j in JOINTS]
+    sensors += [f'<jointvel name="jointvel_{j}" joint="{j}"/>' for j in JOINTS]
+    sensors += [f'<actuatorpos name="actuatorpos_{a}" actuator="{a}"/>' for a in ACTUATORS]
+    sensors += [f'<actuatorvel name="actuatorvel_{a}" actuator="{a}"/>' for a in ACTUATORS]
+    sensors += [f'<actuatorfrc name="actuatorfrc_{a}" actuator="{a}"/>' for a in ACTUATORS]
+    sensors += [f'<accelerometer name="accel_{d}" site="{d}_imu"/>' for d in DIGITS]
+    sensors += [f'<gyro name="gyro_{d}" site="{d}_imu"/>' for d in DIGITS]
+    sensors += [f'<touch name="touch_{s}" site="{s}_touch"/>' for s in TOUCH_SITES]
+    sensors = "\n    ".join(sensors)
+    pr = 0.015  # palm capsule radius
+    return f"""
+<mujoco model="mpl_hand_capsules">
+  <compiler angle="radian" autolimits="true"/>
+  <option timestep="{g.timestep}" iterations="{g.solver_iterations}" ls_iterations="{g.ls_iterations}"
+          integrator="implicitfast" cone="pyramidal" solver="Newton"/>
+  <size memory="4M"/>
+  <visual><global offwidth="640" offheight="480"/><quality shadowsize="2048"/></visual>
+  <default>
+    <joint armature="0.01" damping="0.2" limited="true"/>
+    <geom condim="3" friction="1.0 0.005 0.0001" rgba="0.75 0.72 0.68 1"/>
+    <site type="sphere" group="3"/>
+    <default class="hand"><geom contype="2" conaffinity="0"/></default>
+  </default>
+  <asset>
+    <texture name="grid" type="2d" builtin="checker" rgb1="0.3 0.32 0.35" rgb2="0.25 0.27 0.3" width="256" height="256"/>
+    <material name="grid" texture="grid" texrepeat="8 8"/>
+  </asset>
+  <worldbody>
+    <light pos="0.1 -0.3 0.6" dir="-0.1 0.4 -1" diffuse="0.9 0.9 0.9"/>
+    <body name="look" pos="0.07 0 0.05"/>
+    <camera name="side" mode="targetbody" target="look" pos="0.3 -0.28 0.2"/>
+    <camera name="thumbside" mode="targetbody" target="look" pos="0.2 0.3 0.12"/>
+    <camera name="front" mode="targetbody" target="look" pos="0.4 0.0 0.06"/>
+    <geom name="table" type="plane" size="0.5 0.5 0.02" material="grid" contype="4" conaffinity="0"/>
+    <body name="forearm" pos="0 0 {g.palm_height}">
+      <body name="wristy">
+        <inertial pos="0 0 0" mass="0.01" diaginertia="1e-6 1e-6 1e-6"/>
+        <joint name="wrist_PRO" axis="1 0 0" range="-1.57 1.57" damping="0.4"/>
+        <body name="wristx">
+          <inertial pos="0 0 0" mass="0.01" diaginertia="1e-6 1e-6 1e-6"/>
+          <joint name="wrist_UDEV" axis="0 0 -1" range="-0.261 0.785" damping="0.4"/>
+          <body name="palm">
+            <joint name="wrist_FLEX" axis="0 1 0" range="-1.04 1.04" damping="0.4"/>
+            <geom name="palm_a" type="capsule" fromto="0.030 -0.045 0 0.030 0.034 0" size="{pr}" mass="0.06" class="hand"/>
+            <geom name="palm_b" type="capsule" fromto="0.068 -0.045 0 0.068 0.034 0" size="{pr}" mass="0.06" class="hand"/>
+            <site name="palm_thumb_touch" type="ellipsoid" pos="0.048 0.017 -0.009" size="0.04 0.022 0.011"/>
+            <site name="palm_pinky_touch" type="ellipsoid" pos="0.048 -0.027 -0.009" size="0.04 0.022 0.011"/>
+            <site name="palm_side_touch" type="ellipsoid" pos="0.048 -0.058 0" size="0.04 0.012 0.016"/>
+            <site name="palm_back_touch" type="ellipsoid" pos="0.048 -0.005 0.010" size="0.045 0.045 0.009"/>
+            {_thumb()}
+            {fingers}
+          </body>
+        </body>
+      </body>
+    </body>
+    <body name="target" pos="0.055 0 0.03">
+      <freejoint name="target"/>
+      <inertial pos="0 0 0" mass="0.1" diaginertia="6e-5 6e-5 6e-5"/>
+        {_target_geoms(g.shape_classes)}
+    </body>
+  </worldbody>
+  <equality>
+    {coupling}
+  </equality>
+  <actuator>
+    {acts}
+  </actuator>
+  <sensor>
+    {sensors}
+  </sensor>
+</mujoco>
+"""

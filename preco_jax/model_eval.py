@@ -1,0 +1,204 @@
+"""Held-out evaluation of a PreCo model: NLL per horizon against two baselines, and a figure.
+
+Notation as in ``overshoot.py``: the horizon-k prediction from start s scores x_{s+k} given
+x_{0:s} and u_{0:s+k-1}; every number is in nats per sensor dimension, averaged over all
+pairs (s, s+k) inside the episodes, k = 1..K. Baselines, fitted on the training split:
+
+  marginal     x_{t,d} ~ N(m_d, v_d), the per-dimension training mean and variance;
+  persistence  x_{s+k,d} ~ N(x_{s,d}, r_{k,d}^2), r_{k,d}^2 = mean (x_{s+k,d} - x_{s,d})^2.
+
+Both baseline stddevs are floored like the model's (``min_stddev`` times the training
+std of the dimension), so a constant sensor gives the same finite score to everyone.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from preco_jax import data as data_lib
+from preco_jax import mdn
+from preco_jax.overshoot import finalize, make_overshoot
+from preco_jax.preco import Params, PreCo, compute_normalizer
+
+_LOG_2PI = np.log(2 * np.pi)
+
+
+def make_evaluator(
+    preco: PreCo, batch_size: int, horizon: int | None = None
+) -> Callable[[Params, data_lib.Dataset], dict[str, np.ndarray]]:
+    """``evaluate(params, ds) -> {loss, nll_per_horizon [K], nll_prior}`` over all of ``ds``.
+
+    Episodes go through one jitted function in chunks of ``batch_size`` (the last chunk
+    padded and masked), so any dataset size compiles once.
+    """
+    overshoot = make_overshoot(preco, horizon)
+
+    @jax.jit
+    def chunk_sums(params, xs, us, w):
+        terms = jax.vmap(overshoot.sequence_nll, in_axes=(None, 0, 0))(params, xs, us)
+        valid = terms.valid & (w[:, None, None] > 0)
+        return {
+            "nll_sum": jnp.where(valid, terms.nll, 0.0).sum((0, 1)),
+            "count": valid.sum((0, 1)).astype(jnp.float32),
+            "prior_sum": jnp.sum(w * terms.prior_nll),
+            "prior_count": jnp.sum(w),
+        }
+
+    def evaluate(params: Params, ds: data_lib.Dataset) -> dict[str, np.ndarray]:
+        n = ds.num_episodes
+        total = None
+        for start in range(0, n, batch_size):
+            idx = np.arange(start, start + batch_size)
+            w = (idx < n).astype(np.float32)
+            idx = np.minimum(idx, n - 1)
+            sums = chunk_sums(params, ds.observations[idx], ds.actions[idx], w)
+            sums = {k: np.asarray(v, np.float64) for k, v in sums.items()}
+            total = sums if total is None else {k: total[k] + sums[k] for k in total}
+        return {k: np.asarray(v) for k, v in finalize(total).items()}
+
+    return evaluate
+
+
+class Baselines(NamedTuple):
+    marginal_mean: np.ndarray  # [D]
+    marginal_std: np.ndarray  # [D]
+    persistence_std: np.ndarray  # [K, D]
+
+
+def fit_baselines(train_ds: data_lib.Dataset, horizon: int, min_stddev: float) -> Baselines:
+    """Fits both baselines on ``train_ds`` for horizons 1..``horizon``."""
+    obs = np.asarray(train_ds.observations, np.float64)
+    nz = compute_normalizer(train_ds.observations, train_ds.actions)
+    floor = min_stddev * nz["obs_std"].astype(np.float64)
+    flat = obs.reshape(-1, obs.shape[-1])
+    persistence = []
+    for k in range(1, horizon + 1):
+        if k < obs.shape[1]:
+            r = np.sqrt(np.mean((obs[:, k:] - obs[:, :-k]) ** 2, axis=(0, 1)))
+        else:
+            r = flat.std(0)  # no pair this far apart in training; fall back to the marginal
+        persistence.append(np.maximum(r, floor))
+    return Baselines(flat.mean(0), np.maximum(flat.std(0), floor), np.stack(persistence))
+
+
+def _json_list(a) -> list[float | None]:
+    """Floats for JSON, None where not finite (strict JSON has no NaN)."""
+    return [float(v) if np.isfinite(v) else None for v in np.asarray(a, np.float64)]
+
+
+def _gauss_nll(x, m, s):
+    return 0.5 * ((x - m) / s) ** 2 + np.log(s) + 0.5 * _LOG_2PI
+
+
+def baseline_nll(b: Baselines, ds: data_lib.Dataset) -> dict[str, np.ndarray]:
+    """NLL per horizon ``[K]`` of both baselines on the pairs (s, s+k) of ``ds``."""
+    obs = np.asarray(ds.observations, np.float64)
+    t = obs.shape[1]
+    out = {"marginal": [], "persistence": []}
+    for k in range(1, b.persistence_std.shape[0] + 1):
+        if k >= t:
+            out["marginal"].append(np.nan)
+            out["persistence"].append(np.nan)
+            continue
+        target, prev = obs[:, k:], obs[:, :-k]
+        out["marginal"].append(_gauss_nll(target, b.marginal_mean, b.marginal_std).mean())
+        out["persistence"].append(_gauss_nll(target, prev, b.persistence_std[k - 1]).mean())
+    return {k: np.asarray(v) for k, v in out.items()}
+
+
+def predictive_bands(
+    preco: PreCo, params: Params, xs: np.ndarray, us: np.ndarray, start: int, length: int
+) -> dict[str, np.ndarray]:
+    """Filtered one-step predictions for x_0..x_start, then an open-loop rollout of ``length``.
+
+    Returns ``t [start+1+length]`` and ``q05, q50, q95, mean [start+1+length, D]``.
+    """
+    h_c, h_p = preco.filter(params, jnp.asarray(xs[: start + 1]), jnp.asarray(us[: start + 1]))
+    h_roll = preco.rollout(params, h_c[start], jnp.asarray(us[start : start + length]))
+    hs = jnp.concatenate([h_p, h_roll])
+    mix = jax.vmap(preco.decode, in_axes=(None, 0))(params, hs)
+    bands = {f"q{int(q * 100):02d}": mdn.quantile(*mix, q) for q in (0.05, 0.5, 0.95)}
+    bands["mean"] = mdn.mean(*mix)
+    return {"t": np.arange(start + 1 + length), **{k: np.asarray(v) for k, v in bands.items()}}
+
+
+def report(
+    preco: PreCo,
+    params: Params,
+    train_ds: data_lib.Dataset,
+    test_ds: data_lib.Dataset,
+    out_dir: str,
+    horizon: int | None = None,
+    episode: int = 0,
+    num_dims: int = 4,
+    batch_size: int = 32,
+) -> dict[str, Any]:
+    """Writes ``eval.json`` and ``eval.png`` to ``out_dir``; returns the numbers."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    config = preco.config
+    horizon = horizon or config.num_overshoot_steps
+    model = make_evaluator(preco, batch_size, horizon)(params, test_ds)
+    base = baseline_nll(fit_baselines(train_ds, horizon, config.min_stddev), test_ds)
+
+    xs, us = test_ds.observations[episode], test_ds.actions[episode]
+    t = xs.shape[0]
+    length = min(horizon, t - 2)
+    start = max(0, min(t // 3, t - 1 - length))
+    bands = predictive_bands(preco, params, xs, us, start, length)
+    scale = np.asarray(params["normalizer"]["obs_std"])
+    dims = np.argsort(-(xs / scale).std(0))[: min(num_dims, xs.shape[1])]
+
+    fig, axes = plt.subplots(len(dims) + 1, 1, figsize=(8, 2.2 * (len(dims) + 1)))
+    tt = bands["t"]
+    for ax, dim in zip(axes[:-1], dims, strict=False):
+        ax.fill_between(tt, bands["q05"][:, dim], bands["q95"][:, dim], alpha=0.3, label="5-95%")
+        ax.plot(tt, bands["mean"][:, dim], label="predicted mean")
+        ax.plot(tt, xs[: len(tt), dim], "k.", ms=3, label="actual")
+        ax.axvline(start, color="gray", ls="--", lw=1)
+        ax.set_ylabel(test_ds.sensor_names[dim], fontsize=8)
+    axes[0].set_title(f"test episode {episode}: filtered to t={start}, then open-loop rollout")
+    axes[0].legend(fontsize=7, loc="upper left")
+    ks = np.arange(1, horizon + 1)
+    ax = axes[-1]
+    ax.plot(ks, model["nll_per_horizon"], "o-", label="PreCo")
+    ax.plot(ks, base["persistence"], "s--", label="persistence")
+    ax.plot(ks, base["marginal"], "^--", label="marginal Gaussian")
+    ax.set_xlabel("horizon k (steps after the last observation)")
+    ax.set_ylabel("test NLL (nats/dim)")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    os.makedirs(out_dir, exist_ok=True)
+    fig.savefig(os.path.join(out_dir, "eval.png"), dpi=100)
+    plt.close(fig)
+
+    result = {
+        "horizon": list(range(1, horizon + 1)),
+        "model_nll_per_horizon": _json_list(model["nll_per_horizon"]),
+        "model_nll_prior": float(model["nll_prior"]),
+        "model_loss": float(model["loss"]),
+        "marginal_nll_per_horizon": _json_list(base["marginal"]),
+        "persistence_nll_per_horizon": _json_list(base["persistence"]),
+        "figure": {
+            "episode": episode,
+            "rollout_start": start,
+            "rollout_length": length,
+            "dims": [int(d) for d in dims],
+            "sensor_names": [test_ds.sensor_names[d] for d in dims],
+        },
+        "num_test_episodes": test_ds.num_episodes,
+        "units": "nats per sensor dimension",
+    }
+    with open(os.path.join(out_dir, "eval.json"), "w") as f:
+        json.dump(result, f, indent=1)
+    return result

@@ -1,0 +1,123 @@
+"""The overshooting maximum-likelihood objective (paper Section 4, Fig. 2 right).
+
+Notation as in ``preco.py``: ``h^c_s = h_corrected[s]`` summarises x_{0:s}; ``K`` =
+``num_overshoot_steps``. From EVERY start s the predictor is unrolled open-loop on the
+recorded actions, and the prediction k steps ahead is scored against the recorded sensor:
+
+    h_{s,1} = Pred(h^c_s, u_s),  h_{s,k} = Pred(h_{s,k-1}, u_{s+k-1}),
+    nll[s, k-1] = -(1/D) sum_d log p(x_{s+k, d} | Dec(h_{s,k})),      k = 1..K,
+
+masked where s + k > T - 1 (past the end of the episode). Horizon 1 is the single-step
+prediction Dec(h^p_{s+1,0}) of the filter. The prior term -(1/D) log p(x_0 | Dec(h0))
+scores the first observation, which no action precedes. The loss is the mean over all
+valid predictions (each prediction of a D-vector counts once; units: nats per sensor).
+
+All starts run in parallel: one ``lax.scan`` over the K horizons, ``vmap``ped over the T
+starts. With ``config.remat`` each scan step is ``jax.checkpoint``ed, so the backward pass
+stores only the carried states (``T * K * S`` floats per episode) and recomputes the
+decoder, whose ``[T, K, D, components]`` activations dominate memory otherwise.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import NamedTuple
+
+import chex
+import jax
+import jax.numpy as jnp
+
+from preco_jax.preco import Params, PreCo
+
+
+class SequenceNLL(NamedTuple):
+    """Per-episode terms. ``nll, valid: [T, K]``; ``prior_nll: []``."""
+
+    nll: jax.Array
+    valid: jax.Array
+    prior_nll: jax.Array
+
+
+class Overshoot(NamedTuple):
+    """``sequence_nll(params, xs [T,D], us [T,A]) -> SequenceNLL`` (unbatched) and
+    ``loss(params, xs [B,T,D], us [B,T,A]) -> (loss [], metrics)`` (batched)."""
+
+    sequence_nll: Callable[[Params, jax.Array, jax.Array], SequenceNLL]
+    loss: Callable[[Params, jax.Array, jax.Array], tuple[jax.Array, dict[str, jax.Array]]]
+
+
+def summarize(terms: SequenceNLL) -> dict[str, jax.Array]:
+    """Sums for exact aggregation over many batches; leaves may have leading batch axes.
+
+    Returns ``nll_sum [K]``, ``count [K]`` (valid predictions per horizon), ``prior_sum []``,
+    ``prior_count []``.
+    """
+    k = terms.nll.shape[-1]
+    nll = jnp.where(terms.valid, terms.nll, 0.0).reshape(-1, k)
+    return {
+        "nll_sum": nll.sum(0),
+        "count": terms.valid.reshape(-1, k).sum(0).astype(jnp.float32),
+        "prior_sum": terms.prior_nll.sum(),
+        "prior_count": jnp.asarray(terms.prior_nll.size, jnp.float32),
+    }
+
+
+def finalize(sums: dict[str, jax.Array]) -> dict[str, jax.Array]:
+    """From ``summarize`` sums: ``loss`` (all predictions), ``nll_per_horizon [K]``, ``nll_prior``."""
+    total = sums["nll_sum"].sum() + sums["prior_sum"]
+    count = sums["count"].sum() + sums["prior_count"]
+    return {
+        "loss": total / count,
+        # NaN marks a horizon with no valid pair (episodes too short for it).
+        "nll_per_horizon": jnp.where(
+            sums["count"] > 0, sums["nll_sum"] / jnp.maximum(sums["count"], 1.0), jnp.nan
+        ),
+        "nll_prior": sums["prior_sum"] / jnp.maximum(sums["prior_count"], 1.0),
+    }
+
+
+def make_overshoot(preco: PreCo, num_overshoot_steps: int | None = None) -> Overshoot:
+    """The overshooting objective of ``preco`` with K = ``num_overshoot_steps`` (default: config)."""
+    config = preco.config
+    k = config.num_overshoot_steps if num_overshoot_steps is None else num_overshoot_steps
+    d, a = config.observation_size, config.action_size
+
+    def _horizon_step(params, h, inputs):
+        u, x = inputs
+        h = preco.predict(params, h, u)
+        return h, -jnp.mean(preco.log_prob(params, h, x))
+
+    step = jax.checkpoint(_horizon_step) if config.remat else _horizon_step
+
+    def _one_start(params, h_c, us_k, xs_k):
+        _, nll = jax.lax.scan(lambda h, inp: step(params, h, inp), h_c, (us_k, xs_k))
+        return nll
+
+    def sequence_nll(params: Params, xs: jax.Array, us: jax.Array) -> SequenceNLL:
+        """Overshoot terms of one episode; ``xs [T, D]``, ``us [T, A]`` raw."""
+        chex.assert_shape(xs, (None, d))
+        t = xs.shape[0]
+        chex.assert_shape(us, (t, a))
+        h_c, h_p = preco.filter(params, xs, us)
+        xs_pad = jnp.concatenate([xs, jnp.zeros((k + 1, d), xs.dtype)])
+        us_pad = jnp.concatenate([us, jnp.zeros((k, a), us.dtype)])
+        idx = jnp.arange(t)[:, None] + jnp.arange(k)[None, :]  # [T, K]: index of u_{s+k-1}
+        nll = jax.vmap(_one_start, in_axes=(None, 0, 0, 0))(
+            params, h_c, us_pad[idx], xs_pad[idx + 1]
+        )
+        valid = idx + 1 <= t - 1
+        prior = -jnp.mean(preco.log_prob(params, h_p[0], xs[0]))
+        return SequenceNLL(nll=nll, valid=valid, prior_nll=prior)
+
+    def loss(params: Params, xs: jax.Array, us: jax.Array):
+        """Mean NLL over the batch's valid predictions; ``xs [B,T,D]``, ``us [B,T,A]``.
+
+        Returns ``(loss, metrics)`` with metrics from ``finalize`` plus the raw sums.
+        """
+        chex.assert_rank([xs, us], 3)
+        terms = jax.vmap(sequence_nll, in_axes=(None, 0, 0))(params, xs, us)
+        sums = summarize(terms)
+        metrics = finalize(sums)
+        return metrics["loss"], {**metrics, **sums}
+
+    return Overshoot(sequence_nll=sequence_nll, loss=loss)

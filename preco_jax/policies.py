@@ -1,0 +1,157 @@
+"""Passive data-collection policies (paper Section 6.2): pure, open-loop, jit-able.
+
+A policy is ``Policy(init, act)``: ``init(rng) -> pstate`` draws the episode's random
+parameters and ``act(pstate, t) -> (pstate, u)`` gives the action at control step ``t``
+in the normalised box [-1, 1]^A. They ignore observations, so the same action sequence
+can be generated up front for the C MuJoCo fast path (``actions``) or inside a compiled
+MJX rollout.
+
+- ``grasp``: the scripted grasp-and-release cycle, ``num_cycles`` times per episode, each
+  cycle with its own random timing (open / closing / closed / opening) and amplitude.
+- ``indnoise``: i.i.d. normal actions, sd 0.2 (IndNoise).
+- ``cornoise``: Ornstein-Uhlenbeck per action dimension,
+  ``u_{t+1} = u_t - damping * u_t + sd * eps_t`` with damping 0.2, driving sd 0.2 (CorNoise).
+All are clipped to the box.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+PHASES = ("open", "closing", "closed", "opening")
+
+
+class Policy(NamedTuple):
+    init: Callable[[jax.Array], Any]
+    act: Callable[[Any, jax.Array], tuple[Any, jax.Array]]
+
+
+@dataclasses.dataclass(frozen=True)
+class GraspConfig:
+    """Scripted grasp: per-actuator open and closed normalised actions, and timing."""
+
+    episode_length: int = 150
+    num_cycles: int = 3
+    open_action: tuple[float, ...] = ()  # [A]; filled from the env by ``make_grasp_policy``
+    closed_action: tuple[float, ...] = ()
+    amplitude: tuple[float, float] = (0.8, 1.0)  # fraction of the open->closed travel
+    # Fractions of a cycle spent open, closing, closed (the rest is opening), before jitter.
+    fractions: tuple[float, float, float] = (0.25, 0.2, 0.35)
+    jitter: float = 0.06  # uniform jitter of each phase boundary, fraction of a cycle
+
+
+def _cycle_boundaries(rng, cfg: GraspConfig):
+    """Phase boundaries [num_cycles, 4] (open end, closing end, closed end, cycle end)."""
+    length = cfg.episode_length / cfg.num_cycles
+    fr = jnp.cumsum(jnp.asarray(cfg.fractions + (1.0 - sum(cfg.fractions),)))
+    jit = jax.random.uniform(rng, (cfg.num_cycles, 3), minval=-cfg.jitter, maxval=cfg.jitter)
+    inner = jnp.sort(jnp.clip(fr[:3] + jit, 0.05, 0.95), axis=-1)
+    b = jnp.concatenate([inner, jnp.ones((cfg.num_cycles, 1))], axis=-1) * length
+    return b
+
+
+def make_grasp_policy(cfg: GraspConfig) -> Policy:
+    if len(cfg.open_action) != len(cfg.closed_action) or not cfg.open_action:
+        raise ValueError("GraspConfig needs open_action and closed_action of the same length")
+    u_open = jnp.asarray(cfg.open_action, jnp.float32)
+    u_closed = jnp.asarray(cfg.closed_action, jnp.float32)
+    length = cfg.episode_length / cfg.num_cycles
+
+    def init(rng):
+        k_b, k_a = jax.random.split(rng)
+        bounds = _cycle_boundaries(k_b, cfg)
+        amp = jax.random.uniform(k_a, (cfg.num_cycles, u_open.shape[0]), minval=cfg.amplitude[0], maxval=cfg.amplitude[1])
+        return {"bounds": bounds, "amp": amp}
+
+    def act(pstate, t):
+        c = jnp.clip((t // length).astype(jnp.int32), 0, cfg.num_cycles - 1)
+        tc = t - c * length
+        b = pstate["bounds"][c]
+        g = grasp_closure(tc, b)
+        u = u_open + g * pstate["amp"][c] * (u_closed - u_open)
+        return pstate, jnp.clip(u, -1.0, 1.0)
+
+    return Policy(init, act)
+
+
+def grasp_closure(t, b):
+    """Closure in [0, 1] at cycle step ``t`` given boundaries ``b`` = (b1, b2, b3, end)."""
+    ramp = lambda x: 0.5 - 0.5 * jnp.cos(jnp.pi * jnp.clip(x, 0.0, 1.0))  # noqa: E731
+    closing = ramp((t - b[0]) / jnp.maximum(b[1] - b[0], 1.0))
+    opening = 1.0 - ramp((t - b[2]) / jnp.maximum(b[3] - b[2], 1.0))
+    return jnp.where(t < b[2], closing, opening)
+
+
+def grasp_phase(t, b):
+    """Phase index into ``PHASES`` at cycle step ``t`` given boundaries ``b``."""
+    return jnp.searchsorted(b[:3], t, side="right")
+
+
+def make_indnoise_policy(action_size: int, sd: float = 0.2) -> Policy:
+    def init(rng):
+        return rng
+
+    def act(rng, t):
+        del t
+        rng, k = jax.random.split(rng)
+        return rng, jnp.clip(sd * jax.random.normal(k, (action_size,)), -1.0, 1.0)
+
+    return Policy(init, act)
+
+
+def make_cornoise_policy(action_size: int, damping: float = 0.2, sd: float = 0.2) -> Policy:
+    def init(rng):
+        return (rng, jnp.zeros(action_size))
+
+    def act(pstate, t):
+        del t
+        rng, u = pstate
+        rng, k = jax.random.split(rng)
+        u = u - damping * u + sd * jax.random.normal(k, (action_size,))
+        # The OU state itself is unclipped so clipping does not bias its dynamics.
+        return (rng, u), jnp.clip(u, -1.0, 1.0)
+
+    return Policy(init, act)
+
+
+def actions(policy: Policy, rng: jax.Array, episode_length: int) -> jax.Array:
+    """The policy's action sequence [T, A] for one episode (one ``lax.scan``)."""
+    pstate = policy.init(rng)
+
+    def body(ps, t):
+        return policy.act(ps, t)
+
+    _, us = jax.lax.scan(body, pstate, jnp.arange(episode_length, dtype=jnp.float32))
+    return us
+
+
+def hand_grasp_config(env, episode_length: int, num_cycles: int = 3) -> GraspConfig:
+    """Grasp poses for the MPL hand, in actuator units mapped to normalised actions."""
+    lo, hi = np.asarray(env._ctrl_lo), np.asarray(env._ctrl_hi)
+    open_ctrl = np.zeros_like(lo)
+    closed_ctrl = np.array(
+        [0.0, 0.0, 0.25,  # wrist: pronation, deviation, slight flexion towards the table
+         1.45, 0.55, 0.55, 0.5,  # thumb: abduct under the palm, then flex
+         0.05, 1.45, 1.45, 1.45, 0.1, 1.45],  # index abd, index, middle, ring MCP, pinky abd, pinky MCP
+        np.float32,
+    )  # fmt: skip
+    to_u = lambda c: tuple(float(v) for v in np.clip(2 * (c - lo) / (hi - lo) - 1, -1, 1))  # noqa: E731
+    return GraspConfig(episode_length=episode_length, num_cycles=num_cycles, open_action=to_u(open_ctrl),
+                       closed_action=to_u(closed_ctrl))  # fmt: skip
+
+
+def make_policy(name: str, env, episode_length: int) -> Policy:
+    """``grasp`` | ``indnoise`` | ``cornoise`` for ``env``."""
+    if name == "grasp":
+        return make_grasp_policy(hand_grasp_config(env, episode_length))
+    if name == "indnoise":
+        return make_indnoise_policy(env.action_size)
+    if name == "cornoise":
+        return make_cornoise_policy(env.action_size)
+    raise ValueError(f"unknown policy {name!r}; expected grasp, indnoise or cornoise")
