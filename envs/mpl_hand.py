@@ -27,7 +27,7 @@ from flax import struct
 from mujoco import mjx
 
 from envs import mpl_hand_model as hm
-from envs.target import Target, TargetRanges, model_fields, sample_target, target_qpos
+from envs.target import MODEL_FIELDS, Target, TargetRanges, model_fields, sample_target, target_qpos
 
 _GROUPS = (
     ("jointpos", 22), ("jointvel", 22), ("actuatorpos", 13), ("actuatorvel", 13),
@@ -114,12 +114,8 @@ class MplHand:
             for k in config.geometry.shape_classes
         }
         self.target_qposadr = int(m.jnt_qposadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, "target")])
-        self._base_np = {
-            "geom_size": np.array(m.geom_size), "geom_rbound": np.array(m.geom_rbound),
-            "geom_aabb": np.array(m.geom_aabb), "body_mass": np.array(m.body_mass),
-            "body_inertia": np.array(m.body_inertia),
-        }  # fmt: skip
-        self._touch = jnp.asarray(self.sensor_slices["touch"].start)
+        self.target_dofadr = int(m.jnt_dofadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, "target")])
+        self._base_np = {k: np.array(getattr(m, k)) for k in MODEL_FIELDS}
 
     @property
     def dt(self) -> float:
@@ -136,17 +132,23 @@ class MplHand:
     def model_for(self, target: Target) -> mjx.Model:
         """The MJX model with ``target``'s geometry and inertia (no recompilation)."""
         base = {k: jnp.asarray(v, jnp.float32) for k, v in self._base_np.items()}
-        fields = model_fields(jnp, target, base, self.target_geoms, self.target_body, self.config.target.density)
+        fields = model_fields(jnp, target, base, *self._target_index)
         return self.mjx_model.tree_replace(fields)
 
     def mj_model_for(self, target) -> mujoco.MjModel:
         """A C MuJoCo model copy with ``target``'s geometry (numpy leaves, unbatched)."""
         t = jax.tree.map(np.asarray, target)
-        fields = model_fields(np, t, self._base_np, self.target_geoms, self.target_body, self.config.target.density)
+        fields = model_fields(np, t, self._base_np, *self._target_index)
         m = mujoco.MjModel.__copy__(self.mj_model)
         for k, v in fields.items():
             getattr(m, k)[:] = v
+        # Also refreshes what MJX does not use (the collision BVH of the target body).
+        mujoco.mj_setConst(m, mujoco.MjData(m))
         return m
+
+    @property
+    def _target_index(self):
+        return (self.target_geoms, self.target_body, self.target_dofadr, self.config.target.density)
 
     def initial_qpos(self, xp, target: Target):
         qpos = xp.zeros(self.mj_model.nq, xp.float32)
@@ -159,7 +161,10 @@ class MplHand:
 
     def reset(self, rng: jax.Array) -> State:
         rng, k_target = jax.random.split(rng)
-        target = self.sample_target(k_target)
+        return self.reset_with_target(rng, self.sample_target(k_target))
+
+    def reset_with_target(self, rng: jax.Array, target: Target) -> State:
+        """Reset with a given (unbatched) target: hand open and at rest, target on the table."""
         model = self.model_for(target)
         data = mjx.make_data(model).replace(qpos=self.initial_qpos(jnp, target))
         data = data.replace(ctrl=self.action_to_ctrl(jnp, -jnp.ones(self.action_size)))

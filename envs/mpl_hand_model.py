@@ -54,10 +54,16 @@ class HandGeometry:
     timestep: float = 0.005  # physics step, seconds
     solver_iterations: int = 4
     ls_iterations: int = 8
-    finger_kp: float = 1.0  # position-servo gain, N m / rad
-    wrist_kp: float = 5.0
-    thumb_kp: float = 1.0
+    finger_kp: float = 5.0  # position-servo gain, N m / rad
+    wrist_kp: float = 10.0
+    thumb_kp: float = 3.0
+    finger_force: float = 1.0  # actuator force limit, N m
+    wrist_force: float = 5.0
     shape_classes: tuple[int, ...] = (0, 1, 2)
+    thumb_base: tuple[float, float, float] = (0.025, 0.030, -0.010)
+    # Thumb flexion axis in the thumb frame (thumb along +y before abduction): it curls the
+    # thumb to the palmar side and forward, so after abduction it closes on the fingers.
+    thumb_flex_axis: tuple[float, float, float] = (-1.0, 0.0, -1.0)
 
 
 # Finger base (MCP) positions in the palm frame and segment lengths
@@ -80,9 +86,6 @@ _FLEX_AXIS = {"index": "0 1 -0.3", "middle": "0 1 -0.05", "ring": "0 1 0.2", "pi
 _ABD_AXIS = {"index": "0 0 1", "ring": "0 0 -1", "pinky": "0 0 -1"}
 _THUMB_LEN = (0.0335, 0.0335, 0.024)
 _THUMB_RADIUS = 0.0095
-# Thumb flexion axis in the thumb frame (thumb along +y before abduction): curls the thumb
-# to the palmar side and forward, so after abduction it closes towards the fingers.
-_THUMB_FLEX_AXIS = "-1 0 -0.7"
 _SEG_MASS = (0.0048, 0.0034, 0.0027)
 _SEG_NAME = {"MCP": "proximal", "PIP": "medial", "DIP": "distal"}
 
@@ -132,10 +135,10 @@ def _finger(finger: str) -> str:
     return f'<body name="{finger}1" pos="{x} {y} {z}">{abd}{proximal}</body>'
 
 
-def _thumb() -> str:
+def _thumb(g: HandGeometry) -> str:
     l1, l2, l3 = _THUMB_LEN
     r = _THUMB_RADIUS
-    ax = _THUMB_FLEX_AXIS
+    ax = " ".join(str(v) for v in g.thumb_flex_axis)
     a = np.array([float(v) for v in ax.split()])
     touch = np.cross(a, [0, 1.0, 0])  # the direction the segment moves when it flexes
     distal = _segment("thumb_DIP", l3, r * 0.9, (ax, "y", _SEG_MASS[2]), (-0.819, 1.28), touch, imu=True)
@@ -149,7 +152,7 @@ def _thumb() -> str:
     )  # fmt: skip
     # Abduction swings the thumb from the palm plane (pointing +y) down under the palm.
     return f"""
-    <body name="thumb0" pos="0.036 0.036 -0.010">
+    <body name="thumb0" pos="{g.thumb_base[0]} {g.thumb_base[1]} {g.thumb_base[2]}">
       <joint name="thumb_ABD" axis="-1 0 0" range="0 2.07"/>
       <inertial pos="0 0 0" mass="0.005" diaginertia="1e-7 1e-7 1e-7"/>
       <body name="thumb1" pos="0 0.004 0">{proximal}</body>
@@ -175,9 +178,10 @@ def hand_xml(geom: HandGeometry = HandGeometry()) -> str:
     acts = []
     for name, (lo, hi) in zip(ACTUATORS, ACTUATOR_RANGES, strict=True):
         kp = g.wrist_kp if name.startswith("wrist") else (g.thumb_kp if name.startswith("thumb") else g.finger_kp)
+        fmax = g.wrist_force if name.startswith("wrist") else g.finger_force
         acts.append(
             f'<position name="{name}" joint="{name}" kp="{kp}" ctrlrange="{lo} {hi}" '
-            f'forcerange="{-3 * kp} {3 * kp}"/>'
+            f'forcerange="{-fmax} {fmax}"/>'
         )
     acts = "\n    ".join(acts)
     coupling = []
@@ -236,7 +240,7 @@ def hand_xml(geom: HandGeometry = HandGeometry()) -> str:
             <site name="palm_pinky_touch" type="ellipsoid" pos="0.048 -0.027 -0.009" size="0.04 0.022 0.011"/>
             <site name="palm_side_touch" type="ellipsoid" pos="0.048 -0.058 0" size="0.04 0.012 0.016"/>
             <site name="palm_back_touch" type="ellipsoid" pos="0.048 -0.005 0.010" size="0.045 0.045 0.009"/>
-            {_thumb()}
+            {_thumb(g)}
             {fingers}
           </body>
         </body>

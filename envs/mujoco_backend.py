@@ -62,6 +62,8 @@ class MujocoBackend:
     def rollout(self, targets: Target, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Runs ``actions`` [N, T, 13] from reset; returns obs [N, T, 132] and contact [N, T].
 
+        Episodes whose simulation diverged come back with NaN observations.
+
         ``obs[:, 0]`` is the reset observation and ``obs[:, t + 1]`` follows ``actions[:, t]``,
         matching ``MplHand.step``; the last action's consequence is not returned.
         """
@@ -76,8 +78,12 @@ class MujocoBackend:
         obs = np.empty((n, t, env.observation_size), np.float32)
         obs[:, 0] = obs0
         if t > 1:
-            _, sens = mj_rollout.rollout(models, self._datas, init, ctrl)
+            states, sens = mj_rollout.rollout(models, self._datas, init, ctrl)
             # Sensors after physics step k*substeps - 1 are those MplHand.step reports.
             obs[:, 1:] = sens[:, env.config.substeps - 1 :: env.config.substeps]
+            # MuJoCo resets a diverging simulation (time jumps back to 0) and warns; mark
+            # such episodes non-finite so callers cannot mistake them for data.
+            times = np.concatenate([init[:, :1], states[:, :, 0]], axis=1)
+            obs[~np.all(np.diff(times, axis=1) > 0, axis=1)] = np.nan
         contact = np.any(obs[..., env.sensor_slices["touch"]] > 0, axis=-1)
         return obs, contact

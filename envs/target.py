@@ -43,7 +43,7 @@ class TargetRanges:
     half_xy: tuple[float, float] = (0.03, 0.04)
     half_z: tuple[float, float] = (0.02, 0.028)
     ellipsoid_xy: tuple[float, float] = (0.034, 0.044)
-    centre_x: tuple[float, float] = (0.072, 0.082)
+    centre_x: tuple[float, float] = (0.084, 0.094)
     centre_y: tuple[float, float] = (-0.004, 0.008)
     density: float = 1000.0
 
@@ -79,46 +79,58 @@ def _per_class(xp, size):
     return box, cyl, ell
 
 
-def model_fields(xp, target: Target, base: dict, geom_ids: dict, body_id: int, density: float) -> dict:
-    """Model arrays for ``target``: the base arrays with the target rows replaced.
+def model_fields(xp, target: Target, base: dict, geom_ids: dict, body_id: int, dof_adr: int, density: float) -> dict:
+    """Model arrays for ``target``: the base arrays with the target's rows replaced.
+
+    Besides geometry and inertia this sets the constants MuJoCo derives from them at
+    compile time (``mj_setConst``): inverse weights, ``dof_M0`` and subtree masses. Left
+    stale, they mis-scale the contact solver and boxes become unstable when squeezed.
+    For a free body with its inertial frame at the body frame these are closed forms.
 
     Args:
       xp: ``numpy`` or ``jax.numpy``.
       target: one (unbatched) target.
-      base: ``geom_size`` [G, 3], ``geom_rbound`` [G], ``geom_aabb`` [G, 6], ``body_mass`` [B],
-        ``body_inertia`` [B, 3] of the compiled model.
+      base: the compiled model's arrays of every key returned here.
       geom_ids: shape class -> geom id of that class's target geom.
-      body_id: the target body.
+      body_id: the target body; ``dof_adr``: first dof of its free joint.
     Returns:
       dict with the same keys and shapes as ``base``.
     """
     per = _per_class(xp, xp.asarray(target.size, xp.float32))
-    gs, rb, aabb = base["geom_size"], base["geom_rbound"], base["geom_aabb"]
+    out = dict(base) if xp is not np else {k: v.copy() for k, v in base.items()}
+
+    def put(key, index, value):
+        if xp is np:
+            out[key][index] = value
+        else:
+            out[key] = out[key].at[index].set(value)
+
     cls = target.shape_class
     tiny = xp.full((3,), _TINY, xp.float32)
+    per_tiny = _per_class(xp, tiny)
     for k, gid in geom_ids.items():
         on = cls == k
-        size_k = xp.where(on, per[k][0], tiny)
-        rb_k = xp.where(on, per[k][1], _TINY * np.sqrt(3.0))
-        half_k = xp.where(on, per[k][2], tiny)
-        if xp is np:
-            gs, rb, aabb = gs.copy(), rb.copy(), aabb.copy()
-            gs[gid], rb[gid], aabb[gid, 3:], aabb[gid, :3] = size_k, rb_k, half_k, 0.0
-        else:
-            gs = gs.at[gid].set(size_k)
-            rb = rb.at[gid].set(rb_k)
-            aabb = aabb.at[gid].set(xp.concatenate([xp.zeros(3), half_k]))
+        put("geom_size", gid, xp.where(on, per[k][0], tiny))
+        put("geom_rbound", gid, xp.where(on, per[k][1], per_tiny[k][1]))
+        put("geom_aabb", gid, xp.concatenate([xp.zeros(3, xp.float32), xp.where(on, per[k][2], tiny)]))
     vol = xp.select([cls == 0, cls == 1], [per[0][3], per[1][3]], per[2][3])
-    inertia = xp.select([cls == 0, cls == 1], [per[0][4], per[1][4]], per[2][4])
+    inertia = density * vol * xp.select([cls == 0, cls == 1], [per[0][4], per[1][4]], per[2][4])
     mass = density * vol
-    bm, bi = base["body_mass"], base["body_inertia"]
-    if xp is np:
-        bm, bi = bm.copy(), bi.copy()
-        bm[body_id], bi[body_id] = mass, mass * inertia
-    else:
-        bm = bm.at[body_id].set(mass)
-        bi = bi.at[body_id].set(mass * inertia)
-    return {"geom_size": gs, "geom_rbound": rb, "geom_aabb": aabb, "body_mass": bm, "body_inertia": bi}
+    inv_rot = xp.mean(1.0 / inertia)
+    put("body_subtreemass", 0, base["body_subtreemass"][0] - base["body_mass"][body_id] + mass)
+    put("body_subtreemass", body_id, mass)
+    put("body_mass", body_id, mass)
+    put("body_inertia", body_id, inertia)
+    put("body_invweight0", body_id, xp.stack([1.0 / mass, inv_rot]))
+    put("dof_M0", slice(dof_adr, dof_adr + 6), xp.concatenate([xp.stack([mass] * 3), inertia]))
+    put("dof_invweight0", slice(dof_adr, dof_adr + 6), xp.stack([1.0 / mass] * 3 + [inv_rot] * 3))
+    return out
+
+
+MODEL_FIELDS = (
+    "geom_size", "geom_rbound", "geom_aabb", "body_mass", "body_inertia", "body_subtreemass",
+    "body_invweight0", "dof_M0", "dof_invweight0",
+)  # fmt: skip
 
 
 def target_qpos(xp, target: Target):
@@ -129,4 +141,4 @@ def target_qpos(xp, target: Target):
                      xp.cos(half_yaw), 0 * half_yaw, 0 * half_yaw, xp.sin(half_yaw)])  # fmt: skip
 
 
-__all__ = ["SHAPE_NAMES", "Target", "TargetRanges", "model_fields", "sample_target", "target_qpos"]
+__all__ = ["MODEL_FIELDS", "SHAPE_NAMES", "Target", "TargetRanges", "model_fields", "sample_target", "target_qpos"]

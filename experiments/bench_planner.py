@@ -17,24 +17,34 @@ horizon * (iterations + 1) / time: predictor + decoder evaluations, each of the 
 ``iterations`` also backpropagated). PyTorch is optional and used only here; without it the
 torch variants are skipped with a message. Matmul precision is set alike on both sides
 (``--precision``: tf32 or highest).
+
+Variants: ``jax`` (jit of vmap of ``planner.plan`` + ``shift``, state donated);
+``torch_eager``; ``torch_compile`` (torch.compile of the per-step cell and of the projection,
+Python loop over time, backward through the compiled graphs, fused Adam on CUDA);
+``torch_compile_rollout`` (torch.compile of the whole unrolled horizon; compile time grows
+with the horizon, not in the default list). ``first_call_s`` includes compilation.
 """
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import statistics
 import time
 
-import jax
-import jax.numpy as jnp
-import numpy as np
-from absl import app, flags
+# JAX and PyTorch share the GPU here: let JAX allocate on demand instead of taking 75% upfront.
+os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
 
-from preco_jax import objectives
-from preco_jax.config import get_preset
-from preco_jax.planner import PlannerConfig, make_planner
-from preco_jax.preco import make_preco
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+from absl import app, flags  # noqa: E402
+
+from preco_jax import objectives  # noqa: E402
+from preco_jax.config import get_preset  # noqa: E402
+from preco_jax.planner import PlannerConfig, make_planner  # noqa: E402
+from preco_jax.preco import make_preco  # noqa: E402
 
 _BATCHES = flags.DEFINE_list("batches", ["1", "64", "1024"], "Batch sizes (environments).")
 _HORIZON = flags.DEFINE_integer("horizon", 100, "Planning horizon T.")
@@ -43,12 +53,20 @@ _LR = flags.DEFINE_float("learning_rate", 0.1, "Planner Adam learning rate.")
 _REPEATS = flags.DEFINE_integer("repeats", 10, "Timed replans per variant and batch.")
 _WARMUP = flags.DEFINE_integer("warmup", 2, "Untimed replans first (compilation).")
 _VARIANTS = flags.DEFINE_list(
-    "variants", ["jax", "torch_eager", "torch_compile"], "Which implementations to time."
+    "variants",
+    ["jax", "torch_eager", "torch_compile"],
+    "Which implementations to time: jax, torch_eager, torch_compile, torch_compile_rollout.",
 )
 _PRECISION = flags.DEFINE_enum("precision", "tf32", ["tf32", "highest"], "f32 matmul precision.")
 _COMPILE_MODE = flags.DEFINE_string("torch_compile_mode", "default", "torch.compile mode.")
 _SEED = flags.DEFINE_integer("seed", 0, "Seed for weights and start states.")
 _OUT = flags.DEFINE_string("out", None, "Write the results table as JSON here.")
+
+
+def planner_config(horizon):
+    return PlannerConfig(
+        horizon=horizon, action_size=13, iterations=_ITERATIONS.value, learning_rate=_LR.value
+    )
 
 
 def _row(variant, batch, times, compile_s, horizon, iterations):
@@ -122,14 +140,14 @@ def _bench_jax(setup, batch, horizon, iterations):
 
 
 def _torch_port(torch, params, preco_config, device):
-    """Copies the PreCo weights; returns (predict, decode, total_cost) on [B, ...] tensors."""
+    """Copies the PreCo weights; returns (predict, decode, step_cost) on [B, ...] tensors."""
     assert preco_config.activation == "relu"
     net, nz = params["net"], params["normalizer"]
     hs = preco_config.preco_hidden_size
     d, k = preco_config.observation_size, preco_config.likelihood_num_components
 
     def t(x):
-        return torch.as_tensor(np.asarray(x), dtype=torch.float32, device=device)
+        return torch.as_tensor(np.array(x), dtype=torch.float32, device=device)
 
     def mlp_layers(p, depth):
         names = [f"hidden_{i}" for i in range(depth)] + ["out"]
@@ -183,15 +201,24 @@ def _torch_port(torch, params, preco_config, device):
         terms = log_w[..., :, None] + log_w[..., None, :] + log_overlap
         return -torch.logsumexp(terms.flatten(-2), dim=-1)
 
+    def step_cost(h, u_t):
+        """One planning step: [B, S], [B, A] -> (h_next [B, S], -sum_i H_2 [B])."""
+        h = predict(h, u_t)
+        return h, -renyi2(*decode(h)).sum(-1)
+
+    return predict, decode, step_cost
+
+
+def _total_cost(step_cost):
     def total_cost(h, u):
-        """[B, S], [B, T, A] -> per-env total cost [B] (max entropy: -sum_t sum_i H_2)."""
-        total = torch.zeros(h.shape[0], device=h.device)
+        """[B, S], [B, T, A] -> per-env total cost [B]."""
+        total = 0.0
         for step in range(u.shape[1]):
-            h = predict(h, u[:, step])
-            total = total - renyi2(*decode(h)).sum(-1)
+            h, c = step_cost(h, u[:, step])
+            total = total + c
         return total
 
-    return predict, decode, total_cost
+    return total_cost
 
 
 def _torch_project(torch, u, u_prev, box, slew):
@@ -205,14 +232,23 @@ def _torch_project(torch, u, u_prev, box, slew):
     return torch.stack(out, dim=1)
 
 
-def _make_torch_plan(torch, total_cost, config, device, compiled):
+def _make_torch_plan(torch, step_cost, config, device, variant):
+    """variant: torch_eager; torch_compile (compiles the per-step cell and the projection:
+    short compile, Python loop over time); torch_compile_rollout (compiles the whole unrolled
+    horizon: the closest to what XLA sees, but compile time grows with the horizon)."""
+
     def project(u, u_prev):
         return _torch_project(torch, u, u_prev, config.box, config.slew)
 
-    if compiled:
+    total_cost = _total_cost(step_cost)
+    if variant != "torch_eager":
         torch._dynamo.config.cache_size_limit = 64
-        total_cost = torch.compile(total_cost, mode=_COMPILE_MODE.value, dynamic=False)
-        project = torch.compile(project, mode=_COMPILE_MODE.value, dynamic=False)
+        compile_ = functools.partial(torch.compile, mode=_COMPILE_MODE.value, dynamic=False)
+        project = compile_(project)
+        if variant == "torch_compile":
+            total_cost = _total_cost(compile_(step_cost))
+        else:
+            total_cost = compile_(total_cost)
 
     def plan(h, u_init, u_prev):
         """Same algorithm as preco_jax.planner (reset Adam each replan); returns
@@ -253,7 +289,7 @@ def _torch_setup(jax_setup):
 def _crosscheck(jax_setup, torch_setup, horizon):
     """Max differences JAX vs torch: rollout states, and the planner's objective curve."""
     model, planner, params, _, cost = jax_setup
-    torch, device, (predict, _, total_cost) = torch_setup
+    torch, device, (predict, _, step_cost) = torch_setup
     h, u_prev = _start_states(2, _SEED.value + 1)
     rng = np.random.default_rng(_SEED.value)
     u = rng.uniform(-1, 1, (2, horizon, 13)).astype(np.float32)
@@ -267,11 +303,9 @@ def _crosscheck(jax_setup, torch_setup, horizon):
         hs_torch = torch.stack(states, 1).cpu().numpy()
     states0 = jax.vmap(planner.init)(jnp.asarray(u_prev))
     _, res = jax.jit(planner.plan_batch)(params, states0, jnp.asarray(h))
-    plan = _make_torch_plan(torch, total_cost, planner_config(horizon), device, compiled=False)
-    init = torch.as_tensor(np.asarray(states0.controls), device=device)
-    _, obj_t = plan(
-        torch.as_tensor(h, device=device), init, torch.as_tensor(u_prev, device=device)
-    )
+    plan = _make_torch_plan(torch, step_cost, planner_config(horizon), device, "torch_eager")
+    init = torch.as_tensor(np.array(states0.controls), device=device)
+    _, obj_t = plan(torch.as_tensor(h, device=device), init, torch.as_tensor(u_prev, device=device))
     obj_j, obj_t = np.asarray(res.objective).T, obj_t.cpu().numpy()
     rel = np.abs(obj_j - obj_t) / np.abs(obj_j)
     out = {
@@ -285,16 +319,10 @@ def _crosscheck(jax_setup, torch_setup, horizon):
     return out
 
 
-def planner_config(horizon):
-    return PlannerConfig(
-        horizon=horizon, action_size=13, iterations=_ITERATIONS.value, learning_rate=_LR.value
-    )
-
-
 def _bench_torch(torch_setup, variant, batch, horizon, iterations):
-    torch, device, (_, _, total_cost) = torch_setup
+    torch, device, (_, _, step_cost) = torch_setup
     config = planner_config(horizon)
-    plan = _make_torch_plan(torch, total_cost, config, device, variant == "torch_compile")
+    plan = _make_torch_plan(torch, step_cost, config, device, variant)
     h, u_prev = _start_states(batch, _SEED.value)
     h = torch.as_tensor(h, device=device)
     u_prev = torch.as_tensor(u_prev, device=device)
@@ -303,7 +331,7 @@ def _bench_torch(torch_setup, variant, batch, horizon, iterations):
     def call():
         controls, box["objective"] = plan(h, box["u"], box["u_prev"])
         box["u"] = torch.cat([controls[:, 1:], controls[:, -1:]], dim=1)  # warm start
-        box["u_prev"] = controls[:, 0]
+        box["u_prev"] = controls[:, 0].contiguous()
 
     def sync():
         if device.type == "cuda":
@@ -337,9 +365,7 @@ def main(argv):
     if torch_setup is not None:
         torch, device, _ = torch_setup
         info["torch_version"] = torch.__version__
-        info["torch_device"] = (
-            torch.cuda.get_device_name() if device.type == "cuda" else "cpu"
-        )
+        info["torch_device"] = torch.cuda.get_device_name() if device.type == "cuda" else "cpu"
         info["crosscheck"] = _crosscheck(jax_setup, torch_setup, horizon)
         print("cross-check JAX vs torch:", info["crosscheck"])
     rows = []

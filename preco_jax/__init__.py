@@ -1,1 +1,64 @@
-"""preco-jax: Learning Awareness Models (Amos et al., ICLR 2018) in JAX."""
+"""preco-jax: Learning Awareness Models (Amos et al., ICLR 2018) in JAX.
+
+Public API of the dynamics model (no MuJoCo needed):
+
+  config      PreCoConfig, get_preset, PRESETS
+  mdn         Mixture, log_prob, renyi2_entropy, sample, mean, variance, cdf, quantile
+  preco       PreCo, make_preco, compute_normalizer
+  overshoot   make_overshoot, Overshoot, SequenceNLL
+  synthetic   generate_synthetic (a preco_jax.data.Dataset), SyntheticConfig
+  train       make_train_step, make_optimizer, TrainingError, NonFiniteError
+              (the loop itself: preco_jax.train.train; the name is the module's)
+  checkpoint  make_checkpointer, CheckpointError
+  model_eval  make_evaluator, fit_baselines, baseline_nll, report
+
+The last three import orbax and matplotlib, so they load on first attribute access.
+"""
+
+import importlib
+
+from preco_jax.config import PRESETS, ConfigError, PreCoConfig, get_preset
+from preco_jax.mdn import Mixture, log_prob, renyi2_entropy
+from preco_jax.overshoot import Overshoot, SequenceNLL, make_overshoot
+from preco_jax.preco import PreCo, compute_normalizer, make_preco
+from preco_jax.synthetic import SyntheticConfig
+from preco_jax.synthetic import generate as generate_synthetic
+
+_LAZY = {
+    "make_train_step": "preco_jax.train",
+    "make_optimizer": "preco_jax.train",
+    "TrainingError": "preco_jax.train",
+    "NonFiniteError": "preco_jax.train",
+    "make_checkpointer": "preco_jax.checkpoint",
+    "CheckpointError": "preco_jax.checkpoint",
+    "make_evaluator": "preco_jax.model_eval",
+    "fit_baselines": "preco_jax.model_eval",
+    "baseline_nll": "preco_jax.model_eval",
+    "report": "preco_jax.model_eval",
+}
+
+
+def __getattr__(name):
+    if name in _LAZY:
+        return getattr(importlib.import_module(_LAZY[name]), name)
+    raise AttributeError(f"module 'preco_jax' has no attribute {name!r}")
+
+
+__all__ = [
+    "PRESETS",
+    "ConfigError",
+    "Mixture",
+    "Overshoot",
+    "PreCo",
+    "PreCoConfig",
+    "SequenceNLL",
+    "SyntheticConfig",
+    "compute_normalizer",
+    "generate_synthetic",
+    "get_preset",
+    "log_prob",
+    "make_overshoot",
+    "make_preco",
+    "renyi2_entropy",
+    *_LAZY,
+]

@@ -120,9 +120,7 @@ def quantile(
     return 0.5 * (lo + hi)
 
 
-def sample(
-    rng: jax.Array, logits: jax.Array, means: jax.Array, stddevs: jax.Array
-) -> jax.Array:
+def sample(rng: jax.Array, logits: jax.Array, means: jax.Array, stddevs: jax.Array) -> jax.Array:
     """One draw per mixture: component arrays ``[..., K]`` -> ``[...]``."""
     k_comp, k_noise = jax.random.split(rng)
     idx = jax.random.categorical(k_comp, logits, axis=-1)

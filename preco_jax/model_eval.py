@@ -13,6 +13,7 @@ std of the dimension), so a constant sensor gives the same finite score to every
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 from collections.abc import Callable
@@ -24,8 +25,9 @@ import numpy as np
 
 from preco_jax import data as data_lib
 from preco_jax import mdn
+from preco_jax.config import PreCoConfig
 from preco_jax.overshoot import finalize, make_overshoot
-from preco_jax.preco import Params, PreCo, compute_normalizer
+from preco_jax.preco import Params, PreCo, compute_normalizer, make_preco
 
 _LOG_2PI = np.log(2 * np.pi)
 
@@ -64,6 +66,16 @@ def make_evaluator(
         return {k: np.asarray(v) for k, v in finalize(total).items()}
 
     return evaluate
+
+
+def cached_evaluator(config: PreCoConfig, batch_size: int, horizon: int | None = None):
+    """``make_evaluator`` for ``make_preco(config)``, built (and compiled) once per process."""
+    return _cached_evaluator(config, batch_size, horizon or config.num_overshoot_steps)
+
+
+@functools.lru_cache(maxsize=8)
+def _cached_evaluator(config: PreCoConfig, batch_size: int, horizon: int):
+    return make_evaluator(make_preco(config), batch_size, horizon)
 
 
 class Baselines(NamedTuple):
@@ -120,13 +132,17 @@ def predictive_bands(
 
     Returns ``t [start+1+length]`` and ``q05, q50, q95, mean [start+1+length, D]``.
     """
-    h_c, h_p = preco.filter(params, jnp.asarray(xs[: start + 1]), jnp.asarray(us[: start + 1]))
-    h_roll = preco.rollout(params, h_c[start], jnp.asarray(us[start : start + length]))
-    hs = jnp.concatenate([h_p, h_roll])
-    mix = jax.vmap(preco.decode, in_axes=(None, 0))(params, hs)
-    bands = {f"q{int(q * 100):02d}": mdn.quantile(*mix, q) for q in (0.05, 0.5, 0.95)}
-    bands["mean"] = mdn.mean(*mix)
-    return {"t": np.arange(start + 1 + length), **{k: np.asarray(v) for k, v in bands.items()}}
+
+    @jax.jit
+    def bands(params, xs_obs, us_obs, us_plan):
+        h_c, h_p = preco.filter(params, xs_obs, us_obs)
+        hs = jnp.concatenate([h_p, preco.rollout(params, h_c[-1], us_plan)])
+        mix = jax.vmap(preco.decode, in_axes=(None, 0))(params, hs)
+        out = {f"q{int(q * 100):02d}": mdn.quantile(*mix, q) for q in (0.05, 0.5, 0.95)}
+        return {**out, "mean": mdn.mean(*mix)}
+
+    out = bands(params, xs[: start + 1], us[: start + 1], us[start : start + length])
+    return {"t": np.arange(start + 1 + length), **{k: np.asarray(v) for k, v in out.items()}}
 
 
 def report(
@@ -138,7 +154,7 @@ def report(
     horizon: int | None = None,
     episode: int = 0,
     num_dims: int = 4,
-    batch_size: int = 32,
+    batch_size: int | None = None,
 ) -> dict[str, Any]:
     """Writes ``eval.json`` and ``eval.png`` to ``out_dir``; returns the numbers."""
     import matplotlib
@@ -148,7 +164,8 @@ def report(
 
     config = preco.config
     horizon = horizon or config.num_overshoot_steps
-    model = make_evaluator(preco, batch_size, horizon)(params, test_ds)
+    batch_size = batch_size or config.eval_batch_size
+    model = cached_evaluator(config, batch_size, horizon)(params, test_ds)
     base = baseline_nll(fit_baselines(train_ds, horizon, config.min_stddev), test_ds)
 
     xs, us = test_ds.observations[episode], test_ds.actions[episode]

@@ -76,6 +76,12 @@ class PlannerConfig:
     slew: float = 0.1
     reset_optimizer: bool = True
 
+    def __post_init__(self):
+        if self.horizon < 1 or self.action_size < 1 or self.iterations < 0:
+            raise ValueError(f"need horizon, action_size >= 1 and iterations >= 0: {self}")
+        if not (self.learning_rate > 0 and self.box > 0 and self.slew >= 0):
+            raise ValueError(f"need learning_rate > 0, box > 0 and slew >= 0: {self}")
+
 
 class PlannerState(NamedTuple):
     """What one solve hands to the next (per environment).

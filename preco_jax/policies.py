@@ -131,14 +131,14 @@ def actions(policy: Policy, rng: jax.Array, episode_length: int) -> jax.Array:
     return us
 
 
-def hand_grasp_config(env, episode_length: int, num_cycles: int = 3) -> GraspConfig:
+def hand_grasp_config(env, episode_length: int, num_cycles: int = 3, mcp: float = 1.3, wrist_flex: float = 0.25) -> GraspConfig:
     """Grasp poses for the MPL hand, in actuator units mapped to normalised actions."""
     lo, hi = np.asarray(env._ctrl_lo), np.asarray(env._ctrl_hi)
     open_ctrl = np.zeros_like(lo)
     closed_ctrl = np.array(
-        [0.0, 0.0, 0.25,  # wrist: pronation, deviation, slight flexion towards the table
+        [0.0, 0.0, wrist_flex,  # wrist: pronation, deviation, slight flexion towards the table
          1.45, 0.55, 0.55, 0.5,  # thumb: abduct under the palm, then flex
-         0.05, 1.45, 1.45, 1.45, 0.1, 1.45],  # index abd, index, middle, ring MCP, pinky abd, pinky MCP
+         0.05, mcp, mcp, mcp, 0.1, mcp],  # index abd, index, middle, ring MCP, pinky abd, pinky MCP
         np.float32,
     )  # fmt: skip
     to_u = lambda c: tuple(float(v) for v in np.clip(2 * (c - lo) / (hi - lo) - 1, -1, 1))  # noqa: E731

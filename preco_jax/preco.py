@@ -240,4 +240,3 @@ def make_preco(config: PreCoConfig) -> PreCo:
         rollout_step=rollout_step,
         config=config,
     )
-

@@ -93,7 +93,7 @@ def make_train_step(config: PreCoConfig) -> Callable[[TrainState, jax.Array, jax
         params = optax.apply_updates(state.params, updates)
         out = {
             "loss": loss,
-            "grad_norm": optax.global_norm(grads),
+            "grad_norm": optax.tree.norm(grads),
             "nll_per_horizon": metrics["nll_per_horizon"],
         }
         return state.replace(params=params, opt_state=opt_state, step=state.step + 1), out
@@ -103,8 +103,8 @@ def make_train_step(config: PreCoConfig) -> Callable[[TrainState, jax.Array, jax
 
 
 @functools.lru_cache(maxsize=8)
-def _evaluator(config: PreCoConfig):
-    return model_eval.make_evaluator(make_preco(config), config.eval_batch_size)
+def _jitted_init(config: PreCoConfig):
+    return jax.jit(make_preco(config).init)
 
 
 def batch_indices(rng: np.ndarray, epoch: int, position: int, n: int, batch_size: int):
@@ -249,10 +249,10 @@ def train(
     )
     metrics_path = os.path.join(workdir, "metrics.jsonl")
 
-    preco = make_preco(config)
     optimizer = make_optimizer(config)
     k_init, k_data = jax.random.split(jax.random.PRNGKey(seed))
-    params = preco.init(k_init, compute_normalizer(train_ds.observations, train_ds.actions))
+    nz = compute_normalizer(train_ds.observations, train_ds.actions)
+    params = _jitted_init(config)(k_init, nz)
     state = TrainState(
         params=params,
         opt_state=optimizer.init(params),
@@ -274,7 +274,7 @@ def train(
             _truncate_metrics(metrics_path, 0)
 
         step_fn = make_train_step(config)
-        evaluator = _evaluator(config)
+        evaluator = model_eval.cached_evaluator(config, config.eval_batch_size)
         step = int(state.step)
         epoch, position = int(state.epoch), int(state.position)
         rng = np.asarray(state.rng)
@@ -299,7 +299,9 @@ def train(
             interval_loss += loss
             interval_n += 1
             if first:  # the first call compiles; keep it out of steps/s
-                log(f"compiled and ran the first train step in {time.perf_counter() - t_last:.1f} s")
+                log(
+                    f"compiled and ran the first train step in {time.perf_counter() - t_last:.1f} s"
+                )
                 first, t_last = False, time.perf_counter()
             else:
                 timed_n += 1
@@ -330,7 +332,11 @@ def train(
             if step % eval_every == 0 or step == num_steps:
                 t_eval = time.perf_counter()
                 ev = evaluator(state.params, test_ds)
-                test_metrics = {"step": step, "split": "test", **{k: _to_py(v) for k, v in ev.items()}}
+                test_metrics = {
+                    "step": step,
+                    "split": "test",
+                    **{k: _to_py(v) for k, v in ev.items()},
+                }
                 _append_metrics(metrics_path, test_metrics)
                 per_h = test_metrics["nll_per_horizon"]
                 log(

@@ -32,7 +32,9 @@ GRID = np.linspace(-25, 25, 200_001)
 def test_renyi2_matches_numerical_integral(k):
     logits, means, stddevs = _random_mixture(k, (3,), k)
     with jax.enable_x64(True):
-        got = np.asarray(mdn.renyi2_entropy(jnp.asarray(logits), jnp.asarray(means), jnp.asarray(stddevs)))
+        got = np.asarray(
+            mdn.renyi2_entropy(jnp.asarray(logits), jnp.asarray(means), jnp.asarray(stddevs))
+        )
     assert got.shape == (3,)
     for i in range(3):
         f = _grid_density(logits[i], means[i], stddevs[i], GRID)
@@ -63,7 +65,11 @@ def test_log_prob_matches_naive_formula():
     want = np.zeros((4, 6))
     for i in range(4):
         for j in range(6):
-            want[i, j] = np.log(_grid_density(logits[i, j], means[i, j], stddevs[i, j], x[i, j : j + 1].astype(np.float64))[0])
+            want[i, j] = np.log(
+                _grid_density(
+                    logits[i, j], means[i, j], stddevs[i, j], x[i, j : j + 1].astype(np.float64)
+                )[0]
+            )
     np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
 
 
@@ -87,7 +93,9 @@ def test_renyi2_gradient_matches_finite_differences():
         check_grads(f, args, order=1, modes=["rev"], atol=1e-6, rtol=1e-6, eps=1e-6)
         # And log_prob's gradient in all inputs, including x.
         x = jnp.asarray([0.3, -1.2])
-        check_grads(lambda *a: jnp.sum(mdn.log_prob(*a)), args + (x,), order=1, modes=["rev"], eps=1e-6)
+        check_grads(
+            lambda *a: jnp.sum(mdn.log_prob(*a)), args + (x,), order=1, modes=["rev"], eps=1e-6
+        )
 
 
 def test_moments_cdf_and_quantiles():
@@ -112,7 +120,10 @@ def test_sample_moments():
     logits, means, stddevs = _random_mixture(7, (2,), 2, np.float32)
     keys = jax.random.split(jax.random.PRNGKey(0), 40_000)
     xs = np.asarray(jax.vmap(lambda k: mdn.sample(k, logits, means, stddevs))(keys))  # [S, 2]
-    m, v = np.asarray(mdn.mean(logits, means, stddevs)), np.asarray(mdn.variance(logits, means, stddevs))
+    m, v = (
+        np.asarray(mdn.mean(logits, means, stddevs)),
+        np.asarray(mdn.variance(logits, means, stddevs)),
+    )
     se = np.sqrt(v / xs.shape[0])
     assert np.all(np.abs(xs.mean(0) - m) < 5 * se)
     np.testing.assert_allclose(xs.var(0), v, rtol=0.05)

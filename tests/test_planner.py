@@ -176,7 +176,10 @@ def test_active_constraints_stay_feasible_and_improve_on_clipped_optimum():
     # Falls, then settles: projected Adam is not monotone, but ends within 1e-4 of its best.
     assert obj[-1] < 0.7 * obj[0]
     assert obj[-1] <= obj.min() * (1 + 1e-4)
-    assert obj[config.iterations // 4] < obj[0] and obj[config.iterations // 2] < obj[config.iterations // 4]
+    assert (
+        obj[config.iterations // 4] < obj[0]
+        and obj[config.iterations // 2] < obj[config.iterations // 4]
+    )
 
 
 # A small nonlinear system for warm-start and batching: h = tanh(W h + V u).

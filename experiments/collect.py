@@ -1,0 +1,56 @@
+"""Collects a passive dataset on the simulated MPL hand, optionally rendering episode 0.
+
+  python -m experiments.collect --policy=grasp --num_episodes=12 --episode_length=150 \
+      --backend=mujoco --out=runs/grasp.npz --render=runs/episode0.gif
+
+Rerunning the same command resumes a killed collection (finished chunks are kept).
+"""
+
+from __future__ import annotations
+
+import os
+
+from absl import app, flags
+
+_POLICY = flags.DEFINE_enum("policy", "grasp", ["grasp", "indnoise", "cornoise"], "Collection policy.")
+_NUM_EPISODES = flags.DEFINE_integer("num_episodes", 12, "Episodes to collect.", lower_bound=1)
+_EPISODE_LENGTH = flags.DEFINE_integer("episode_length", 150, "Control steps per episode (50 Hz).", lower_bound=2)
+_BACKEND = flags.DEFINE_enum("backend", "mujoco", ["mujoco", "mjx"], "mujoco: C MuJoCo (fast on CPU); mjx: JAX.")
+_OUT = flags.DEFINE_string("out", None, "Output dataset path (.npz).", required=True)
+_SEED = flags.DEFINE_integer("seed", 0, "Seed of targets and policy noise.")
+_CHUNK = flags.DEFINE_integer("chunk_size", 256, "Episodes per resumable chunk.", lower_bound=1)
+_RENDER = flags.DEFINE_string("render", None, "If set, render episode 0 to this .gif (+ a .png contact sheet).")
+
+
+def main(argv):
+    del argv
+    # Imports after flag parsing so --help is fast and bad flags fail before JAX starts.
+    import jax
+    import numpy as np
+
+    import envs
+    from preco_jax import collect, data
+
+    env = envs.make("mpl_hand")
+    ds = collect.collect(env, _POLICY.value, _NUM_EPISODES.value, _EPISODE_LENGTH.value, _BACKEND.value,
+                         _SEED.value, _OUT.value, chunk_size=_CHUNK.value)  # fmt: skip
+    touch = ds.observations[..., env.sensor_slices["touch"]]
+    print(f"contact in {ds.contact.mean():.1%} of steps; max touch {touch.max():.2f}; "
+          f"shape classes {np.bincount(ds.labels['shape_class'], minlength=3).tolist()}")  # fmt: skip
+    if _RENDER.value:
+        from envs import render
+
+        ok, reason = render.gl_available()
+        if not ok:
+            raise SystemExit(f"--render: {reason}")
+        target_keys, _ = collect.episode_keys(_SEED.value, int(ds.labels["episode_index"][0]), 1)
+        target = jax.tree.map(lambda x: x[0], jax.vmap(env.sample_target)(target_keys))
+        frames = render.episode_frames(env, target, data.load(_OUT.value).actions[0], every=2)
+        render.write_gif(_RENDER.value, frames, fps=1 / (2 * env.dt))
+        sheet = os.path.splitext(_RENDER.value)[0] + "_sheet.png"
+        render.write_contact_sheet(sheet, frames[:: max(1, len(frames) // 24)][:24])
+        print(f"rendered {_RENDER.value} and {sheet}")
+
+
+if __name__ == "__main__":
+    app.run(main)

@@ -1,0 +1,169 @@
+"""Batched passive data collection on either backend, chunked and resumable.
+
+Episode ``i`` of a run with seed ``s`` draws its target and policy noise from
+``fold_in(PRNGKey(s), i)``, so the result does not depend on the chunk size or on where a
+killed run resumed, and the two backends see the same targets and actions.
+
+Chunks are written as complete datasets under ``<out>.parts/`` (atomically); a rerun of
+the same command skips the chunks already there, and the final dataset is assembled and
+written to ``out`` once every chunk exists.
+"""
+
+from __future__ import annotations
+
+import functools
+import glob
+import json
+import os
+import shutil
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from envs.mpl_hand import MplHand
+from envs.mujoco_backend import MujocoBackend
+from envs.target import Target
+from preco_jax import data as data_lib
+from preco_jax import policies
+
+BACKENDS = ("mujoco", "mjx")
+
+
+def episode_keys(seed: int, start: int, count: int) -> tuple[jax.Array, jax.Array]:
+    """(target keys, policy keys), each [count, 2], for episodes start..start+count-1."""
+    base = jax.random.PRNGKey(seed)
+    keys = jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.arange(start, start + count))
+    both = jax.vmap(lambda k: jax.random.split(k, 2))(keys)
+    return both[:, 0], both[:, 1]
+
+
+@functools.partial(jax.jit, static_argnums=(0, 1, 3))
+def _draw(env: MplHand, policy: policies.Policy, keys, episode_length: int):
+    target_keys, policy_keys = keys
+    targets = jax.vmap(env.sample_target)(target_keys)
+    acts = jax.vmap(lambda k: policies.actions(policy, k, episode_length))(policy_keys)
+    return targets, acts
+
+
+def mjx_rollout(env: MplHand, targets: Target, actions: jax.Array):
+    """Open-loop MJX rollout: targets [N], actions [N, T, A] -> (obs [N, T, D], contact [N, T])."""
+
+    def one(target, us):
+        state = env.reset_with_target(jax.random.PRNGKey(0), target)
+
+        def body(s, u):
+            s2 = env.step(s, u)
+            return s2, (s2.obs, s2.contact)
+
+        _, (obs, con) = jax.lax.scan(body, state, us[:-1])
+        return (jnp.concatenate([state.obs[None], obs]), jnp.concatenate([state.contact[None], con]))
+
+    return jax.vmap(one)(targets, actions)
+
+
+_mjx_rollout_jit = jax.jit(mjx_rollout, static_argnums=0)
+
+
+def grasp_phases(env: MplHand, policy_keys, episode_length: int, settle_steps: int = 8) -> np.ndarray:
+    """Phase index (into ``policies.PHASES``) [N, T] of the hand under the scripted grasp.
+
+    The servos lag the command, so the first ``settle_steps`` (0.16 s) of each commanded
+    open phase after a grasp still count as ``opening``: ``open`` means fully open.
+    """
+    cfg = policies.hand_grasp_config(env, episode_length)
+    length = episode_length / cfg.num_cycles
+
+    def one(k):
+        bounds = policies.make_grasp_policy(cfg).init(k)["bounds"]
+        t = jnp.arange(episode_length, dtype=jnp.float32)
+        c = jnp.clip((t // length).astype(jnp.int32), 0, cfg.num_cycles - 1)
+        return jax.vmap(policies.grasp_phase)(t - c * length, bounds[c])
+
+    phase = np.asarray(jax.vmap(one)(policy_keys), np.int8)
+    since_open = np.zeros(phase.shape, np.int32)
+    for t in range(1, episode_length):  # host-side post-processing of labels, not physics
+        since_open[:, t] = np.where(phase[:, t] == 0, since_open[:, t - 1] + 1, 0)
+    first_cycle = np.arange(episode_length) < length
+    phase[(phase == 0) & (since_open < settle_steps) & ~first_cycle] = 3
+    return phase
+
+
+def collect_chunk(env, policy_name, backend, seed, start, count, episode_length) -> data_lib.Dataset:
+    """Episodes start..start+count-1 as a Dataset (unstable episodes dropped, counted in meta)."""
+    policy = policies.make_policy(policy_name, env, episode_length)
+    keys = episode_keys(seed, start, count)
+    targets, acts = _draw(env, policy, keys, episode_length)
+    if backend == "mujoco":
+        obs, con = MujocoBackend(env).rollout(targets, np.asarray(acts))
+    elif backend == "mjx":
+        obs, con = jax.device_get(_mjx_rollout_jit(env, targets, acts))
+    else:
+        raise ValueError(f"unknown backend {backend!r}; expected one of {BACKENDS}")
+    labels = {
+        "shape_class": np.asarray(targets.shape_class, np.int32),
+        "size": np.asarray(targets.size, np.float32),
+        "yaw": np.asarray(targets.yaw, np.float32),
+        "position": np.asarray(targets.position, np.float32),
+        "episode_index": np.arange(start, start + count, dtype=np.int64),
+    }
+    if policy_name == "grasp":
+        labels["phase"] = grasp_phases(env, keys[1], episode_length)
+    ok = np.all(np.isfinite(obs), axis=(1, 2))
+    ds = data_lib.Dataset(
+        observations=np.asarray(obs, np.float32), actions=np.asarray(acts, np.float32),
+        contact=np.asarray(con, bool), labels=labels, sensor_names=env.sensor_names,
+        meta={"num_unstable_dropped": int((~ok).sum())},
+    )  # fmt: skip
+    return ds.select(np.flatnonzero(ok))
+
+
+def collect(
+    env: MplHand, policy: str, num_episodes: int, episode_length: int, backend: str, seed: int, out: str,
+    chunk_size: int = 256, log=print,
+) -> data_lib.Dataset:
+    """Collects ``num_episodes`` episodes into ``out`` (resuming finished chunks)."""
+    if num_episodes < 1 or episode_length < 2 or chunk_size < 1:
+        raise ValueError("collect: num_episodes >= 1, episode_length >= 2 and chunk_size >= 1 required")
+    meta = {
+        "env": "mpl_hand", "env_config": repr(env.config), "policy": policy, "seed": seed,
+        "backend": backend, "episode_length": episode_length, "num_episodes": num_episodes,
+        "chunk_size": chunk_size, "control_period_s": env.dt,
+    }  # fmt: skip
+    parts_dir = out + ".parts"
+    os.makedirs(parts_dir, exist_ok=True)
+    spec_path = os.path.join(parts_dir, "spec.json")
+    if os.path.exists(spec_path):
+        with open(spec_path) as f:
+            if json.load(f) != meta:
+                raise ValueError(f"{parts_dir} holds chunks of a different collection; move it away or pick another --out")
+    else:
+        with open(spec_path, "w") as f:
+            json.dump(meta, f, sort_keys=True)
+    starts = range(0, num_episodes, chunk_size)
+    t0, done = time.time(), 0
+    for i, start in enumerate(starts):
+        path = os.path.join(parts_dir, f"chunk_{i:05d}.npz")
+        count = min(chunk_size, num_episodes - start)
+        if os.path.exists(path):
+            data_lib.load(path)  # a damaged chunk raises here instead of joining the dataset
+            log(f"[collect] chunk {i + 1}/{len(starts)} already done, skipping")
+            continue
+        ds = collect_chunk(env, policy, backend, seed, start, count, episode_length)
+        data_lib.save(path, ds)
+        done += count
+        rate = done / (time.time() - t0)
+        log(f"[collect] chunk {i + 1}/{len(starts)}: {start + count}/{num_episodes} episodes, {rate:.1f} episodes/s")
+        sys.stdout.flush()
+    parts = [data_lib.load(p) for p in sorted(glob.glob(os.path.join(parts_dir, "chunk_*.npz")))]
+    dropped = sum(p.meta.get("num_unstable_dropped", 0) for p in parts)
+    full = data_lib.concatenate(parts)
+    full = data_lib.Dataset(**{**vars(full), "meta": {**meta, "num_unstable_dropped": dropped}})
+    data_lib.save(out, full)
+    shutil.rmtree(parts_dir)
+    if dropped:
+        log(f"[collect] dropped {dropped} episode(s) whose simulation went unstable (non-finite sensors)")
+    log(f"[collect] wrote {out}: {full.num_episodes} episodes x {full.episode_length} steps")
+    return full

@@ -1,0 +1,216 @@
+"""Training: learning, bitwise resume, NaN stop, corrupt checkpoints, bad input, evaluation."""
+
+import glob
+import json
+import os
+import subprocess
+import sys
+
+import jax
+import numpy as np
+import pytest
+
+from preco_jax import data, model_eval, synthetic
+from preco_jax.checkpoint import CheckpointError
+from preco_jax.config import get_preset
+from preco_jax.preco import make_preco
+from preco_jax.train import NonFiniteError, TrainingError, batch_indices, train
+
+CFG = get_preset("tiny")  # one config for every run here: the train step compiles once
+
+
+@pytest.fixture(scope="module")
+def splits():
+    ds = synthetic.generate(synthetic.SyntheticConfig(num_episodes=40, episode_length=20), seed=3)
+    return data.split(ds, 0.1, seed=0)
+
+
+def _run(splits, workdir, num_steps, **kw):
+    train_ds, test_ds = splits
+    kw = {"checkpoint_every": 2, "eval_every": 4, "log_every": 2, "log": lambda s: None, **kw}
+    return train(CFG, train_ds, test_ds, str(workdir), num_steps=num_steps, seed=5, **kw)
+
+
+def _metrics(workdir):
+    with open(os.path.join(workdir, "metrics.jsonl")) as f:
+        return [json.loads(line) for line in f]
+
+
+def _assert_same_params(a, b):
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+class _Crash(Exception):
+    pass
+
+
+def _crash_at(step_index):
+    def transform(step, xs, us):
+        if step == step_index:
+            raise _Crash(f"simulated crash before step {step + 1}")
+        return xs, us
+
+    return transform
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(splits, tmp_path_factory):
+    workdir = tmp_path_factory.mktemp("uninterrupted")
+    return workdir, _run(splits, workdir, 8)
+
+
+def test_training_loss_falls_and_beats_the_marginal_baseline(splits, tmp_path):
+    train_ds, test_ds = splits
+    result = _run(splits, tmp_path, 60, log_every=10, eval_every=60, checkpoint_every=60)
+    records = _metrics(tmp_path)
+    losses = [r["loss"] for r in records if r["split"] == "train"]
+    assert len(losses) == 6
+    assert losses[-1] < losses[0] - 0.3, losses
+    test = [r for r in records if r["split"] == "test"][-1]
+    base = model_eval.baseline_nll(model_eval.fit_baselines(train_ds, 4, CFG.min_stddev), test_ds)
+    assert test["nll_per_horizon"][0] < base["marginal"][0] - 0.2
+    # The report writes the figure and its numbers next to each other.
+    out = tmp_path / "eval"
+    r = model_eval.report(make_preco(CFG), result.params, train_ds, test_ds, str(out))
+    assert os.path.getsize(out / "eval.png") > 1000
+    with open(out / "eval.json") as f:
+        saved = json.load(f)
+    assert saved == json.loads(json.dumps(r))
+    np.testing.assert_allclose(saved["model_nll_per_horizon"], test["nll_per_horizon"], rtol=1e-5)
+    assert len(saved["persistence_nll_per_horizon"]) == CFG.num_overshoot_steps
+
+
+def test_resume_reproduces_uninterrupted_params_bitwise(splits, uninterrupted, tmp_path):
+    ref_dir, ref = uninterrupted
+    with pytest.raises(_Crash):
+        _run(splits, tmp_path, 8, batch_transform=_crash_at(4))  # dies after checkpoint 4
+    ckpts = tmp_path / "checkpoints"
+    assert sorted(int(p) for p in os.listdir(ckpts)) == [2, 4]
+    resumed = _run(splits, tmp_path, 8)  # the same command again
+    assert resumed.step == 8
+    _assert_same_params(resumed.params, ref.params)
+    # The metrics file describes one run: same steps, same losses, no duplicates.
+    strip = [{k: v for k, v in r.items() if k != "steps_per_sec"} for r in _metrics(tmp_path)]
+    want = [{k: v for k, v in r.items() if k != "steps_per_sec"} for r in _metrics(ref_dir)]
+    assert strip == want
+    # Only the newest 3 checkpoints are kept.
+    assert sorted(int(p) for p in os.listdir(ckpts)) == [4, 6, 8]
+
+
+def test_data_order_is_a_seeded_permutation_per_epoch():
+    rng = np.asarray(jax.random.PRNGKey(0))
+    seen, epoch, pos = [], 0, 0
+    for _ in range(6):
+        idx, epoch, pos = batch_indices(rng, epoch, pos, n=10, batch_size=3)
+        seen.append((epoch, tuple(idx)))
+    # 3 batches per epoch (one episode dropped), disjoint within an epoch, reshuffled after.
+    assert [e for e, _ in seen] == [0, 0, 0, 1, 1, 1]
+    first = [i for e, b in seen if e == 0 for i in b]
+    assert len(set(first)) == 9
+    assert [b for e, b in seen if e == 1] != [b for e, b in seen if e == 0]
+    again = batch_indices(rng, 1, 3, n=10, batch_size=3)
+    assert tuple(again[0]) == seen[4][1]
+
+
+def test_nan_stops_at_once_and_keeps_the_last_good_checkpoint(splits, tmp_path):
+    def poison(step, xs, us):
+        return (np.full_like(xs, np.nan), us) if step == 5 else (xs, us)
+
+    with pytest.raises(NonFiniteError) as err:
+        _run(splits, tmp_path, 8, batch_transform=poison)
+    msg = str(err.value)
+    assert "\n" not in msg and "step 6" in msg and str(tmp_path / "checkpoints" / "4") in msg
+    assert sorted(int(p) for p in os.listdir(tmp_path / "checkpoints")) == [2, 4]
+    # The kept checkpoint is intact: rerunning resumes from it and finishes.
+    logs = []
+    result = _run(splits, tmp_path, 6, log=logs.append)
+    assert any("resuming from" in s and s.endswith("(step 4)") for s in logs)
+    assert all(np.all(np.isfinite(x)) for x in jax.tree.leaves(result.params))
+
+
+def _corrupt(step_dir):
+    files = [
+        f
+        for f in glob.glob(os.path.join(step_dir, "state", "**", "*"), recursive=True)
+        if os.path.isfile(f)
+    ]
+    assert files
+    for f in files:
+        with open(f, "r+b") as fh:
+            fh.truncate(max(0, os.path.getsize(f) // 2))
+
+
+def test_corrupt_checkpoint_falls_back_with_a_message(splits, uninterrupted, tmp_path, capsys):
+    import shutil
+
+    ref_dir, ref = uninterrupted
+    work = tmp_path / "run"
+    shutil.copytree(ref_dir, work)
+    _corrupt(work / "checkpoints" / "8")
+    logs = []
+    result = _run(splits, work, 8, log=logs.append)
+    err = capsys.readouterr().err
+    assert "checkpoints/8 is corrupt" in err and "falling back to" in err
+    assert any(s.endswith("(step 6)") for s in logs)
+    assert os.path.isdir(str(work / "checkpoints") + "_corrupt/8")
+    _assert_same_params(result.params, ref.params)  # recomputed steps 7-8 identically
+    # With every checkpoint corrupt, a clear error names them.
+    for step in os.listdir(work / "checkpoints"):
+        _corrupt(work / "checkpoints" / step)
+    with pytest.raises(CheckpointError, match="no readable checkpoint") as e:
+        _run(splits, work, 10)
+    assert str(work / "checkpoints" / "8") in str(e.value)
+
+
+def test_bad_inputs_give_clear_errors(splits, tmp_path):
+    train_ds, test_ds = splits
+    wide = get_preset("tiny", observation_size=7)
+    with pytest.raises(TrainingError, match="5 sensor values per step.*observation_size=7"):
+        train(wide, train_ds, test_ds, str(tmp_path / "a"), num_steps=1)
+    with pytest.raises(TrainingError, match="fewer than batch_size"):
+        train(get_preset("tiny", batch_size=100), train_ds, test_ds, str(tmp_path / "b"), 1)
+    _run(splits, tmp_path / "c", 2)
+    with pytest.raises(TrainingError, match="holds a different run"):
+        train(get_preset("tiny", adam_learning_rate=0.1), train_ds, test_ds, str(tmp_path / "c"), 2)
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--data=/nonexistent/x.npz"], "no such dataset file"),
+        (["--synthetic", "--preset=passive"], "observation_size=132"),
+        (["--synthetic", "--data=/x.npz"], "exactly one of"),
+    ],
+)
+def test_binary_reports_bad_input_in_one_line(tmp_path, args, message):
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    proc = subprocess.run(
+        [sys.executable, "-m", "experiments.train_preco", f"--workdir={tmp_path}/w", *args],
+        cwd=root,
+        capture_output=True,
+        text=True,
+        env={**os.environ, "JAX_PLATFORMS": "cpu"},
+        timeout=120,
+    )
+    assert proc.returncode == 1
+    lines = [s for s in proc.stderr.splitlines() if s.strip()]
+    assert lines[-1].startswith("error: ") and message in lines[-1], proc.stderr
+
+
+def test_persistence_baseline_on_a_random_walk():
+    rng = np.random.default_rng(0)
+    obs = np.cumsum(rng.normal(0, 0.5, (200, 30, 2)), axis=1).astype(np.float32)
+    ds = data.Dataset(
+        observations=obs,
+        actions=np.zeros((200, 30, 1), np.float32),
+        contact=np.zeros((200, 30), bool),
+        labels={"shape_class": np.zeros(200, np.int32)},
+        sensor_names=("a", "b"),
+    )
+    b = model_eval.fit_baselines(ds, 4, 1e-3)
+    np.testing.assert_allclose(b.persistence_std[:, 0], 0.5 * np.sqrt([1, 2, 3, 4]), rtol=0.03)
+    nll = model_eval.baseline_nll(b, ds)
+    want = 0.5 * np.log(2 * np.pi * np.e * 0.25 * np.arange(1, 5))  # Gaussian entropy
+    np.testing.assert_allclose(nll["persistence"], want, atol=0.02)
+    assert np.all(nll["marginal"] > nll["persistence"])
