@@ -131,7 +131,7 @@ class MplHand:
 
     def model_for(self, target: Target) -> mjx.Model:
         """The MJX model with ``target``'s geometry and inertia (no recompilation)."""
-        base = {k: jnp.asarray(v, jnp.float32) for k, v in self._base_np.items()}
+        base = {k: jnp.asarray(v, jnp.result_type(float)) for k, v in self._base_np.items()}
         fields = model_fields(jnp, target, base, *self._target_index)
         return self.mjx_model.tree_replace(fields)
 
@@ -151,7 +151,7 @@ class MplHand:
         return (self.target_geoms, self.target_body, self.target_dofadr, self.config.target.density)
 
     def initial_qpos(self, xp, target: Target):
-        qpos = xp.zeros(self.mj_model.nq, xp.float32)
+        qpos = xp.zeros(self.mj_model.nq, xp.result_type(float))
         a = self.target_qposadr
         q = target_qpos(xp, target)
         if xp is np:
@@ -167,13 +167,13 @@ class MplHand:
         """Reset with a given (unbatched) target: hand open and at rest, target on the table."""
         model = self.model_for(target)
         data = mjx.make_data(model).replace(qpos=self.initial_qpos(jnp, target))
-        data = data.replace(ctrl=self.action_to_ctrl(jnp, -jnp.ones(self.action_size)))
+        data = data.replace(ctrl=self.action_to_ctrl(jnp, -jnp.ones(self.action_size)).astype(data.ctrl.dtype))
         data = mjx.forward(model, data)
         return self._observe(data, target, rng, jnp.zeros((), jnp.int32))
 
     def step(self, state: State, action: jax.Array) -> State:
         model = self.model_for(state.target)
-        data = state.data.replace(ctrl=self.action_to_ctrl(jnp, action))
+        data = state.data.replace(ctrl=self.action_to_ctrl(jnp, action).astype(state.data.ctrl.dtype))
 
         def substep(d, _):
             return mjx.step(model, d), None

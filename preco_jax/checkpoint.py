@@ -7,8 +7,8 @@ overwritten in place or left half-written under its final name) with two items:
   state/   the pytree (params, optimizer state, step, rng, data position), orbax format
   meta/    JSON: step, ``sha256`` of every leaf (path, dtype, shape, bytes), caller's extras
 
-Orbax does not notice every truncated or altered data file, so ``restore_latest``
-recomputes the digest and treats a mismatch like any read error. A corrupt newest
+``restore_latest`` recomputes the digest (an end-to-end check on top of orbax's own
+read errors) and treats a mismatch like any read error. A corrupt newest
 checkpoint is moved to ``<directory>_corrupt/<step>`` (kept for inspection) and the next
 older one is used, with a one-line warning; if none verifies, ``CheckpointError`` names
 every checkpoint tried. The newest ``max_to_keep`` good checkpoints are kept.

@@ -162,13 +162,24 @@ def _check_run_file(workdir: str, run_info: dict[str, Any]) -> None:
             old = json.load(f)
     except (OSError, json.JSONDecodeError) as e:
         raise TrainingError(f"{path}: unreadable run description ({e})") from None
-    diff = sorted(k for k in set(old) | set(run_info) if old.get(k) != run_info.get(k))
+    old, new = _flatten(old), _flatten(run_info)
+    diff = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
     if diff:
         k = diff[0]
         raise TrainingError(
-            f"{workdir} holds a different run ({k}: {old.get(k)!r} there, {run_info.get(k)!r} "
+            f"{workdir} holds a different run ({k}: {old.get(k)!r} there, {new.get(k)!r} "
             "now); use a new --workdir or the original settings"
         )
+
+
+def _flatten(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flatten(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
 
 
 def _truncate_metrics(path: str, step: int) -> None:
