@@ -110,7 +110,7 @@ def test_targets_cover_shapes_and_labels_match_geometry(env):
     cls = np.asarray(targets.shape_class)
     assert set(cls) == {0, 1, 2}
     for i in range(0, 60, 7):
-        t = jax.tree.map(lambda x: np.asarray(x[i]), targets)
+        t = jax.tree.map(lambda x, i=i: np.asarray(x[i]), targets)
         m = env.mj_model_for(t)
         gid = env.target_geoms[int(t.shape_class)]
         assert m.geom_type[gid] == [mujoco.mjtGeom.mjGEOM_BOX, mujoco.mjtGeom.mjGEOM_CYLINDER,
