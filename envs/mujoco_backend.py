@@ -67,12 +67,15 @@ class MujocoBackend:
         ``obs[:, 0]`` is the reset observation and ``obs[:, t + 1]`` follows ``actions[:, t]``,
         matching ``MplHand.step``; the last action's consequence is not returned.
         """
+        return self.run(*self.reset(targets), actions)
+
+    def run(self, models, init: np.ndarray, obs0: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``rollout`` from the output of ``reset`` (so benchmarks can time stepping alone)."""
         env = self.env
         actions = np.asarray(actions, np.float32)
         n, t, a = actions.shape
-        if a != env.action_size:
-            raise ValueError(f"actions must be [N, T, {env.action_size}], got {actions.shape}")
-        models, init, obs0 = self.reset(targets)
+        if a != env.action_size or n != len(models):
+            raise ValueError(f"actions must be [{len(models)}, T, {env.action_size}], got {actions.shape}")
         ctrl = env.action_to_ctrl(np, actions[:, : t - 1]).astype(np.float64)
         ctrl = np.repeat(ctrl, env.config.substeps, axis=1)  # held over the substeps
         obs = np.empty((n, t, env.observation_size), np.float32)

@@ -48,11 +48,13 @@ class TargetRanges:
     density: float = 1000.0
 
 
-def sample_target(rng: jax.Array, shape_classes: tuple[int, ...], ranges: TargetRanges) -> Target:
-    """Draws one target; ``shape_classes`` lists the classes the model can represent."""
+def sample_target(rng: jax.Array, shape_classes: tuple[int, ...], ranges: TargetRanges, shape_class=None) -> Target:
+    """Draws one target of a class in ``shape_classes`` (or of ``shape_class`` if given)."""
     k_cls, k_xy, k_z, k_exy, k_yaw, k_pos = jax.random.split(rng, 6)
     classes = jnp.asarray(shape_classes, jnp.int32)
     cls = classes[jax.random.randint(k_cls, (), 0, len(shape_classes))]
+    if shape_class is not None:
+        cls = jnp.asarray(shape_class, jnp.int32)
     u = lambda k, shape, lo_hi: jax.random.uniform(k, shape, jnp.float32, *lo_hi)  # noqa: E731
     xy = u(k_xy, (2,), ranges.half_xy)
     z = u(k_z, (), ranges.half_z)

@@ -29,7 +29,7 @@ def main(argv):
     import numpy as np
 
     import envs
-    from preco_jax import collect, data
+    from preco_jax import collect, policies
 
     env = envs.make("mpl_hand")
     ds = collect.collect(env, _POLICY.value, _NUM_EPISODES.value, _EPISODE_LENGTH.value, _BACKEND.value,
@@ -43,9 +43,11 @@ def main(argv):
         ok, reason = render.gl_available()
         if not ok:
             raise SystemExit(f"--render: {reason}")
-        target_keys, _ = collect.episode_keys(_SEED.value, int(ds.labels["episode_index"][0]), 1)
-        target = jax.tree.map(lambda x: x[0], jax.vmap(env.sample_target)(target_keys))
-        frames = render.episode_frames(env, target, data.load(_OUT.value).actions[0], every=2)
+        policy = policies.make_policy(_POLICY.value, env, _EPISODE_LENGTH.value)
+        targets, actions = collect.draw_episodes(env, policy, _SEED.value, int(ds.labels["episode_index"][0]), 1,
+                                                 _EPISODE_LENGTH.value)  # fmt: skip
+        target = jax.tree.map(lambda x: x[0], targets)
+        frames = render.episode_frames(env, target, np.asarray(actions[0]), every=2)
         render.write_gif(_RENDER.value, frames, fps=1 / (2 * env.dt))
         sheet = os.path.splitext(_RENDER.value)[0] + "_sheet.png"
         render.write_contact_sheet(sheet, frames[:: max(1, len(frames) // 24)][:24])

@@ -40,10 +40,17 @@ def episode_keys(seed: int, start: int, count: int) -> tuple[jax.Array, jax.Arra
     return both[:, 0], both[:, 1]
 
 
-@functools.partial(jax.jit, static_argnums=(0, 1, 3))
-def _draw(env: MplHand, policy: policies.Policy, keys, episode_length: int):
+def episode_shape_classes(env: MplHand, start: int, count: int) -> np.ndarray:
+    """Episode i's target class cycles through the env's classes: balanced datasets, and
+    fixed-size per-class sub-batches for MJX."""
+    classes = np.asarray(env.config.geometry.shape_classes, np.int32)
+    return classes[np.arange(start, start + count) % len(classes)]
+
+
+@functools.partial(jax.jit, static_argnums=(0, 1, 4))
+def _draw(env: MplHand, policy: policies.Policy, keys, shape_classes, episode_length: int):
     target_keys, policy_keys = keys
-    targets = jax.vmap(env.sample_target)(target_keys)
+    targets = jax.vmap(env.sample_target)(target_keys, shape_classes)
     acts = jax.vmap(lambda k: policies.actions(policy, k, episode_length))(policy_keys)
     return targets, acts
 
@@ -65,6 +72,18 @@ def mjx_rollout(env: MplHand, targets: Target, actions: jax.Array):
 
 
 _mjx_rollout_jit = jax.jit(mjx_rollout, static_argnums=0)
+
+
+def mjx_rollout_by_shape(env: MplHand, targets: Target, actions, classes: np.ndarray):
+    """``mjx_rollout`` with each class's episodes run through its single-shape model."""
+    obs = np.empty(actions.shape[:2] + (env.observation_size,), np.float32)
+    con = np.empty(actions.shape[:2], bool)
+    for k in np.unique(classes):
+        idx = np.flatnonzero(classes == k)
+        sub = jax.tree.map(lambda x, idx=idx: x[idx], targets)
+        o, c = jax.device_get(_mjx_rollout_jit(env.for_shape(int(k)), sub, actions[idx]))
+        obs[idx], con[idx] = o, c
+    return obs, con
 
 
 def grasp_phases(env: MplHand, policy_keys, episode_length: int, settle_steps: int = 8) -> np.ndarray:
@@ -91,15 +110,21 @@ def grasp_phases(env: MplHand, policy_keys, episode_length: int, settle_steps: i
     return phase
 
 
+def draw_episodes(env: MplHand, policy: policies.Policy, seed: int, start: int, count: int, episode_length: int):
+    """Targets [count] and actions [count, T, A] of episodes start..start+count-1."""
+    keys = episode_keys(seed, start, count)
+    return _draw(env, policy, keys, episode_shape_classes(env, start, count), episode_length)
+
+
 def collect_chunk(env, policy_name, backend, seed, start, count, episode_length) -> data_lib.Dataset:
     """Episodes start..start+count-1 as a Dataset (unstable episodes dropped, counted in meta)."""
     policy = policies.make_policy(policy_name, env, episode_length)
-    keys = episode_keys(seed, start, count)
-    targets, acts = _draw(env, policy, keys, episode_length)
+    classes = episode_shape_classes(env, start, count)
+    targets, acts = draw_episodes(env, policy, seed, start, count, episode_length)
     if backend == "mujoco":
         obs, con = MujocoBackend(env).rollout(targets, np.asarray(acts))
     elif backend == "mjx":
-        obs, con = jax.device_get(_mjx_rollout_jit(env, targets, acts))
+        obs, con = mjx_rollout_by_shape(env, targets, acts, classes)
     else:
         raise ValueError(f"unknown backend {backend!r}; expected one of {BACKENDS}")
     labels = {
@@ -110,7 +135,7 @@ def collect_chunk(env, policy_name, backend, seed, start, count, episode_length)
         "episode_index": np.arange(start, start + count, dtype=np.int64),
     }
     if policy_name == "grasp":
-        labels["phase"] = grasp_phases(env, keys[1], episode_length)
+        labels["phase"] = grasp_phases(env, episode_keys(seed, start, count)[1], episode_length)
     ok = np.all(np.isfinite(obs), axis=(1, 2))
     ds = data_lib.Dataset(
         observations=np.asarray(obs, np.float32), actions=np.asarray(acts, np.float32),

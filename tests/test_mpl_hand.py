@@ -28,7 +28,7 @@ def mjx_vs_c(env):
     """One compiled MJX rollout (the expensive part) and the C rollout of the same episodes."""
     n = 3
     policy = policies.make_policy("grasp", env, T_MJX)
-    targets, acts = collect._draw(env, policy, collect.episode_keys(7, 0, n), T_MJX)
+    targets, acts = collect.draw_episodes(env, policy, 7, 0, n, T_MJX)
     obs_mjx, con_mjx = jax.device_get(collect._mjx_rollout_jit(env, targets, acts))
     obs_c, con_c = MujocoBackend(env).rollout(targets, np.asarray(acts))
     return targets, np.asarray(acts), obs_mjx, con_mjx, obs_c, con_c
