@@ -10,10 +10,11 @@ import pytest
 
 import envs
 from envs import mpl_hand_model as hm
-from envs.mpl_hand import digit_touch_indices, fingertip_touch_indices
+from envs.mpl_hand import fingertip_touch_indices
 from envs.mujoco_backend import MujocoBackend
 from envs.target import MODEL_FIELDS, model_fields
 from preco_jax import collect, policies
+from preco_jax.grasp_quality import grasp_quality
 
 T_MJX = 30  # control steps of the shared MJX rollout: the grasp closes on the target by then
 
@@ -142,18 +143,13 @@ def test_hidden_target_not_in_open_hand_observation(env):
 def test_grasp_quality_on_a_small_sample(env):
     """At the grasp peak >= 4 of 5 digits touch in >= 80% of grasps; none when fully open."""
     ds = collect.collect_chunk(env, "grasp", "mujoco", 0, 0, 24, 150)
-    obs, phase = ds.observations, ds.labels["phase"]
     assert ds.num_episodes == 24  # nothing went unstable
-    touching = []
-    for c in range(3):
-        sl = slice(50 * c, 50 * (c + 1))
-        closed = phase[:, sl] == 2
-        digits = [(obs[:, sl][..., idx].max(-1) * closed).max(1) > 0 for idx in digit_touch_indices().values()]
-        touching.append(np.stack(digits, -1).sum(-1) >= 4)
-    assert np.mean(touching) >= 0.8
-    touch = obs[..., env.sensor_slices["touch"]]
-    assert np.all(touch[phase == 0] == 0)
-    assert touch[phase == 2].max() > 0.5
+    q = grasp_quality(ds)
+    assert q["fraction_ok_all_cycles"] >= 0.8
+    assert q["open_steps"] > 0 and q["open_steps_with_touch"] == 0
+    assert q["cycles"][0]["fraction_ok"] >= 0.9  # the first grasp, before the target drifts
+    touch = ds.observations[..., env.sensor_slices["touch"]]
+    assert touch[ds.labels["phase"] == 2].max() > 0.5
 
 
 def test_mjx_reset_matches_c(env):
