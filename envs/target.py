@@ -45,7 +45,7 @@ class TargetRanges:
     ellipsoid_xy: tuple[float, float] = (0.034, 0.044)
     centre_x: tuple[float, float] = (0.084, 0.094)
     centre_y: tuple[float, float] = (-0.004, 0.008)
-    density: float = 3000.0  # stone-like; lighter targets drift out of the grasp (BUILD_NOTES)
+    density: float = 5000.0  # heavy; lighter targets drift out of later grasps (BUILD_NOTES)
 
 
 def sample_target(rng: jax.Array, shape_classes: tuple[int, ...], ranges: TargetRanges, shape_class=None) -> Target:
