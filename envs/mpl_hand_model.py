@@ -16,6 +16,7 @@ centre, where they can touch nothing.
 from __future__ import annotations
 
 import dataclasses
+from typing import NamedTuple
 
 import numpy as np
 
@@ -90,72 +91,75 @@ _SEG_MASS = (0.0048, 0.0034, 0.0027)
 _SEG_NAME = {"MCP": "proximal", "PIP": "medial", "DIP": "distal"}
 
 
-def _segment(name, length, radius, axis, rng_, touch_dir, child="", imu=False):
-    """One phalanx along local +x (fingers) or +y (thumb), with its touch site."""
-    along = np.array([1.0, 0, 0]) if axis[1] == "x" else np.array([0, 1.0, 0])
-    end = along * length
-    mid = end / 2
-    tdir = np.asarray(touch_dir, float)
-    tdir = tdir / np.linalg.norm(tdir)
-    tpos = mid + tdir * 0.35 * radius
-    half = length / 2 + radius
-    tsize = (half, 1.35 * radius, 1.2 * radius) if axis[1] == "x" else (1.35 * radius, half, 1.2 * radius)
-    f = lambda v: " ".join(f"{x:.5f}" for x in v)  # noqa: E731
-    imu_site = (
-        f'<site name="{name.split("_")[0]}_imu" pos="{f(along * min(0.009, length * 0.6))}" size="0.003"/>'
-        if imu
-        else ""
-    )
-    return f"""
-      <joint name="{name}" axis="{axis[0]}" range="{rng_[0]} {rng_[1]}"/>
-      <geom name="{name}_geom" type="capsule" fromto="0 0 0 {f(end)}" size="{radius}" mass="{axis[2]}" class="hand"/>
-      <site name="{name.split("_")[0]}_{_SEG_NAME[name.split("_")[1]]}_touch" type="ellipsoid" pos="{f(tpos)}" size="{f(tsize)}" rgba="0.9 0.3 0.3 0.25"/>
-      {imu_site}
-      {child}"""
+class _Seg(NamedTuple):
+    """One phalanx: a capsule along the digit's axis, its hinge, touch site and IMU."""
+
+    digit: str
+    joint: str  # MCP | PIP | DIP
+    length: float
+    radius: float
+    mass: float
+    axis: str  # hinge axis in the segment frame
+    joint_range: tuple[float, float]
+    imu: bool = False
+
+
+def _fmt(v) -> str:
+    return " ".join(f"{x:.5f}" for x in v)
+
+
+def _chain(segs: list[_Seg], along: np.ndarray, palmar: np.ndarray) -> str:
+    """Nested bodies of a digit's segments; ``palmar`` is the side its touch sites cover."""
+    palmar = palmar / np.linalg.norm(palmar)
+    xml = ""
+    for i, seg in reversed(list(enumerate(segs))):
+        end = along * seg.length
+        # The touch site is a slightly larger ellipsoid shifted to the palmar side, so it
+        # catches contacts on the gripping face of the capsule.
+        half = seg.length / 2 + seg.radius
+        size = np.full(3, 1.35 * seg.radius)
+        size[2] = 1.2 * seg.radius
+        size[np.argmax(along)] = half
+        imu = f'<site name="{seg.digit}_imu" pos="{_fmt(along * min(0.009, seg.length * 0.6))}" size="0.003"/>' if seg.imu else ""
+        child = f'<body name="{seg.digit}{i + 2}" pos="{_fmt(along * seg.length)}">{xml}</body>' if xml else ""
+        xml = f"""
+      <joint name="{seg.digit}_{seg.joint}" axis="{seg.axis}" range="{seg.joint_range[0]} {seg.joint_range[1]}"/>
+      <geom name="{seg.digit}_{seg.joint}_geom" type="capsule" fromto="0 0 0 {_fmt(end)}" size="{seg.radius}" mass="{seg.mass}" class="hand"/>
+      <site name="{seg.digit}_{_SEG_NAME[seg.joint]}_touch" type="ellipsoid" pos="{_fmt(end / 2 + palmar * 0.35 * seg.radius)}" size="{_fmt(size)}" rgba="0.9 0.3 0.3 0.25"/>
+      {imu}{child}"""
+    return xml
 
 
 def _finger(finger: str) -> str:
-    lp, lm, ld = _FINGER_LEN[finger]
-    r = _FINGER_RADIUS[finger]
-    flex = _FLEX_AXIS[finger]
-    down = (0, 0, -1)
-    distal = _segment(f"{finger}_DIP", ld, r * 0.9, (flex, "x", _SEG_MASS[2]), (0, 1.38), down, imu=True)
-    medial = _segment(
-        f"{finger}_PIP", lm, r * 0.95, (flex, "x", _SEG_MASS[1]), (0, 1.72), down,
-        child=f'<body name="{finger}3" pos="{lm} 0 0">{distal}</body>',
-    )  # fmt: skip
-    proximal = _segment(
-        f"{finger}_MCP", lp, r, (flex, "x", _SEG_MASS[0]), (-0.785, 1.57), down,
-        child=f'<body name="{finger}2" pos="{lp} 0 0">{medial}</body>',
-    )  # fmt: skip
-    abd = ""
-    if finger in _ABD_AXIS:
-        abd = f'<joint name="{finger}_ABD" axis="{_ABD_AXIS[finger]}" range="0 0.345"/>'
+    lengths, r, flex = _FINGER_LEN[finger], _FINGER_RADIUS[finger], _FLEX_AXIS[finger]
+    ranges = ((-0.785, 1.57), (0, 1.72), (0, 1.38))
+    segs = [
+        _Seg(finger, j, lengths[i], r * (1.0, 0.95, 0.9)[i], _SEG_MASS[i], flex, ranges[i], imu=j == "DIP")
+        for i, j in enumerate(("MCP", "PIP", "DIP"))
+    ]
+    abd = f'<joint name="{finger}_ABD" axis="{_ABD_AXIS[finger]}" range="0 0.345"/>' if finger in _ABD_AXIS else ""
     x, y, z = _FINGER_BASE[finger]
-    return f'<body name="{finger}1" pos="{x} {y} {z}">{abd}{proximal}</body>'
+    chain = _chain(segs, np.array([1.0, 0, 0]), np.array([0, 0, -1.0]))
+    return f'<body name="{finger}1" pos="{x} {y} {z}">{abd}{chain}</body>'
 
 
 def _thumb(g: HandGeometry) -> str:
-    l1, l2, l3 = _THUMB_LEN
-    r = _THUMB_RADIUS
-    ax = " ".join(str(v) for v in g.thumb_flex_axis)
-    a = np.array([float(v) for v in ax.split()])
-    touch = np.cross(a, [0, 1.0, 0])  # the direction the segment moves when it flexes
-    distal = _segment("thumb_DIP", l3, r * 0.9, (ax, "y", _SEG_MASS[2]), (-0.819, 1.28), touch, imu=True)
-    medial = _segment(
-        "thumb_PIP", l2, r * 0.95, (ax, "y", _SEG_MASS[1]), (0, 1.03), touch,
-        child=f'<body name="thumb3" pos="0 {l2} 0">{distal}</body>',
-    )  # fmt: skip
-    proximal = _segment(
-        "thumb_MCP", l1, r, (ax, "y", _SEG_MASS[0]), (0, 1.03), touch,
-        child=f'<body name="thumb2" pos="0 {l1} 0">{medial}</body>',
-    )  # fmt: skip
+    ax = np.asarray(g.thumb_flex_axis, float)
+    ranges = ((0, 1.03), (0, 1.03), (-0.819, 1.28))
+    segs = [
+        _Seg("thumb", j, _THUMB_LEN[i], _THUMB_RADIUS * (1.0, 0.95, 0.9)[i], _SEG_MASS[i], _fmt(ax), ranges[i],
+             imu=j == "DIP")  # fmt: skip
+        for i, j in enumerate(("MCP", "PIP", "DIP"))
+    ]
+    along = np.array([0, 1.0, 0])
+    # The palmar side is where the segment moves when it flexes.
+    chain = _chain(segs, along, np.cross(ax, along))
     # Abduction swings the thumb from the palm plane (pointing +y) down under the palm.
     return f"""
-    <body name="thumb0" pos="{g.thumb_base[0]} {g.thumb_base[1]} {g.thumb_base[2]}">
+    <body name="thumb0" pos="{_fmt(g.thumb_base)}">
       <joint name="thumb_ABD" axis="-1 0 0" range="0 2.07"/>
       <inertial pos="0 0 0" mass="0.005" diaginertia="1e-7 1e-7 1e-7"/>
-      <body name="thumb1" pos="0 0.004 0">{proximal}</body>
+      <body name="thumb1" pos="0 0.004 0">{chain}</body>
     </body>"""
 
 
