@@ -113,7 +113,10 @@ def _check(config, params, xs, us, naive_loss, vec_loss):
         (l_n, m_n), g_n = jax.jit(jax.value_and_grad(naive_loss, has_aux=True))(params, xs, us)
         secs = time.perf_counter() - t0
     leaves_v, leaves_n = jax.tree.leaves(g_v), jax.tree.leaves(g_n)
-    num = sum(float(np.sum((np.asarray(a) - np.asarray(b)) ** 2)) for a, b in zip(leaves_v, leaves_n, strict=True))
+    num = sum(
+        float(np.sum((np.asarray(a) - np.asarray(b)) ** 2))
+        for a, b in zip(leaves_v, leaves_n, strict=True)
+    )
     den = sum(float(np.sum(np.asarray(a) ** 2)) for a in leaves_v)
     h_v, h_n = np.asarray(m_v["nll_per_horizon"]), np.asarray(m_n["nll_per_horizon"])
     ok = np.isfinite(h_v)
@@ -126,7 +129,9 @@ def _check(config, params, xs, us, naive_loss, vec_loss):
         "seconds": secs,
     }
     out["passed"] = bool(
-        out["loss_rel_diff"] < 1e-4 and out["nll_per_horizon_max_abs_diff"] < 1e-3 and out["grad_rel_diff"] < 1e-3
+        out["loss_rel_diff"] < 1e-4
+        and out["nll_per_horizon_max_abs_diff"] < 1e-3
+        and out["grad_rel_diff"] < 1e-3
     )
     return out
 
@@ -170,7 +175,9 @@ def main(argv):
     k, b, t = config.num_overshoot_steps, config.batch_size, _T.value
     t_naive = min(t, _NAIVE_T.value or t)
     dev = jax.devices()[0]
-    print(f"device: {dev.device_kind} ({jax.default_backend()}), jax {jax.__version__}, host cores {os.cpu_count()}")
+    print(
+        f"device: {dev.device_kind} ({jax.default_backend()}), jax {jax.__version__}, host cores {os.cpu_count()}"
+    )
     print(f"preset {_PRESET.value}: B={b} T={t} (naive T={t_naive}) K={k} D={config.observation_size} "
           f"A={config.action_size} remat={config.remat}", flush=True)  # fmt: skip
 
@@ -178,7 +185,9 @@ def main(argv):
     xs_all = rng.standard_normal((b, t, config.observation_size)).astype(np.float32)
     us_all = rng.uniform(-1, 1, (b, t, config.action_size)).astype(np.float32)
     preco = make_preco(config)
-    params = jax.jit(preco.init)(jax.random.PRNGKey(_SEED.value), compute_normalizer(xs_all, us_all))
+    params = jax.jit(preco.init)(
+        jax.random.PRNGKey(_SEED.value), compute_normalizer(xs_all, us_all)
+    )
     n_params = sum(int(np.size(x)) for x in jax.tree.leaves(params["net"]))
     optimizer = make_optimizer(config)
 
@@ -224,7 +233,9 @@ def main(argv):
 
     rows = {(r["variant"], r["T"]): r for r in result["rows"]}
     if ("naive", t_naive) in rows and ("vectorised", t_naive) in rows:
-        result["speedup"] = rows[("vectorised", t_naive)]["steps_per_s"] / rows[("naive", t_naive)]["steps_per_s"]
+        result["speedup"] = (
+            rows[("vectorised", t_naive)]["steps_per_s"] / rows[("naive", t_naive)]["steps_per_s"]
+        )
         result["speedup_at_T"] = t_naive
     _dump(result)
     print(f"\n{dev.device_kind}, preset {_PRESET.value}, B={b}, K={k}")
