@@ -28,6 +28,7 @@ five distal touch sensors of x_{t+1}`` (paper Section 6.3's evaluation task).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import os
 from collections.abc import Callable
@@ -44,7 +45,7 @@ from envs.target import Target
 from preco_jax import collect, mdn, policies
 from preco_jax import data as data_lib
 from preco_jax.config import PreCoConfig
-from preco_jax.planner import Planner, PlannerState, project
+from preco_jax.planner import Planner, PlannerConfig, PlannerState, project
 from preco_jax.preco import Params, PreCo, make_preco
 
 Array = jax.Array
@@ -141,7 +142,11 @@ def _mixture_means(mix: mdn.Mixture) -> Array:
 
 
 def make_controller(
-    env: MplHand, model: PreCo, planner: Planner, planner_config, config: ControlConfig
+    env: MplHand,
+    model: PreCo,
+    planner: Planner,
+    planner_config: PlannerConfig,
+    config: ControlConfig,
 ) -> Controller:
     """Builds the closed-loop controller.
 
@@ -191,7 +196,9 @@ def make_controller(
         h_p = model.predict(params, h_c, u_t)
         plan_means = None
         if config.record_plan_means:
-            plan_means = _mixture_means(jax.vmap(model.decode, (None, 0))(params, res.hidden_states))
+            plan_means = _mixture_means(
+                jax.vmap(model.decode, (None, 0))(params, res.hidden_states)
+            )
         out = Trajectory(
             observations=x_t,
             actions=u_t,
@@ -224,6 +231,9 @@ def make_controller(
         return traj
 
     return Controller(init, step, episode, jax.jit(run), config)
+
+
+_cached_controller = functools.lru_cache(maxsize=8)(make_controller)  # one compile per shape
 
 
 def to_dataset(
@@ -259,7 +269,7 @@ def run_episodes(
     env: MplHand,
     model: PreCo,
     planner: Planner,
-    planner_config,
+    planner_config: PlannerConfig,
     config: ControlConfig,
     params: Params,
     seed: int,
@@ -281,10 +291,9 @@ def run_episodes(
     parts = {}
     for k in np.unique(classes):
         idx = np.flatnonzero(classes == k)
-        ctl = make_controller(env.for_shape(int(k)), model, planner, planner_config, config)
+        ctl = _cached_controller(env.for_shape(int(k)), model, planner, planner_config, config)
         sub = jax.tree.map(lambda x, idx=idx: x[idx], targets)
         parts[int(k)] = (idx, jax.device_get(ctl.run(params, sub, noise_keys[idx])))
-    first = next(iter(parts.values()))[1]
 
     def gather(*leaves):
         out = np.empty((num_episodes,) + leaves[0].shape[1:], leaves[0].dtype)
@@ -292,7 +301,7 @@ def run_episodes(
             out[idx] = leaf
         return out
 
-    traj = jax.tree.map(gather, *[p[1] for p in parts.values()]) if len(parts) > 1 else first
+    traj = jax.tree.map(gather, *[p[1] for p in parts.values()])
     return jax.device_get(targets), traj
 
 
@@ -309,8 +318,11 @@ def load_params(workdir: str) -> tuple[PreCoConfig, Params, int]:
     run_file = os.path.join(workdir, "run.json")
     if not os.path.exists(run_file):
         raise FileNotFoundError(f"{workdir}: no run.json (not a train_preco workdir)")
-    with open(run_file) as f:
-        config = PreCoConfig.from_dict(json.load(f)["config"])
+    try:
+        with open(run_file) as f:
+            config = PreCoConfig.from_dict(json.load(f)["config"])
+    except (json.JSONDecodeError, KeyError, TypeError) as e:
+        raise ValueError(f"{run_file}: unreadable run description ({e!r})") from None
     ckpt_dir = os.path.join(workdir, "checkpoints")
     if not os.path.isdir(ckpt_dir):
         raise FileNotFoundError(f"{workdir}: no checkpoints/ folder")
