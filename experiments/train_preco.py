@@ -34,6 +34,9 @@ _OVERRIDE = flags.DEFINE_multi_string(
     "override", [], "config field=value (value parsed as JSON if possible), repeatable"
 )
 _REPORT = flags.DEFINE_bool("report", True, "write eval/ (figure + JSON) after training")
+_REPORT_ROLLOUT = flags.DEFINE_integer(
+    "report_rollout", None, "open-loop steps in the figure (default: num_overshoot_steps)"
+)
 
 
 def _parse_overrides(items: list[str]) -> dict:
@@ -98,7 +101,14 @@ def _main(argv) -> None:
         import os
 
         out = os.path.join(_WORKDIR.value, "eval")
-        r = model_eval.report(make_preco(config), result.params, train_ds, test_ds, out)
+        r = model_eval.report(
+            make_preco(config),
+            result.params,
+            train_ds,
+            test_ds,
+            out,
+            rollout_length=_REPORT_ROLLOUT.value,
+        )
 
         def f(v):
             return "n/a" if v is None else f"{v:.3f}"

@@ -125,6 +125,24 @@ def baseline_nll(b: Baselines, ds: data_lib.Dataset) -> dict[str, np.ndarray]:
     return {k: np.asarray(v) for k, v in out.items()}
 
 
+# One sensor of each kind for the figure, where the sensor names say the kind (MPL hand).
+FIGURE_GROUPS = ("jointpos_", "touch_", "actuatorfrc_", "accel_")
+
+
+def figure_dims(z: np.ndarray, sensor_names: tuple[str, ...], num_dims: int) -> list[int]:
+    """Dims to plot: in each ``FIGURE_GROUPS`` prefix group present, the sensor that varies
+    most in ``z [T, D]`` (standardised; x_0, often a reset transient, left out); then the most
+    varying others up to ``num_dims``."""
+    spread = z[1:].std(0) if z.shape[0] > 2 else z.std(0)
+    picked = []
+    for prefix in FIGURE_GROUPS:
+        group = [i for i, n in enumerate(sensor_names) if n.startswith(prefix)]
+        if group and len(picked) < num_dims:
+            picked.append(max(group, key=lambda i: spread[i]))
+    rest = [int(i) for i in np.argsort(-spread, kind="stable") if i not in picked]
+    return picked + rest[: max(0, num_dims - len(picked))]
+
+
 def predictive_bands(
     preco: PreCo, params: Params, xs: np.ndarray, us: np.ndarray, start: int, length: int
 ) -> dict[str, np.ndarray]:
@@ -155,8 +173,15 @@ def report(
     episode: int = 0,
     num_dims: int = 4,
     batch_size: int | None = None,
+    dims: list[str] | None = None,
+    rollout_length: int | None = None,
 ) -> dict[str, Any]:
-    """Writes ``eval.json`` and ``eval.png`` to ``out_dir``; returns the numbers."""
+    """Writes ``eval.json`` and ``eval.png`` to ``out_dir``; returns the numbers.
+
+    The figure filters test episode ``episode`` up to t = T/3, then rolls out open-loop for
+    ``rollout_length`` steps (default ``horizon``), for the sensors named in ``dims``
+    (default: ``figure_dims``).
+    """
     import matplotlib
 
     matplotlib.use("Agg")
@@ -170,11 +195,17 @@ def report(
 
     xs, us = test_ds.observations[episode], test_ds.actions[episode]
     t = xs.shape[0]
-    length = min(horizon, t - 2)
+    length = min(rollout_length or horizon, t - 2)
     start = max(0, min(t // 3, t - 1 - length))
     bands = predictive_bands(preco, params, xs, us, start, length)
     scale = np.asarray(params["normalizer"]["obs_std"])
-    dims = np.argsort(-(xs / scale).std(0))[: min(num_dims, xs.shape[1])]
+    if dims is None:
+        dims = figure_dims(xs[: start + 1 + length] / scale, test_ds.sensor_names, num_dims)
+    else:
+        unknown = [n for n in dims if n not in test_ds.sensor_names]
+        if unknown:
+            raise ValueError(f"report: no sensor named {', '.join(unknown)}")
+        dims = [test_ds.sensor_names.index(n) for n in dims]
 
     fig, axes = plt.subplots(len(dims) + 1, 1, figsize=(8, 2.2 * (len(dims) + 1)))
     tt = bands["t"]
@@ -183,6 +214,11 @@ def report(
         ax.plot(tt, bands["mean"][:, dim], label="predicted mean")
         ax.plot(tt, xs[: len(tt), dim], "k.", ms=3, label="actual")
         ax.axvline(start, color="gray", ls="--", lw=1)
+        # y range from t >= 1: a reset transient at x_0 would flatten everything else.
+        shown = np.concatenate([xs[1 : len(tt), dim], bands["q05"][1:, dim], bands["q95"][1:, dim]])
+        lo, hi = float(shown.min()), float(shown.max())
+        pad = 0.08 * (hi - lo) if hi > lo else 1.0
+        ax.set_ylim(lo - pad, hi + pad)
         ax.set_ylabel(test_ds.sensor_names[dim], fontsize=8)
     axes[0].set_title(f"test episode {episode}: filtered to t={start}, then open-loop rollout")
     axes[0].legend(fontsize=7, loc="upper left")
