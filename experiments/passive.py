@@ -1,0 +1,406 @@
+"""The passive awareness experiment (paper Section 6.2, Fig. 4), end to end.
+
+    python -m experiments.passive --preset=tiny --workdir=runs/passive_tiny
+    python -m experiments.passive --preset=tiny --workdir=runs/p3 --seeds=0,1,2
+    python -m experiments.passive --preset=paper --workdir=runs/paper --time_budget_s=540
+
+Per seed, in ``WORKDIR/seed_<s>/``: collect grasp data -> train PreCo (overshooting) ->
+train the diagnostic and the MLP, LSTM, RandLSTM baselines -> evaluate on the test split
+-> figures. Each finished stage writes ``stages/<name>.json`` (atomically, with its wall
+time); a rerun skips it, and an interrupted stage resumes from its own checkpoints. Then
+``WORKDIR/metrics.json`` and ``WORKDIR/report.md`` are (re)written from the stage outputs.
+With ``--time_budget_s`` the run stops after the chunk that crosses the budget; rerun the
+same command to continue. Bad flags or inputs stop with one line on stderr, exit status 1.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import sys
+import time
+
+from absl import app, flags
+
+_PRESET = flags.DEFINE_enum("preset", "tiny", ["smoke", "tiny", "paper"], "experiment size")
+_WORKDIR = flags.DEFINE_string("workdir", None, "output directory (created; resumed if present)")
+_SEEDS = flags.DEFINE_string("seeds", "0", "comma-separated seeds, e.g. 0,1,2")
+_BUDGET = flags.DEFINE_float("time_budget_s", 0.0, "stop after the chunk crossing this (0: none)")
+
+
+@dataclasses.dataclass(frozen=True)
+class Preset:
+    num_episodes: int
+    episode_length: int
+    test_fraction: float
+    preco: dict  # overrides of preco_jax.config's base preset
+    preco_base: str
+    preco_steps: int
+    preco_chunk: int
+    probe_hidden: int
+    probe_steps: int
+    probe_chunk: int
+    probe_batch: int
+    probe_lr: float
+    num_boot: int
+    collect_chunk: int
+
+
+_HAND = dict(observation_size=132, action_size=13)
+_SMALL = dict(
+    control_embed_hidden_size=32, control_embed_size=16, sensor_embed_hidden_size=64,
+    sensor_embed_size=32, preco_hidden_size=32, mean_hidden_size=64,
+    likelihood_mixture_hidden_size=32, stddev_depth=0,
+)  # fmt: skip
+PRESETS = {
+    "smoke": Preset(
+        num_episodes=12, episode_length=30, test_fraction=0.25,
+        preco={**_HAND, **_SMALL, "num_overshoot_steps": 3, "batch_size": 4, "remat": False,
+               "eval_batch_size": 8},
+        preco_base="tiny", preco_steps=3, preco_chunk=2, probe_hidden=16, probe_steps=4,
+        probe_chunk=2, probe_batch=4, probe_lr=1e-3, num_boot=50, collect_chunk=12,
+    ),
+    "tiny": Preset(
+        num_episodes=200, episode_length=150, test_fraction=0.25,
+        preco={**_HAND, **_SMALL, "num_overshoot_steps": 4, "batch_size": 8, "remat": False,
+               "adam_learning_rate": 3e-3, "eval_batch_size": 50},
+        preco_base="tiny", preco_steps=450, preco_chunk=150, probe_hidden=32, probe_steps=600,
+        probe_chunk=300, probe_batch=16, probe_lr=3e-3, num_boot=500, collect_chunk=200,
+    ),
+    # Paper Table 2 passive hyperparameters (132 sensors, 13 actions, K=30, lr 2.5e-4).
+    "paper": Preset(
+        num_episodes=6000, episode_length=150, test_fraction=1 / 6, preco={"batch_size": 16},
+        preco_base="passive", preco_steps=20000, preco_chunk=1000, probe_hidden=128,
+        probe_steps=5000, probe_chunk=1000, probe_batch=32, probe_lr=1e-3, num_boot=1000,
+        collect_chunk=500,
+    ),
+}  # fmt: skip
+
+
+class BudgetExceeded(Exception):
+    """The time budget ran out between chunks; rerunning continues."""
+
+
+def _write_json(path: str, obj) -> None:
+    tmp = path + ".tmp"
+    with open(tmp, "w") as f:
+        json.dump(obj, f, indent=1, sort_keys=True)
+    os.replace(tmp, path)
+
+
+def _read_json(path: str):
+    with open(path) as f:
+        return json.load(f)
+
+
+class _Stages:
+    """Stage bookkeeping of one seed: ``stages/<name>.json`` marks a finished stage."""
+
+    def __init__(self, root: str, deadline: float | None):
+        self.dir = os.path.join(root, "stages")
+        os.makedirs(self.dir, exist_ok=True)
+        self.deadline = deadline
+
+    def done(self, name: str) -> bool:
+        return os.path.exists(os.path.join(self.dir, f"{name}.json"))
+
+    def run(self, name: str, fn, log):
+        path = os.path.join(self.dir, f"{name}.json")
+        if os.path.exists(path):
+            log(f"[{name}] done earlier ({_read_json(path)['wall_s']:.1f} s), skipping")
+            return _read_json(path)
+        partial = os.path.join(self.dir, f"{name}.partial.json")
+        spent = _read_json(partial)["wall_s"] if os.path.exists(partial) else 0.0
+        t0 = time.time()
+        try:
+            info = fn() or {}
+        except BudgetExceeded:
+            _write_json(partial, {"wall_s": spent + time.time() - t0})
+            raise
+        rec = {"wall_s": spent + time.time() - t0, "resumed": spent > 0, **info}
+        _write_json(path, rec)
+        if os.path.exists(partial):
+            os.unlink(partial)
+        log(f"[{name}] finished in {rec['wall_s']:.1f} s")
+        return rec
+
+    def check_budget(self):
+        if self.deadline is not None and time.time() > self.deadline:
+            raise BudgetExceeded
+
+
+def run_seed(preset: Preset, root: str, seed: int, deadline: float | None, log=print) -> dict:
+    """Runs (or resumes) every stage for one seed in ``root``; returns the stage records."""
+    import jax
+    import numpy as np
+
+    import envs
+    from preco_jax import collect, data, diagnostics, evaluation
+    from preco_jax.config import get_preset
+    from preco_jax.preco import compute_normalizer, make_preco
+    from preco_jax.train import train
+
+    os.makedirs(root, exist_ok=True)
+    st = _Stages(root, deadline)
+    rec = {}
+    data_path = os.path.join(root, "data.npz")
+
+    def do_collect():
+        env = envs.make("mpl_hand")
+        ds = collect.collect(env, "grasp", preset.num_episodes, preset.episode_length, "mujoco",
+                             seed, data_path, chunk_size=preset.collect_chunk, log=log)  # fmt: skip
+        return {"num_episodes": ds.num_episodes, "contact_fraction": float(ds.contact.mean())}
+
+    rec["collect"] = st.run("collect", do_collect, log)
+    ds = data.load(data_path)
+    train_ds, test_ds = data.split(ds, preset.test_fraction, seed)
+    config = get_preset(preset.preco_base, **preset.preco)
+    preco = make_preco(config)
+    preco_dir = os.path.join(root, "preco")
+    preco_params = None
+
+    def train_preco(target):
+        step = 0
+        while True:
+            step = min(target, step + preset.preco_chunk)
+            r = train(config, train_ds, test_ds, preco_dir, num_steps=step, seed=seed,
+                      checkpoint_every=preset.preco_chunk, eval_every=preset.preco_chunk,
+                      log_every=max(1, preset.preco_chunk // 3), log=log)  # fmt: skip
+            if step >= target:
+                return r
+            st.check_budget()
+
+    def do_preco():
+        nonlocal preco_params
+        r = train_preco(preset.preco_steps)
+        preco_params = r.params
+        return {"steps": r.step, "test_loss": r.test_metrics.get("loss")}
+
+    rec["train_preco"] = st.run("train_preco", do_preco, log)
+    probe_cfg = diagnostics.ProbeConfig(
+        hidden_size=preset.probe_hidden, batch_size=preset.probe_batch,
+        learning_rate=preset.probe_lr,
+    )  # fmt: skip
+    nz = compute_normalizer(train_ds.observations, train_ds.actions)
+    size = np.asarray(train_ds.labels["size"], np.float64)
+    size_mean, size_std = size.mean(0), np.maximum(size.std(0), 1e-6)
+    probes_dir = os.path.join(root, "probes")
+    os.makedirs(probes_dir, exist_ok=True)
+
+    def get_preco_params():
+        nonlocal preco_params
+        if preco_params is None:
+            preco_params = train_preco(preset.preco_steps).params
+        return preco_params
+
+    state_stats = None
+
+    def get_state_stats():
+        nonlocal state_stats
+        if state_stats is None:
+            state_stats = diagnostics.state_statistics(preco, get_preco_params(), train_ds)
+        return state_stats
+
+    def probe_and_init(kind, k):
+        probe = diagnostics.make_probe(kind, probe_cfg, preco)
+        kw = {"size_mean": size_mean, "size_std": size_std}
+        if kind == "diagnostic":
+            kw["preco_params"] = get_preco_params()
+            kw["feat_mean"], kw["feat_std"] = get_state_stats()
+        else:
+            kw.update(obs_mean=nz["obs_mean"], obs_std=nz["obs_std"])
+        return probe, probe.init(jax.random.PRNGKey(1000 * seed + k), **kw)
+
+    for k, kind in enumerate(diagnostics.KINDS):
+
+        def do_probe(kind=kind, k=k):
+            probe, params = probe_and_init(kind, k)
+            path = os.path.join(probes_dir, f"{kind}.msgpack")
+            done = 0
+            while True:
+                done = min(preset.probe_steps, done + preset.probe_chunk)
+                _, losses = diagnostics.train_probe(
+                    probe, params, train_ds, done, seed + 17 * k, path,
+                    chunk_steps=preset.probe_chunk, log=log,
+                )  # fmt: skip
+                if done >= preset.probe_steps:
+                    return {"steps": done, "train_loss_per_chunk": losses}
+                st.check_budget()
+
+        rec[f"probe_{kind}"] = st.run(f"probe_{kind}", do_probe, log)
+        st.check_budget()
+
+    eval_dir = os.path.join(root, "eval")
+    os.makedirs(eval_dir, exist_ok=True)
+
+    def do_eval():
+        results = {}
+        for k, kind in enumerate(diagnostics.KINDS):
+            probe, template = probe_and_init(kind, k)
+            params = diagnostics.load_params(os.path.join(probes_dir, f"{kind}.msgpack"), template)
+            results[kind] = diagnostics.make_eval_fn(probe)(params, test_ds)
+            np.savez(os.path.join(eval_dir, f"{kind}.npz"), **results[kind])
+        summary = evaluation.summarize(results, test_ds.labels["shape_class"],
+                                       test_ds.labels["phase"], preset.num_boot, seed)  # fmt: skip
+        _write_json(os.path.join(eval_dir, "summary.json"), summary)
+        return {"num_test_episodes": test_ds.num_episodes}
+
+    rec["evaluate"] = st.run("evaluate", do_eval, log)
+
+    def do_figures():
+        summary = _read_json(os.path.join(eval_dir, "summary.json"))
+        title = f"passive, seed {seed} (n={summary['num_episodes']} test episodes)"
+        evaluation.plot_fig4(summary, os.path.join(root, "fig4.png"), title)
+        evaluation.plot_accuracy(summary, os.path.join(root, "accuracy.png"), title)
+        return {}
+
+    rec["figures"] = st.run("figures", do_figures, log)
+    return rec
+
+
+def _fmt(v, p=3):
+    return "n/a" if v is None else f"{v:.{p}f}"
+
+
+def write_outputs(workdir: str, preset_name: str, preset: Preset, seeds, records) -> dict:
+    """Writes ``metrics.json`` and ``report.md`` from the per-seed summaries."""
+    import numpy as np
+
+    from preco_jax import evaluation
+    from preco_jax.diagnostics import KINDS
+
+    sums = {
+        s: _read_json(os.path.join(workdir, f"seed_{s}", "eval", "summary.json")) for s in seeds
+    }
+    for summary in sums.values():  # recomputed so a rerun picks up a changed definition
+        summary["open_phase"] = evaluation.open_phase_summary(summary)
+    first = sums[seeds[0]]
+    metrics = {"preset": preset_name, "seeds": list(seeds), "phase": first["phase"],
+               "loss": "shape-class cross-entropy (nats), median over test episodes per timestep; "
+                       "top-level curves are the mean over seeds of the per-seed medians",
+               "per_seed": {}}  # fmt: skip
+    for kind in KINDS:
+        curves = np.array([sums[s]["models"][kind]["ce"]["median"] for s in seeds], float)
+        metrics[kind] = [float(v) for v in curves.mean(0)]
+        metrics.setdefault("accuracy", {})[kind] = [
+            float(v)
+            for v in np.mean([sums[s]["models"][kind]["accuracy"]["mean"] for s in seeds], 0)
+        ]
+    for s in seeds:
+        metrics["per_seed"][str(s)] = {
+            "open_phase": sums[s]["open_phase"],
+            **{k: sums[s]["models"][k]["ce"]["median"] for k in KINDS},
+        }
+    _write_json(os.path.join(workdir, "metrics.json"), metrics)
+
+    lines = [f"# Passive awareness experiment (paper Fig. 4), preset `{preset_name}`", ""]
+    if preset_name != "paper":
+        lines += [f"**Smoke-scale run** (`{preset_name}` preset): far less data and training "
+                  "than the paper; read the numbers as a pipeline check, not as the finding.", ""]  # fmt: skip
+    lines += [f"Seeds: {', '.join(map(str, seeds))}. Loss: shape-class cross-entropy (nats).", "",
+              "## Headline: timesteps where the hand is fully open again after a grasp "
+              "(modal phase `open`; the pre-grasp open run is excluded)", "",
+              "| seed | open steps | " + " | ".join(f"{k} median CE" for k in KINDS)
+              + " | diag CI below mlp / randlstm / lstm | P(baseline better) mlp / randlstm / lstm |",
+              "|" + "---|" * (4 + len(KINDS))]  # fmt: skip
+    for s in seeds:
+        o = sums[s]["open_phase"]
+        mm = o.get("mean_median_ce", {})
+        below = o.get("diag_ci_below", {})
+        pb = o.get("mean_prob_better", {})
+        order = ("mlp", "randlstm", "lstm")
+        lines.append(
+            f"| {s} | {o['num_open_timesteps']} | "
+            + " | ".join(_fmt(mm.get(k)) for k in KINDS)
+            + " | " + " / ".join(_fmt(below.get(k), 2) for k in order)
+            + " | " + " / ".join(_fmt(pb.get(k), 2) for k in order) + " |"
+        )  # fmt: skip
+    if len(seeds) > 1:
+        lines += ["", "Spread across seeds (mean +- std of the open-phase mean median CE):", ""]
+        for k in KINDS:
+            v = np.array([sums[s]["open_phase"]["mean_median_ce"].get(k, np.nan) for s in seeds])
+            lines.append(f"- {k}: {np.mean(v):.3f} +- {np.std(v):.3f}")
+    lines += ["", "`diag CI below X`: fraction of open timesteps where the diagnostic's 95% "
+              "bootstrap CI of the median lies entirely below X's. `P(baseline better)`: mean "
+              "over open timesteps of the fraction of test episodes where the baseline's loss is "
+              "lower than the diagnostic's.", "", "## Stage wall times (s)", "",
+              "| seed | " + " | ".join(records[seeds[0]]) + " |",
+              "|" + "---|" * (1 + len(records[seeds[0]]))]  # fmt: skip
+    for s in seeds:
+        lines.append(
+            f"| {s} | " + " | ".join(f"{r['wall_s']:.1f}" for r in records[s].values()) + " |"
+        )
+    lines += ["", "## Figures", ""]
+    for s in seeds:
+        lines += [f"![fig4 seed {s}](seed_{s}/fig4.png)", "",
+                  f"![accuracy seed {s}](seed_{s}/accuracy.png)", ""]  # fmt: skip
+    lines += ["Numbers behind each figure: `seed_<s>/fig4.json`, `seed_<s>/accuracy.json`, "
+              "`seed_<s>/eval/summary.json`; per-episode losses in `seed_<s>/eval/<model>.npz`.",
+              "", "## Configuration", "", "```json",
+              json.dumps(dataclasses.asdict(preset), indent=1, sort_keys=True), "```", ""]  # fmt: skip
+    with open(os.path.join(workdir, "report.md.tmp"), "w") as f:
+        f.write("\n".join(lines))
+    os.replace(os.path.join(workdir, "report.md.tmp"), os.path.join(workdir, "report.md"))
+    return metrics
+
+
+def parse_seeds(text: str) -> list[int]:
+    try:
+        seeds = [int(s) for s in text.split(",") if s.strip()]
+    except ValueError:
+        raise ValueError(f"--seeds must be comma-separated integers, got {text!r}") from None
+    if not seeds or len(set(seeds)) != len(seeds) or min(seeds) < 0:
+        raise ValueError(f"--seeds must be distinct non-negative integers, got {text!r}")
+    return seeds
+
+
+def run(preset_name: str, workdir: str, seeds, time_budget_s: float = 0.0, log=print) -> dict:
+    """The whole experiment; returns the metrics written to ``workdir/metrics.json``."""
+    preset = PRESETS[preset_name]
+    os.makedirs(workdir, exist_ok=True)
+    cfg_path = os.path.join(workdir, "experiment.json")
+    spec = {"preset": preset_name, **json.loads(json.dumps(dataclasses.asdict(preset)))}
+    if os.path.exists(cfg_path) and _read_json(cfg_path) != spec:
+        raise ValueError(f"{workdir} holds a run of another preset/config; use a new --workdir")
+    _write_json(cfg_path, spec)
+    deadline = time.time() + time_budget_s if time_budget_s > 0 else None
+    records = {}
+    t0 = time.time()
+    for s in seeds:
+        log(f"=== seed {s} ===")
+        records[s] = run_seed(preset, os.path.join(workdir, f"seed_{s}"), s, deadline, log)
+    metrics = write_outputs(workdir, preset_name, preset, seeds, records)
+    log(f"total {time.time() - t0:.1f} s; report: {os.path.join(workdir, 'report.md')}")
+    for s in seeds:
+        o = metrics["per_seed"][str(s)]["open_phase"]
+        log(f"seed {s} open-phase mean median CE: "
+            + ", ".join(f"{k} {_fmt(v)}" for k, v in o.get("mean_median_ce", {}).items()))  # fmt: skip
+    return metrics
+
+
+def main(argv) -> None:
+    if len(argv) > 1:
+        print(f"error: unexpected arguments {argv[1:]}", file=sys.stderr)
+        sys.exit(1)
+    from absl import logging
+
+    logging.set_verbosity(logging.WARNING)
+    try:
+        if not _WORKDIR.value:
+            raise ValueError("--workdir is required")
+        if _BUDGET.value < 0:
+            raise ValueError("--time_budget_s must be >= 0")
+        seeds = parse_seeds(_SEEDS.value)
+        run(_PRESET.value, _WORKDIR.value, seeds, _BUDGET.value,
+            log=lambda m: print(m, flush=True))  # fmt: skip
+    except BudgetExceeded:
+        print("time budget reached; rerun the same command to continue", flush=True)
+        sys.exit(0)
+    except (ValueError, OSError, FloatingPointError) as e:
+        print(f"error: {e}", file=sys.stderr, flush=True)
+        sys.exit(1)
+
+
+if __name__ == "__main__":
+    app.run(main)

@@ -1,0 +1,337 @@
+"""Diagnostic models and sensor baselines (paper Sections 3 and 6.2, Fig. 4).
+
+Notation: an episode is ``xs [T, D]`` raw sensors, ``us [T, A]`` actions; ``y`` are the
+hidden target properties, fixed per episode: ``shape_class`` (int, C classes), ``size
+[3]`` (half extents) and ``yaw`` (radians in [-pi/2, pi/2), regressed as the continuous
+``(cos 2 yaw, sin 2 yaw)`` because box and ellipsoid are symmetric under yaw + pi; the
+cylinder has no yaw, so its yaw error is masked out).
+
+Every probe maps an episode to per-timestep predictions ``logits [T, C]``, ``size [T, 3]``,
+``yaw [T, 2]`` from features ``f_t`` and a per-timestep MLP head:
+
+    diagnostic  f_t = stop_gradient(h^c_t)   frozen PreCo corrector states (filter)
+    mlp         f_t = x_t                     no memory: the lower bound
+    lstm        f_t = LSTM(x_{0:t})           trained end to end: the upper bound
+    randlstm    f_t = LSTM(x_{0:t})           input/recurrent weights frozen at init
+
+Params are ``{"trainable": ..., "frozen": ...}``; only ``trainable`` gets gradients and
+optimizer updates, and ``frozen`` additionally passes through ``stop_gradient``. The loss
+at step t is ``CE(logits_t, class) + size_weight * |size_t - size|^2 / 3 + yaw_weight *
+|yaw_t - yaw|^2 / 2`` in standardised size units; all probes share the optimiser
+(Adam, ``learning_rate``), batch size and number of steps.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import os
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import chex
+import flax.linen as nn
+import flax.serialization
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from preco_jax import data as data_lib
+from preco_jax.preco import PreCo
+
+KINDS = ("diagnostic", "mlp", "lstm", "randlstm")
+
+
+@dataclasses.dataclass(frozen=True)
+class ProbeConfig:
+    """Static settings shared by the diagnostic and the baselines."""
+
+    num_classes: int = 3
+    hidden_size: int = 64  # LSTM size of the baselines and width of every head
+    head_depth: int = 1  # hidden layers of the per-timestep head
+    learning_rate: float = 1e-3
+    batch_size: int = 16
+    size_weight: float = 1.0
+    yaw_weight: float = 1.0
+    no_yaw_class: int = 1  # the cylinder: yaw is a symmetry
+
+
+class Probe(NamedTuple):
+    """Pure functions of one probe; ``apply`` and ``loss`` are unbatched over episodes."""
+
+    init: Callable[..., Any]
+    apply: Callable[..., dict[str, jax.Array]]
+    loss: Callable[..., tuple[jax.Array, dict[str, jax.Array]]]
+    kind: str
+    config: ProbeConfig
+
+
+class _Head(nn.Module):
+    hidden_size: int
+    depth: int
+    num_classes: int
+
+    @nn.compact
+    def __call__(self, f):
+        for _ in range(self.depth):
+            f = nn.relu(nn.Dense(self.hidden_size)(f))
+        return {
+            "logits": nn.Dense(self.num_classes)(f),
+            "size": nn.Dense(3)(f),
+            "yaw": nn.Dense(2)(f),
+        }
+
+
+class _Lstm(nn.Module):
+    hidden_size: int
+
+    @nn.compact
+    def __call__(self, xs):
+        cell = nn.OptimizedLSTMCell(self.hidden_size)
+        scan = nn.scan(
+            lambda c, carry, x: c(carry, x),
+            variable_broadcast="params",
+            split_rngs={"params": False},
+        )
+        carry = cell.initialize_carry(jax.random.PRNGKey(0), xs[:1].shape)
+        carry = jax.tree.map(lambda a: a[0], carry)
+        _, ys = scan(cell, carry, xs)
+        return ys
+
+
+def make_probe(kind: str, config: ProbeConfig, preco: PreCo | None = None) -> Probe:
+    """Builds probe ``kind`` (one of ``KINDS``); ``diagnostic`` needs the ``preco`` model."""
+    if kind not in KINDS:
+        raise ValueError(f"unknown probe {kind!r}; expected one of {', '.join(KINDS)}")
+    if kind == "diagnostic" and preco is None:
+        raise ValueError("the diagnostic probe needs a PreCo model")
+    head = _Head(config.hidden_size, config.head_depth, config.num_classes)
+    lstm = _Lstm(config.hidden_size)
+
+    def features(frozen, trainable, xs, us):
+        frozen = jax.tree.map(jax.lax.stop_gradient, frozen)
+        if kind == "diagnostic":
+            h_c, _ = preco.filter(frozen["preco"], xs, us)
+            return (jax.lax.stop_gradient(h_c) - frozen["feat_mean"]) / frozen["feat_std"]
+        z = (xs - frozen["obs_mean"]) / frozen["obs_std"]
+        if kind == "mlp":
+            return z
+        lstm_params = trainable["lstm"] if kind == "lstm" else frozen["lstm"]
+        return lstm.apply({"params": lstm_params}, z)
+
+    def init(
+        rng,
+        obs_mean=None,
+        obs_std=None,
+        preco_params=None,
+        size_mean=None,
+        size_std=None,
+        feat_mean=None,
+        feat_std=None,
+    ):
+        """Params for sensor statistics ``[D]`` (baselines) or ``preco_params`` (diagnostic).
+
+        ``size_mean``, ``size_std`` ``[3]`` standardise the size target (default 0, 1);
+        ``feat_mean``, ``feat_std`` ``[S]`` standardise the diagnostic's PreCo states, as the
+        baselines' sensors are standardised (default 0, 1; see ``state_statistics``).
+        """
+        k_lstm, k_head = jax.random.split(rng)
+        frozen: dict[str, Any] = {
+            "size_mean": jnp.zeros(3) if size_mean is None else jnp.asarray(size_mean),
+            "size_std": jnp.ones(3) if size_std is None else jnp.asarray(size_std),
+        }
+        trainable: dict[str, Any] = {}
+        if kind == "diagnostic":
+            frozen["preco"] = preco_params
+            feat = preco.config.state_size
+            frozen["feat_mean"] = jnp.zeros(feat) if feat_mean is None else jnp.asarray(feat_mean)
+            frozen["feat_std"] = jnp.ones(feat) if feat_std is None else jnp.asarray(feat_std)
+        else:
+            frozen["obs_mean"] = jnp.asarray(obs_mean, jnp.float32)
+            frozen["obs_std"] = jnp.asarray(obs_std, jnp.float32)
+            feat = int(frozen["obs_mean"].shape[0])
+            if kind in ("lstm", "randlstm"):
+                p = lstm.init(k_lstm, jnp.zeros((2, feat)))["params"]
+                (trainable if kind == "lstm" else frozen)["lstm"] = p
+                feat = config.hidden_size
+        trainable["head"] = head.init(k_head, jnp.zeros(feat))["params"]
+        return {"trainable": trainable, "frozen": frozen}
+
+    def apply(params, xs, us):
+        """Predictions for one episode: ``xs [T, D]``, ``us [T, A]`` -> dict of ``[T, ...]``."""
+        chex.assert_rank([xs, us], 2)
+        f = features(params["frozen"], params["trainable"], xs, us)
+        return jax.vmap(lambda ft: head.apply({"params": params["trainable"]["head"]}, ft))(f)
+
+    def loss(params, xs, us, y):
+        """Per-timestep losses for one episode with per-episode targets ``y``.
+
+        Returns ``(total [T], parts)`` with ``parts`` = ``ce, size_se, yaw_se, correct``, each ``[T]``.
+        """
+        out = apply(params, xs, us)
+        fr = params["frozen"]
+        size_t = (y["size"] - jax.lax.stop_gradient(fr["size_mean"])) / jax.lax.stop_gradient(
+            fr["size_std"]
+        )
+        logp = jax.nn.log_softmax(out["logits"])
+        ce = -logp[:, y["shape_class"]]
+        size_se = jnp.mean((out["size"] - size_t) ** 2, -1)
+        yaw_on = (y["shape_class"] != config.no_yaw_class).astype(jnp.float32)
+        yaw_se = yaw_on * jnp.mean((out["yaw"] - y["yaw"]) ** 2, -1)
+        total = ce + config.size_weight * size_se + config.yaw_weight * yaw_se
+        correct = (jnp.argmax(out["logits"], -1) == y["shape_class"]).astype(jnp.float32)
+        return total, {"ce": ce, "size_se": size_se, "yaw_se": yaw_se, "correct": correct}
+
+    return Probe(init, apply, loss, kind, config)
+
+
+def state_statistics(preco: PreCo, preco_params, ds: data_lib.Dataset, max_episodes: int = 256):
+    """Per-dimension mean and std ``[S]`` of the corrector states h^c_t over ``ds``'s first
+    ``max_episodes`` episodes (std below 1e-6 becomes 1)."""
+    n = min(ds.num_episodes, max_episodes)
+    h_c, _ = jax.jit(jax.vmap(preco.filter, in_axes=(None, 0, 0)))(
+        preco_params, jnp.asarray(ds.observations[:n]), jnp.asarray(ds.actions[:n])
+    )
+    h = np.asarray(h_c, np.float64).reshape(-1, h_c.shape[-1])
+    sd = h.std(0)
+    return h.mean(0).astype(np.float32), np.where(sd < 1e-6, 1.0, sd).astype(np.float32)
+
+
+def episode_targets(ds: data_lib.Dataset) -> dict[str, np.ndarray]:
+    """Raw per-episode targets of ``ds``: shape_class [N], size [N, 3], yaw as (cos, sin) of 2 yaw."""
+    yaw = np.asarray(ds.labels["yaw"], np.float32)
+    return {
+        "shape_class": np.asarray(ds.labels["shape_class"], np.int32),
+        "size": np.asarray(ds.labels["size"], np.float32),
+        "yaw": np.stack([np.cos(2 * yaw), np.sin(2 * yaw)], -1).astype(np.float32),
+    }
+
+
+@functools.lru_cache(maxsize=16)
+def _train_chunk(probe: Probe, num_steps: int):
+    """Jitted ``(params, opt_state, rng, xs, us, y) -> (params, opt_state, rng, losses [steps])``."""
+    opt = optax.adam(probe.config.learning_rate)
+    b = probe.config.batch_size
+
+    def batch_loss(trainable, frozen, xs, us, y):
+        p = {"trainable": trainable, "frozen": frozen}
+        total, _ = jax.vmap(probe.loss, in_axes=(None, 0, 0, 0))(p, xs, us, y)
+        return jnp.mean(total)
+
+    def run(params, opt_state, rng, xs, us, y):
+        n = xs.shape[0]
+
+        def body(carry, _):
+            params, opt_state, rng = carry
+            rng, k = jax.random.split(rng)
+            idx = jax.random.choice(k, n, (b,), replace=n < b)
+            val, g = jax.value_and_grad(batch_loss)(
+                params["trainable"],
+                params["frozen"],
+                xs[idx],
+                us[idx],
+                jax.tree.map(lambda a: a[idx], y),
+            )
+            upd, opt_state = opt.update(g, opt_state, params["trainable"])
+            params = {**params, "trainable": optax.apply_updates(params["trainable"], upd)}
+            return (params, opt_state, rng), val
+
+        (params, opt_state, rng), losses = jax.lax.scan(
+            body, (params, opt_state, rng), None, length=num_steps
+        )
+        return params, opt_state, rng, losses
+
+    return jax.jit(run), opt
+
+
+def train_probe(
+    probe: Probe,
+    params: Any,
+    train_ds: data_lib.Dataset,
+    num_steps: int,
+    seed: int,
+    state_path: str | None = None,
+    chunk_steps: int = 100,
+    log: Callable[[str], None] = print,
+) -> tuple[Any, list[float]]:
+    """Trains ``params["trainable"]`` for ``num_steps`` Adam steps on random episode batches.
+
+    If ``state_path`` is given, the state is saved there (atomically) after every
+    ``chunk_steps`` and a rerun resumes from it. Returns ``(params, mean loss per chunk)``.
+    """
+    if num_steps < 1 or chunk_steps < 1:
+        raise ValueError(f"num_steps and chunk_steps must be >= 1, got {num_steps}, {chunk_steps}")
+    _, opt = _train_chunk(probe, chunk_steps)
+    state = {
+        "params": params,
+        "opt_state": opt.init(params["trainable"]),
+        "rng": jax.random.PRNGKey(seed),
+        "step": 0,
+        "losses": np.zeros(0, np.float32),
+    }
+    if state_path is not None and os.path.exists(state_path):
+        with open(state_path, "rb") as f:
+            saved = flax.serialization.msgpack_restore(f.read())
+        state = flax.serialization.from_state_dict(state, {**saved, "losses": state["losses"]})
+        state["losses"] = np.asarray(saved["losses"], np.float32).reshape(-1)
+        state["step"] = int(saved["step"])
+        log(f"[{probe.kind}] resuming at step {state['step']}")
+    xs = jnp.asarray(train_ds.observations)
+    us = jnp.asarray(train_ds.actions)
+    y = {k: jnp.asarray(v) for k, v in episode_targets(train_ds).items()}
+    while state["step"] < num_steps:
+        n = min(chunk_steps, num_steps - state["step"])
+        run, _ = _train_chunk(probe, n)
+        p, o, r, losses = run(state["params"], state["opt_state"], state["rng"], xs, us, y)
+        state = {
+            "params": p,
+            "opt_state": o,
+            "rng": r,
+            "step": state["step"] + n,
+            "losses": np.concatenate([state["losses"], [float(jnp.mean(losses))]]),
+        }
+        if not np.isfinite(state["losses"][-1]):
+            raise FloatingPointError(f"[{probe.kind}] non-finite loss at step {state['step']}")
+        log(f"[{probe.kind}] step {state['step']}/{num_steps} loss {state['losses'][-1]:.4f}")
+        if state_path is not None:
+            _save_atomic(state_path, state)
+    return state["params"], [float(v) for v in state["losses"]]
+
+
+def _save_atomic(path: str, state: dict[str, Any]) -> None:
+    blob = flax.serialization.msgpack_serialize(
+        jax.device_get(flax.serialization.to_state_dict(state))
+    )
+    tmp = path + ".tmp"
+    with open(tmp, "wb") as f:
+        f.write(blob)
+    os.replace(tmp, path)
+
+
+def load_params(path: str, template: Any) -> Any:
+    """The params saved by ``train_probe`` at ``path``, in the structure of ``template``."""
+    with open(path, "rb") as f:
+        saved = flax.serialization.msgpack_restore(f.read())
+    return flax.serialization.from_state_dict(template, saved["params"])
+
+
+def make_eval_fn(probe: Probe, batch_size: int = 64):
+    """``(params, ds) -> dict of [N, T] numpy arrays`` (total, ce, size_se, yaw_se, correct)."""
+    fn = jax.jit(jax.vmap(probe.loss, in_axes=(None, 0, 0, 0)))
+
+    def evaluate(params, ds: data_lib.Dataset):
+        y = episode_targets(ds)
+        outs = []
+        for s in range(0, ds.num_episodes, batch_size):
+            sl = slice(s, s + batch_size)
+            total, parts = fn(
+                params,
+                jnp.asarray(ds.observations[sl]),
+                jnp.asarray(ds.actions[sl]),
+                {k: jnp.asarray(v[sl]) for k, v in y.items()},
+            )
+            outs.append({"total": total, **parts})
+        return {k: np.concatenate([np.asarray(o[k]) for o in outs]) for k in outs[0]}
+
+    return evaluate

@@ -1,0 +1,68 @@
+"""The passive experiment end to end at smoke size: artefacts, resume, clear errors."""
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+from experiments import passive
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def _cli(*args):
+    env = {**os.environ, "PYTHONPATH": ROOT, "JAX_PLATFORMS": "cpu"}
+    return subprocess.run([sys.executable, "-m", "experiments.passive", *args], cwd=ROOT, env=env,
+                          capture_output=True, text=True, timeout=600)  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def smoke_dir(tmp_path_factory):
+    d = str(tmp_path_factory.mktemp("passive"))
+    r = _cli("--preset=smoke", f"--workdir={d}")
+    assert r.returncode == 0, r.stderr[-2000:]
+    return d, r.stdout
+
+
+def test_smoke_pipeline_writes_every_artefact(smoke_dir):
+    d, _ = smoke_dir
+    with open(os.path.join(d, "metrics.json")) as f:
+        m = json.load(f)
+    t = passive.PRESETS["smoke"].episode_length
+    for k in ("diagnostic", "mlp", "lstm", "randlstm"):
+        assert len(m[k]) == t and all(isinstance(v, float) for v in m[k])
+    assert len(m["phase"]) == t and set(m["phase"]) <= {"open", "closing", "closed", "opening"}
+    s0 = os.path.join(d, "seed_0")
+    for name in ("fig4.png", "fig4.json", "accuracy.png", "accuracy.json", "eval/summary.json",
+                 "eval/diagnostic.npz", "data.npz", "probes/randlstm.msgpack"):  # fmt: skip
+        assert os.path.getsize(os.path.join(s0, name)) > 0, name
+    report = open(os.path.join(d, "report.md")).read()
+    assert "seed_0/fig4.png" in report and "Stage wall times" in report
+
+
+def test_rerun_skips_finished_stages(smoke_dir):
+    d, _ = smoke_dir
+    before = os.path.getmtime(os.path.join(d, "seed_0", "stages", "train_preco.json"))
+    r = _cli("--preset=smoke", f"--workdir={d}")
+    assert r.returncode == 0, r.stderr[-2000:]
+    for stage in ("collect", "train_preco", "probe_lstm", "evaluate", "figures"):
+        assert f"[{stage}] done earlier" in r.stdout
+    assert os.path.getmtime(os.path.join(d, "seed_0", "stages", "train_preco.json")) == before
+
+
+def test_bad_flags_give_one_line_errors(tmp_path):
+    for args, msg in ((["--preset=smoke"], "--workdir is required"),
+                      (["--preset=smoke", f"--workdir={tmp_path}", "--seeds=0,x"], "--seeds must be")):  # fmt: skip
+        r = _cli(*args)
+        assert r.returncode == 1
+        assert r.stderr.strip().splitlines()[-1].startswith("error: ") and msg in r.stderr
+    r = _cli("--preset=huge", f"--workdir={tmp_path}")
+    assert r.returncode != 0 and "preset" in r.stderr
+
+
+def test_workdir_of_another_preset_is_refused(smoke_dir):
+    d, _ = smoke_dir
+    with pytest.raises(ValueError, match="another preset"):
+        passive.run("tiny", d, [0], log=lambda s: None)
