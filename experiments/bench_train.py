@@ -53,39 +53,6 @@ _SEED = flags.DEFINE_integer("seed", 0, "Seed of weights and data.")
 _OUT = flags.DEFINE_string("out", None, "Write the results as JSON here.")
 
 
-def make_naive_loss(preco, num_overshoot_steps):
-    """``loss(params, xs [B,T,D], us [B,T,A]) -> (loss, metrics)``: a Python loop over starts."""
-    import jax
-    import jax.numpy as jnp
-
-    k = num_overshoot_steps
-
-    def episode_sums(params, xs, us):
-        t = xs.shape[0]
-        h_c, h_p = preco.filter(params, xs, us)
-
-        def nll(h, x):
-            return -jnp.mean(preco.log_prob(params, h, x))
-
-        prior = nll(h_p[0], xs[0])
-        per_h = jnp.zeros(k)
-        for s in range(t - 1):  # start T-1 has no recorded future
-            n = min(k, t - 1 - s)
-            hs = preco.rollout(params, h_c[s], us[s : s + n])  # hs[i] predicts x_{s+1+i}
-            per_h = per_h.at[:n].add(jax.vmap(nll)(hs, xs[s + 1 : s + 1 + n]))
-        counts = jnp.asarray([max(0, t - 1 - j) for j in range(k)], jnp.float32)
-        return per_h, counts, prior
-
-    def loss(params, xs, us):
-        per_h, counts, prior = jax.vmap(episode_sums, in_axes=(None, 0, 0))(params, xs, us)
-        nll_sum, count = per_h.sum(0), counts.sum(0)
-        total = (nll_sum.sum() + prior.sum()) / (count.sum() + prior.shape[0])
-        per_horizon = jnp.where(count > 0, nll_sum / jnp.maximum(count, 1.0), jnp.nan)
-        return total, {"loss": total, "nll_per_horizon": per_horizon}
-
-    return loss
-
-
 def _make_step(loss_fn, optimizer):
     """The same step as ``preco_jax.train.make_train_step``, around another loss."""
     import jax
@@ -162,7 +129,7 @@ def main(argv):
     import numpy as np
 
     from preco_jax.config import get_preset
-    from preco_jax.overshoot import make_overshoot
+    from preco_jax.overshoot import make_overshoot, naive_overshoot_loss
     from preco_jax.preco import compute_normalizer, make_preco
     from preco_jax.train import TrainState, make_optimizer, make_train_step
 
@@ -198,7 +165,7 @@ def main(argv):
                           position=jnp.asarray(0, jnp.int32))  # fmt: skip
 
     naive_preco = make_preco(dataclasses.replace(config, remat=False))
-    naive_loss = make_naive_loss(naive_preco, k)
+    naive_loss = naive_overshoot_loss(naive_preco, k)
     result = {"device": dev.device_kind, "backend": jax.default_backend(), "jax": jax.__version__,
               "preset": _PRESET.value, "batch": b, "T": t, "naive_T": t_naive, "K": k,
               "remat_vectorised": config.remat, "num_params": n_params, "steps_per_run": _STEPS.value,

@@ -121,3 +121,39 @@ def make_overshoot(preco: PreCo, num_overshoot_steps: int | None = None) -> Over
         return metrics["loss"], {**metrics, **sums}
 
     return Overshoot(sequence_nll=sequence_nll, loss=loss)
+
+
+def naive_overshoot_loss(preco, num_overshoot_steps):
+    """The overshooting loss written the naive way: a Python loop over start times.
+
+    ``loss(params, xs [B,T,D], us [B,T,A]) -> (loss, metrics)``, equal to ``make_overshoot``'s
+    loss; a reference for tests and the baseline of ``experiments/bench_train.py``. Jitting
+    it unrolls T-1 rollouts, so compile time grows with T.
+    """
+
+    k = num_overshoot_steps
+
+    def episode_sums(params, xs, us):
+        t = xs.shape[0]
+        h_c, h_p = preco.filter(params, xs, us)
+
+        def nll(h, x):
+            return -jnp.mean(preco.log_prob(params, h, x))
+
+        prior = nll(h_p[0], xs[0])
+        per_h = jnp.zeros(k)
+        for s in range(t - 1):  # start T-1 has no recorded future
+            n = min(k, t - 1 - s)
+            hs = preco.rollout(params, h_c[s], us[s : s + n])  # hs[i] predicts x_{s+1+i}
+            per_h = per_h.at[:n].add(jax.vmap(nll)(hs, xs[s + 1 : s + 1 + n]))
+        counts = jnp.asarray([max(0, t - 1 - j) for j in range(k)], jnp.float32)
+        return per_h, counts, prior
+
+    def loss(params, xs, us):
+        per_h, counts, prior = jax.vmap(episode_sums, in_axes=(None, 0, 0))(params, xs, us)
+        nll_sum, count = per_h.sum(0), counts.sum(0)
+        total = (nll_sum.sum() + prior.sum()) / (count.sum() + prior.shape[0])
+        per_horizon = jnp.where(count > 0, nll_sum / jnp.maximum(count, 1.0), jnp.nan)
+        return total, {"loss": total, "nll_per_horizon": per_horizon}
+
+    return loss

@@ -5,9 +5,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from experiments.bench_train import make_naive_loss
 from preco_jax.config import get_preset
-from preco_jax.overshoot import make_overshoot
+from preco_jax.overshoot import make_overshoot, naive_overshoot_loss
 from preco_jax.preco import compute_normalizer, make_preco
 
 
@@ -23,7 +22,7 @@ def test_naive_loss_and_gradient_equal_vectorised(k):
     (l_v, m_v), g_v = jax.jit(jax.value_and_grad(make_overshoot(preco).loss, has_aux=True))(
         params, xs, us
     )
-    (l_n, m_n), g_n = jax.jit(jax.value_and_grad(make_naive_loss(preco, k), has_aux=True))(
+    (l_n, m_n), g_n = jax.jit(jax.value_and_grad(naive_overshoot_loss(preco, k), has_aux=True))(
         params, xs, us
     )
     np.testing.assert_allclose(l_n, l_v, rtol=1e-5)
