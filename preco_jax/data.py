@@ -125,6 +125,9 @@ def save(path: str | os.PathLike, ds: Dataset) -> None:
             np.savez(f, **arrays)
             f.flush()
             os.fsync(f.fileno())
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp's 0600 would make the dataset private
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
