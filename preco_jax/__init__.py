@@ -11,6 +11,10 @@ Public API of the dynamics model (no MuJoCo needed):
               (the loop itself: preco_jax.train.train; the name is the module's)
   checkpoint  make_checkpointer, CheckpointError
   model_eval  make_evaluator, fit_baselines, baseline_nll, report
+  planner     PlannerConfig, make_planner, project (objectives: preco_jax.objectives)
+
+Modules that need MuJoCo (``collect``, ``control``, ``grasp_quality``) and the diagnostics
+(``diagnostics``, ``evaluation``) are imported by name: ``from preco_jax import control``.
 
 The last three import orbax and matplotlib, so they load on first attribute access.
 """
@@ -20,6 +24,7 @@ import importlib
 from preco_jax.config import PRESETS, ConfigError, PreCoConfig, get_preset
 from preco_jax.mdn import Mixture, log_prob, renyi2_entropy
 from preco_jax.overshoot import Overshoot, SequenceNLL, make_overshoot
+from preco_jax.planner import PlannerConfig, make_planner, project
 from preco_jax.preco import PreCo, compute_normalizer, make_preco
 from preco_jax.synthetic import SyntheticConfig
 from preco_jax.synthetic import generate as generate_synthetic
@@ -51,6 +56,7 @@ __all__ = [
     "Overshoot",
     "PreCo",
     "PreCoConfig",
+    "PlannerConfig",
     "SequenceNLL",
     "SyntheticConfig",
     "compute_normalizer",
@@ -58,7 +64,9 @@ __all__ = [
     "get_preset",
     "log_prob",
     "make_overshoot",
+    "make_planner",
     "make_preco",
+    "project",
     "renyi2_entropy",
     *_LAZY,
 ]

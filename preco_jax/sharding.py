@@ -1,0 +1,177 @@
+"""Data-parallel sharding over all devices with JAX's own ``jax.sharding`` (issue 6).
+
+One 1-D mesh, axis ``"data"``, over ``jax.devices()`` (every device of every process). The
+batch axis of ``xs [B, T, D]``, ``us [B, T, A]``, or of a rollout's targets/actions ``[N, ...]``
+is split over it with ``NamedSharding(mesh, P("data"))``; parameters, optimizer state and
+everything else is replicated (``P()``). The train step is the unchanged
+``train.make_train_step`` jitted again with these shardings: the overshoot loss is one mean
+over all valid predictions of the whole batch (``overshoot.finalize``: total / count), so
+XLA's SPMD partitioner computes per-device partial sums and all-reduces them, and the
+gradient is the gradient of the global mean, i.e. gradients averaged across devices. On one
+device the mesh has one entry and everything is exactly the unsharded computation.
+
+Several hosts (multi-host readiness; the binaries do not yet take these flags):
+
+  Every host runs the same command; before any other JAX call each does
+  ``initialize_distributed(coordinator_address="host0:1234", num_processes=P,
+  process_id=i)`` (or exports ``JAX_COORDINATOR_ADDRESS``, ``JAX_NUM_PROCESSES``,
+  ``JAX_PROCESS_ID`` and calls ``initialize_distributed()``; on SLURM / Cloud TPU / MPI with
+  no settings at all, call ``jax.distributed.initialize()`` yourself and JAX auto-detects).
+  ``jax.devices()`` then lists all hosts' devices, so ``data_mesh()`` spans them. Each
+  process collects or reads only ``process_shard(n, jax.process_index(),
+  jax.process_count())`` of the ``n`` episodes, and ``shard_batch`` assembles the global
+  array from the process-local rows (``jax.make_array_from_process_local_data``).
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import numpy as np
+from jax.sharding import Mesh, NamedSharding
+from jax.sharding import PartitionSpec as P
+
+from preco_jax import train
+from preco_jax.config import PreCoConfig
+
+AXIS = "data"
+
+
+def data_mesh(devices: list[jax.Device] | None = None) -> Mesh:
+    """A 1-D mesh with axis ``"data"`` over ``devices`` (default: ``jax.devices()``, all hosts)."""
+    devices = jax.devices() if devices is None else devices
+    return Mesh(np.asarray(devices), (AXIS,))
+
+
+def _batch_sharding(mesh: Mesh) -> NamedSharding:
+    return NamedSharding(mesh, P(AXIS))
+
+
+def _replicated(mesh: Mesh) -> NamedSharding:
+    return NamedSharding(mesh, P())
+
+
+def shard_batch(tree: Any, mesh: Mesh) -> Any:
+    """Places every leaf's leading (batch) axis split over ``"data"``.
+
+    Args:
+      tree: leaves ``[B, ...]`` (this process's rows when several processes run).
+      mesh: from ``data_mesh()``.
+
+    Returns:
+      The same tree of global ``jax.Array``s of leading size ``B * jax.process_count()``.
+
+    Raises:
+      ValueError: if the global batch does not divide the mesh's device count.
+    """
+    n_dev = mesh.devices.size
+    sharding = _batch_sharding(mesh)
+    procs = jax.process_count()
+
+    def place(x):
+        b = np.shape(x)[0] * procs
+        if b % n_dev:
+            raise ValueError(
+                f"batch of {b} does not divide over {n_dev} devices; use a multiple of {n_dev}"
+            )
+        if procs == 1:
+            return jax.device_put(x, sharding)
+        return jax.make_array_from_process_local_data(sharding, np.asarray(x))
+
+    return jax.tree.map(place, tree)
+
+
+def replicate(tree: Any, mesh: Mesh) -> Any:
+    """Places a full copy of every leaf on every device of ``mesh``."""
+    return jax.device_put(tree, _replicated(mesh))
+
+
+@functools.lru_cache(maxsize=8)
+def make_sharded_train_step(config: PreCoConfig, mesh: Mesh | None = None) -> Callable:
+    """``train.make_train_step(config)`` with the batch sharded and the state replicated.
+
+    Returns ``step(state, xs [B,T,D], us [B,T,A]) -> (state, metrics)``; ``state`` and the
+    metrics come back replicated. ``B`` must divide the device count. Inputs not yet placed
+    are placed by the jit (host arrays are fine on one process).
+    """
+    mesh = data_mesh() if mesh is None else mesh
+    rep, batch = _replicated(mesh), _batch_sharding(mesh)
+    donate = () if jax.default_backend() == "cpu" else (0,)
+    return jax.jit(
+        train.make_train_step(config),
+        in_shardings=(rep, batch, batch),
+        out_shardings=(rep, rep),
+        donate_argnums=donate,
+    )
+
+
+@functools.lru_cache(maxsize=8)
+def _sharded_rollout_jit(rollout_fn: Callable, env: Any, mesh: Mesh) -> Callable:
+    batch = _batch_sharding(mesh)
+    return jax.jit(
+        functools.partial(rollout_fn, env), in_shardings=(batch, batch), out_shardings=batch
+    )
+
+
+def sharded_mjx_rollout(
+    env: Any, targets: Any, actions: Any, mesh: Mesh | None = None, rollout_fn: Callable | None = None
+):
+    """``collect.mjx_rollout`` with the episodes split over ``"data"``; results on the host.
+
+    Args:
+      env: the hand (static, hashable), e.g. ``env.for_shape(k)``.
+      targets: ``Target`` pytree, leaves ``[N, ...]``; actions ``[N, T, A]``. ``N`` must
+        divide the device count.
+      mesh: from ``data_mesh()`` (default).
+      rollout_fn: ``(env, targets, actions) -> outputs`` vmapped over episodes (default
+        ``collect.mjx_rollout``; tests pass a cheap stand-in).
+
+    Returns:
+      ``rollout_fn``'s outputs as numpy, e.g. ``(obs [N, T, D], contact [N, T])``.
+    """
+    if rollout_fn is None:
+        from preco_jax import collect  # MuJoCo/MJX imports only when rolling out the hand
+
+        rollout_fn = collect.mjx_rollout
+    mesh = data_mesh() if mesh is None else mesh
+    targets, actions = shard_batch((targets, actions), mesh)
+    out = _sharded_rollout_jit(rollout_fn, env, mesh)(targets, actions)
+    return jax.device_get(out)  # multi-host: each process gets its addressable rows only
+
+
+def initialize_distributed(
+    coordinator_address: str | None = None,
+    num_processes: int | None = None,
+    process_id: int | None = None,
+) -> bool:
+    """Starts ``jax.distributed`` when settings are given; returns whether it did.
+
+    Settings left ``None`` are read from ``JAX_COORDINATOR_ADDRESS``, ``JAX_NUM_PROCESSES``
+    and ``JAX_PROCESS_ID``. With none given, nothing happens (one process, local devices).
+    Must run before any other JAX call in the process.
+    """
+    env = os.environ
+    coordinator_address = coordinator_address or env.get("JAX_COORDINATOR_ADDRESS") or None
+    if num_processes is None and env.get("JAX_NUM_PROCESSES"):
+        num_processes = int(env["JAX_NUM_PROCESSES"])
+    if process_id is None and env.get("JAX_PROCESS_ID"):
+        process_id = int(env["JAX_PROCESS_ID"])
+    if coordinator_address is None and num_processes is None and process_id is None:
+        return False
+    jax.distributed.initialize(
+        coordinator_address=coordinator_address,
+        num_processes=num_processes,
+        process_id=process_id,
+    )
+    return True
+
+
+def process_shard(n: int, process_index: int, process_count: int) -> slice:
+    """This process's contiguous share of ``range(n)``; shares differ in size by at most 1."""
+    if process_count < 1 or not 0 <= process_index < process_count:
+        raise ValueError(f"process_index {process_index} outside 0..{process_count - 1}")
+    return slice(n * process_index // process_count, n * (process_index + 1) // process_count)
