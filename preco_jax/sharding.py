@@ -118,7 +118,11 @@ def _sharded_rollout_jit(rollout_fn: Callable, env: Any, mesh: Mesh) -> Callable
 
 
 def sharded_mjx_rollout(
-    env: Any, targets: Any, actions: Any, mesh: Mesh | None = None, rollout_fn: Callable | None = None
+    env: Any,
+    targets: Any,
+    actions: Any,
+    mesh: Mesh | None = None,
+    rollout_fn: Callable | None = None,
 ):
     """``collect.mjx_rollout`` with the episodes split over ``"data"``; results on the host.
 

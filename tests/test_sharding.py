@@ -4,10 +4,11 @@ The multi-device checks need ``--xla_force_host_platform_device_count=4`` before
 but pytest's process already has JAX up with one CPU device, so they run in a subprocess:
 this file run as a script (``python tests/test_sharding.py``) does them and prints ``OK``.
 
-The MJX hand rollout is NOT sharded here: compiling it on this CPU takes minutes. The
-sharded-vs-unsharded rollout check runs ``sharded_mjx_rollout`` with a cheap stand-in
-rollout function (a vmapped linear ``lax.scan``), which exercises the same placing, jit and
-gather code but no physics.
+By default the MJX hand rollout is NOT run: its two compiles (sharded and plain) take
+~130 s on a 2-core CPU. The default sharded-vs-unsharded rollout check runs
+``sharded_mjx_rollout`` with a cheap stand-in rollout function (a vmapped linear
+``lax.scan``), which exercises the same placing, jit and gather code but no physics. Set
+``PRECO_TEST_MJX_SHARDING=1`` to also compare the real MJX rollout (4 episodes, 6 steps).
 """
 
 import os
@@ -20,6 +21,7 @@ import pytest
 from preco_jax import sharding
 
 N_DEV = 4
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 def _initial_state(config, ds):
@@ -83,7 +85,9 @@ def _multi_device_checks():
         s_shard, m_shard = sharded(s_shard, placed, sharding.shard_batch(us, mesh))
         np.testing.assert_allclose(m_shard["loss"], m_plain["loss"], rtol=1e-5)
     leaves = jax.tree.leaves(s_shard.params)
-    assert all(x.sharding.is_fully_replicated and len(x.sharding.device_set) == N_DEV for x in leaves)
+    assert all(
+        x.sharding.is_fully_replicated and len(x.sharding.device_set) == N_DEV for x in leaves
+    )
     jax.tree.map(
         lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6),
         jax.device_get(s_shard.params),
@@ -93,7 +97,8 @@ def _multi_device_checks():
     # The update moved the params (else equality above would be vacuous).
     p0 = jax.device_get(_initial_state(config, ds).params)
     assert any(
-        not np.allclose(a, b) for a, b in zip(jax.tree.leaves(p0), jax.tree.leaves(s_plain.params))
+        not np.allclose(a, b)
+        for a, b in zip(jax.tree.leaves(p0), jax.tree.leaves(s_plain.params), strict=True)
     )
 
     try:
@@ -110,22 +115,47 @@ def _multi_device_checks():
     want = np.asarray(jax.jit(_standin_rollout, static_argnums=0)(0.9, x0, u))
     assert isinstance(got, np.ndarray)
     np.testing.assert_allclose(got, want, rtol=1e-6)
+    if "--mjx" in sys.argv:
+        _mjx_check(mesh)
     print("OK")
 
 
+def _mjx_check(mesh):
+    import jax
+
+    import envs
+    from preco_jax import collect, policies
+
+    env = envs.make("mpl_hand").for_shape(0)
+    targets, acts = collect.draw_episodes(
+        env, policies.make_policy("grasp", env, 6), 0, 0, N_DEV, 6
+    )
+    obs, con = sharding.sharded_mjx_rollout(env, targets, acts, mesh)
+    obs_1, con_1 = jax.device_get(collect._mjx_rollout_jit(env, targets, acts))
+    np.testing.assert_allclose(obs, obs_1, rtol=1e-4, atol=1e-4)
+    np.testing.assert_array_equal(con, con_1)
+    print("MJX OK")
+
+
 def test_sharded_matches_unsharded_on_4_cpu_devices():
+    mjx = os.environ.get("PRECO_TEST_MJX_SHARDING") == "1"
     env = {
         **os.environ,
         "XLA_FLAGS": f"--xla_force_host_platform_device_count={N_DEV}",
         "JAX_PLATFORMS": "cpu",
-        "PYTHONPATH": os.pathsep.join(
-            p for p in (os.path.dirname(os.path.dirname(os.path.abspath(__file__))), os.environ.get("PYTHONPATH")) if p
-        ),
+        "PYTHONPATH": os.pathsep.join(filter(None, (ROOT, os.environ.get("PYTHONPATH")))),
     }
     r = subprocess.run(
-        [sys.executable, os.path.abspath(__file__)], env=env, capture_output=True, text=True, timeout=300
+        [sys.executable, os.path.abspath(__file__)] + (["--mjx"] if mjx else []),
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600 if mjx else 300,
     )
-    assert r.returncode == 0 and r.stdout.strip().endswith("OK"), r.stdout[-3000:] + r.stderr[-3000:]
+    assert r.returncode == 0 and r.stdout.strip().endswith("OK"), (
+        r.stdout[-3000:] + r.stderr[-3000:]
+    )
+    assert ("MJX OK" in r.stdout) == mjx
 
 
 @pytest.mark.parametrize("n,count", [(0, 3), (7, 1), (10, 3), (2, 4), (64, 8)])
