@@ -95,13 +95,7 @@ def grasp_phases(env: MplHand, policy_keys, episode_length: int, settle_steps: i
     cfg = policies.hand_grasp_config(env, episode_length)
     length = episode_length / cfg.num_cycles
 
-    def one(k):
-        bounds = policies.make_grasp_policy(cfg).init(k)["bounds"]
-        t = jnp.arange(episode_length, dtype=jnp.float32)
-        c = jnp.clip((t // length).astype(jnp.int32), 0, cfg.num_cycles - 1)
-        return jax.vmap(policies.grasp_phase)(t - c * length, bounds[c])
-
-    phase = np.asarray(jax.vmap(one)(policy_keys), np.int8)
+    phase = np.asarray(jax.vmap(lambda k: policies.commanded_phases(cfg, k))(policy_keys), np.int8)
     since_open = np.zeros(phase.shape, np.int32)
     for t in range(1, episode_length):  # host-side post-processing of labels, not physics
         since_open[:, t] = np.where(phase[:, t] == 0, since_open[:, t - 1] + 1, 0)

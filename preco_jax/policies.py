@@ -61,7 +61,6 @@ def make_grasp_policy(cfg: GraspConfig) -> Policy:
         raise ValueError("GraspConfig needs open_action and closed_action of the same length")
     u_open = jnp.asarray(cfg.open_action, jnp.float32)
     u_closed = jnp.asarray(cfg.closed_action, jnp.float32)
-    length = cfg.episode_length / cfg.num_cycles
 
     def init(rng):
         k_b, k_a = jax.random.split(rng)
@@ -70,14 +69,27 @@ def make_grasp_policy(cfg: GraspConfig) -> Policy:
         return {"bounds": bounds, "amp": amp}
 
     def act(pstate, t):
-        c = jnp.clip((t // length).astype(jnp.int32), 0, cfg.num_cycles - 1)
-        tc = t - c * length
+        c, tc = grasp_cycle(t, cfg)
         b = pstate["bounds"][c]
         g = grasp_closure(tc, b)
         u = u_open + g * pstate["amp"][c] * (u_closed - u_open)
         return pstate, jnp.clip(u, -1.0, 1.0)
 
     return Policy(init, act)
+
+
+def grasp_cycle(t, cfg: GraspConfig):
+    """(cycle index, step within that cycle) of episode step ``t``."""
+    length = cfg.episode_length / cfg.num_cycles
+    c = jnp.clip((t // length).astype(jnp.int32), 0, cfg.num_cycles - 1)
+    return c, t - c * length
+
+
+def commanded_phases(cfg: GraspConfig, rng: jax.Array) -> jax.Array:
+    """Phase index into ``PHASES`` [T] the grasp policy drawn from ``rng`` commands."""
+    bounds = make_grasp_policy(cfg).init(rng)["bounds"]
+    c, tc = grasp_cycle(jnp.arange(cfg.episode_length, dtype=jnp.float32), cfg)
+    return jax.vmap(grasp_phase)(tc, bounds[c])
 
 
 def grasp_closure(t, b):
