@@ -4,6 +4,14 @@
       --backend=mujoco --out=runs/grasp.npz --render=runs/episode0.gif
 
 Rerunning the same command resumes a killed collection (finished chunks are kept).
+
+Several hosts (``experiments/distributed_flags.py``): run the same command on each with
+``--coordinator_address=host0:1234 --num_processes=P --process_id=i``; process i collects
+its ``sharding.process_shard`` of the episodes (global episode indices) into
+``<out stem>.proc<i>of<P>.npz``. Then, where all P files are visible, join them into the
+one-process dataset:
+
+  python -m experiments.collect --out=runs/grasp.npz --merge_processes=P
 """
 
 from __future__ import annotations
@@ -12,32 +20,55 @@ import os
 
 from absl import app, flags
 
-_POLICY = flags.DEFINE_enum("policy", "grasp", ["grasp", "indnoise", "cornoise"], "Collection policy.")
+from experiments import distributed_flags
+
+_POLICY = flags.DEFINE_enum(
+    "policy", "grasp", ["grasp", "indnoise", "cornoise"], "Collection policy."
+)
 _NUM_EPISODES = flags.DEFINE_integer("num_episodes", 12, "Episodes to collect.", lower_bound=1)
-_EPISODE_LENGTH = flags.DEFINE_integer("episode_length", 150, "Control steps per episode (50 Hz).", lower_bound=2)
-_BACKEND = flags.DEFINE_enum("backend", "mujoco", ["mujoco", "mjx"], "mujoco: C MuJoCo (fast on CPU); mjx: JAX.")
+_EPISODE_LENGTH = flags.DEFINE_integer(
+    "episode_length", 150, "Control steps per episode (50 Hz).", lower_bound=2
+)
+_BACKEND = flags.DEFINE_enum(
+    "backend", "mujoco", ["mujoco", "mjx"], "mujoco: C MuJoCo (fast on CPU); mjx: JAX."
+)
 _OUT = flags.DEFINE_string("out", None, "Output dataset path (.npz).", required=True)
 _SEED = flags.DEFINE_integer("seed", 0, "Seed of targets and policy noise.")
 _CHUNK = flags.DEFINE_integer("chunk_size", 256, "Episodes per resumable chunk.", lower_bound=1)
-_RENDER = flags.DEFINE_string("render", None, "If set, render episode 0 to this .gif (+ a .png contact sheet).")
+_RENDER = flags.DEFINE_string(
+    "render", None, "If set, render episode 0 to this .gif (+ a .png contact sheet)."
+)
+_MERGE = flags.DEFINE_integer(
+    "merge_processes",
+    None,
+    "Instead of collecting, join the P files <out stem>.proc<i>of<P>.npz into --out.",
+    lower_bound=2,
+)
 
 
 def main(argv):
     del argv
+    distributed_flags.initialize()
     # Imports after flag parsing so --help is fast and bad flags fail before JAX starts.
     import jax
     import numpy as np
 
     import envs
-    from preco_jax import collect, policies
+    from preco_jax import collect, policies, sharding
 
+    if _MERGE.value:
+        collect.merge_process_files(_OUT.value, _MERGE.value)
+        return
     env = envs.make("mpl_hand")
+    index, count = jax.process_index(), jax.process_count()
+    out = collect.process_path(_OUT.value, index, count)  # --out itself with one process
+    episodes = sharding.process_shard(_NUM_EPISODES.value, index, count)
     ds = collect.collect(env, _POLICY.value, _NUM_EPISODES.value, _EPISODE_LENGTH.value, _BACKEND.value,
-                         _SEED.value, _OUT.value, chunk_size=_CHUNK.value)  # fmt: skip
+                         _SEED.value, out, chunk_size=_CHUNK.value, episodes=episodes)  # fmt: skip
     touch = ds.observations[..., env.sensor_slices["touch"]]
     print(f"contact in {ds.contact.mean():.1%} of steps; max touch {touch.max():.2f}; "
           f"shape classes {np.bincount(ds.labels['shape_class'], minlength=3).tolist()}")  # fmt: skip
-    if _RENDER.value:
+    if _RENDER.value and index == 0:
         from envs import render
 
         ok, reason = render.gl_available()

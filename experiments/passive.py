@@ -11,6 +11,10 @@ time); a rerun skips it, and an interrupted stage resumes from its own checkpoin
 ``WORKDIR/metrics.json`` and ``WORKDIR/report.md`` are (re)written from the stage outputs.
 With ``--time_budget_s`` the run stops after the chunk that crosses the budget; rerun the
 same command to continue. Bad flags or inputs stop with one line on stderr, exit status 1.
+
+Several hosts (``experiments/distributed_flags.py`` flags): PreCo training spans every
+host's devices; the other stages run whole on each process, so give each its own
+``--workdir`` (local disk).
 """
 
 from __future__ import annotations
@@ -22,6 +26,8 @@ import sys
 import time
 
 from absl import app, flags
+
+from experiments import distributed_flags
 
 _PRESET = flags.DEFINE_enum("preset", "tiny", ["smoke", "tiny", "paper"], "experiment size")
 _WORKDIR = flags.DEFINE_string("workdir", None, "output directory (created; resumed if present)")
@@ -178,6 +184,16 @@ def run_seed(preset: Preset, root: str, seed: int, deadline: float | None, log=p
         return {"steps": r.step, "test_loss": r.test_metrics.get("loss")}
 
     rec["train_preco"] = st.run("train_preco", do_preco, log)
+
+    def do_eval_preco():
+        from preco_jax import model_eval
+
+        r = model_eval.report(preco, get_preco_params(), train_ds, test_ds,
+                              os.path.join(preco_dir, "eval"))  # fmt: skip
+        return {"nll_h1": r["model_nll_per_horizon"][0],
+                "persistence_h1": r["persistence_nll_per_horizon"][0],
+                "one_step_by_group": r["one_step_by_group"]}  # fmt: skip
+
     probe_cfg = diagnostics.ProbeConfig(
         hidden_size=preset.probe_hidden, batch_size=preset.probe_batch,
         learning_rate=preset.probe_lr,
@@ -194,6 +210,7 @@ def run_seed(preset: Preset, root: str, seed: int, deadline: float | None, log=p
             preco_params = train_preco(preset.preco_steps).params
         return preco_params
 
+    rec["eval_preco"] = st.run("eval_preco", do_eval_preco, log)
     state_stats = None
 
     def get_state_stats():
@@ -321,6 +338,13 @@ def write_outputs(workdir: str, preset_name: str, preset: Preset, seeds, records
         for k in KINDS:
             v = np.array([sums[s]["open_phase"]["mean_median_ce"].get(k, np.nan) for s in seeds])
             lines.append(f"- {k}: {np.mean(v):.3f} +- {np.std(v):.3f}")
+    lines += ["", "## PreCo model: filtered one-step test NLL (nats/dim) by sensor kind vs persistence",
+              "", "| seed | kind | dims | PreCo | persistence | dims PreCo better |",
+              "|---|---|---|---|---|---|"]  # fmt: skip
+    for s in seeds:
+        for g, v in records[s].get("eval_preco", {}).get("one_step_by_group", {}).items():
+            lines.append(f"| {s} | {g} | {v['dims']} | {_fmt(v['model'])} | "
+                         f"{_fmt(v['persistence'])} | {v['dims_model_better']} |")  # fmt: skip
     lines += ["", "`diag CI below X`: fraction of open timesteps where the diagnostic's 95% "
               "bootstrap CI of the median lies entirely below X's. `P(baseline better)`: mean "
               "over open timesteps of the fraction of test episodes where the baseline's loss is "
@@ -380,6 +404,7 @@ def run(preset_name: str, workdir: str, seeds, time_budget_s: float = 0.0, log=p
 
 
 def main(argv) -> None:
+    distributed_flags.initialize()
     if len(argv) > 1:
         print(f"error: unexpected arguments {argv[1:]}", file=sys.stderr)
         sys.exit(1)

@@ -8,6 +8,11 @@
 Writes ``run.json``, ``checkpoints/``, ``metrics.jsonl`` and, at the end, ``eval/eval.json``
 and ``eval/eval.png`` (test NLL per horizon against baselines; predicted bands) to the
 workdir. Any bad input stops with one line on stderr and exit status 1.
+
+Several hosts: add ``--coordinator_address=host0:1234 --num_processes=P --process_id=i``
+(``experiments/distributed_flags.py``) on each; every step then spans all hosts' devices
+(``--batch_size`` a multiple of their total). Give each process its own ``--workdir``
+(e.g. on local disk): every process holds and writes the same replicated state.
 """
 
 from __future__ import annotations
@@ -16,6 +21,8 @@ import json
 import sys
 
 from absl import app, flags, logging
+
+from experiments import distributed_flags
 
 _PRESET = flags.DEFINE_string("preset", "tiny", "passive | active | shadow | tiny")
 _DATA = flags.DEFINE_string("data", None, "dataset .npz (preco_jax.data format)")
@@ -124,6 +131,7 @@ def _main(argv) -> None:
 
 
 def main(argv) -> None:
+    distributed_flags.initialize()
     from preco_jax.checkpoint import CheckpointError
     from preco_jax.train import NonFiniteError
 

@@ -7,10 +7,16 @@ killed run resumed, and the two backends see the same targets and actions.
 Chunks are written as complete datasets under ``<out>.parts/`` (atomically); a rerun of
 the same command skips the chunks already there, and the final dataset is assembled and
 written to ``out`` once every chunk exists.
+
+MJX on several local devices: each shape class's sub-batch is split over them
+(``sharding.sharded_mjx_rollout``). Several processes: each collects a contiguous range of
+the (global) episode indices into ``process_path(out, i, P)``; ``merge_process_files``
+joins them into the dataset one process would have written.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import glob
 import json
@@ -27,7 +33,7 @@ from envs.mpl_hand import MplHand
 from envs.mujoco_backend import MujocoBackend
 from envs.target import Target
 from preco_jax import data as data_lib
-from preco_jax import policies
+from preco_jax import policies, sharding
 
 BACKENDS = ("mujoco", "mjx")
 
@@ -66,7 +72,10 @@ def mjx_rollout(env: MplHand, targets: Target, actions: jax.Array):
             return s2, (s2.obs, s2.contact)
 
         _, (obs, con) = jax.lax.scan(body, state, us[:-1])
-        return (jnp.concatenate([state.obs[None], obs]), jnp.concatenate([state.contact[None], con]))
+        return (
+            jnp.concatenate([state.obs[None], obs]),
+            jnp.concatenate([state.contact[None], con]),
+        )
 
     return jax.vmap(one)(targets, actions)
 
@@ -75,18 +84,38 @@ _mjx_rollout_jit = jax.jit(mjx_rollout, static_argnums=0)
 
 
 def mjx_rollout_by_shape(env: MplHand, targets: Target, actions, classes: np.ndarray):
-    """``mjx_rollout`` with each class's episodes run through its single-shape model."""
+    """``mjx_rollout`` with each class's episodes run through its single-shape model.
+
+    With several local devices each class's episodes are split over them (padded to a
+    multiple of the device count, the padding dropped), so the output holds the same
+    episodes in the same order whatever the device count. Only this process's devices:
+    with several processes each rolls out its own episodes.
+
+    Args:
+      targets: ``Target`` pytree, leaves ``[N, ...]``; actions ``[N, T, A]``; classes ``[N]``.
+
+    Returns:
+      ``(obs [N, T, D] float32, contact [N, T] bool)`` as numpy.
+    """
+    devices = jax.local_devices()
+    mesh = sharding.data_mesh(devices) if len(devices) > 1 else None
     obs = np.empty(actions.shape[:2] + (env.observation_size,), np.float32)
     con = np.empty(actions.shape[:2], bool)
     for k in np.unique(classes):
         idx = np.flatnonzero(classes == k)
         sub = jax.tree.map(lambda x, idx=idx: x[idx], targets)
-        o, c = jax.device_get(_mjx_rollout_jit(env.for_shape(int(k)), sub, actions[idx]))
+        env_k = env.for_shape(int(k))
+        if mesh is None:
+            o, c = jax.device_get(_mjx_rollout_jit(env_k, sub, actions[idx]))
+        else:
+            o, c = sharding.sharded_mjx_rollout(env_k, sub, actions[idx], mesh, mjx_rollout)
         obs[idx], con[idx] = o, c
     return obs, con
 
 
-def grasp_phases(env: MplHand, policy_keys, episode_length: int, settle_steps: int = 8) -> np.ndarray:
+def grasp_phases(
+    env: MplHand, policy_keys, episode_length: int, settle_steps: int = 8
+) -> np.ndarray:
     """Phase index (into ``policies.PHASES``) [N, T] of the hand under the scripted grasp.
 
     The servos lag the command, so the first ``settle_steps`` (0.16 s) of each commanded
@@ -104,13 +133,17 @@ def grasp_phases(env: MplHand, policy_keys, episode_length: int, settle_steps: i
     return phase
 
 
-def draw_episodes(env: MplHand, policy: policies.Policy, seed: int, start: int, count: int, episode_length: int):
+def draw_episodes(
+    env: MplHand, policy: policies.Policy, seed: int, start: int, count: int, episode_length: int
+):
     """Targets [count] and actions [count, T, A] of episodes start..start+count-1."""
     keys = episode_keys(seed, start, count)
     return _draw(env, policy, keys, episode_shape_classes(env, start, count), episode_length)
 
 
-def collect_chunk(env, policy_name, backend, seed, start, count, episode_length) -> data_lib.Dataset:
+def collect_chunk(
+    env, policy_name, backend, seed, start, count, episode_length
+) -> data_lib.Dataset:
     """Episodes start..start+count-1 as a Dataset (unstable episodes dropped, counted in meta)."""
     policy = policies.make_policy(policy_name, env, episode_length)
     classes = episode_shape_classes(env, start, count)
@@ -140,32 +173,55 @@ def collect_chunk(env, policy_name, backend, seed, start, count, episode_length)
 
 
 def collect(
-    env: MplHand, policy: str, num_episodes: int, episode_length: int, backend: str, seed: int, out: str,
-    chunk_size: int = 256, log=print,
+    env: MplHand,
+    policy: str,
+    num_episodes: int,
+    episode_length: int,
+    backend: str,
+    seed: int,
+    out: str,
+    chunk_size: int = 256,
+    log=print,
+    episodes: slice | None = None,
 ) -> data_lib.Dataset:
-    """Collects ``num_episodes`` episodes into ``out`` (resuming finished chunks)."""
+    """Collects ``num_episodes`` episodes into ``out`` (resuming finished chunks).
+
+    ``episodes`` (e.g. ``sharding.process_shard(num_episodes, i, P)``) restricts the run to
+    that contiguous range of episode indices, recorded as ``meta["episode_range"]``.
+    """
     if num_episodes < 1 or episode_length < 2 or chunk_size < 1:
-        raise ValueError("collect: num_episodes >= 1, episode_length >= 2 and chunk_size >= 1 required")
+        raise ValueError(
+            "collect: num_episodes >= 1, episode_length >= 2 and chunk_size >= 1 required"
+        )
+    first, stop, stride = (episodes or slice(None)).indices(num_episodes)
+    if stride != 1 or stop <= first:
+        raise ValueError(
+            f"collect: episodes {episodes} is not a non-empty range of 0..{num_episodes}"
+        )
     meta = {
         "env": "mpl_hand", "env_config": repr(env.config), "policy": policy, "seed": seed,
         "backend": backend, "episode_length": episode_length, "num_episodes": num_episodes,
         "chunk_size": chunk_size, "control_period_s": env.dt,
     }  # fmt: skip
+    if (first, stop) != (0, num_episodes):
+        meta["episode_range"] = [first, stop]
     parts_dir = out + ".parts"
     os.makedirs(parts_dir, exist_ok=True)
     spec_path = os.path.join(parts_dir, "spec.json")
     if os.path.exists(spec_path):
         with open(spec_path) as f:
             if json.load(f) != meta:
-                raise ValueError(f"{parts_dir} holds chunks of a different collection; move it away or pick another --out")
+                raise ValueError(
+                    f"{parts_dir} holds chunks of a different collection; move it away or pick another --out"
+                )
     else:
         with open(spec_path, "w") as f:
             json.dump(meta, f, sort_keys=True)
-    starts = range(0, num_episodes, chunk_size)
+    starts = range(first, stop, chunk_size)
     t0, done = time.time(), 0
     for i, start in enumerate(starts):
         path = os.path.join(parts_dir, f"chunk_{i:05d}.npz")
-        count = min(chunk_size, num_episodes - start)
+        count = min(chunk_size, stop - start)
         if os.path.exists(path):
             data_lib.load(path)  # a damaged chunk raises here instead of joining the dataset
             log(f"[collect] chunk {i + 1}/{len(starts)} already done, skipping")
@@ -174,7 +230,9 @@ def collect(
         data_lib.save(path, ds)
         done += count
         rate = done / (time.time() - t0)
-        log(f"[collect] chunk {i + 1}/{len(starts)}: {start + count}/{num_episodes} episodes, {rate:.1f} episodes/s")
+        log(
+            f"[collect] chunk {i + 1}/{len(starts)}: {start + count - first}/{stop - first} episodes, {rate:.1f} episodes/s"
+        )
         sys.stdout.flush()
     parts = [data_lib.load(p) for p in sorted(glob.glob(os.path.join(parts_dir, "chunk_*.npz")))]
     dropped = sum(p.meta.get("num_unstable_dropped", 0) for p in parts)
@@ -183,6 +241,54 @@ def collect(
     data_lib.save(out, full)
     shutil.rmtree(parts_dir)
     if dropped:
-        log(f"[collect] dropped {dropped} episode(s) whose simulation went unstable (non-finite sensors)")
+        log(
+            f"[collect] dropped {dropped} episode(s) whose simulation went unstable (non-finite sensors)"
+        )
     log(f"[collect] wrote {out}: {full.num_episodes} episodes x {full.episode_length} steps")
+    return full
+
+
+def process_path(out: str, process_index: int, process_count: int) -> str:
+    """Where process ``i`` of ``P`` writes its share: ``runs/x.npz`` -> ``runs/x.proc0of2.npz``."""
+    if process_count == 1:
+        return out
+    root, ext = os.path.splitext(out)
+    return f"{root}.proc{process_index}of{process_count}{ext}"
+
+
+def merge_process_files(out: str, process_count: int, log=print) -> data_lib.Dataset:
+    """Joins the ``process_path(out, i, P)`` files of a ``P``-process collection into ``out``.
+
+    The shares must tile ``0..num_episodes-1`` in order; the result (unstable-episode count
+    summed, no ``episode_range``) is the dataset a single process writes.
+    """
+    if process_count < 2:
+        raise ValueError(
+            f"merge: needs at least 2 process files, got process_count={process_count}"
+        )
+    paths = [process_path(out, i, process_count) for i in range(process_count)]
+    parts = [data_lib.load(p) for p in paths]
+
+    def common(meta):
+        return {k: v for k, v in meta.items() if k not in ("episode_range", "num_unstable_dropped")}
+
+    end = 0
+    for path, p in zip(paths, parts, strict=True):
+        lo, hi = p.meta.get("episode_range", [0, p.meta.get("num_episodes")])
+        if lo != end or common(p.meta) != common(parts[0].meta):
+            raise ValueError(
+                f"merge: {path} does not continue {paths[0]}'s collection at episode {end}"
+            )
+        end = hi
+    if end != parts[0].meta["num_episodes"]:
+        raise ValueError(
+            f"merge: the files cover episodes 0..{end - 1} of {parts[0].meta['num_episodes']}"
+        )
+    dropped = sum(p.meta.get("num_unstable_dropped", 0) for p in parts)
+    full = data_lib.concatenate(parts)
+    full = dataclasses.replace(
+        full, meta={**common(parts[0].meta), "num_unstable_dropped": dropped}
+    )
+    data_lib.save(out, full)
+    log(f"[collect] merged {process_count} process files into {out}: {full.num_episodes} episodes")
     return full

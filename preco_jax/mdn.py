@@ -18,12 +18,16 @@ with different variances, computed with a log-sum-exp over the K*K pairs:
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
-_LOG_2PI = float(jnp.log(2.0 * jnp.pi))
+# float32-rounded like jnp.log would give, without touching a JAX backend at import time
+# (jax.distributed.initialize must run before any JAX computation).
+_LOG_2PI = float(np.float32(math.log(2 * math.pi)))
 
 
 class Mixture(NamedTuple):

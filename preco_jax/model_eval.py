@@ -125,6 +125,59 @@ def baseline_nll(b: Baselines, ds: data_lib.Dataset) -> dict[str, np.ndarray]:
     return {k: np.asarray(v) for k, v in out.items()}
 
 
+def sensor_group(name: str) -> str:
+    """The kind of a sensor from its name: ``jointpos_index_ABD`` -> ``jointpos``."""
+    return name.split("_", 1)[0]
+
+
+def one_step_by_group(
+    preco: PreCo, params: Params, b: Baselines, ds: data_lib.Dataset, batch_size: int = 64
+) -> dict[str, dict[str, float]]:
+    """Filtered one-step NLL per sensor kind, PreCo against persistence (horizon 1).
+
+    PreCo scores x_t with ``Dec(h_predicted[t])`` (seen x_{0:t-1}, u_{0:t-1}), persistence
+    with N(x_{t-1}, r_1^2), over t = 1..T-1 of every episode. The mean over dimensions can
+    hide a group the model loses on (joint angles, where persistence is a tight Gaussian),
+    hence the split.
+
+    Returns:
+      ``{group: {"dims", "model", "persistence", "dims_model_better"}}``, NLLs in nats per
+      dimension, plus ``"all"``.
+    """
+
+    @jax.jit
+    def chunk_sums(params, xs, us, w):
+        def episode(x, u):
+            _, h_p = preco.filter(params, x, u)
+            lp = jax.vmap(preco.log_prob, in_axes=(None, 0, 0))(params, h_p[1:], x[1:])
+            return -lp.sum(0)  # [D]
+
+        return jnp.einsum("b,bd->d", w, jax.vmap(episode)(xs, us))
+
+    n, t = ds.num_episodes, ds.observations.shape[1]
+    total = np.zeros(ds.observations.shape[-1])
+    for start in range(0, n, batch_size):  # last chunk padded and masked: one compile
+        idx = np.arange(start, start + batch_size)
+        w = (idx < n).astype(np.float32)
+        idx = np.minimum(idx, n - 1)
+        sums = chunk_sums(params, ds.observations[idx], ds.actions[idx], w)
+        total += np.asarray(sums, np.float64)
+    model = total / (n * (t - 1))
+    obs = np.asarray(ds.observations, np.float64)
+    pers = _gauss_nll(obs[:, 1:], obs[:, :-1], b.persistence_std[0]).mean((0, 1))
+    groups = [sensor_group(s) for s in ds.sensor_names]
+    out = {}
+    for g in [*dict.fromkeys(groups), "all"]:
+        sel = np.asarray([g in ("all", gi) for gi in groups])
+        out[g] = {
+            "dims": int(sel.sum()),
+            "model": float(model[sel].mean()),
+            "persistence": float(pers[sel].mean()),
+            "dims_model_better": int((model[sel] < pers[sel]).sum()),
+        }
+    return out
+
+
 # One sensor of each kind for the figure, where the sensor names say the kind (MPL hand).
 FIGURE_GROUPS = ("jointpos_", "touch_", "actuatorfrc_", "accel_")
 
@@ -178,6 +231,8 @@ def report(
 ) -> dict[str, Any]:
     """Writes ``eval.json`` and ``eval.png`` to ``out_dir``; returns the numbers.
 
+    ``eval.json`` also holds ``one_step_by_group`` (see that function).
+
     The figure filters test episode ``episode`` up to t = T/3, then rolls out open-loop for
     ``rollout_length`` steps (default ``horizon``), for the sensors named in ``dims``
     (default: ``figure_dims``).
@@ -191,7 +246,9 @@ def report(
     horizon = horizon or config.num_overshoot_steps
     batch_size = batch_size or config.eval_batch_size
     model = cached_evaluator(config, batch_size, horizon)(params, test_ds)
-    base = baseline_nll(fit_baselines(train_ds, horizon, config.min_stddev), test_ds)
+    fitted = fit_baselines(train_ds, horizon, config.min_stddev)
+    base = baseline_nll(fitted, test_ds)
+    by_group = one_step_by_group(preco, params, fitted, test_ds, batch_size)
 
     xs, us = test_ds.observations[episode], test_ds.actions[episode]
     t = xs.shape[0]
@@ -242,6 +299,7 @@ def report(
         "model_loss": float(model["loss"]),
         "marginal_nll_per_horizon": _json_list(base["marginal"]),
         "persistence_nll_per_horizon": _json_list(base["persistence"]),
+        "one_step_by_group": by_group,
         "figure": {
             "episode": episode,
             "rollout_start": start,

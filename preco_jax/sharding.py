@@ -10,7 +10,8 @@ XLA's SPMD partitioner computes per-device partial sums and all-reduces them, an
 gradient is the gradient of the global mean, i.e. gradients averaged across devices. On one
 device the mesh has one entry and everything is exactly the unsharded computation.
 
-Several hosts (multi-host readiness; the binaries do not yet take these flags):
+Several hosts (the binaries take ``--coordinator_address``, ``--num_processes``,
+``--process_id`` from ``experiments/distributed_flags.py``; see ``notes/sharding.md``):
 
   Every host runs the same command; before any other JAX call each does
   ``initialize_distributed(coordinator_address="host0:1234", num_processes=P,
@@ -20,7 +21,9 @@ Several hosts (multi-host readiness; the binaries do not yet take these flags):
   ``jax.devices()`` then lists all hosts' devices, so ``data_mesh()`` spans them. Each
   process collects or reads only ``process_shard(n, jax.process_index(),
   jax.process_count())`` of the ``n`` episodes, and ``shard_batch`` assembles the global
-  array from the process-local rows (``jax.make_array_from_process_local_data``).
+  array from the process-local rows (``jax.make_array_from_process_local_data``). A mesh
+  of one process's devices (``data_mesh(jax.local_devices())``, as collection uses) takes
+  the rows as they are.
 """
 
 from __future__ import annotations
@@ -35,7 +38,6 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from preco_jax import train
 from preco_jax.config import PreCoConfig
 
 AXIS = "data"
@@ -59,18 +61,19 @@ def shard_batch(tree: Any, mesh: Mesh) -> Any:
     """Places every leaf's leading (batch) axis split over ``"data"``.
 
     Args:
-      tree: leaves ``[B, ...]`` (this process's rows when several processes run).
+      tree: leaves ``[B, ...]`` (this process's rows when the mesh spans several processes).
       mesh: from ``data_mesh()``.
 
     Returns:
-      The same tree of global ``jax.Array``s of leading size ``B * jax.process_count()``.
+      The same tree of ``jax.Array``s of leading size ``B`` times the number of processes
+      whose devices the mesh holds.
 
     Raises:
       ValueError: if the global batch does not divide the mesh's device count.
     """
     n_dev = mesh.devices.size
     sharding = _batch_sharding(mesh)
-    procs = jax.process_count()
+    procs = len({d.process_index for d in mesh.devices.flat})
 
     def place(x):
         b = np.shape(x)[0] * procs
@@ -86,8 +89,13 @@ def shard_batch(tree: Any, mesh: Mesh) -> Any:
 
 
 def replicate(tree: Any, mesh: Mesh) -> Any:
-    """Places a full copy of every leaf on every device of ``mesh``."""
-    return jax.device_put(tree, _replicated(mesh))
+    """Places a full copy of every leaf on every device of ``mesh``.
+
+    Goes through a host copy so that, on a mesh over several processes, each process
+    supplies its own (equal) value: a leaf already on one local device cannot be spread to
+    other hosts' devices.
+    """
+    return jax.device_put(jax.device_get(tree), _replicated(mesh))
 
 
 @functools.lru_cache(maxsize=8)
@@ -98,6 +106,8 @@ def make_sharded_train_step(config: PreCoConfig, mesh: Mesh | None = None) -> Ca
     metrics come back replicated. ``B`` must divide the device count. Inputs not yet placed
     are placed by the jit (host arrays are fine on one process).
     """
+    from preco_jax import train  # here, not at the top: train imports this module
+
     mesh = data_mesh() if mesh is None else mesh
     rep, batch = _replicated(mesh), _batch_sharding(mesh)
     donate = () if jax.default_backend() == "cpu" else (0,)
@@ -126,10 +136,13 @@ def sharded_mjx_rollout(
 ):
     """``collect.mjx_rollout`` with the episodes split over ``"data"``; results on the host.
 
+    Any ``N`` works: the episodes are padded to a multiple of the mesh's devices in this
+    process by repeating the last one (a real episode, so the padding cannot go unstable
+    where the data does not), and the padding is dropped from the results.
+
     Args:
       env: the hand (static, hashable), e.g. ``env.for_shape(k)``.
-      targets: ``Target`` pytree, leaves ``[N, ...]``; actions ``[N, T, A]``. ``N`` must
-        divide the device count.
+      targets: ``Target`` pytree, leaves ``[N, ...]``; actions ``[N, T, A]``.
       mesh: from ``data_mesh()`` (default).
       rollout_fn: ``(env, targets, actions) -> outputs`` vmapped over episodes (default
         ``collect.mjx_rollout``; tests pass a cheap stand-in).
@@ -142,9 +155,14 @@ def sharded_mjx_rollout(
 
         rollout_fn = collect.mjx_rollout
     mesh = data_mesh() if mesh is None else mesh
+    n = np.shape(actions)[0]
+    n_local = sum(d.process_index == jax.process_index() for d in mesh.devices.flat)
+    take = np.minimum(np.arange(n + (-n % n_local)), n - 1)  # 0..n-1, then n-1 repeated
+    targets, actions = jax.tree.map(lambda x: x[take], (targets, actions))
     targets, actions = shard_batch((targets, actions), mesh)
     out = _sharded_rollout_jit(rollout_fn, env, mesh)(targets, actions)
-    return jax.device_get(out)  # multi-host: each process gets its addressable rows only
+    out = jax.device_get(out)  # multi-host: each process gets its addressable rows only
+    return jax.tree.map(lambda x: x[:n], out)
 
 
 def initialize_distributed(

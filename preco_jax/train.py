@@ -17,6 +17,12 @@ step are dropped on resume so the file always describes one run).
 
 A non-finite loss or gradient stops the run before anything is saved for that step and
 raises ``NonFiniteError`` naming the last good checkpoint.
+
+Data parallel (``sharding.py``): the step runs over a 1-D mesh of all devices (or the
+``devices`` given), each batch split over them and the state replicated; ``batch_size``
+must be a multiple of the device count. On one device this is the unsharded step. With
+several processes every process draws the same batch indices and feeds its
+``process_shard`` of the rows, so the global batch is the single-process one.
 """
 
 from __future__ import annotations
@@ -26,7 +32,7 @@ import hashlib
 import json
 import os
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any, NamedTuple
 
 import flax
@@ -36,7 +42,7 @@ import numpy as np
 import optax
 
 from preco_jax import data as data_lib
-from preco_jax import model_eval
+from preco_jax import model_eval, sharding
 from preco_jax.checkpoint import make_checkpointer
 from preco_jax.config import PreCoConfig
 from preco_jax.overshoot import make_overshoot
@@ -230,11 +236,13 @@ def train(
     batch_transform: Callable[[int, np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
     | None = None,
     log: Callable[[str], None] = print,
+    devices: Sequence[jax.Device] | None = None,
 ) -> TrainResult:
     """Trains (or resumes) in ``workdir`` until ``num_steps``; returns the final params.
 
     ``batch_transform(step, xs, us) -> (xs, us)`` may alter a batch before the step (fault
-    injection in tests). Raises TrainingError, NonFiniteError, CheckpointError.
+    injection in tests). ``devices`` (default ``jax.devices()``, every process's) share
+    each batch. Raises TrainingError, NonFiniteError, CheckpointError.
     """
     for name, v in (("num_steps", num_steps), ("checkpoint_every", checkpoint_every)):
         if v < 1:
@@ -247,6 +255,13 @@ def train(
     if n < config.batch_size:
         raise TrainingError(
             f"training data has {n} episodes, fewer than batch_size={config.batch_size}"
+        )
+    mesh = sharding.data_mesh(None if devices is None else list(devices))
+    n_dev = mesh.devices.size
+    if config.batch_size % n_dev:
+        raise TrainingError(
+            f"batch_size={config.batch_size} does not split over {n_dev} devices; "
+            f"use a multiple of {n_dev}"
         )
     os.makedirs(workdir, exist_ok=True)
     _check_run_file(
@@ -284,7 +299,12 @@ def train(
         else:
             _truncate_metrics(metrics_path, 0)
 
-        step_fn = make_train_step(config)
+        kind = mesh.devices.flat[0].device_kind
+        log(f"training on {n_dev} {'device' if n_dev == 1 else 'devices'} ({kind})")
+        state = sharding.replicate(state, mesh)
+        step_fn = sharding.make_sharded_train_step(config, mesh)
+        # This process's rows of each batch (all of them with one process).
+        rows = sharding.process_shard(config.batch_size, jax.process_index(), jax.process_count())
         evaluator = model_eval.cached_evaluator(config, config.eval_batch_size)
         step = int(state.step)
         epoch, position = int(state.epoch), int(state.position)
@@ -296,10 +316,10 @@ def train(
         first, timed_n = True, 0
         while step < num_steps:
             idx, epoch, position = batch_indices(rng, epoch, position, n, config.batch_size)
-            xs, us = obs[idx], act[idx]
+            xs, us = obs[idx[rows]], act[idx[rows]]
             if batch_transform is not None:
                 xs, us = batch_transform(step, xs, us)
-            state, out = step_fn(state, xs, us)
+            state, out = step_fn(state, *sharding.shard_batch((xs, us), mesh))
             loss, gnorm = float(out["loss"]), float(out["grad_norm"])
             if not (np.isfinite(loss) and np.isfinite(gnorm)):
                 raise NonFiniteError(
@@ -316,9 +336,9 @@ def train(
                 first, t_last = False, time.perf_counter()
             else:
                 timed_n += 1
-            state = state.replace(
-                epoch=jnp.asarray(epoch, jnp.int32), position=jnp.asarray(position, jnp.int32)
-            )
+            # Placed like the rest of the state: an unplaced scalar would retrace the step.
+            cursor = {"epoch": np.int32(epoch), "position": np.int32(position)}
+            state = state.replace(**sharding.replicate(cursor, mesh))
             if step % log_every == 0 or step == num_steps:
                 now = time.perf_counter()
                 sps = timed_n / max(now - t_last - excluded, 1e-9) if timed_n else None

@@ -1,4 +1,5 @@
-"""Sharding: the 4-device sharded train step matches the unsharded one; shares and errors.
+"""Sharding: the 4-device sharded train step and ``train.train`` match one device; the
+sharded collection path pads and unpads; process shares and errors.
 
 The multi-device checks need ``--xla_force_host_platform_device_count=4`` before JAX starts,
 but pytest's process already has JAX up with one CPU device, so they run in a subprocess:
@@ -8,9 +9,11 @@ By default the MJX hand rollout is NOT run: its two compiles (sharded and plain)
 ~130 s on a 2-core CPU. The default sharded-vs-unsharded rollout check runs
 ``sharded_mjx_rollout`` with a cheap stand-in rollout function (a vmapped linear
 ``lax.scan``), which exercises the same placing, jit and gather code but no physics. Set
-``PRECO_TEST_MJX_SHARDING=1`` to also compare the real MJX rollout (4 episodes, 6 steps).
+``PRECO_TEST_MJX_SHARDING=1`` to also compare the real MJX rollout (4 episodes, 6 steps),
+and ``collect.mjx_rollout_by_shape`` on 3 of them (padded to 4).
 """
 
+import dataclasses
 import os
 import subprocess
 import sys
@@ -56,6 +59,88 @@ def _standin_rollout(decay, targets, actions):
         return jax.lax.scan(body, x0, us)[1]
 
     return jax.vmap(one)(targets, actions)
+
+
+@dataclasses.dataclass(frozen=True)
+class _FakeHand:
+    """What ``collect.mjx_rollout_by_shape`` uses of the hand, for a stand-in rollout."""
+
+    shape: int = -1
+    observation_size: int = 2
+
+    def for_shape(self, k):
+        return dataclasses.replace(self, shape=k)
+
+
+def _standin_hand_rollout(env, targets, actions):
+    """Stand-in for ``collect.mjx_rollout``: obs [N, T, 2] depend on the class model used."""
+    obs = _standin_rollout(0.9, targets, actions) + env.shape
+    return obs, obs[..., 0] > 0
+
+
+def _train_checks():
+    """``train.train`` on all 4 devices ends where the same run on one device does."""
+    import tempfile
+
+    import jax
+
+    from preco_jax import data, synthetic, train
+    from preco_jax.config import get_preset
+
+    config = get_preset("tiny", batch_size=N_DEV)  # the config _multi_device_checks compiled
+    ds = synthetic.generate(synthetic.SyntheticConfig(num_episodes=12, episode_length=12))
+    train_ds, test_ds = data.split(ds, 0.25, seed=0)
+    kw = {"num_steps": 3, "checkpoint_every": 3, "eval_every": 3, "log_every": 3}
+    with tempfile.TemporaryDirectory() as tmp:
+        runs, logs = {}, {}
+        for name, devices in (("one", jax.devices()[:1]), ("all", None)):
+            logs[name] = []
+            runs[name] = train.train(config, train_ds, test_ds, os.path.join(tmp, name),
+                                     log=logs[name].append, devices=devices, **kw)  # fmt: skip
+        assert "training on 1 device (cpu)" in logs["one"], logs["one"]
+        assert "training on 4 devices (cpu)" in logs["all"], logs["all"]
+        jax.tree.map(
+            lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6),
+            runs["all"].params,
+            runs["one"].params,
+        )
+        np.testing.assert_allclose(
+            runs["all"].test_metrics["loss"], runs["one"].test_metrics["loss"], rtol=1e-5
+        )
+        try:
+            train.train(get_preset("tiny", batch_size=6), train_ds, test_ds,
+                        os.path.join(tmp, "bad"), num_steps=1)  # fmt: skip
+        except train.TrainingError as e:
+            assert "batch_size=6" in str(e) and "4 devices" in str(e) and "\n" not in str(e), e
+        else:
+            raise AssertionError("train.train accepted batch_size=6 on 4 devices")
+        assert not os.path.exists(os.path.join(tmp, "bad"))  # refused before writing
+
+
+def _collect_checks():
+    """``collect.mjx_rollout_by_shape`` on 4 devices: sub-batches of 3, 2, 2 episodes are
+    padded to 4, and the output is each episode's own rollout through its class's model."""
+    from preco_jax import collect
+
+    rng = np.random.default_rng(1)
+    classes = np.array([0, 1, 2, 0, 1, 2, 0])
+    x0 = rng.normal(size=(7, 2)).astype(np.float32)
+    u = rng.normal(size=(7, 5, 2)).astype(np.float32)
+    real = collect.mjx_rollout
+    collect.mjx_rollout = _standin_hand_rollout  # the sharded path looks it up per call
+    try:
+        obs, con = collect.mjx_rollout_by_shape(_FakeHand(), x0, u, classes)
+    finally:
+        collect.mjx_rollout = real
+    want = np.concatenate(
+        [
+            np.asarray(_standin_hand_rollout(_FakeHand(int(k)), x0[i : i + 1], u[i : i + 1])[0])
+            for i, k in enumerate(classes)
+        ]
+    )
+    assert obs.shape == (7, 5, 2) and con.shape == (7, 5), (obs.shape, con.shape)
+    np.testing.assert_allclose(obs, want, rtol=1e-5, atol=1e-6)
+    np.testing.assert_array_equal(con, obs[..., 0] > 0)
 
 
 def _multi_device_checks():
@@ -115,6 +200,8 @@ def _multi_device_checks():
     want = np.asarray(jax.jit(_standin_rollout, static_argnums=0)(0.9, x0, u))
     assert isinstance(got, np.ndarray)
     np.testing.assert_allclose(got, want, rtol=1e-6)
+    _train_checks()
+    _collect_checks()
     if "--mjx" in sys.argv:
         _mjx_check(mesh)
     print("OK")
@@ -134,6 +221,12 @@ def _mjx_check(mesh):
     obs_1, con_1 = jax.device_get(collect._mjx_rollout_jit(env, targets, acts))
     np.testing.assert_allclose(obs, obs_1, rtol=1e-4, atol=1e-4)
     np.testing.assert_array_equal(con, con_1)
+    # The collection path: 3 episodes padded to 4 (same shapes, so no new compile).
+    first3 = jax.tree.map(lambda x: x[:3], targets)
+    classes = collect.episode_shape_classes(env, 0, 3)
+    obs_3, con_3 = collect.mjx_rollout_by_shape(env, first3, acts[:3], classes)
+    np.testing.assert_allclose(obs_3, obs_1[:3], rtol=1e-4, atol=1e-4)
+    np.testing.assert_array_equal(con_3, con_1[:3])
     print("MJX OK")
 
 
@@ -170,10 +263,56 @@ def test_process_shard_rejects_bad_index():
         sharding.process_shard(10, 3, 3)
 
 
+def test_process_shares_of_a_collection_merge_into_the_one_process_dataset(tmp_path):
+    import envs
+    from preco_jax import collect, data
+
+    env = envs.make("mpl_hand")
+
+    def run(out, **kw):  # chunks of 1 episode: one compile of the episode draw
+        return collect.collect(env, "grasp", 3, 5, "mujoco", 2, out, chunk_size=1,
+                               log=lambda s: None, **kw)  # fmt: skip
+
+    whole = str(tmp_path / "whole.npz")
+    run(whole)
+    out = str(tmp_path / "x.npz")
+    for i in range(2):
+        part = run(collect.process_path(out, i, 2), episodes=sharding.process_shard(3, i, 2))
+        assert part.meta["episode_range"] == [[0, 1], [1, 3]][i]
+        assert part.labels["episode_index"].tolist() == [[0], [1, 2]][i]
+    assert collect.process_path(out, 1, 2) == str(tmp_path / "x.proc1of2.npz")
+    collect.merge_process_files(out, 2, log=lambda s: None)
+    a, b = data.load(out), data.load(whole)
+    for k in ("observations", "actions", "contact"):
+        np.testing.assert_array_equal(getattr(a, k), getattr(b, k))
+    assert a.labels.keys() == b.labels.keys()
+    for k in a.labels:
+        np.testing.assert_array_equal(a.labels[k], b.labels[k])
+    assert a.meta == b.meta
+
+
 def test_initialize_distributed_is_a_no_op_without_settings(monkeypatch):
     for k in ("JAX_COORDINATOR_ADDRESS", "JAX_NUM_PROCESSES", "JAX_PROCESS_ID"):
         monkeypatch.delenv(k, raising=False)
     assert sharding.initialize_distributed() is False
+
+
+def test_binaries_can_start_jax_distributed_after_their_imports():
+    # jax.distributed.initialize refuses once any JAX computation ran; a module-level jnp
+    # constant anywhere in the import graph would break every multi-host launch.
+    code = (
+        "import socket, envs, preco_jax, experiments.passive, experiments.distributed_flags\n"
+        "import preco_jax.collect, preco_jax.diagnostics, preco_jax.control\n"
+        "s = socket.socket(); s.bind(('localhost', 0)); port = s.getsockname()[1]; s.close()\n"
+        "from preco_jax import sharding\n"
+        "assert sharding.initialize_distributed(f'localhost:{port}', 1, 0)\n"
+        "import jax; assert jax.process_count() == 1; print('OK')\n"
+    )
+    env = {**os.environ, "JAX_PLATFORMS": "cpu",
+           "PYTHONPATH": os.pathsep.join(filter(None, (ROOT, os.environ.get("PYTHONPATH"))))}  # fmt: skip
+    r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                       timeout=120)  # fmt: skip
+    assert r.returncode == 0 and r.stdout.strip().endswith("OK"), r.stderr[-3000:]
 
 
 if __name__ == "__main__":

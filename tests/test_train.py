@@ -78,6 +78,14 @@ def test_training_loss_falls_and_beats_the_marginal_baseline(splits, tmp_path):
         saved = json.load(f)
     assert saved == json.loads(json.dumps(r))
     np.testing.assert_allclose(saved["model_nll_per_horizon"], test["nll_per_horizon"], rtol=1e-5)
+    # Filtered one-step scores are the overshoot's horizon-1 pairs, split by sensor kind.
+    groups = saved["one_step_by_group"]
+    np.testing.assert_allclose(groups["all"]["model"], test["nll_per_horizon"][0], rtol=1e-4)
+    np.testing.assert_allclose(groups["all"]["persistence"], base["persistence"][0], rtol=1e-6)
+    parts = [v for k, v in groups.items() if k != "all"]
+    assert sum(v["dims"] for v in parts) == train_ds.observations.shape[-1]
+    weighted = sum(v["dims"] * v["model"] for v in parts) / groups["all"]["dims"]
+    np.testing.assert_allclose(weighted, groups["all"]["model"], rtol=1e-6)
     assert len(saved["persistence_nll_per_horizon"]) == CFG.num_overshoot_steps
 
 

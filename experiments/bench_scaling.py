@@ -1,0 +1,190 @@
+"""Benchmark (not a test): data-parallel throughput on 1..N local devices, and its scaling.
+
+  python -m experiments.bench_scaling --out=runs/bench_scaling.json
+  XLA_FLAGS=--xla_force_host_platform_device_count=2 JAX_PLATFORMS=cpu \\
+      python -m experiments.bench_scaling --per_device_batch=2 --steps=2 --T=20 \\
+      --preset=tiny --train_steps=2 --repeats=1 --out=/tmp/bench_scaling.json  # CPU check
+
+For each N in ``--devices`` (default: 1, 2, 4, ... and the local device count), over a 1-D
+mesh of the first N local devices (``sharding.data_mesh``), with the work per device fixed
+(weak scaling):
+
+  env    MJX rollout of the hand (``collect.mjx_rollout``, episodes split over the mesh):
+         ``--per_device_batch`` episodes per device, ``--steps`` control steps of the grasp
+         policy's actions; physics steps/s = episodes x control steps x substeps / time, as
+         in ``bench_env`` (``--shapes``: its ``all`` union model or the ``box``-only one).
+         One compile, then the best of ``--repeats`` runs.
+  train  ``sharding.make_sharded_train_step`` for ``--preset`` on random data (as
+         ``bench_train``): ``--per_device_train_batch`` sequences of ``--T`` steps per
+         device; ``.lower().compile()`` time, ``--warmup`` untimed steps, then the best of
+         ``--repeats`` runs of ``--train_steps`` steps; sequences/s = batch x steps/s.
+
+Scaling efficiency = throughput(N) / (N x throughput(1)); 1.0 is linear. The JSON is
+rewritten after every row.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+
+from absl import app, flags
+
+_DEVICES = flags.DEFINE_list("devices", None, "Device counts N (default: 1, 2, 4, ... and all).")
+_BENCHES = flags.DEFINE_list("benchmarks", ["env", "train"], "Which to run: env, train.")
+_PER_DEVICE = flags.DEFINE_integer(
+    "per_device_batch", 1024, "MJX episodes per device.", lower_bound=1
+)
+_STEPS = flags.DEFINE_integer("steps", 50, "Control steps per MJX rollout.", lower_bound=1)
+_SHAPES = flags.DEFINE_enum("shapes", "all", ["all", "box"], "MJX model: 3-geom union or box only.")
+_PRESET = flags.DEFINE_string("preset", "passive", "PreCo preset (preco_jax.config).")
+_PER_DEVICE_TRAIN = flags.DEFINE_integer(
+    "per_device_train_batch", 16, "Train sequences per device.", lower_bound=1
+)
+_T = flags.DEFINE_integer("T", 150, "Train sequence length.", lower_bound=2)
+_TRAIN_STEPS = flags.DEFINE_integer("train_steps", 20, "Train steps per timed run.", lower_bound=1)
+_WARMUP = flags.DEFINE_integer("warmup", 2, "Untimed train steps after compiling.", lower_bound=0)
+_REPEATS = flags.DEFINE_integer("repeats", 3, "Timed runs (best is reported).", lower_bound=1)
+_OUT = flags.DEFINE_string("out", None, "Write the results as JSON here.")
+
+
+def _device_counts(available: int) -> list[int]:
+    if _DEVICES.value is None:
+        counts = [n for n in (2**i for i in range(12)) if n < available] + [available]
+    else:
+        counts = sorted({int(n) for n in _DEVICES.value})
+        skipped = [n for n in counts if n > available]
+        if skipped:
+            print(f"skipping --devices {skipped}: only {available} local devices")
+        counts = [n for n in counts if n <= available]
+    if not counts or counts[0] < 1:
+        raise app.UsageError(f"--devices must name counts in 1..{available}")
+    return counts
+
+
+def _env_row(mesh, n: int) -> dict:
+    """Physics steps/s of one sharded MJX rollout of ``n x per_device_batch`` episodes."""
+    import functools
+
+    import jax
+    from jax.sharding import NamedSharding
+    from jax.sharding import PartitionSpec as P
+
+    import envs
+    from preco_jax import collect, policies, sharding
+
+    classes = {"all": (0, 1, 2), "box": (0,)}[_SHAPES.value]
+    env = envs.make("mpl_hand", shape_classes=classes)
+    b, steps = n * _PER_DEVICE.value, _STEPS.value
+    policy = policies.make_policy("grasp", env, steps + 1)
+    targets, acts = collect.draw_episodes(env, policy, 0, 0, b, steps + 1)
+    batch = NamedSharding(mesh, P(sharding.AXIS))
+    rollout = jax.jit(
+        functools.partial(collect.mjx_rollout, env), in_shardings=batch, out_shardings=batch
+    )
+    targets, acts = sharding.shard_batch((targets, acts), mesh)
+    t0 = time.perf_counter()
+    jax.block_until_ready(rollout(targets, acts))
+    compile_s = time.perf_counter() - t0
+    best = float("inf")
+    for _ in range(_REPEATS.value):
+        t0 = time.perf_counter()
+        jax.block_until_ready(rollout(targets, acts))
+        best = min(best, time.perf_counter() - t0)
+    physics = b * steps * env.config.substeps / best
+    return {"bench": "env", "shapes": _SHAPES.value, "global_batch": b, "compile_s": compile_s,
+            "throughput": physics, "unit": "physics_steps_per_s",
+            "control_steps_per_s": physics / env.config.substeps}  # fmt: skip
+
+
+def _train_row(mesh, n: int) -> dict:
+    """Sequences/s of the sharded train step at ``n x per_device_train_batch`` sequences."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from preco_jax import sharding
+    from preco_jax.config import get_preset
+    from preco_jax.preco import compute_normalizer, make_preco
+    from preco_jax.train import TrainState, make_optimizer
+
+    b = n * _PER_DEVICE_TRAIN.value
+    config = get_preset(_PRESET.value, batch_size=b)
+    rng = np.random.default_rng(0)
+    xs = rng.standard_normal((b, _T.value, config.observation_size)).astype(np.float32)
+    us = rng.uniform(-1, 1, (b, _T.value, config.action_size)).astype(np.float32)
+    params = jax.jit(make_preco(config).init)(jax.random.PRNGKey(0), compute_normalizer(xs, us))
+    zero = jnp.asarray(0, jnp.int32)
+    state = TrainState(params=params, opt_state=make_optimizer(config).init(params), step=zero,
+                       rng=jax.random.PRNGKey(1), epoch=zero, position=zero)  # fmt: skip
+    state = sharding.replicate(state, mesh)
+    xs, us = sharding.shard_batch((xs, us), mesh)
+    t0 = time.perf_counter()
+    step = sharding.make_sharded_train_step(config, mesh).lower(state, xs, us).compile()
+    compile_s = time.perf_counter() - t0
+    for _ in range(_WARMUP.value):
+        state, out = step(state, xs, us)
+    jax.block_until_ready(state)
+    best = float("inf")
+    for _ in range(_REPEATS.value):
+        t0 = time.perf_counter()
+        for _ in range(_TRAIN_STEPS.value):
+            state, out = step(state, xs, us)
+        jax.block_until_ready((state, out))
+        best = min(best, time.perf_counter() - t0)
+    sps = _TRAIN_STEPS.value / best
+    return {"bench": "train", "preset": _PRESET.value, "T": _T.value, "global_batch": b,
+            "compile_s": compile_s, "throughput": b * sps, "unit": "sequences_per_s",
+            "steps_per_s": sps, "final_loss": float(out["loss"])}  # fmt: skip
+
+
+def main(argv):
+    del argv
+    import jax
+
+    from preco_jax import sharding
+
+    local = jax.local_devices()
+    counts = _device_counts(len(local))
+    kind = local[0].device_kind
+    print(f"device: {len(local)} x {kind} ({jax.default_backend()}), jax {jax.__version__}, "
+          f"host cores {os.cpu_count()}; N = {counts}", flush=True)  # fmt: skip
+    result = {"device": kind, "backend": jax.default_backend(), "jax": jax.__version__,
+              "local_devices": len(local), "per_device_batch": _PER_DEVICE.value,
+              "steps": _STEPS.value, "per_device_train_batch": _PER_DEVICE_TRAIN.value,
+              "train_steps": _TRAIN_STEPS.value, "repeats": _REPEATS.value, "rows": []}  # fmt: skip
+    benches = {"env": _env_row, "train": _train_row}
+    for name in _BENCHES.value:
+        if name not in benches:
+            raise app.UsageError(f"--benchmarks: unknown {name!r}; expected env, train")
+    one = {}  # bench -> throughput on 1 device
+    for n in counts:
+        mesh = sharding.data_mesh(local[:n])
+        for name in _BENCHES.value:
+            row = {"devices": n, **benches[name](mesh, n)}
+            if n == 1:
+                one[name] = row["throughput"]
+            row["efficiency"] = row["throughput"] / (n * one[name]) if name in one else None
+            result["rows"].append(row)
+            print(row, flush=True)
+            _dump(result)
+    print(f"\n{len(local)} x {kind}")
+    print("| bench | devices | global batch | compile s | throughput | unit | efficiency |")
+    print("|---|---|---|---|---|---|---|")
+    for r in result["rows"]:
+        eff = "n/a" if r["efficiency"] is None else f"{r['efficiency']:.2f}"
+        print(f"| {r['bench']} | {r['devices']} | {r['global_batch']} | {r['compile_s']:.1f} | "
+              f"{r['throughput']:,.0f} | {r['unit']} | {eff} |")  # fmt: skip
+
+
+def _dump(result):
+    """Rewrites the JSON after every row, so a run cut short keeps what it measured."""
+    if _OUT.value:
+        os.makedirs(os.path.dirname(os.path.abspath(_OUT.value)), exist_ok=True)
+        with open(_OUT.value, "w") as f:
+            json.dump(result, f, indent=1)
+
+
+if __name__ == "__main__":
+    app.run(main)
