@@ -58,7 +58,9 @@ class HandGeometry:
     finger_kp: float = 5.0  # position-servo gain, N m / rad
     wrist_kp: float = 10.0
     thumb_kp: float = 3.0
-    finger_force: float = 1.0  # actuator force limit, N m
+    # Actuator force limit, N m. At 1 N m the fingers opened at a damping-limited 1.5 rad/s
+    # and never reached the open pose between grasps (their angles kept the shape held).
+    finger_force: float = 5.0
     wrist_force: float = 5.0
     shape_classes: tuple[int, ...] = (0, 1, 2)
     thumb_base: tuple[float, float, float] = (0.025, 0.030, -0.010)

@@ -1,6 +1,6 @@
 """Collects a passive dataset on the simulated MPL hand, optionally rendering episode 0.
 
-  python -m experiments.collect --policy=grasp --num_episodes=12 --episode_length=150 \
+  python -m experiments.collect --policy=grasp --num_episodes=12 --episode_length=200 \
       --backend=mujoco --out=runs/grasp.npz --render=runs/episode0.gif
 
 Rerunning the same command resumes a killed collection (finished chunks are kept).
@@ -16,8 +16,6 @@ one-process dataset:
 
 from __future__ import annotations
 
-import os
-
 from absl import app, flags
 
 from experiments import distributed_flags
@@ -27,7 +25,7 @@ _POLICY = flags.DEFINE_enum(
 )
 _NUM_EPISODES = flags.DEFINE_integer("num_episodes", 12, "Episodes to collect.", lower_bound=1)
 _EPISODE_LENGTH = flags.DEFINE_integer(
-    "episode_length", 150, "Control steps per episode (50 Hz).", lower_bound=2
+    "episode_length", 200, "Control steps per episode (50 Hz).", lower_bound=2
 )
 _BACKEND = flags.DEFINE_enum(
     "backend", "mujoco", ["mujoco", "mjx"], "mujoco: C MuJoCo (fast on CPU); mjx: JAX."
@@ -54,7 +52,7 @@ def main(argv):
     import numpy as np
 
     import envs
-    from preco_jax import collect, policies, sharding
+    from preco_jax import collect, sharding
 
     if _MERGE.value:
         collect.merge_process_files(_OUT.value, _MERGE.value)
@@ -69,19 +67,11 @@ def main(argv):
     print(f"contact in {ds.contact.mean():.1%} of steps; max touch {touch.max():.2f}; "
           f"shape classes {np.bincount(ds.labels['shape_class'], minlength=3).tolist()}")  # fmt: skip
     if _RENDER.value and index == 0:
-        from envs import render
-
-        ok, reason = render.gl_available()
-        if not ok:
-            raise SystemExit(f"--render: {reason}")
-        policy = policies.make_policy(_POLICY.value, env, _EPISODE_LENGTH.value)
-        targets, actions = collect.draw_episodes(env, policy, _SEED.value, int(ds.labels["episode_index"][0]), 1,
-                                                 _EPISODE_LENGTH.value)  # fmt: skip
-        target = jax.tree.map(lambda x: x[0], targets)
-        frames = render.episode_frames(env, target, np.asarray(actions[0]), every=2)
-        render.write_gif(_RENDER.value, frames, fps=1 / (2 * env.dt))
-        sheet = os.path.splitext(_RENDER.value)[0] + "_sheet.png"
-        render.write_contact_sheet(sheet, frames[:: max(1, len(frames) // 24)][:24])
+        try:
+            sheet = collect.render_episode(env, _POLICY.value, _SEED.value, int(ds.labels["episode_index"][0]),
+                                           _EPISODE_LENGTH.value, _RENDER.value)  # fmt: skip
+        except RuntimeError as e:
+            raise SystemExit(f"--render: {e}") from None
         print(f"rendered {_RENDER.value} and {sheet}")
 
 

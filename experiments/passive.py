@@ -29,10 +29,17 @@ from absl import app, flags
 
 from experiments import distributed_flags
 
-_PRESET = flags.DEFINE_enum("preset", "tiny", ["smoke", "tiny", "paper"], "experiment size")
+_PRESET = flags.DEFINE_enum(
+    "preset", "tiny", ["smoke", "tiny", "medium", "paper"], "experiment size"
+)
 _WORKDIR = flags.DEFINE_string("workdir", None, "output directory (created; resumed if present)")
 _SEEDS = flags.DEFINE_string("seeds", "0", "comma-separated seeds, e.g. 0,1,2")
 _BUDGET = flags.DEFINE_float("time_budget_s", 0.0, "stop after the chunk crossing this (0: none)")
+_RENDER = flags.DEFINE_bool(
+    "render",
+    False,
+    "render the first test episode to WORKDIR/episode0.gif (needs OpenGL, e.g. MUJOCO_GL=egl)",
+)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -59,6 +66,11 @@ _SMALL = dict(
     sensor_embed_size=32, preco_hidden_size=32, mean_hidden_size=64,
     likelihood_mixture_hidden_size=32, stddev_depth=0,
 )  # fmt: skip
+_PAPER_WIDTHS = (
+    "control_embed_hidden_size", "control_embed_size", "sensor_embed_hidden_size",
+    "sensor_embed_size", "preco_hidden_size", "mean_hidden_size", "stddev_hidden_size",
+    "likelihood_mixture_hidden_size",
+)  # fmt: skip
 PRESETS = {
     "smoke": Preset(
         num_episodes=12, episode_length=30, test_fraction=0.25,
@@ -68,15 +80,25 @@ PRESETS = {
         probe_chunk=2, probe_batch=4, probe_lr=1e-3, num_boot=50, collect_chunk=12,
     ),
     "tiny": Preset(
-        num_episodes=200, episode_length=150, test_fraction=0.25,
+        num_episodes=200, episode_length=200, test_fraction=0.25,
         preco={**_HAND, **_SMALL, "num_overshoot_steps": 4, "batch_size": 8, "remat": False,
                "adam_learning_rate": 3e-3, "eval_batch_size": 50},
         preco_base="tiny", preco_steps=450, preco_chunk=150, probe_hidden=32, probe_steps=600,
         probe_chunk=300, probe_batch=16, probe_lr=3e-3, num_boot=500, collect_chunk=200,
     ),
+    # Between the two, for a CPU (~30-40 min on 2 cores): the paper's passive layer layout at
+    # 64 units, K=10, 900 episodes. Not a paper setting.
+    "medium": Preset(
+        num_episodes=900, episode_length=200, test_fraction=1 / 6,
+        preco={**{k: 64 for k in _PAPER_WIDTHS}, "num_overshoot_steps": 10, "batch_size": 16,
+               "remat": False, "adam_learning_rate": 1e-3, "eval_batch_size": 50},
+        preco_base="passive", preco_steps=3000, preco_chunk=500, probe_hidden=64,
+        probe_steps=2000, probe_chunk=500, probe_batch=32, probe_lr=1e-3, num_boot=500,
+        collect_chunk=300,
+    ),
     # Paper Table 2 passive hyperparameters (132 sensors, 13 actions, K=30, lr 2.5e-4).
     "paper": Preset(
-        num_episodes=6000, episode_length=150, test_fraction=1 / 6, preco={"batch_size": 16},
+        num_episodes=6000, episode_length=200, test_fraction=1 / 6, preco={"batch_size": 16},
         preco_base="passive", preco_steps=20000, preco_chunk=1000, probe_hidden=128,
         probe_steps=5000, probe_chunk=1000, probe_batch=32, probe_lr=1e-3, num_boot=1000,
         collect_chunk=500,
@@ -403,6 +425,24 @@ def run(preset_name: str, workdir: str, seeds, time_budget_s: float = 0.0, log=p
     return metrics
 
 
+def render_first_test_episode(preset_name: str, workdir: str, seed: int, log=print) -> str:
+    """Re-simulates seed ``seed``'s first test episode and renders it to
+    ``workdir/episode0.gif`` (+ ``episode0_sheet.png``); returns the GIF's path."""
+    import envs
+    from preco_jax import collect, data
+
+    preset = PRESETS[preset_name]
+    ds = data.load(os.path.join(workdir, f"seed_{seed}", "data.npz"))
+    _, test_ds = data.split(ds, preset.test_fraction, seed)
+    i = int(test_ds.labels["episode_index"][0])
+    shape = ("box", "cylinder", "ellipsoid")[int(test_ds.labels["shape_class"][0])]
+    path = os.path.join(workdir, "episode0.gif")
+    sheet = collect.render_episode(envs.make("mpl_hand"), "grasp", seed, i,
+                                   preset.episode_length, path)  # fmt: skip
+    log(f"rendered test episode {i} (a {shape}) to {path} and {sheet}")
+    return path
+
+
 def main(argv) -> None:
     distributed_flags.initialize()
     if len(argv) > 1:
@@ -417,8 +457,13 @@ def main(argv) -> None:
         if _BUDGET.value < 0:
             raise ValueError("--time_budget_s must be >= 0")
         seeds = parse_seeds(_SEEDS.value)
-        run(_PRESET.value, _WORKDIR.value, seeds, _BUDGET.value,
-            log=lambda m: print(m, flush=True))  # fmt: skip
+        log = lambda m: print(m, flush=True)  # noqa: E731
+        run(_PRESET.value, _WORKDIR.value, seeds, _BUDGET.value, log=log)
+        if _RENDER.value:
+            try:
+                render_first_test_episode(_PRESET.value, _WORKDIR.value, seeds[0], log)
+            except RuntimeError as e:  # no OpenGL: the results above are complete
+                raise ValueError(f"--render: {e}") from None
     except BudgetExceeded:
         print("time budget reached; rerun the same command to continue", flush=True)
         sys.exit(0)

@@ -113,23 +113,43 @@ def mjx_rollout_by_shape(env: MplHand, targets: Target, actions, classes: np.nda
     return obs, con
 
 
+# A commanded-open step counts as ``open`` only once the digits are back at rest: every
+# finger and thumb joint within this of its pre-grasp open angle (rad) and slower than
+# this (rad/s). Labelling by a fixed delay let still-closing fingers, whose angles encode
+# the shape they held, into the "open" window (notes/passive.md).
+OPEN_POS_TOL = 0.01
+OPEN_VEL_TOL = 0.05
+
+
 def grasp_phases(
-    env: MplHand, policy_keys, episode_length: int, settle_steps: int = 8
+    env: MplHand, policy_keys, episode_length: int, observations: np.ndarray
 ) -> np.ndarray:
     """Phase index (into ``policies.PHASES``) [N, T] of the hand under the scripted grasp.
 
-    The servos lag the command, so the first ``settle_steps`` (0.16 s) of each commanded
-    open phase after a grasp still count as ``opening``: ``open`` means fully open.
+    Args:
+      policy_keys: ``[N, 2]`` policy keys of the episodes (``episode_keys(...)[1]``).
+      observations: ``[N, T, D]`` the episodes' sensors.
+
+    The command gives open / closing / closed / opening; a commanded-open step whose digit
+    joints are not yet settled (``OPEN_POS_TOL``, ``OPEN_VEL_TOL``) around the episode's
+    reference open pose (its last step before the first closing) is ``opening``.
     """
     cfg = policies.hand_grasp_config(env, episode_length)
-    length = episode_length / cfg.num_cycles
-
     phase = np.asarray(jax.vmap(lambda k: policies.commanded_phases(cfg, k))(policy_keys), np.int8)
-    since_open = np.zeros(phase.shape, np.int32)
-    for t in range(1, episode_length):  # host-side post-processing of labels, not physics
-        since_open[:, t] = np.where(phase[:, t] == 0, since_open[:, t - 1] + 1, 0)
-    first_cycle = np.arange(episode_length) < length
-    phase[(phase == 0) & (since_open < settle_steps) & ~first_cycle] = 3
+    obs = np.asarray(observations)
+    if obs.shape[:2] != phase.shape:
+        raise ValueError(f"grasp_phases: observations {obs.shape} do not match {phase.shape}")
+    names = env.sensor_names
+    digit = [j for j, n in enumerate(names) if n.startswith("jointpos_") and "wrist" not in n]
+    speed = [names.index(names[j].replace("jointpos_", "jointvel_")) for j in digit]
+    q, v = obs[..., digit], obs[..., speed]
+    ref_t = np.maximum(np.argmax(phase != 0, axis=1) - 1, 0)  # last step before closing starts
+    ref = q[np.arange(len(q)), ref_t]  # [N, J]
+    with np.errstate(invalid="ignore"):  # diverged episodes (NaN) are never settled
+        settled = np.all(np.abs(q - ref[:, None]) < OPEN_POS_TOL, -1) & np.all(
+            np.abs(v) < OPEN_VEL_TOL, -1
+        )
+    phase[(phase == 0) & ~settled] = 3
     return phase
 
 
@@ -162,7 +182,8 @@ def collect_chunk(
         "episode_index": np.arange(start, start + count, dtype=np.int64),
     }
     if policy_name == "grasp":
-        labels["phase"] = grasp_phases(env, episode_keys(seed, start, count)[1], episode_length)
+        keys = episode_keys(seed, start, count)[1]
+        labels["phase"] = grasp_phases(env, keys, episode_length, obs)
     ok = np.all(np.isfinite(obs), axis=(1, 2))
     ds = data_lib.Dataset(
         observations=np.asarray(obs, np.float32), actions=np.asarray(acts, np.float32),
@@ -292,3 +313,23 @@ def merge_process_files(out: str, process_count: int, log=print) -> data_lib.Dat
     data_lib.save(out, full)
     log(f"[collect] merged {process_count} process files into {out}: {full.num_episodes} episodes")
     return full
+
+
+def render_episode(env: MplHand, policy_name: str, seed: int, episode_index: int,
+                   episode_length: int, path: str) -> str:  # fmt: skip
+    """Renders collected episode ``episode_index`` (re-simulated from its seed) to ``path``
+    (.gif) plus a ``_sheet.png`` contact sheet; returns the sheet's path. Needs OpenGL
+    (``MUJOCO_GL=egl`` headless); raises RuntimeError naming what is missing."""
+    from envs import render
+
+    ok, reason = render.gl_available()
+    if not ok:
+        raise RuntimeError(reason)
+    policy = policies.make_policy(policy_name, env, episode_length)
+    targets, actions = draw_episodes(env, policy, seed, episode_index, 1, episode_length)
+    target = jax.tree.map(lambda x: x[0], targets)
+    frames = render.episode_frames(env, target, np.asarray(actions[0]), every=2)
+    render.write_gif(path, frames, fps=1 / (2 * env.dt))
+    sheet = os.path.splitext(path)[0] + "_sheet.png"
+    render.write_contact_sheet(sheet, frames[:: max(1, len(frames) // 24)][:24])
+    return sheet

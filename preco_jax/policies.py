@@ -36,13 +36,15 @@ class Policy(NamedTuple):
 class GraspConfig:
     """Scripted grasp: per-actuator open and closed normalised actions, and timing."""
 
-    episode_length: int = 150
+    episode_length: int = 200
     num_cycles: int = 3
     open_action: tuple[float, ...] = ()  # [A]; filled from the env by ``make_grasp_policy``
     closed_action: tuple[float, ...] = ()
     amplitude: tuple[float, float] = (0.8, 1.0)  # fraction of the open->closed travel
     # Fractions of a cycle spent open, closing, closed (the rest is opening), before jitter.
-    fractions: tuple[float, float, float] = (0.25, 0.2, 0.35)
+    # At 200 steps (3 cycles of 1.33 s) that is 30 steps open, enough for the fingers to
+    # come fully to rest (~20 steps after the open command) before the next grasp.
+    fractions: tuple[float, float, float] = (0.45, 0.15, 0.25)
     jitter: float = 0.06  # uniform jitter of each phase boundary, fraction of a cycle
 
 

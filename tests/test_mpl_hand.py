@@ -142,7 +142,7 @@ def test_hidden_target_not_in_open_hand_observation(env):
 
 def test_grasp_quality_on_a_small_sample(env):
     """At the grasp peak >= 4 of 5 digits touch in >= 80% of grasps; none when fully open."""
-    ds = collect.collect_chunk(env, "grasp", "mujoco", 0, 0, 24, 150)
+    ds = collect.collect_chunk(env, "grasp", "mujoco", 0, 0, 24, 200)
     assert ds.num_episodes == 24  # nothing went unstable
     q = grasp_quality(ds)
     assert q["fraction_ok_all_cycles"] >= 0.8
@@ -150,6 +150,24 @@ def test_grasp_quality_on_a_small_sample(env):
     assert q["cycles"][0]["fraction_ok"] >= 0.9  # the first grasp, before the target drifts
     touch = ds.observations[..., env.sensor_slices["touch"]]
     assert touch[ds.labels["phase"] == 2].max() > 0.5
+
+
+def test_hand_opens_fully_between_grasps(env):
+    """After each grasp the fingers come back to the open pose before the next one, so
+    "open" steps carry no trace of the shape just held (too weak finger motors once kept
+    the fingers bent by 0.1-0.5 rad, shape-dependently, through every open step)."""
+    ds = collect.collect_chunk(env, "grasp", "mujoco", 0, 0, 24, 200)
+    phase, cls = ds.labels["phase"], ds.labels["shape_class"]
+    length = 200 // 3
+    for c in (1, 2):  # open runs after a grasp
+        n_open = (phase[:, c * length : (c + 1) * length] == 0).sum(1)
+        assert np.mean(n_open >= 5) >= 0.9, n_open
+    after = (phase == 0) & (np.arange(200) >= length)[None]
+    names = ds.sensor_names
+    digits = [i for i, n in enumerate(names) if n.startswith("jointpos_") and "wrist" not in n]
+    q = ds.observations[..., digits]
+    means = np.stack([q[after & (cls == k)[:, None]].mean(0) for k in range(3)])  # [3, 19]
+    assert np.ptp(means, axis=0).max() < 2 * collect.OPEN_POS_TOL
 
 
 def test_mjx_reset_matches_c(env):
