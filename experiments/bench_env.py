@@ -11,18 +11,25 @@ measures what the three-geom union model costs.
 
 from __future__ import annotations
 
-import json
 import os
 import time
 
 from absl import app, flags
 
+from experiments import bench_common
+
 _BATCHES = flags.DEFINE_list("batches", ["1", "64", "1024", "4096", "8192"], "MJX batch sizes.")
 _STEPS = flags.DEFINE_integer("steps", 50, "Control steps per rollout.", lower_bound=1)
 _REPEATS = flags.DEFINE_integer("repeats", 3, "Timed repeats (best is reported).", lower_bound=1)
-_C_EPISODES = flags.DEFINE_integer("c_episodes", 512, "Episodes for the C MuJoCo rollout.", lower_bound=1)
-_SHAPE_SETS = flags.DEFINE_list("shape_sets", ["all", "box"], "Models to time: all = union of 3 target geoms, box = box only.")
-_SINGLE_SHAPE_BATCHES = flags.DEFINE_list("single_shape_batches", ["8192"], "Batches for the single-shape model.")
+_C_EPISODES = flags.DEFINE_integer(
+    "c_episodes", 512, "Episodes for the C MuJoCo rollout.", lower_bound=1
+)
+_SHAPE_SETS = flags.DEFINE_list(
+    "shape_sets", ["all", "box"], "Models to time: all = union of 3 target geoms, box = box only."
+)
+_SINGLE_SHAPE_BATCHES = flags.DEFINE_list(
+    "single_shape_batches", ["8192"], "Batches for the single-shape model."
+)
 _OUT = flags.DEFINE_string("out", None, "Write the table as JSON here.")
 
 
@@ -36,7 +43,9 @@ def main(argv):
     from preco_jax import collect, policies
 
     device = jax.devices()[0]
-    print(f"device: {device.device_kind} ({jax.default_backend()}), jax {jax.__version__}, host cores {os.cpu_count()}")
+    print(
+        f"device: {device.device_kind} ({jax.default_backend()}), jax {jax.__version__}, host cores {os.cpu_count()}"
+    )
     rows = []
     for shape_set in _SHAPE_SETS.value:
         classes = {"all": (0, 1, 2), "box": (0,), "cylinder": (1,), "ellipsoid": (2,)}[shape_set]
@@ -59,7 +68,7 @@ def main(argv):
                          "contact_slots": int(ncon), "compile_s": round(compile_s, 1),
                          "control_steps_per_s": ctrl, "physics_steps_per_s": ctrl * env.config.substeps})  # fmt: skip
             print(rows[-1], flush=True)
-            _dump(rows)
+            bench_common.write_json(_OUT.value, rows)
         if shape_set == "all":
             n = _C_EPISODES.value
             targets, acts = collect.draw_episodes(env, policy, 0, 0, n, _STEPS.value + 1)
@@ -74,20 +83,14 @@ def main(argv):
                          "batch": n, "contact_slots": None, "compile_s": 0.0,
                          "control_steps_per_s": ctrl, "physics_steps_per_s": ctrl * env.config.substeps})  # fmt: skip
             print(rows[-1], flush=True)
-            _dump(rows)
-    print("\n| backend | device | shapes | batch | contact slots | physics steps/s | control steps/s |")
+            bench_common.write_json(_OUT.value, rows)
+    print(
+        "\n| backend | device | shapes | batch | contact slots | physics steps/s | control steps/s |"
+    )
     print("|---|---|---|---|---|---|---|")
     for r in rows:
         print(f"| {r['backend']} | {r['device']} | {r['shapes']} | {r['batch']} | {r['contact_slots']} | "
               f"{r['physics_steps_per_s']:,.0f} | {r['control_steps_per_s']:,.0f} |")  # fmt: skip
-
-
-def _dump(rows):
-    """Rewrites the JSON after every row, so a run cut short keeps what it measured."""
-    if _OUT.value:
-        os.makedirs(os.path.dirname(os.path.abspath(_OUT.value)), exist_ok=True)
-        with open(_OUT.value, "w") as f:
-            json.dump(rows, f, indent=1)
 
 
 if __name__ == "__main__":

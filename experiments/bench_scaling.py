@@ -25,11 +25,12 @@ rewritten after every row.
 
 from __future__ import annotations
 
-import json
 import os
 import time
 
 from absl import app, flags
+
+from experiments import bench_common
 
 _DEVICES = flags.DEFINE_list("devices", None, "Device counts N (default: 1, 2, 4, ... and all).")
 _BENCHES = flags.DEFINE_list("benchmarks", ["env", "train"], "Which to run: env, train.")
@@ -123,17 +124,9 @@ def _train_row(mesh, n: int) -> dict:
     t0 = time.perf_counter()
     step = sharding.make_sharded_train_step(config, mesh).lower(state, xs, us).compile()
     compile_s = time.perf_counter() - t0
-    for _ in range(_WARMUP.value):
-        state, out = step(state, xs, us)
-    jax.block_until_ready(state)
-    best = float("inf")
-    for _ in range(_REPEATS.value):
-        t0 = time.perf_counter()
-        for _ in range(_TRAIN_STEPS.value):
-            state, out = step(state, xs, us)
-        jax.block_until_ready((state, out))
-        best = min(best, time.perf_counter() - t0)
-    sps = _TRAIN_STEPS.value / best
+    sps, state, out = bench_common.time_train_steps(
+        step, state, xs, us, _WARMUP.value, _REPEATS.value, _TRAIN_STEPS.value
+    )
     return {"bench": "train", "preset": _PRESET.value, "T": _T.value, "global_batch": b,
             "compile_s": compile_s, "throughput": b * sps, "unit": "sequences_per_s",
             "steps_per_s": sps, "final_loss": float(out["loss"])}  # fmt: skip
@@ -168,7 +161,7 @@ def main(argv):
             row["efficiency"] = row["throughput"] / (n * one[name]) if name in one else None
             result["rows"].append(row)
             print(row, flush=True)
-            _dump(result)
+            bench_common.write_json(_OUT.value, result)
     print(f"\n{len(local)} x {kind}")
     print("| bench | devices | global batch | compile s | throughput | unit | efficiency |")
     print("|---|---|---|---|---|---|---|")
@@ -176,14 +169,6 @@ def main(argv):
         eff = "n/a" if r["efficiency"] is None else f"{r['efficiency']:.2f}"
         print(f"| {r['bench']} | {r['devices']} | {r['global_batch']} | {r['compile_s']:.1f} | "
               f"{r['throughput']:,.0f} | {r['unit']} | {eff} |")  # fmt: skip
-
-
-def _dump(result):
-    """Rewrites the JSON after every row, so a run cut short keeps what it measured."""
-    if _OUT.value:
-        os.makedirs(os.path.dirname(os.path.abspath(_OUT.value)), exist_ok=True)
-        with open(_OUT.value, "w") as f:
-            json.dump(result, f, indent=1)
 
 
 if __name__ == "__main__":

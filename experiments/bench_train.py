@@ -32,11 +32,12 @@ steps/s. Random data (standard normal sensors, uniform actions; the normaliser f
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
 import time
 
 from absl import app, flags
+
+from experiments import bench_common
 
 _PRESET = flags.DEFINE_string("preset", "passive", "Model preset (preco_jax.config).")
 _BATCH = flags.DEFINE_integer("batch", 16, "Episodes per train step.", lower_bound=1)
@@ -104,22 +105,14 @@ def _check(config, params, xs, us, naive_loss, vec_loss):
 
 
 def _time(step, state, xs, us):
-    import jax
 
     t0 = time.perf_counter()
     compiled = step.lower(state, xs, us).compile()
     compile_s = time.perf_counter() - t0
-    for _ in range(_WARMUP.value):
-        state, out = compiled(state, xs, us)
-    jax.block_until_ready(state)
-    best = float("inf")
-    for _ in range(_REPEATS.value):
-        t0 = time.perf_counter()
-        for _ in range(_STEPS.value):
-            state, out = compiled(state, xs, us)
-        jax.block_until_ready((state, out))
-        best = min(best, time.perf_counter() - t0)
-    return compile_s, _STEPS.value / best, float(out["loss"])
+    sps, _, out = bench_common.time_train_steps(
+        compiled, state, xs, us, _WARMUP.value, _REPEATS.value, _STEPS.value
+    )
+    return compile_s, sps, float(out["loss"])
 
 
 def main(argv):
@@ -196,7 +189,7 @@ def main(argv):
                "sequences_per_s": b * sps, "ms_per_step": 1e3 / sps, "final_loss": loss}  # fmt: skip
         result["rows"].append(row)
         print(row, flush=True)
-        _dump(result)
+        bench_common.write_json(_OUT.value, result)
 
     rows = {(r["variant"], r["T"]): r for r in result["rows"]}
     if ("naive", t_naive) in rows and ("vectorised", t_naive) in rows:
@@ -204,7 +197,7 @@ def main(argv):
             rows[("vectorised", t_naive)]["steps_per_s"] / rows[("naive", t_naive)]["steps_per_s"]
         )
         result["speedup_at_T"] = t_naive
-    _dump(result)
+    bench_common.write_json(_OUT.value, result)
     print(f"\n{dev.device_kind}, preset {_PRESET.value}, B={b}, K={k}")
     print("| variant | T | compile s | ms/step | train steps/s | sequences/s |")
     print("|---|---|---|---|---|---|")
@@ -213,14 +206,6 @@ def main(argv):
               f"{r['steps_per_s']:.2f} | {r['sequences_per_s']:.1f} |")  # fmt: skip
     if "speedup" in result:
         print(f"speedup vectorised / naive at T={t_naive}: {result['speedup']:.2f}x")
-
-
-def _dump(result):
-    """Rewrites the JSON after every row, so a run cut short keeps what it measured."""
-    if _OUT.value:
-        os.makedirs(os.path.dirname(os.path.abspath(_OUT.value)), exist_ok=True)
-        with open(_OUT.value, "w") as f:
-            json.dump(result, f, indent=1)
 
 
 if __name__ == "__main__":
