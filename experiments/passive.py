@@ -86,7 +86,7 @@ PRESETS = {
         preco_base="tiny", preco_steps=450, preco_chunk=150, probe_hidden=32, probe_steps=600,
         probe_chunk=300, probe_batch=16, probe_lr=3e-3, num_boot=500, collect_chunk=200,
     ),
-    # Between the two, for a CPU (~30-40 min on 2 cores): the paper's passive layer layout at
+    # Between the two, for a CPU (45 min on 2 shared cores, measured): the paper's passive layer layout at
     # 64 units, K=10, 900 episodes. Not a paper setting.
     "medium": Preset(
         num_episodes=900, episode_length=200, test_fraction=1 / 6,
