@@ -207,15 +207,6 @@ def run_seed(preset: Preset, root: str, seed: int, deadline: float | None, log=p
 
     rec["train_preco"] = st.run("train_preco", do_preco, log)
 
-    def do_eval_preco():
-        from preco_jax import model_eval
-
-        r = model_eval.report(preco, get_preco_params(), train_ds, test_ds,
-                              os.path.join(preco_dir, "eval"))  # fmt: skip
-        return {"nll_h1": r["model_nll_per_horizon"][0],
-                "persistence_h1": r["persistence_nll_per_horizon"][0],
-                "one_step_by_group": r["one_step_by_group"]}  # fmt: skip
-
     probe_cfg = diagnostics.ProbeConfig(
         hidden_size=preset.probe_hidden, batch_size=preset.probe_batch,
         learning_rate=preset.probe_lr,
@@ -231,6 +222,15 @@ def run_seed(preset: Preset, root: str, seed: int, deadline: float | None, log=p
         if preco_params is None:
             preco_params = train_preco(preset.preco_steps).params
         return preco_params
+
+    def do_eval_preco():
+        from preco_jax import model_eval
+
+        r = model_eval.report(preco, get_preco_params(), train_ds, test_ds,
+                              os.path.join(preco_dir, "eval"))  # fmt: skip
+        return {"nll_h1": r["model_nll_per_horizon"][0],
+                "persistence_h1": r["persistence_nll_per_horizon"][0],
+                "one_step_by_group": r["one_step_by_group"]}  # fmt: skip
 
     rec["eval_preco"] = st.run("eval_preco", do_eval_preco, log)
     state_stats = None
