@@ -302,6 +302,10 @@ def _fmt(v, p=3):
     return "n/a" if v is None else f"{v:.{p}f}"
 
 
+def _ci_cell(v, key):
+    return "n/a" if v is None else f"{v[key]:.3f} [{v['lo']:.3f}, {v['hi']:.3f}]"
+
+
 def write_outputs(workdir: str, preset_name: str, preset: Preset, seeds, records) -> dict:
     """Writes ``metrics.json`` and ``report.md`` from the per-seed summaries."""
     import numpy as np
@@ -329,6 +333,7 @@ def write_outputs(workdir: str, preset_name: str, preset: Preset, seeds, records
     for s in seeds:
         metrics["per_seed"][str(s)] = {
             "open_phase": sums[s]["open_phase"],
+            "open_exact": sums[s].get("open_exact"),
             **{k: sums[s]["models"][k]["ce"]["median"] for k in KINDS},
         }
     _write_json(os.path.join(workdir, "metrics.json"), metrics)
@@ -360,6 +365,20 @@ def write_outputs(workdir: str, preset_name: str, preset: Preset, seeds, records
         for k in KINDS:
             v = np.array([sums[s]["open_phase"]["mean_median_ce"].get(k, np.nan) for s in seeds])
             lines.append(f"- {k}: {np.mean(v):.3f} +- {np.std(v):.3f}")
+    exact = [s for s in seeds if "open_exact" in sums[s]]
+    if exact:
+        lines += ["", "Per episode (exact): each test episode's mean CE over its own `open` steps "
+                  "after its first grasp; median over episodes [95% bootstrap CI], and "
+                  "P(baseline's episode mean < diagnostic's) [CI].", "",
+                  "| seed | episodes | steps | " + " | ".join(KINDS)
+                  + " | P(better) mlp | P(better) randlstm | P(better) lstm |",
+                  "|" + "---|" * (6 + len(KINDS))]  # fmt: skip
+        for s in exact:
+            o = sums[s]["open_exact"]
+            mc, pb = o.get("median_ce", {}), o.get("prob_better", {})
+            lines.append(f"| {s} | {o['num_episodes']} | {o['num_steps']} | "
+                         + " | ".join(_ci_cell(mc.get(k), "median") for k in KINDS) + " | "
+                         + " | ".join(_ci_cell(pb.get(k), "p") for k in ("mlp", "randlstm", "lstm")) + " |")  # fmt: skip
     lines += ["", "## PreCo model: filtered one-step test NLL (nats/dim) by sensor kind vs persistence",
               "", "| seed | kind | dims | PreCo | persistence | dims PreCo better |",
               "|---|---|---|---|---|---|"]  # fmt: skip

@@ -157,6 +157,7 @@ def summarize(
                     results[kind]["ce"], results["diagnostic"]["ce"], num_boot, seed
                 )
                 out["prob_better"][kind] = {"p": _py(p), "lo": _py(lo), "hi": _py(hi)}
+    out["open_exact"] = open_episode_summary(results, phase, num_boot, seed)
     cdf_t = sorted(markers["open"][:3] + markers["closed"][:2])
     out["cdf"] = {
         str(t): {
@@ -198,6 +199,51 @@ def open_phase_summary(summary: dict) -> dict:
                 out.setdefault("mean_prob_better", {})[k] = float(
                     np.mean(np.asarray(summary["prob_better"][k]["p"], float)[is_open])
                 )
+    return out
+
+
+def open_after_grasp_mask(phase: np.ndarray) -> np.ndarray:
+    """``[N, T]`` bool: steps where that episode's own phase is ``open`` after its first
+    non-open step (the exact, per-episode version of the modal-phase headline window)."""
+    p = np.asarray(phase)
+    open_k = PHASES.index("open")
+    not_open = p != open_k
+    first = np.where(not_open.any(1), np.argmax(not_open, 1), p.shape[1])
+    return (p == open_k) & (np.arange(p.shape[1])[None] >= first[:, None])
+
+
+def open_episode_summary(
+    results: Mapping[str, Mapping[str, np.ndarray]],
+    phase: np.ndarray,
+    num_boot: int = 1000,
+    seed: int = 0,
+) -> dict:
+    """Headline from each episode's own open-after-grasp steps (``open_after_grasp_mask``).
+
+    Per model, each test episode's mean CE over its masked steps; reported as the median
+    over episodes with a 95% bootstrap band, and for each baseline P(its episode mean <
+    the diagnostic's), episode by episode, with a band. Episodes without such a step are
+    left out (counted in ``num_episodes``)."""
+    mask = open_after_grasp_mask(phase)
+    has = mask.any(1)
+    out = {"num_episodes": int(has.sum()), "num_steps": int(mask.sum()), "median_ce": {}}
+    if not has.any():
+        return out
+    m = mask[has].astype(np.float64)
+    per_ep = {
+        k: (np.asarray(r["ce"], np.float64)[has] * m).sum(1) / m.sum(1) for k, r in results.items()
+    }
+    for k, v in per_ep.items():
+        med, lo, hi = bootstrap_ci(v, np.median, num_boot, 0.95, seed)
+        out["median_ce"][k] = {"median": float(med), "lo": float(lo), "hi": float(hi)}
+    if "diagnostic" in per_ep:
+        for k in BASELINES:
+            if k in per_ep:
+                p, lo, hi = prob_better_ci(per_ep[k][:, None], per_ep["diagnostic"][:, None],
+                                           num_boot, seed)  # fmt: skip
+                out.setdefault("prob_better", {})[k] = {
+                    "p": float(p[0]), "lo": float(lo[0]), "hi": float(hi[0])
+                }  # fmt: skip
     return out
 
 

@@ -73,3 +73,23 @@ def test_summary_and_figures_write_png_and_json(tmp_path):
         assert os.path.getsize(tmp_path / f"{name}.png") > 1000
         with open(tmp_path / f"{name}.json") as f:
             assert json.load(f)["phase"] == s["phase"]
+
+
+def test_open_episode_summary_uses_each_episodes_own_open_steps():
+    # Episode 0 opens at t=6..8 after its grasp; episode 1 never reopens (left out); episode 2
+    # is open at t=7,8. The pre-grasp open steps (t=0,1) never count.
+    phase = np.array(
+        [[0, 0, 1, 2, 3, 3, 0, 0, 0], [0, 1, 2, 2, 2, 3, 3, 3, 3], [0, 0, 1, 2, 2, 3, 3, 0, 0]]
+    )
+    mask = evaluation.open_after_grasp_mask(phase)
+    np.testing.assert_array_equal(np.argwhere(mask), [[0, 6], [0, 7], [0, 8], [2, 7], [2, 8]])
+    rng = np.random.default_rng(4)
+    ce = {k: rng.exponential(1.0, (3, 9)) for k in ("diagnostic", "mlp", "lstm", "randlstm")}
+    out = evaluation.open_episode_summary({k: {"ce": v} for k, v in ce.items()}, phase, 50)
+    assert (out["num_episodes"], out["num_steps"]) == (2, 5)
+    per_ep = {k: np.array([v[0, 6:].mean(), v[2, 7:].mean()]) for k, v in ce.items()}
+    for k, v in per_ep.items():
+        assert np.isclose(out["median_ce"][k]["median"], np.median(v))
+        brute = np.mean(v < per_ep["diagnostic"]) if k != "diagnostic" else None
+        if brute is not None:
+            assert np.isclose(out["prob_better"][k]["p"], brute)
