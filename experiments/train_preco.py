@@ -25,7 +25,9 @@ from absl import app, flags, logging
 from experiments import distributed_flags
 
 _PRESET = flags.DEFINE_string("preset", "tiny", "passive | active | shadow | tiny")
-_DATA = flags.DEFINE_string("data", None, "dataset .npz (preco_jax.data format)")
+_DATA = flags.DEFINE_list(
+    "data", None, "dataset .npz (preco_jax.data format); several, comma-separated, are joined"
+)
 _SYNTHETIC = flags.DEFINE_bool("synthetic", False, "train on preco_jax.synthetic data")
 _SYN_EPISODES = flags.DEFINE_integer("synthetic_episodes", 128, "synthetic episodes")
 _SYN_LENGTH = flags.DEFINE_integer("synthetic_length", 40, "synthetic episode length")
@@ -84,7 +86,8 @@ def _main(argv) -> None:
             seed=_SEED.value,
         )
     else:
-        ds = data.load(_DATA.value)
+        parts = [data.load(p) for p in _DATA.value]
+        ds = data.concatenate(parts, common_labels=True) if len(parts) > 1 else parts[0]
     train_ds, test_ds = data.split(ds, config.test_fraction, _SEED.value)
     print(
         f"preset {_PRESET.value}: {train_ds.num_episodes} train / {test_ds.num_episodes} test "

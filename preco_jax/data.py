@@ -100,7 +100,9 @@ def validate(ds: Dataset, where: str = "dataset") -> Dataset:
         raise DatasetError(f"{where}: {len(ds.sensor_names)} sensor_names for {d} sensor values")
     version = ds.meta.get("format_version", FORMAT_VERSION)
     if version != FORMAT_VERSION:
-        raise DatasetError(f"{where}: format_version {version} unsupported (expected {FORMAT_VERSION})")
+        raise DatasetError(
+            f"{where}: format_version {version} unsupported (expected {FORMAT_VERSION})"
+        )
     return ds
 
 
@@ -169,19 +171,32 @@ def load(path: str | os.PathLike) -> Dataset:
     return validate(ds, where=path)
 
 
-def concatenate(parts: list[Dataset]) -> Dataset:
-    """Joins datasets with the same sensors, episode length and label keys along N."""
+def concatenate(parts: list[Dataset], common_labels: bool = False) -> Dataset:
+    """Joins datasets with the same sensors and episode length along N.
+
+    The label keys must match, unless ``common_labels``: then only the keys every part has
+    are kept (e.g. scripted-grasp data, which has ``phase``, joined with noise-policy data
+    to train a dynamics model, which needs no labels)."""
     if not parts:
         raise DatasetError("concatenate: no datasets given")
     first = parts[0]
+    keys = set(first.labels)
     for p in parts[1:]:
-        if p.sensor_names != first.sensor_names or set(p.labels) != set(first.labels):
-            raise DatasetError("concatenate: datasets differ in sensor_names or label keys")
+        if p.sensor_names != first.sensor_names:
+            raise DatasetError("concatenate: datasets differ in sensor_names")
+        if p.episode_length != first.episode_length:
+            raise DatasetError(
+                f"concatenate: episode lengths differ, {first.episode_length} vs {p.episode_length}"
+            )
+        if common_labels:
+            keys &= set(p.labels)
+        elif set(p.labels) != keys:
+            raise DatasetError("concatenate: datasets differ in label keys")
     return Dataset(
         observations=np.concatenate([p.observations for p in parts]),
         actions=np.concatenate([p.actions for p in parts]),
         contact=np.concatenate([p.contact for p in parts]),
-        labels={k: np.concatenate([p.labels[k] for p in parts]) for k in first.labels},
+        labels={k: np.concatenate([p.labels[k] for p in parts]) for k in sorted(keys)},
         sensor_names=first.sensor_names,
         meta=dict(first.meta),
     )
@@ -194,6 +209,8 @@ def split(ds: Dataset, test_fraction: float, seed: int) -> tuple[Dataset, Datase
     n = ds.num_episodes
     n_test = max(1, int(round(n * test_fraction)))
     if n_test >= n:
-        raise DatasetError(f"split: {n} episodes are too few for a test fraction of {test_fraction}")
+        raise DatasetError(
+            f"split: {n} episodes are too few for a test fraction of {test_fraction}"
+        )
     perm = np.random.default_rng(seed).permutation(n)
     return ds.select(np.sort(perm[n_test:])), ds.select(np.sort(perm[:n_test]))

@@ -16,7 +16,10 @@ def _dataset(n=4, t=5, d=6, a=2, seed=0):
         observations=rng.normal(size=(n, t, d)).astype(np.float32),
         actions=rng.uniform(-1, 1, size=(n, t, a)).astype(np.float32),
         contact=rng.uniform(size=(n, t)) > 0.5,
-        labels={"shape_class": rng.integers(0, 3, n).astype(np.int32), "size": rng.uniform(size=(n, 3)).astype(np.float32)},
+        labels={
+            "shape_class": rng.integers(0, 3, n).astype(np.int32),
+            "size": rng.uniform(size=(n, 3)).astype(np.float32),
+        },
         sensor_names=tuple(f"s{i}" for i in range(d)),
         meta={"policy": "grasp", "seed": 3},
     )
@@ -43,11 +46,24 @@ def test_round_trip(tmp_path):
         (lambda d: dict(actions=d.actions[:, :-1]), "actions must be"),
         (lambda d: dict(contact=d.contact[:, :-1]), "contact must be"),
         (lambda d: dict(contact=d.contact.astype(np.int8)), "contact must be bool"),
-        (lambda d: dict(observations=np.where(np.arange(6) == 2, np.nan, d.observations).astype(np.float32)), "non-finite"),
+        (
+            lambda d: dict(
+                observations=np.where(np.arange(6) == 2, np.nan, d.observations).astype(np.float32)
+            ),
+            "non-finite",
+        ),
         (lambda d: dict(actions=d.actions.astype(np.int32)), "floating point"),
         (lambda d: dict(labels={"size": d.labels["size"]}), "shape_class"),
-        (lambda d: dict(labels={**d.labels, "shape_class": d.labels["shape_class"][:-1]}), "leading size"),
-        (lambda d: dict(labels={**d.labels, "shape_class": d.labels["shape_class"].astype(np.float32)}), "integer"),
+        (
+            lambda d: dict(labels={**d.labels, "shape_class": d.labels["shape_class"][:-1]}),
+            "leading size",
+        ),
+        (
+            lambda d: dict(
+                labels={**d.labels, "shape_class": d.labels["shape_class"].astype(np.float32)}
+            ),
+            "integer",
+        ),
         (lambda d: dict(sensor_names=d.sensor_names[:-1]), "sensor_names"),
         (lambda d: dict(meta={"format_version": 99}), "format_version 99"),
     ],
@@ -122,3 +138,15 @@ def test_concatenate():
     np.testing.assert_array_equal(c.observations[2:], b.observations)
     with pytest.raises(data.DatasetError):
         data.concatenate([a, dataclasses.replace(b, sensor_names=tuple("abcdef"))])
+    # As noise-policy data lacks grasp data's phase label: joined for dynamics training, only
+    # the common keys stay.
+    b_less = dataclasses.replace(b, labels={"shape_class": b.labels["shape_class"]})
+    with pytest.raises(data.DatasetError, match="label keys"):
+        data.concatenate([a, b_less])
+    j = data.concatenate([a, b_less], common_labels=True)
+    assert set(j.labels) == {"shape_class"} and j.num_episodes == 5
+    short = dataclasses.replace(
+        b, observations=b.observations[:, :-1], actions=b.actions[:, :-1], contact=b.contact[:, :-1]
+    )
+    with pytest.raises(data.DatasetError, match="episode lengths"):
+        data.concatenate([a, short])
