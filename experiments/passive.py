@@ -165,6 +165,7 @@ def run_seed(preset: Preset, root: str, seed: int, deadline: float | None, log=p
 
     import envs
     from preco_jax import collect, data, diagnostics, evaluation
+    from preco_jax.checkpoint import make_checkpointer
     from preco_jax.config import get_preset
     from preco_jax.preco import compute_normalizer, make_preco
     from preco_jax.train import train
@@ -189,9 +190,15 @@ def run_seed(preset: Preset, root: str, seed: int, deadline: float | None, log=p
     preco_params = None
 
     def train_preco(target):
-        step = 0
+        # Start from the newest checkpoint: starting at 0 would spend each budgeted call
+        # re-reaching the first chunk and never get further.
+        ckpt = make_checkpointer(os.path.join(preco_dir, "checkpoints"))
+        try:
+            step = max(ckpt.steps(), default=0)
+        finally:
+            ckpt.close()
         while True:
-            step = min(target, step + preset.preco_chunk)
+            step = min(target, step + preset.preco_chunk)  # = target: load the finished run
             r = train(config, train_ds, test_ds, preco_dir, num_steps=step, seed=seed,
                       checkpoint_every=preset.preco_chunk, eval_every=preset.preco_chunk,
                       log_every=max(1, preset.preco_chunk // 3), log=log)  # fmt: skip
@@ -256,7 +263,7 @@ def run_seed(preset: Preset, root: str, seed: int, deadline: float | None, log=p
         def do_probe(kind=kind, k=k):
             probe, params = probe_and_init(kind, k)
             path = os.path.join(probes_dir, f"{kind}.msgpack")
-            done = 0
+            done = diagnostics.saved_step(path)  # as train_preco: continue, not restart
             while True:
                 done = min(preset.probe_steps, done + preset.probe_chunk)
                 _, losses = diagnostics.train_probe(
@@ -267,8 +274,10 @@ def run_seed(preset: Preset, root: str, seed: int, deadline: float | None, log=p
                     return {"steps": done, "train_loss_per_chunk": losses}
                 st.check_budget()
 
+        fresh = not st.done(f"probe_{kind}")
         rec[f"probe_{kind}"] = st.run(f"probe_{kind}", do_probe, log)
-        st.check_budget()
+        if fresh:  # a skipped stage spent nothing: checking would stop every rerun here
+            st.check_budget()
 
     eval_dir = os.path.join(root, "eval")
     os.makedirs(eval_dir, exist_ok=True)

@@ -245,6 +245,14 @@ def _train_chunk(probe: Probe, num_steps: int):
     return jax.jit(run), opt
 
 
+def saved_step(state_path: str) -> int:
+    """Steps done by the probe training state saved at ``state_path`` (0 if none)."""
+    if not os.path.exists(state_path):
+        return 0
+    with open(state_path, "rb") as f:
+        return int(flax.serialization.msgpack_restore(f.read())["step"])
+
+
 def train_probe(
     probe: Probe,
     params: Any,

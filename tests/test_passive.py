@@ -66,3 +66,26 @@ def test_workdir_of_another_preset_is_refused(smoke_dir):
     d, _ = smoke_dir
     with pytest.raises(ValueError, match="another preset"):
         passive.run("tiny", d, [0], log=lambda s: None)
+
+
+def test_time_budget_stops_between_chunks_and_reruns_reproduce(smoke_dir, tmp_path):
+    # A budget that every chunk crosses: each call stops after one chunk of one stage, and the
+    # reruns must end with the uninterrupted run's numbers (the resume paths are bitwise).
+    d, _ = smoke_dir
+    calls = 0
+    while True:
+        calls += 1
+        try:
+            metrics = passive.run(
+                "smoke", str(tmp_path), [0], time_budget_s=1e-9, log=lambda s: None
+            )
+            break
+        except passive.BudgetExceeded:
+            assert calls < 40
+    assert calls > 5
+    assert os.path.exists(tmp_path / "seed_0" / "stages" / "train_preco.json")
+    assert not [p for p in os.listdir(tmp_path / "seed_0" / "stages") if "partial" in p]
+    with open(os.path.join(d, "metrics.json")) as f:
+        ref = json.load(f)
+    for k in ("diagnostic", "mlp", "lstm", "randlstm"):
+        assert metrics[k] == ref[k], k
