@@ -35,6 +35,9 @@ _NOISE = flags.DEFINE_bool("noise", False, "add CorNoise to planned actions (dat
 _SHAPE = flags.DEFINE_integer("shape_class", -1, "only this target class (0 box, 1 cyl, 2 ell)")
 _SEED = flags.DEFINE_integer("seed", 0, "seed of targets and noise (as experiments.collect)")
 _RENDER = flags.DEFINE_bool("render", True, "render episode 0 to a GIF")
+_SCRIPTED = flags.DEFINE_bool(
+    "compare_scripted", True, "also run the scripted grasp on the same targets (C MuJoCo)"
+)
 _SENSORS = flags.DEFINE_list(
     "plot_sensors",
     ["touch_index_distal", "touch_thumb_distal", "jointpos_index_MCP", "jointpos_thumb_MCP"],
@@ -71,6 +74,36 @@ def _plot(traj, names, sensors, path, dt):
     fig.savefig(tmp, dpi=110)
     plt.close(fig)
     os.replace(tmp, path)
+
+
+def _scripted_reference(env, rewards, finite) -> dict:
+    """The scripted grasp (the passive data's policy) on the same targets, as a reference.
+
+    Its episodes hold x_0..x_{T-1}, so both rewards are summed over x_1..x_{T-1}."""
+    import numpy as np
+
+    from envs.mpl_hand import fingertip_touch_indices
+    from preco_jax import collect
+
+    n, t = rewards.shape
+    ref = collect.collect_chunk(env, "grasp", "mujoco", _SEED.value, 0, n, t)
+    scripted = np.full(n, np.nan)
+    idx = np.asarray(ref.labels["episode_index"])
+    scripted[idx] = ref.observations[:, 1:, fingertip_touch_indices()].sum((1, 2))
+    mpc = np.where(finite, rewards[:, : t - 1].sum(1), np.nan)
+    both = np.isfinite(scripted) & np.isfinite(mpc)
+
+    def listed(a):
+        return [float(v) if np.isfinite(v) else None for v in a]
+
+    return {
+        "reference": "scripted grasp on the same targets; rewards over x_1..x_{T-1}",
+        "mpc_reward_per_episode_to_T-1": listed(mpc),
+        "scripted_reward_per_episode": listed(scripted),
+        "mean_mpc_over_scripted": float(mpc[both].mean() / scripted[both].mean())
+        if both.any()
+        else None,
+    }
 
 
 def _main() -> None:
@@ -153,6 +186,8 @@ def _main() -> None:
         "num_unstable_dropped": ds.meta["num_unstable_dropped"],
         "shape_class": np.asarray(targets.shape_class).tolist(), "wall_s_incl_compile": wall,
     }  # fmt: skip
+    if _SCRIPTED.value:
+        summary.update(_scripted_reference(env, rewards, finite))
     tmp = os.path.join(_OUT.value, "reward.json.tmp")
     with open(tmp, "w") as f:
         json.dump(summary, f, indent=1)
@@ -160,6 +195,9 @@ def _main() -> None:
     print(f"fingertip reward per episode {summary['reward_per_episode']} (mean per step "
           f"{summary['mean_reward_per_step']}); contact in {summary['contact_fraction']:.1%} of "
           f"steps; {wall:.1f} s incl. compile -> {_OUT.value}", flush=True)  # fmt: skip
+    if _SCRIPTED.value:
+        print(f"scripted grasp on the same targets: {summary['scripted_reward_per_episode']}; "
+              f"mean MPC / scripted (x_1..x_T-1) {summary['mean_mpc_over_scripted']}")  # fmt: skip
 
     png = os.path.join(_OUT.value, "planned_vs_realised.png")
     _plot(traj, list(env.sensor_names), _SENSORS.value, png, env.dt)
