@@ -223,7 +223,7 @@ def open_episode_summary(
     Per model, each test episode's mean CE over its masked steps; reported as the median
     over episodes with a 95% bootstrap band, and for each baseline P(its episode mean <
     the diagnostic's), episode by episode, with a band. Episodes without such a step are
-    left out (counted in ``num_episodes``)."""
+    left out; ``num_episodes`` counts the ones used."""
     mask = open_after_grasp_mask(phase)
     has = mask.any(1)
     out = {"num_episodes": int(has.sum()), "num_steps": int(mask.sum()), "median_ce": {}}
