@@ -245,12 +245,17 @@ def _train_chunk(probe: Probe, num_steps: int):
     return jax.jit(run), opt
 
 
+def _read_saved(state_path: str | None) -> dict | None:
+    if state_path is None or not os.path.exists(state_path):
+        return None
+    with open(state_path, "rb") as f:
+        return flax.serialization.msgpack_restore(f.read())
+
+
 def saved_step(state_path: str) -> int:
     """Steps done by the probe training state saved at ``state_path`` (0 if none)."""
-    if not os.path.exists(state_path):
-        return 0
-    with open(state_path, "rb") as f:
-        return int(flax.serialization.msgpack_restore(f.read())["step"])
+    saved = _read_saved(state_path)
+    return 0 if saved is None else int(saved["step"])
 
 
 def train_probe(
@@ -278,9 +283,8 @@ def train_probe(
         "step": 0,
         "losses": np.zeros(0, np.float32),
     }
-    if state_path is not None and os.path.exists(state_path):
-        with open(state_path, "rb") as f:
-            saved = flax.serialization.msgpack_restore(f.read())
+    saved = _read_saved(state_path)
+    if saved is not None:
         state = flax.serialization.from_state_dict(state, {**saved, "losses": state["losses"]})
         state["losses"] = np.asarray(saved["losses"], np.float32).reshape(-1)
         state["step"] = int(saved["step"])
