@@ -149,9 +149,9 @@ def make_preco(config: PreCoConfig) -> PreCo:
         return params
 
     def initial_state(params: Params) -> jax.Array:
-        """h0: ``[S]`` zeros (the LSTM's usual zero carry); Dec(h0) is the prior of x_0."""
-        del params
-        return jnp.zeros(s_size, jnp.float32)
+        """h0: ``[S]`` zeros (the LSTM's usual zero carry) in the params' dtype; Dec(h0) is the
+        prior of x_0."""
+        return jnp.zeros(s_size, jnp.result_type(*jax.tree.leaves(params["net"])))
 
     def predict(params: Params, h: jax.Array, u: jax.Array) -> jax.Array:
         """Pred: ``h [S]``, raw action ``u [A]`` -> ``[S]``."""

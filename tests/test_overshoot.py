@@ -111,3 +111,31 @@ def test_remat_changes_gradients_not_at_all_and_memory_down():
     # The gradient reaches every part of the model.
     for name, sub in g1["net"].items():
         assert sum(float(jnp.abs(v).sum()) for v in jax.tree.leaves(sub)) > 0, name
+
+
+@pytest.mark.parametrize("remat", [False, True])
+def test_gradients_match_finite_differences_in_float64(remat):
+    """Reverse-mode gradient of the overshooting loss against central differences, float64.
+
+    Every bias is moved off flax's zero init first: with h0 = 0 the prior term evaluates the
+    decoder's ReLUs exactly at their kink, where autodiff takes relu'(0) = 0 and central
+    differences see 1/2 (that alone made the check fail at the init point).
+    """
+    preco, params, xs, us = _setup()
+    preco = make_preco(dataclasses.replace(preco.config, remat=remat))
+    with jax.enable_x64(True):
+        rng = np.random.default_rng(3)
+        net = jax.tree.map(
+            lambda v: jnp.asarray(v, jnp.float64) + 0.1 * rng.normal(size=v.shape), params["net"]
+        )
+        nz = jax.tree.map(lambda v: jnp.asarray(v, jnp.float64), params["normalizer"])
+        xs64, us64 = jnp.asarray(xs, jnp.float64), jnp.asarray(us, jnp.float64)
+        overshoot = make_overshoot(preco, num_overshoot_steps=3)
+
+        def loss(net, xs, us):
+            return overshoot.loss({"net": net, "normalizer": nz}, xs, us)[0]
+
+        assert loss(net, xs64, us64).dtype == jnp.float64
+        jax.test_util.check_grads(
+            loss, (net, xs64, us64), order=1, modes=["rev"], atol=1e-6, rtol=1e-6, eps=1e-6
+        )
