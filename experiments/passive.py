@@ -179,9 +179,23 @@ def run_seed(preset: Preset, root: str, seed: int, deadline: float | None, log=p
         env = envs.make("mpl_hand")
         ds = collect.collect(env, "grasp", preset.num_episodes, preset.episode_length, "mujoco",
                              seed, data_path, chunk_size=preset.collect_chunk, log=log)  # fmt: skip
-        return {"num_episodes": ds.num_episodes, "contact_fraction": float(ds.contact.mean())}
+        return {"num_episodes": ds.num_episodes, "contact_fraction": float(ds.contact.mean()),
+                "fingerprint": data.fingerprint(ds)}  # fmt: skip
 
     rec["collect"] = st.run("collect", do_collect, log)
+    if not os.path.exists(data_path):
+        # A workdir carried between machines without its (large) dataset: collection is
+        # deterministic given the seed, so regenerate it and prove it is the same data.
+        log(f"[collect] {data_path} is missing: re-collecting (deterministic given the seed)")
+        again = do_collect()
+        want = rec["collect"].get("fingerprint")
+        if want is not None and again["fingerprint"] != want:
+            os.replace(data_path, data_path + ".mismatch")
+            raise ValueError(
+                f"{data_path}: re-collected data differ from the original (fingerprint "
+                f"{again['fingerprint']} vs {want}); moved to data.npz.mismatch, the "
+                "workdir's models were trained on other data"
+            )
     ds = data.load(data_path)
     train_ds, test_ds = data.split(ds, preset.test_fraction, seed)
     config = get_preset(preset.preco_base, **preset.preco)

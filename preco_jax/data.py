@@ -22,6 +22,7 @@ sees either the old file or the complete new one, never a partial write.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import os
 import tempfile
@@ -169,6 +170,14 @@ def load(path: str | os.PathLike) -> Dataset:
         meta=meta,
     )
     return validate(ds, where=path)
+
+
+def fingerprint(ds: Dataset) -> str:
+    """A 16-hex-digit sha256 prefix of the observations and actions (their float32 bytes)."""
+    h = hashlib.sha256()
+    h.update(np.ascontiguousarray(ds.observations, np.float32).tobytes())
+    h.update(np.ascontiguousarray(ds.actions, np.float32).tobytes())
+    return h.hexdigest()[:16]
 
 
 def concatenate(parts: list[Dataset], common_labels: bool = False) -> Dataset:

@@ -28,7 +28,6 @@ several processes every process draws the same batch indices and feeds its
 from __future__ import annotations
 
 import functools
-import hashlib
 import json
 import os
 import time
@@ -125,13 +124,6 @@ def batch_indices(rng: np.ndarray, epoch: int, position: int, n: int, batch_size
 def _permutation(rng: tuple[int, ...], epoch: int, n: int) -> np.ndarray:
     key = jax.random.fold_in(jnp.asarray(rng, jnp.uint32), epoch)
     return np.asarray(jax.random.permutation(key, n))
-
-
-def _fingerprint(ds: data_lib.Dataset) -> str:
-    h = hashlib.sha256()
-    h.update(np.ascontiguousarray(ds.observations).tobytes())
-    h.update(np.ascontiguousarray(ds.actions).tobytes())
-    return h.hexdigest()[:16]
 
 
 def check_data(config: PreCoConfig, ds: data_lib.Dataset, where: str) -> None:
@@ -269,8 +261,8 @@ def train(
         {
             "config": json.loads(config.to_json()),
             "seed": seed,
-            "train_data": f"{train_ds.observations.shape} {_fingerprint(train_ds)}",
-            "test_data": f"{test_ds.observations.shape} {_fingerprint(test_ds)}",
+            "train_data": f"{train_ds.observations.shape} {data_lib.fingerprint(train_ds)}",
+            "test_data": f"{test_ds.observations.shape} {data_lib.fingerprint(test_ds)}",
         },
     )
     metrics_path = os.path.join(workdir, "metrics.jsonl")

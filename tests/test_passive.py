@@ -71,10 +71,15 @@ def test_workdir_of_another_preset_is_refused(smoke_dir):
 def test_time_budget_stops_between_chunks_and_reruns_reproduce(smoke_dir, tmp_path):
     # A budget that every chunk crosses: each call stops after one chunk of one stage, and the
     # reruns must end with the uninterrupted run's numbers (the resume paths are bitwise).
+    # Every call also starts without data.npz, as a workdir carried between machines without
+    # its dataset does: the re-collected data must be the same, or the curves would differ.
     d, _ = smoke_dir
+    data_path = tmp_path / "seed_0" / "data.npz"
     calls = 0
     while True:
         calls += 1
+        if calls > 1:
+            data_path.unlink()
         try:
             metrics = passive.run(
                 "smoke", str(tmp_path), [0], time_budget_s=1e-9, log=lambda s: None
@@ -89,3 +94,55 @@ def test_time_budget_stops_between_chunks_and_reruns_reproduce(smoke_dir, tmp_pa
         ref = json.load(f)
     for k in ("diagnostic", "mlp", "lstm", "randlstm"):
         assert metrics[k] == ref[k], k
+
+
+def test_recollected_data_that_differ_are_refused(smoke_dir, tmp_path):
+    d, _ = smoke_dir
+    seed_dir = tmp_path / "seed_0"
+    os.makedirs(seed_dir / "stages")
+    with open(os.path.join(d, "seed_0", "stages", "collect.json")) as f:
+        rec = json.load(f)
+    assert len(rec["fingerprint"]) == 16
+    rec["fingerprint"] = "0" * 16  # as if the original data had been other data
+    with open(seed_dir / "stages" / "collect.json", "w") as f:
+        json.dump(rec, f)
+    with open(tmp_path / "experiment.json", "w") as f:
+        f.write(open(os.path.join(d, "experiment.json")).read())
+    with pytest.raises(ValueError, match="re-collected data differ"):
+        passive.run("smoke", str(tmp_path), [0], log=lambda s: None)
+    assert (seed_dir / "data.npz.mismatch").exists() and not (seed_dir / "data.npz").exists()
+
+
+def test_archived_workdir_resumes_elsewhere_and_bad_parts_are_refused(smoke_dir, tmp_path):
+    from preco_jax import workdir_archive as wa
+
+    d, _ = smoke_dir
+    m = wa.pack(d, str(tmp_path / "arc"), part_mib=0.05)  # small parts: several of them
+    assert len(m["parts"]) > 1
+    moved = tmp_path / "moved"
+    wa.unpack(str(tmp_path / "arc"), str(moved))
+    seed0 = moved / "seed_0"
+    assert not (seed0 / "data.npz").exists()
+    assert sorted(os.listdir(seed0 / "preco" / "checkpoints")) == ["3"]  # newest only
+    logs = []
+    metrics = passive.run("smoke", str(moved), [0], log=logs.append)
+    assert any("re-collecting" in line for line in logs)
+    assert any("[train_preco] done earlier" in line for line in logs)
+    with open(os.path.join(d, "metrics.json")) as f:
+        ref = json.load(f)
+    for k in ("diagnostic", "mlp", "lstm", "randlstm"):
+        assert metrics[k] == ref[k], k
+    # Unpacking an older archive over newer work is refused, not silently merged.
+    newer = moved / "seed_0" / "preco" / "checkpoints" / "7"
+    os.makedirs(newer)
+    with pytest.raises(wa.ArchiveError, match="newer than the archive"):
+        wa.unpack(str(tmp_path / "arc"), str(moved))
+    part = tmp_path / "arc" / m["parts"][1]["name"]
+    blob = part.read_bytes()
+    part.write_bytes(blob[:-1] + bytes([blob[-1] ^ 1]))
+    with pytest.raises(wa.ArchiveError, match="altered"):
+        wa.unpack(str(tmp_path / "arc"), str(tmp_path / "other"))
+    part.write_bytes(blob[:-10])
+    with pytest.raises(wa.ArchiveError, match="bytes, manifest says"):
+        wa.unpack(str(tmp_path / "arc"), str(tmp_path / "other"))
+    assert not (tmp_path / "other").exists()
