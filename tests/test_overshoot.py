@@ -113,16 +113,16 @@ def test_remat_changes_gradients_not_at_all_and_memory_down():
         assert sum(float(jnp.abs(v).sum()) for v in jax.tree.leaves(sub)) > 0, name
 
 
-@pytest.mark.parametrize("remat", [False, True])
-def test_gradients_match_finite_differences_in_float64(remat):
+def test_gradients_match_finite_differences_in_float64():
     """Reverse-mode gradient of the overshooting loss against central differences, float64.
 
     Every bias is moved off flax's zero init first: with h0 = 0 the prior term evaluates the
     decoder's ReLUs exactly at their kink, where autodiff takes relu'(0) = 0 and central
-    differences see 1/2 (that alone made the check fail at the init point).
+    differences see 1/2 (that alone made the check fail at the init point). The remat path
+    is checked (the tiny preset's default); the test above equates it with the plain one.
     """
     preco, params, xs, us = _setup()
-    preco = make_preco(dataclasses.replace(preco.config, remat=remat))
+    assert preco.config.remat
     with jax.enable_x64(True):
         rng = np.random.default_rng(3)
         net = jax.tree.map(
@@ -132,6 +132,7 @@ def test_gradients_match_finite_differences_in_float64(remat):
         xs64, us64 = jnp.asarray(xs, jnp.float64), jnp.asarray(us, jnp.float64)
         overshoot = make_overshoot(preco, num_overshoot_steps=3)
 
+        @jax.jit
         def loss(net, xs, us):
             return overshoot.loss({"net": net, "normalizer": nz}, xs, us)[0]
 

@@ -71,14 +71,14 @@ def test_workdir_of_another_preset_is_refused(smoke_dir):
 def test_time_budget_stops_between_chunks_and_reruns_reproduce(smoke_dir, tmp_path):
     # A budget that every chunk crosses: each call stops after one chunk of one stage, and the
     # reruns must end with the uninterrupted run's numbers (the resume paths are bitwise).
-    # Every call also starts without data.npz, as a workdir carried between machines without
+    # Some calls also start without data.npz, as a workdir carried between machines without
     # its dataset does: the re-collected data must be the same, or the curves would differ.
     d, _ = smoke_dir
     data_path = tmp_path / "seed_0" / "data.npz"
     calls = 0
     while True:
         calls += 1
-        if calls > 1:
+        if calls in (2, 4):  # in train_preco and in the probes
             data_path.unlink()
         try:
             metrics = passive.run(
