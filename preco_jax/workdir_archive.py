@@ -31,34 +31,29 @@ class ArchiveError(ValueError):
     """A part or manifest is missing, truncated or altered, or unpacking would lose work."""
 
 
-def _skipped_checkpoints(root: str) -> set[str]:
-    """Relative paths of checkpoint step folders older than their folder's newest."""
-    skip = set()
+def _checkpoint_steps(root: str) -> dict[str, list[int]]:
+    """``{checkpoints folder relative to root: its step numbers, ascending}``."""
+    out = {}
     for dirpath, dirnames, _ in os.walk(root):
-        if os.path.basename(dirpath) != "checkpoints":
-            continue
         steps = sorted(int(d) for d in dirnames if d.isdigit())
-        for s in steps[:-1]:
-            skip.add(os.path.relpath(os.path.join(dirpath, str(s)), root))
-    return skip
+        if os.path.basename(dirpath) == "checkpoints" and steps:
+            out[os.path.relpath(dirpath, root)] = steps
+    return out
 
 
 def _newest_steps(root: str) -> dict[str, int]:
-    """``{relative checkpoints folder: newest step}`` under ``root``."""
-    out = {}
-    for dirpath, dirnames, _ in os.walk(root):
-        if os.path.basename(dirpath) == "checkpoints":
-            steps = [int(d) for d in dirnames if d.isdigit()]
-            if steps:
-                out[os.path.relpath(dirpath, root)] = max(steps)
-    return out
+    return {rel: steps[-1] for rel, steps in _checkpoint_steps(root).items()}
 
 
 def pack(workdir: str, archive_dir: str, part_mib: float = 15.0) -> dict:
     """Writes ``workdir`` (less what can be regenerated) as parts; returns the manifest."""
     if not os.path.isdir(workdir):
         raise ArchiveError(f"{workdir}: no such work directory")
-    skip = _skipped_checkpoints(workdir)
+    skip = {  # older checkpoints are only fallbacks
+        os.path.normpath(os.path.join(rel, str(step)))
+        for rel, steps in _checkpoint_steps(workdir).items()
+        for step in steps[:-1]
+    }
 
     def keep(info: tarfile.TarInfo):
         rel = os.path.relpath(info.name, ".")
