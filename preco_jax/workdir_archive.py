@@ -122,5 +122,12 @@ def unpack(archive_dir: str, workdir: str) -> dict:
             )
     os.makedirs(workdir, exist_ok=True)
     with tarfile.open(fileobj=io.BytesIO(blob), mode="r:gz") as tar:
-        tar.extractall(workdir, filter="data")
+        if hasattr(tarfile, "data_filter"):  # Python >= 3.10.12 / 3.11.4
+            tar.extractall(workdir, filter="data")
+        else:  # older: refuse what the "data" filter would (paths leaving workdir, links)
+            for m in tar.getmembers():
+                name = os.path.normpath(m.name)
+                if name.startswith(("..", "/")) or m.issym() or m.islnk():
+                    raise ArchiveError(f"{archive_dir}: unsafe member {m.name!r}")
+            tar.extractall(workdir)
     return manifest
