@@ -147,6 +147,38 @@ class _Stages:
             raise BudgetExceeded
 
 
+# How far re-collected per-sensor means and stds may move, in units of the original std,
+# before the data count as other data. Not calibrated across hosts: with the same targets
+# the difference is numerical noise amplified by contacts; a changed policy or env moves
+# the statistics far more (the test shifts one sensor by 0.2 std and is refused).
+_STATS_TOL = 0.05
+
+
+def recollection_mismatch(original: dict, again: dict) -> str:
+    """Why re-collected data (``again``) are not the original's, or '' when they are the
+    same targets and the same distribution (their bits may differ between hosts)."""
+    import numpy as np
+
+    if "targets_fingerprint" not in original or "sensor_stats" not in original:
+        return "the original record has no targets fingerprint or sensor statistics"
+    if again["targets_fingerprint"] != original["targets_fingerprint"]:
+        return "other targets"
+    a, b = original["sensor_stats"], again["sensor_stats"]
+    std = np.maximum(np.asarray(a["std"]), 1e-6)
+    if len(a["mean"]) != len(b["mean"]):
+        return "another number of sensors"
+    dev = max(np.max(np.abs(np.subtract(b["mean"], a["mean"])) / std),
+              np.max(np.abs(np.subtract(b["std"], a["std"])) / std))  # fmt: skip
+    if not dev <= _STATS_TOL:
+        return f"sensor statistics moved by {dev:.3g} std (> {_STATS_TOL})"
+    return ""
+
+
+def _append_json_list(path: str, item: dict) -> None:
+    items = read_json(path) if os.path.exists(path) else []
+    write_json(path, [*items, item])
+
+
 def run_seed(preset: Preset, root: str, seed: int, deadline: float | None, log=print) -> dict:
     """Runs (or resumes) every stage for one seed in ``root``; returns the stage records."""
     import jax
@@ -169,7 +201,9 @@ def run_seed(preset: Preset, root: str, seed: int, deadline: float | None, log=p
         ds = collect.collect(env, "grasp", preset.num_episodes, preset.episode_length, "mujoco",
                              seed, data_path, chunk_size=preset.collect_chunk, log=log)  # fmt: skip
         return {"num_episodes": ds.num_episodes, "contact_fraction": float(ds.contact.mean()),
-                "fingerprint": data.fingerprint(ds)}  # fmt: skip
+                "fingerprint": data.fingerprint(ds),
+                "targets_fingerprint": data.targets_fingerprint(ds),
+                "sensor_stats": data.sensor_statistics(ds)}  # fmt: skip
 
     rec["collect"] = st.run("collect", do_collect, log)
     if not os.path.exists(data_path):
@@ -179,12 +213,21 @@ def run_seed(preset: Preset, root: str, seed: int, deadline: float | None, log=p
         again = do_collect()
         want = rec["collect"].get("fingerprint")
         if want is not None and again["fingerprint"] != want:
-            os.replace(data_path, data_path + ".mismatch")
-            raise ValueError(
-                f"{data_path}: re-collected data differ from the original (fingerprint "
-                f"{again['fingerprint']} vs {want}); moved to data.npz.mismatch, the "
-                "workdir's models were trained on other data"
-            )
+            why = recollection_mismatch(rec["collect"], again)
+            if why:
+                os.replace(data_path, data_path + ".mismatch")
+                raise ValueError(
+                    f"{data_path}: re-collected data differ from the original (fingerprint "
+                    f"{again['fingerprint']} vs {want}: {why}); moved to data.npz.mismatch, "
+                    "the workdir's models were trained on other data"
+                )
+            log(f"[collect] re-collected data differ from the original in the last bits "
+                f"(fingerprint {again['fingerprint']} vs {want}; same targets, sensor "
+                f"statistics within {_STATS_TOL} std): continuing on them, recorded in "
+                "stages/recollections.json")  # fmt: skip
+            _append_json_list(os.path.join(root, "stages", "recollections.json"),
+                              {"time": time.time(), "fingerprint": again["fingerprint"],
+                               "original": want})  # fmt: skip
     ds = data.load(data_path)
     train_ds, test_ds = data.split(ds, preset.test_fraction, seed)
     config = get_preset(preset.preco_base, **preset.preco)

@@ -180,6 +180,33 @@ def fingerprint(ds: Dataset) -> str:
     return h.hexdigest()[:16]
 
 
+def targets_fingerprint(ds: Dataset) -> str:
+    """As ``fingerprint``, over the labels drawn before simulation (all but ``phase``).
+
+    Collection draws the targets from the seed alone, so these match on any host; the
+    trajectories, through chaotic contact dynamics, can differ in the last bits between
+    MuJoCo builds and CPUs (measured: same seed, another host, another fingerprint)."""
+    h = hashlib.sha256()
+    for k in sorted(ds.labels):
+        if k != "phase":
+            h.update(k.encode())
+            h.update(np.ascontiguousarray(ds.labels[k]).tobytes())
+    return h.hexdigest()[:16]
+
+
+def sensor_statistics(ds: Dataset) -> dict[str, list[float]]:
+    """Per-sensor mean and std over all episodes and steps (float64), as JSON-ready lists."""
+    obs = ds.observations
+    total, sq = np.zeros(obs.shape[-1]), np.zeros(obs.shape[-1])
+    for i in range(0, obs.shape[0], 256):  # a float64 copy of the whole set would double memory
+        x = np.asarray(obs[i : i + 256], np.float64).reshape(-1, obs.shape[-1])
+        total += x.sum(0)
+        sq += np.square(x).sum(0)
+    n = obs.shape[0] * obs.shape[1]
+    mean = total / n
+    return {"mean": mean.tolist(), "std": np.sqrt(np.maximum(sq / n - mean**2, 0.0)).tolist()}
+
+
 def concatenate(parts: list[Dataset], common_labels: bool = False) -> Dataset:
     """Joins datasets with the same sensors and episode length along N.
 

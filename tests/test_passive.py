@@ -96,21 +96,63 @@ def test_time_budget_stops_between_chunks_and_reruns_reproduce(smoke_dir, tmp_pa
         assert metrics[k] == ref[k], k
 
 
-def test_recollected_data_that_differ_are_refused(smoke_dir, tmp_path):
+def _carried_without_data(smoke_dir, dest, edit):
+    """``dest`` as the smoke workdir carried without its dataset, its collect record edited."""
     d, _ = smoke_dir
-    seed_dir = tmp_path / "seed_0"
-    os.makedirs(seed_dir / "stages")
+    os.makedirs(dest / "seed_0" / "stages")
     with open(os.path.join(d, "seed_0", "stages", "collect.json")) as f:
         rec = json.load(f)
-    assert len(rec["fingerprint"]) == 16
-    rec["fingerprint"] = "0" * 16  # as if the original data had been other data
-    with open(seed_dir / "stages" / "collect.json", "w") as f:
+    assert len(rec["fingerprint"]) == 16 and len(rec["sensor_stats"]["mean"]) == 132
+    edit(rec)
+    with open(dest / "seed_0" / "stages" / "collect.json", "w") as f:
         json.dump(rec, f)
-    with open(tmp_path / "experiment.json", "w") as f:
+    with open(dest / "experiment.json", "w") as f:
         f.write(open(os.path.join(d, "experiment.json")).read())
-    with pytest.raises(ValueError, match="re-collected data differ"):
+    return dest / "seed_0"
+
+
+def _other_bits(rec):  # as if another host's MuJoCo had produced the original trajectories
+    rec["fingerprint"] = "0" * 16
+
+
+def _other_targets(rec):
+    _other_bits(rec)
+    rec["targets_fingerprint"] = "1" * 16
+
+
+def _shifted_sensor(rec):
+    _other_bits(rec)
+    s = rec["sensor_stats"]
+    s["mean"][7] += 0.2 * s["std"][7]
+
+
+def _old_record(rec):  # a workdir from before targets fingerprints were recorded
+    _other_bits(rec)
+    del rec["targets_fingerprint"], rec["sensor_stats"]
+
+
+@pytest.mark.parametrize(
+    "edit, why",
+    [(_other_targets, "other targets"), (_shifted_sensor, "sensor statistics moved by 0.2"),
+     (_old_record, "no targets fingerprint")],
+)  # fmt: skip
+def test_recollected_data_that_differ_are_refused(smoke_dir, tmp_path, edit, why):
+    seed_dir = _carried_without_data(smoke_dir, tmp_path, edit)
+    with pytest.raises(ValueError, match=f"re-collected data differ.*{why}"):
         passive.run("smoke", str(tmp_path), [0], log=lambda s: None)
     assert (seed_dir / "data.npz.mismatch").exists() and not (seed_dir / "data.npz").exists()
+
+
+def test_recollected_data_differing_only_in_bits_are_used_and_recorded(smoke_dir, tmp_path):
+    seed_dir = _carried_without_data(smoke_dir, tmp_path, _other_bits)
+    logs = []
+    with pytest.raises(passive.BudgetExceeded):  # one chunk of training on them is enough
+        passive.run("smoke", str(tmp_path), [0], time_budget_s=1e-9, log=logs.append)
+    assert any("continuing on them" in m for m in logs)
+    assert (seed_dir / "data.npz").exists() and not (seed_dir / "data.npz.mismatch").exists()
+    with open(seed_dir / "stages" / "recollections.json") as f:
+        (entry,) = json.load(f)
+    assert entry["original"] == "0" * 16 and entry["fingerprint"] != entry["original"]
 
 
 def test_archived_workdir_resumes_elsewhere_and_bad_parts_are_refused(smoke_dir, tmp_path):
