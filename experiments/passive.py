@@ -189,7 +189,7 @@ def run_seed(preset: Preset, root: str, seed: int, deadline: float | None, log=p
     from preco_jax.checkpoint import make_checkpointer
     from preco_jax.config import get_preset
     from preco_jax.preco import compute_normalizer, make_preco
-    from preco_jax.train import train
+    from preco_jax.train import data_ids, train
 
     os.makedirs(root, exist_ok=True)
     st = _Stages(root, deadline)
@@ -206,6 +206,12 @@ def run_seed(preset: Preset, root: str, seed: int, deadline: float | None, log=p
                 "sensor_stats": data.sensor_statistics(ds)}  # fmt: skip
 
     rec["collect"] = st.run("collect", do_collect, log)
+    later = ["train_preco", "eval_preco", *(f"probe_{k}" for k in diagnostics.KINDS),
+             "evaluate", "figures"]  # fmt: skip
+    if all(st.done(name) for name in later):
+        # A finished seed needs no data: a carried workdir need not re-collect it per call.
+        return {**rec, **{name: st.run(name, None, log) for name in later}}
+    recollected = None
     if not os.path.exists(data_path):
         # A workdir carried between machines without its (large) dataset: collection is
         # deterministic given the seed, so regenerate it and prove it is the same data.
@@ -225,14 +231,22 @@ def run_seed(preset: Preset, root: str, seed: int, deadline: float | None, log=p
                 f"(fingerprint {again['fingerprint']} vs {want}; same targets, sensor "
                 f"statistics within {_STATS_TOL} std): continuing on them, recorded in "
                 "stages/recollections.json")  # fmt: skip
-            _append_json_list(os.path.join(root, "stages", "recollections.json"),
-                              {"time": time.time(), "fingerprint": again["fingerprint"],
-                               "original": want})  # fmt: skip
+            recollected = {"time": time.time(), "fingerprint": again["fingerprint"],
+                           "original": want}  # fmt: skip
     ds = data.load(data_path)
     train_ds, test_ds = data.split(ds, preset.test_fraction, seed)
     config = get_preset(preset.preco_base, **preset.preco)
     preco = make_preco(config)
     preco_dir = os.path.join(root, "preco")
+    if recollected is not None:
+        # train.py refuses to resume on data of another fingerprint; these were checked to
+        # be the same targets and distribution, so the PreCo run is pointed at them.
+        run_path = os.path.join(preco_dir, "run.json")
+        if os.path.exists(run_path):
+            info = read_json(run_path)
+            recollected["run_data_before"] = {k: info.get(k) for k in ("train_data", "test_data")}
+            write_json(run_path, {**info, **data_ids(train_ds, test_ds)})
+        _append_json_list(os.path.join(root, "stages", "recollections.json"), recollected)
     preco_params = None
 
     def train_preco(target):

@@ -150,6 +150,15 @@ def _write_json_atomic(path: str, obj: Any) -> None:
     os.replace(tmp, path)
 
 
+def data_ids(train_ds: data_lib.Dataset, test_ds: data_lib.Dataset) -> dict[str, str]:
+    """How ``run.json`` names the data a run trains and evaluates on; resuming on data with
+    other ids is refused."""
+    return {
+        "train_data": f"{train_ds.observations.shape} {data_lib.fingerprint(train_ds)}",
+        "test_data": f"{test_ds.observations.shape} {data_lib.fingerprint(test_ds)}",
+    }
+
+
 def _check_run_file(workdir: str, run_info: dict[str, Any]) -> None:
     path = os.path.join(workdir, "run.json")
     if not os.path.exists(path):
@@ -261,8 +270,7 @@ def train(
         {
             "config": json.loads(config.to_json()),
             "seed": seed,
-            "train_data": f"{train_ds.observations.shape} {data_lib.fingerprint(train_ds)}",
-            "test_data": f"{test_ds.observations.shape} {data_lib.fingerprint(test_ds)}",
+            **data_ids(train_ds, test_ds),
         },
     )
     metrics_path = os.path.join(workdir, "metrics.jsonl")

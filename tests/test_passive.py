@@ -2,6 +2,7 @@
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 
@@ -144,15 +145,30 @@ def test_recollected_data_that_differ_are_refused(smoke_dir, tmp_path, edit, why
 
 
 def test_recollected_data_differing_only_in_bits_are_used_and_recorded(smoke_dir, tmp_path):
+    # As if the PreCo had been trained on another host's bits of the same targets: its
+    # run.json names other data, which train.py alone would refuse to resume on.
     seed_dir = _carried_without_data(smoke_dir, tmp_path, _other_bits)
+    shutil.copytree(os.path.join(smoke_dir[0], "seed_0", "preco"), seed_dir / "preco")
+    with open(seed_dir / "preco" / "run.json") as f:
+        run = json.load(f)
+    run["train_data"], run["test_data"] = "other host 1", "other host 2"
+    with open(seed_dir / "preco" / "run.json", "w") as f:
+        json.dump(run, f)
     logs = []
-    with pytest.raises(passive.BudgetExceeded):  # one chunk of training on them is enough
+    with pytest.raises(passive.BudgetExceeded):  # stops in the first probe, after resuming
         passive.run("smoke", str(tmp_path), [0], time_budget_s=1e-9, log=logs.append)
     assert any("continuing on them" in m for m in logs)
+    assert (seed_dir / "stages" / "train_preco.json").exists()
     assert (seed_dir / "data.npz").exists() and not (seed_dir / "data.npz.mismatch").exists()
     with open(seed_dir / "stages" / "recollections.json") as f:
         (entry,) = json.load(f)
     assert entry["original"] == "0" * 16 and entry["fingerprint"] != entry["original"]
+    assert entry["run_data_before"] == {"train_data": "other host 1", "test_data": "other host 2"}
+    with open(os.path.join(smoke_dir[0], "seed_0", "preco", "run.json")) as f:
+        ref = json.load(f)
+    with open(seed_dir / "preco" / "run.json") as f:  # this host's bits are the smoke run's
+        now = json.load(f)
+    assert [now[k] for k in ("train_data", "test_data")] == [ref["train_data"], ref["test_data"]]
 
 
 def test_archived_workdir_resumes_elsewhere_and_bad_parts_are_refused(smoke_dir, tmp_path):
@@ -166,6 +182,8 @@ def test_archived_workdir_resumes_elsewhere_and_bad_parts_are_refused(smoke_dir,
     seed0 = moved / "seed_0"
     assert not (seed0 / "data.npz").exists()
     assert sorted(os.listdir(seed0 / "preco" / "checkpoints")) == ["3"]  # newest only
+    for name in ("evaluate", "figures"):  # unfinished, so the data are needed again
+        os.unlink(seed0 / "stages" / f"{name}.json")
     logs = []
     metrics = passive.run("smoke", str(moved), [0], log=logs.append)
     assert any("re-collecting" in line for line in logs)
@@ -174,6 +192,13 @@ def test_archived_workdir_resumes_elsewhere_and_bad_parts_are_refused(smoke_dir,
         ref = json.load(f)
     for k in ("diagnostic", "mlp", "lstm", "randlstm"):
         assert metrics[k] == ref[k], k
+    # A finished seed is not re-collected (each carried call would pay for it again).
+    os.unlink(seed0 / "data.npz")
+    logs = []
+    again = passive.run("smoke", str(moved), [0], log=logs.append)
+    assert not any("re-collecting" in line for line in logs) and not (seed0 / "data.npz").exists()
+    for k in ("diagnostic", "mlp", "lstm", "randlstm"):
+        assert again[k] == ref[k], k
     # Unpacking an older archive over newer work is refused, not silently merged.
     newer = moved / "seed_0" / "preco" / "checkpoints" / "7"
     os.makedirs(newer)
