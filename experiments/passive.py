@@ -213,8 +213,9 @@ def run_seed(preset: Preset, root: str, seed: int, deadline: float | None, log=p
         return {**rec, **{name: st.run(name, None, log) for name in later}}
     recollected = None
     if not os.path.exists(data_path):
-        # A workdir carried between machines without its (large) dataset: collection is
-        # deterministic given the seed, so regenerate it and prove it is the same data.
+        # A workdir carried between machines without its (large) dataset: regenerate it from
+        # the seed and prove it is the same data (bitwise on one host; across hosts the same
+        # targets and sensor statistics, see recollection_mismatch).
         log(f"[collect] {data_path} is missing: re-collecting (deterministic given the seed)")
         again = do_collect()
         want = rec["collect"].get("fingerprint")
