@@ -9,6 +9,9 @@
 # cut short by the device's limit (killed before its end) still returns the last finished
 # segment. Segments after the first reuse the dataset on disk and JAX's persistent
 # compilation cache, so they cost a few seconds each, not a re-collection and a compile.
+# The cache also travels, as $OUT/state/jax_cache.tar (skipped over 15 MiB: $OUT returns
+# files of up to 16 MiB, 8 files at most): executables compiled for another GPU or jax
+# version have other keys and are simply recompiled.
 # CARRIED_DIR (default carry_state/) holds the previous call's $OUT/state, copied back and
 # named in `carry`; it is absent on the first call. SEEDS (default 0) is passive's --seeds:
 # seeds can be added to a carried run later; finished seeds are skipped without their data.
@@ -19,11 +22,16 @@ preset=${1:?preset}
 budgets=${2:?budget seconds}
 carried=${3:-carry_state}
 seeds=${4:-0}
-work=/tmp/passive_${preset}
+work=${PASSIVE_WORKDIR:-/tmp/passive_${preset}}
 out=${OUT:?OUT must name the folder whose files come back}
-export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-/tmp/jax_cache_passive}
+cache=${JAX_COMPILATION_CACHE_DIR:-/tmp/jax_cache_passive}
+export JAX_COMPILATION_CACHE_DIR=$cache
+seglog=/tmp/passive_segment.log  # not under $OUT: only 8 files come back
 if [ -f "$carried/manifest.json" ]; then
   python3 -m experiments.workdir_archive --mode=unpack --workdir="$work" --archive_dir="$carried" || exit 1
+fi
+if [ -f "$carried/jax_cache.tar" ]; then
+  mkdir -p "$cache" && tar -xf "$carried/jax_cache.tar" -C "$cache" || echo "jax cache not restored"
 fi
 IFS=',' read -ra segments <<< "$budgets"
 for i in "${!segments[@]}"; do
@@ -32,15 +40,18 @@ for i in "${!segments[@]}"; do
   # The hard stop leaves time to pack: a chunk that runs past the budget is cut, not the archive.
   timeout -s INT $((budget + 120)) python3 -m experiments.passive --preset="$preset" \
     --workdir="$work" --seeds="$seeds" --time_budget_s="$budget" 2>&1 \
-    | grep -v "Failed to import warp" | tee "$out/segment.log"
+    | grep -v "Failed to import warp" | tee "$seglog"
   status=${PIPESTATUS[0]}
-  cat "$out/segment.log" >> "$out/passive.log"
+  cat "$seglog" >> "$out/passive.log"
   echo "passive exit status $status" | tee -a "$out/passive.log"
   # Pack beside the last good archive, then swap, so a kill mid-pack leaves the old one whole.
   rm -rf "$out/state.next"
   python3 -m experiments.workdir_archive --mode=pack --workdir="$work" --archive_dir="$out/state.next" \
-    && rm -rf "$out/state" && mv "$out/state.next" "$out/state"
+    || break
+  if [ -d "$cache" ] && [ "$(du -sm "$cache" | cut -f1)" -lt 15 ]; then
+    tar -cf "$out/state.next/jax_cache.tar" -C "$cache" .
+  fi
+  rm -rf "$out/state" && mv "$out/state.next" "$out/state"
   # Go on only where the run stopped at its budget: finished, failed or killed, it is over.
-  [ "$status" -eq 0 ] && grep -q "time budget reached" "$out/segment.log" || break
+  [ "$status" -eq 0 ] && grep -q "time budget reached" "$seglog" || break
 done
-rm -f "$out/segment.log"
