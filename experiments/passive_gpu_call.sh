@@ -24,6 +24,8 @@ carried=${3:-carry_state}
 seeds=${4:-0}
 work=${PASSIVE_WORKDIR:-/tmp/passive_${preset}}
 out=${OUT:?OUT must name the folder whose files come back}
+# One fixed path on every machine: the cache keys hash XLA options that name the directory,
+# so a cache restored elsewhere would miss every entry (seen on the CPU: 7.0 s vs 2.3 s).
 cache=${JAX_COMPILATION_CACHE_DIR:-/tmp/jax_cache_passive}
 export JAX_COMPILATION_CACHE_DIR=$cache
 seglog=/tmp/passive_segment.log  # not under $OUT: only 8 files come back
