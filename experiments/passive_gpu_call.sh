@@ -24,13 +24,14 @@ carried=${3:-carry_state}
 seeds=${4:-0}
 work=${PASSIVE_WORKDIR:-/tmp/passive_${preset}}
 out=${OUT:?OUT must name the folder whose files come back}
+py=${PYTHON:-python3}  # the interpreter with the project installed
 # One fixed path on every machine: the cache keys hash XLA options that name the directory,
 # so a cache restored elsewhere would miss every entry (seen on the CPU: 7.0 s vs 2.3 s).
 cache=${JAX_COMPILATION_CACHE_DIR:-/tmp/jax_cache_passive}
 export JAX_COMPILATION_CACHE_DIR=$cache
 seglog=/tmp/passive_segment.log  # not under $OUT: only 8 files come back
 if [ -f "$carried/manifest.json" ]; then
-  python3 -m experiments.workdir_archive --mode=unpack --workdir="$work" --archive_dir="$carried" || exit 1
+  "$py" -m experiments.workdir_archive --mode=unpack --workdir="$work" --archive_dir="$carried" || exit 1
 fi
 if [ -f "$carried/jax_cache.tar" ]; then
   mkdir -p "$cache" && tar -xf "$carried/jax_cache.tar" -C "$cache" || echo "jax cache not restored"
@@ -40,7 +41,7 @@ for i in "${!segments[@]}"; do
   budget=${segments[$i]}
   echo "segment $i: budget ${budget} s, $(date -u +%T)" | tee -a "$out/passive.log"
   # The hard stop leaves time to pack: a chunk that runs past the budget is cut, not the archive.
-  timeout -s INT $((budget + 120)) python3 -m experiments.passive --preset="$preset" \
+  timeout -s INT $((budget + 120)) "$py" -m experiments.passive --preset="$preset" \
     --workdir="$work" --seeds="$seeds" --time_budget_s="$budget" 2>&1 \
     | grep -v "Failed to import warp" | tee "$seglog"
   status=${PIPESTATUS[0]}
@@ -48,8 +49,8 @@ for i in "${!segments[@]}"; do
   echo "passive exit status $status" | tee -a "$out/passive.log"
   # Pack beside the last good archive, then swap, so a kill mid-pack leaves the old one whole.
   rm -rf "$out/state.next"
-  python3 -m experiments.workdir_archive --mode=pack --workdir="$work" --archive_dir="$out/state.next" \
-    || break
+  "$py" -m experiments.workdir_archive --mode=pack --workdir="$work" --archive_dir="$out/state.next" \
+    || { status=2; echo "packing failed: \$OUT/state holds the previous segment"; break; }
   if [ -d "$cache" ] && [ "$(du -sm "$cache" | cut -f1)" -lt 15 ]; then
     tar -cf "$out/state.next/jax_cache.tar" -C "$cache" .
   fi
@@ -57,3 +58,4 @@ for i in "${!segments[@]}"; do
   # Go on only where the run stopped at its budget: finished, failed or killed, it is over.
   [ "$status" -eq 0 ] && grep -q "time budget reached" "$seglog" || break
 done
+exit "$status"  # the last segment's: 0 where it finished or stopped at its budget

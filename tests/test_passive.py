@@ -224,6 +224,7 @@ def test_gpu_call_runner_packs_each_segment_and_carries_the_compile_cache(smoke_
     out = tmp_path / "out"
     out.mkdir()
     env = {**os.environ, "PYTHONPATH": ROOT, "JAX_PLATFORMS": "cpu", "OUT": str(out),
+           "PYTHON": sys.executable,
            "PASSIVE_WORKDIR": str(tmp_path / "work"),
            "JAX_COMPILATION_CACHE_DIR": str(tmp_path / "cache")}  # fmt: skip
     r = subprocess.run(["bash", "experiments/passive_gpu_call.sh", "smoke", "1,600",
