@@ -45,6 +45,7 @@ _T = flags.DEFINE_integer("T", 150, "Episode length (150 = one 3 s grasp at 50 H
 _K = flags.DEFINE_integer("K", None, "Overshooting horizon; default: the preset's (30).")
 _NAIVE_T = flags.DEFINE_integer("naive_T", None, "Cap on T for the naive variant (compile time).")
 _REMAT = flags.DEFINE_bool("remat", None, "Vectorised variant's remat; default: the preset's.")
+_UNROLL = flags.DEFINE_integer("scan_unroll", None, "PreCo scans' unroll; default: the preset's.")
 _VARIANTS = flags.DEFINE_list("variants", ["vectorised", "naive"], "vectorised, naive.")
 _STEPS = flags.DEFINE_integer("steps", 20, "Train steps per timed run.", lower_bound=1)
 _REPEATS = flags.DEFINE_integer("repeats", 3, "Timed runs (best is reported).", lower_bound=1)
@@ -131,6 +132,8 @@ def main(argv):
         overrides["num_overshoot_steps"] = _K.value
     if _REMAT.value is not None:
         overrides["remat"] = _REMAT.value
+    if _UNROLL.value is not None:
+        overrides["scan_unroll"] = _UNROLL.value
     config = get_preset(_PRESET.value, **overrides)
     k, b, t = config.num_overshoot_steps, config.batch_size, _T.value
     t_naive = min(t, _NAIVE_T.value or t)
@@ -139,7 +142,7 @@ def main(argv):
         f"device: {dev.device_kind} ({jax.default_backend()}), jax {jax.__version__}, host cores {os.cpu_count()}"
     )
     print(f"preset {_PRESET.value}: B={b} T={t} (naive T={t_naive}) K={k} D={config.observation_size} "
-          f"A={config.action_size} remat={config.remat}", flush=True)  # fmt: skip
+          f"A={config.action_size} remat={config.remat} scan_unroll={config.scan_unroll}", flush=True)  # fmt: skip
 
     rng = np.random.default_rng(_SEED.value)
     xs_all = rng.standard_normal((b, t, config.observation_size)).astype(np.float32)
@@ -161,7 +164,7 @@ def main(argv):
     naive_loss = naive_overshoot_loss(naive_preco, k)
     result = {"device": dev.device_kind, "backend": jax.default_backend(), "jax": jax.__version__,
               "preset": _PRESET.value, "batch": b, "T": t, "naive_T": t_naive, "K": k,
-              "remat_vectorised": config.remat, "num_params": n_params, "steps_per_run": _STEPS.value,
+              "remat_vectorised": config.remat, "scan_unroll": config.scan_unroll, "num_params": n_params, "steps_per_run": _STEPS.value,
               "repeats": _REPEATS.value, "rows": []}  # fmt: skip
     if _CHECK.value and "naive" in _VARIANTS.value:
         xs, us = jnp.asarray(xs_all[:, :t_naive]), jnp.asarray(us_all[:, :t_naive])

@@ -36,6 +36,10 @@ _PRESET = flags.DEFINE_enum(
 _WORKDIR = flags.DEFINE_string("workdir", None, "output directory (created; resumed if present)")
 _SEEDS = flags.DEFINE_string("seeds", "0", "comma-separated seeds, e.g. 0,1,2")
 _BUDGET = flags.DEFINE_float("time_budget_s", 0.0, "stop after the chunk crossing this (0: none)")
+_UNROLL = flags.DEFINE_integer(
+    "scan_unroll", 1, "PreCo scan steps per loop iteration: speed only, a run may resume under "
+    "another value", lower_bound=1,
+)  # fmt: skip
 _RENDER = flags.DEFINE_bool(
     "render",
     False,
@@ -179,7 +183,8 @@ def _append_json_list(path: str, item: dict) -> None:
     write_json(path, [*items, item])
 
 
-def run_seed(preset: Preset, root: str, seed: int, deadline: float | None, log=print) -> dict:
+def run_seed(preset: Preset, root: str, seed: int, deadline: float | None, log=print,
+             scan_unroll: int = 1) -> dict:  # fmt: skip
     """Runs (or resumes) every stage for one seed in ``root``; returns the stage records."""
     import jax
     import numpy as np
@@ -236,7 +241,7 @@ def run_seed(preset: Preset, root: str, seed: int, deadline: float | None, log=p
                            "original": want}  # fmt: skip
     ds = data.load(data_path)
     train_ds, test_ds = data.split(ds, preset.test_fraction, seed)
-    config = get_preset(preset.preco_base, **preset.preco)
+    config = get_preset(preset.preco_base, **preset.preco, scan_unroll=scan_unroll)
     preco = make_preco(config)
     preco_dir = os.path.join(root, "preco")
     if recollected is not None:
@@ -378,8 +383,12 @@ def parse_seeds(text: str) -> list[int]:
     return seeds
 
 
-def run(preset_name: str, workdir: str, seeds, time_budget_s: float = 0.0, log=print) -> dict:
-    """The whole experiment; returns the metrics written to ``workdir/metrics.json``."""
+def run(preset_name: str, workdir: str, seeds, time_budget_s: float = 0.0, log=print,
+        scan_unroll: int = 1) -> dict:  # fmt: skip
+    """The whole experiment; returns the metrics written to ``workdir/metrics.json``.
+
+    ``scan_unroll`` (PreCoConfig's) changes the speed, not the results.
+    """
     preset = PRESETS[preset_name]
     os.makedirs(workdir, exist_ok=True)
     cfg_path = os.path.join(workdir, "experiment.json")
@@ -392,7 +401,8 @@ def run(preset_name: str, workdir: str, seeds, time_budget_s: float = 0.0, log=p
     t0 = time.time()
     for s in seeds:
         log(f"=== seed {s} ===")
-        records[s] = run_seed(preset, os.path.join(workdir, f"seed_{s}"), s, deadline, log)
+        records[s] = run_seed(preset, os.path.join(workdir, f"seed_{s}"), s, deadline, log,
+                              scan_unroll)  # fmt: skip
     metrics = write_outputs(workdir, preset_name, preset, seeds, records)
     log(f"total {time.time() - t0:.1f} s; report: {os.path.join(workdir, 'report.md')}")
     for s in seeds:
@@ -435,7 +445,8 @@ def main(argv) -> None:
             raise ValueError("--time_budget_s must be >= 0")
         seeds = parse_seeds(_SEEDS.value)
         log = lambda m: print(m, flush=True)  # noqa: E731
-        run(_PRESET.value, _WORKDIR.value, seeds, _BUDGET.value, log=log)
+        run(_PRESET.value, _WORKDIR.value, seeds, _BUDGET.value, log=log,
+            scan_unroll=_UNROLL.value)  # fmt: skip
         if _RENDER.value:
             try:
                 render_first_test_episode(_PRESET.value, _WORKDIR.value, seeds[0], log)

@@ -15,6 +15,7 @@
 # CARRIED_DIR (default carry_state/) holds the previous call's $OUT/state, copied back and
 # named in `carry`; it is absent on the first call. SEEDS (default 0) is passive's --seeds:
 # seeds can be added to a carried run later; finished seeds are skipped without their data.
+# SCAN_UNROLL (default 1) is passed as --scan_unroll: speed only, safe to change mid-run.
 # The dataset is not carried: passive.py re-collects it and checks it against the first
 # collection.
 set -uo pipefail
@@ -42,7 +43,8 @@ for i in "${!segments[@]}"; do
   echo "segment $i: budget ${budget} s, $(date -u +%T)" | tee -a "$out/passive.log"
   # The hard stop leaves time to pack: a chunk that runs past the budget is cut, not the archive.
   timeout -s INT $((budget + 120)) "$py" -m experiments.passive --preset="$preset" \
-    --workdir="$work" --seeds="$seeds" --time_budget_s="$budget" 2>&1 \
+    --workdir="$work" --seeds="$seeds" --time_budget_s="$budget" \
+    --scan_unroll="${SCAN_UNROLL:-1}" 2>&1 \
     | grep -v "Failed to import warp" | tee "$seglog"
   status=${PIPESTATUS[0]}
   cat "$seglog" >> "$out/passive.log"

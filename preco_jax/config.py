@@ -22,6 +22,11 @@ from typing import Any
 _ACTIVATIONS = ("relu", "elu", "tanh", "gelu", "swish")
 
 
+# Fields that change how fast a run goes, never what it computes: resuming a run under other
+# values of these is allowed (train.py leaves them out of the run's identity).
+EXECUTION_FIELDS = ("scan_unroll",)
+
+
 class ConfigError(ValueError):
     """A configuration value is invalid; the message names the field."""
 
@@ -59,6 +64,10 @@ class PreCoConfig:
     batch_size: int = 16
     grad_clip_norm: float | None = 10.0  # global-norm clip; None disables
     remat: bool = True  # jax.checkpoint each overshoot step (bounds memory by T*K*S)
+    # Time steps per iteration of the PreCo scans (filter, rollout, overshoot). Speed only:
+    # the math is the same, so it is not part of a run's identity (EXECUTION_FIELDS). On a
+    # GPU each scan iteration pays a fixed launch and loop cost that unrolling amortises.
+    scan_unroll: int = 1
     test_fraction: float = 0.1
     eval_batch_size: int = 64
 
@@ -71,6 +80,8 @@ class PreCoConfig:
                 raise ConfigError(f"{f.name} must be an int >= 1, got {v!r}")
         if self.likelihood_num_components < 1:
             raise ConfigError("likelihood_num_components must be >= 1")
+        if not isinstance(self.scan_unroll, int) or self.scan_unroll < 1:
+            raise ConfigError(f"scan_unroll must be an int >= 1, got {self.scan_unroll!r}")
         if self.num_overshoot_steps < 1:
             raise ConfigError("num_overshoot_steps must be >= 1")
         if not self.adam_learning_rate > 0:

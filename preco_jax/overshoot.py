@@ -90,7 +90,9 @@ def make_overshoot(preco: PreCo, num_overshoot_steps: int | None = None) -> Over
     step = jax.checkpoint(_horizon_step) if config.remat else _horizon_step
 
     def _one_start(params, h_c, us_k, xs_k):
-        _, nll = jax.lax.scan(lambda h, inp: step(params, h, inp), h_c, (us_k, xs_k))
+        _, nll = jax.lax.scan(
+            lambda h, inp: step(params, h, inp), h_c, (us_k, xs_k), unroll=config.scan_unroll
+        )
         return nll
 
     def sequence_nll(params: Params, xs: jax.Array, us: jax.Array) -> SequenceNLL:

@@ -211,7 +211,9 @@ def make_preco(config: PreCoConfig) -> PreCo:
         chex.assert_shape(xs, (None, d))
         chex.assert_shape(us, (xs.shape[0], a))
         step = functools.partial(filter_step, params)
-        _, (h_c, h_p) = jax.lax.scan(step, initial_state(params), (xs, us))
+        _, (h_c, h_p) = jax.lax.scan(
+            step, initial_state(params), (xs, us), unroll=config.scan_unroll
+        )
         return h_c, h_p
 
     def rollout_step(params, h, u):
@@ -223,7 +225,9 @@ def make_preco(config: PreCoConfig) -> PreCo:
         """Open-loop prediction: ``h [S]``, ``us [k, A]`` -> ``[k, S]`` (entry i after us[i])."""
         chex.assert_shape(h, (s_size,))
         chex.assert_shape(us, (None, a))
-        _, hs_ = jax.lax.scan(functools.partial(rollout_step, params), h, us)
+        _, hs_ = jax.lax.scan(
+            functools.partial(rollout_step, params), h, us, unroll=config.scan_unroll
+        )
         return hs_
 
     return PreCo(

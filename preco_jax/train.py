@@ -43,7 +43,7 @@ import optax
 from preco_jax import data as data_lib
 from preco_jax import model_eval, sharding
 from preco_jax.checkpoint import make_checkpointer
-from preco_jax.config import PreCoConfig
+from preco_jax.config import EXECUTION_FIELDS, PreCoConfig
 from preco_jax.overshoot import make_overshoot
 from preco_jax.preco import compute_normalizer, make_preco
 
@@ -268,7 +268,11 @@ def train(
     _check_run_file(
         workdir,
         {
-            "config": json.loads(config.to_json()),
+            "config": {
+                k: v
+                for k, v in json.loads(config.to_json()).items()
+                if k not in EXECUTION_FIELDS
+            },
             "seed": seed,
             **data_ids(train_ds, test_ds),
         },

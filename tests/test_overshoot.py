@@ -140,3 +140,20 @@ def test_gradients_match_finite_differences_in_float64():
         jax.test_util.check_grads(
             loss, (net, xs64, us64), order=1, modes=["rev"], atol=1e-6, rtol=1e-6, eps=1e-6
         )
+
+
+def test_scan_unroll_changes_nothing_but_speed(setup):
+    """Unrolled scans (filter, rollout, overshoot) give the same loss, gradients and rollout;
+    3 does not divide T = 5 or K = 3 + 4, so the remainder iterations are exercised too."""
+    preco, params, xs, us = setup
+    unrolled = make_preco(dataclasses.replace(preco.config, scan_unroll=3))
+    out = []
+    for p in (preco, unrolled):
+        f = jax.jit(jax.value_and_grad(make_overshoot(p, 7).loss, has_aux=True))
+        (loss, _), grads = f(params, xs, us)
+        roll = jax.jit(p.rollout)(params, p.filter(params, xs[0], us[0])[0][0], us[0])
+        out.append((loss, grads, roll))
+    (l1, g1, r1), (l2, g2, r2) = out
+    np.testing.assert_allclose(l1, l2, rtol=1e-6)
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-7), g1, g2)
+    np.testing.assert_allclose(r1, r2, rtol=1e-5, atol=1e-6)
