@@ -269,9 +269,7 @@ def train(
         workdir,
         {
             "config": {
-                k: v
-                for k, v in json.loads(config.to_json()).items()
-                if k not in EXECUTION_FIELDS
+                k: v for k, v in json.loads(config.to_json()).items() if k not in EXECUTION_FIELDS
             },
             "seed": seed,
             **data_ids(train_ds, test_ds),
