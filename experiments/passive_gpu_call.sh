@@ -16,6 +16,7 @@
 # named in `carry`; it is absent on the first call. SEEDS (default 0) is passive's --seeds:
 # seeds can be added to a carried run later; finished seeds are skipped without their data.
 # SCAN_UNROLL (default 1) is passed as --scan_unroll: speed only, safe to change mid-run.
+# PARALLEL=1 with several SEEDS runs one process per seed at once (see below).
 # The dataset is not carried: passive.py re-collects it and checks it against the first
 # collection.
 set -uo pipefail
@@ -38,16 +39,50 @@ if [ -f "$carried/jax_cache.tar" ]; then
   mkdir -p "$cache" && tar -xf "$carried/jax_cache.tar" -C "$cache" || echo "jax cache not restored"
 fi
 IFS=',' read -ra segments <<< "$budgets"
+IFS=',' read -ra seedlist <<< "$seeds"
+# PARALLEL=1 runs each seed in its own process, side by side on the one GPU: a step of the
+# paper's small model leaves the GPU mostly idle (launch and loop latency), so seeds overlap.
+parallel=${PARALLEL:-0}
+[ "${#seedlist[@]}" -gt 1 ] || parallel=0
+run_passive() {  # SEEDS BUDGET: one passive process (its status is the pipeline's first)
+  timeout -s INT $(($2 + 120)) "$py" -m experiments.passive --preset="$preset" \
+    --workdir="$work" --seeds="$1" --time_budget_s="$2" \
+    --scan_unroll="${SCAN_UNROLL:-1}" 2>&1
+}
 for i in "${!segments[@]}"; do
   budget=${segments[$i]}
   echo "segment $i: budget ${budget} s, $(date -u +%T)" | tee -a "$out/passive.log"
-  # The hard stop leaves time to pack: a chunk that runs past the budget is cut, not the archive.
-  timeout -s INT $((budget + 120)) "$py" -m experiments.passive --preset="$preset" \
-    --workdir="$work" --seeds="$seeds" --time_budget_s="$budget" \
-    --scan_unroll="${SCAN_UNROLL:-1}" 2>&1 \
-    | grep -v "Failed to import warp" | tee "$seglog"
-  status=${PIPESTATUS[0]}
-  cat "$seglog" >> "$out/passive.log"
+  # The hard stop (budget + 120 s) leaves time to pack: a chunk running past the budget is
+  # cut, not the archive.
+  status=0
+  if [ "$parallel" = 1 ]; then
+    pids=()
+    for s in "${seedlist[@]}"; do
+      # Each process would otherwise take 75% of the GPU's memory.
+      XLA_PYTHON_CLIENT_MEM_FRACTION=$(awk "BEGIN{print 0.9/${#seedlist[@]}}") \
+        run_passive "$s" "$budget" > "$seglog.$s" &
+      pids+=($!)
+    done
+    for j in "${!pids[@]}"; do
+      wait "${pids[$j]}"; st=$?
+      [ "$st" -gt "$status" ] && status=$st
+      s=${seedlist[$j]}
+      grep -v "Failed to import warp" "$seglog.$s" | sed "s/^/[seed $s] /" | tee -a "$out/passive.log"
+      echo "[seed $s] passive exit status $st" | tee -a "$out/passive.log"
+    done
+    cat "${seedlist[@]/#/$seglog.}" > "$seglog"
+  else
+    run_passive "$seeds" "$budget" | grep -v "Failed to import warp" | tee "$seglog"
+    status=${PIPESTATUS[0]}
+    cat "$seglog" >> "$out/passive.log"
+  fi
+  # A parallel run ends with one pass over every seed (all finished: it only writes the
+  # report across seeds).
+  if [ "$parallel" = 1 ] && [ "$status" -eq 0 ] && ! grep -q "time budget reached" "$seglog"; then
+    run_passive "$seeds" 0 | grep -v "Failed to import warp" | tee "$seglog"
+    status=${PIPESTATUS[0]}
+    cat "$seglog" >> "$out/passive.log"
+  fi
   echo "passive exit status $status" | tee -a "$out/passive.log"
   # Pack beside the last good archive, then swap, so a kill mid-pack leaves the old one whole.
   rm -rf "$out/state.next"

@@ -9,7 +9,7 @@ import os
 
 
 def write_json(path: str, obj) -> None:
-    tmp = path + ".tmp"
+    tmp = f"{path}.{os.getpid()}.tmp"  # per process: seeds may run side by side in one workdir
     with open(tmp, "w") as f:
         json.dump(obj, f, indent=1, sort_keys=True)
     os.replace(tmp, path)
