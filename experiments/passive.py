@@ -282,7 +282,7 @@ def run_seed(preset: Preset, root: str, seed: int, deadline: float | None, log=p
 
     probe_cfg = diagnostics.ProbeConfig(
         hidden_size=preset.probe_hidden, batch_size=preset.probe_batch,
-        learning_rate=preset.probe_lr,
+        learning_rate=preset.probe_lr, scan_unroll=scan_unroll,
     )  # fmt: skip
     nz = compute_normalizer(train_ds.observations, train_ds.actions)
     size = np.asarray(train_ds.labels["size"], np.float64)

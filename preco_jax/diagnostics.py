@@ -55,6 +55,7 @@ class ProbeConfig:
     size_weight: float = 1.0
     yaw_weight: float = 1.0
     no_yaw_class: int = 1  # the cylinder: yaw is a symmetry
+    scan_unroll: int = 1  # LSTM time steps per scan iteration: speed only (see PreCoConfig)
 
 
 class Probe(NamedTuple):
@@ -85,6 +86,7 @@ class _Head(nn.Module):
 
 class _Lstm(nn.Module):
     hidden_size: int
+    unroll: int = 1
 
     @nn.compact
     def __call__(self, xs):
@@ -93,6 +95,7 @@ class _Lstm(nn.Module):
             lambda c, carry, x: c(carry, x),
             variable_broadcast="params",
             split_rngs={"params": False},
+            unroll=self.unroll,
         )
         carry = cell.initialize_carry(jax.random.PRNGKey(0), xs[:1].shape)
         carry = jax.tree.map(lambda a: a[0], carry)
@@ -107,7 +110,7 @@ def make_probe(kind: str, config: ProbeConfig, preco: PreCo | None = None) -> Pr
     if kind == "diagnostic" and preco is None:
         raise ValueError("the diagnostic probe needs a PreCo model")
     head = _Head(config.hidden_size, config.head_depth, config.num_classes)
-    lstm = _Lstm(config.hidden_size)
+    lstm = _Lstm(config.hidden_size, config.scan_unroll)
 
     def features(frozen, trainable, xs, us):
         frozen = jax.tree.map(jax.lax.stop_gradient, frozen)
