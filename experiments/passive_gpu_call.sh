@@ -44,6 +44,7 @@ IFS=',' read -ra seedlist <<< "$seeds"
 # paper's small model leaves the GPU mostly idle (launch and loop latency), so seeds overlap.
 parallel=${PARALLEL:-0}
 [ "${#seedlist[@]}" -gt 1 ] || parallel=0
+quiet() { grep -v "Failed to import warp"; }  # MJX's optional backend, absent here
 run_passive() {  # SEEDS BUDGET: one passive process (its status is the pipeline's first)
   timeout -s INT $(($2 + 120)) "$py" -m experiments.passive --preset="$preset" \
     --workdir="$work" --seeds="$1" --time_budget_s="$2" \
@@ -67,19 +68,19 @@ for i in "${!segments[@]}"; do
       wait "${pids[$j]}"; st=$?
       [ "$st" -gt "$status" ] && status=$st
       s=${seedlist[$j]}
-      grep -v "Failed to import warp" "$seglog.$s" | sed "s/^/[seed $s] /" | tee -a "$out/passive.log"
+      quiet < "$seglog.$s" | sed "s/^/[seed $s] /" | tee -a "$out/passive.log"
       echo "[seed $s] passive exit status $st" | tee -a "$out/passive.log"
     done
     cat "${seedlist[@]/#/$seglog.}" > "$seglog"
   else
-    run_passive "$seeds" "$budget" | grep -v "Failed to import warp" | tee "$seglog"
+    run_passive "$seeds" "$budget" | quiet | tee "$seglog"
     status=${PIPESTATUS[0]}
     cat "$seglog" >> "$out/passive.log"
   fi
   # A parallel run ends with one pass over every seed (all finished: it only writes the
   # report across seeds).
   if [ "$parallel" = 1 ] && [ "$status" -eq 0 ] && ! grep -q "time budget reached" "$seglog"; then
-    run_passive "$seeds" 0 | grep -v "Failed to import warp" | tee "$seglog"
+    run_passive "$seeds" 0 | quiet | tee "$seglog"
     status=${PIPESTATUS[0]}
     cat "$seglog" >> "$out/passive.log"
   fi
