@@ -1,5 +1,6 @@
 """Training: learning, bitwise resume, NaN stop, corrupt checkpoints, bad input, evaluation."""
 
+import dataclasses
 import glob
 import json
 import os
@@ -25,10 +26,10 @@ def splits():
     return data.split(ds, 0.1, seed=0)
 
 
-def _run(splits, workdir, num_steps, **kw):
+def _run(splits, workdir, num_steps, config=CFG, **kw):
     train_ds, test_ds = splits
     kw = {"checkpoint_every": 2, "eval_every": 4, "log_every": 2, "log": lambda s: None, **kw}
-    return train(CFG, train_ds, test_ds, str(workdir), num_steps=num_steps, seed=5, **kw)
+    return train(config, train_ds, test_ds, str(workdir), num_steps=num_steps, seed=5, **kw)
 
 
 def _metrics(workdir):
@@ -109,20 +110,15 @@ def test_resume_reproduces_uninterrupted_params_bitwise(splits, uninterrupted, t
 def test_resume_under_another_scan_unroll_is_the_same_run(splits, uninterrupted, tmp_path):
     """scan_unroll is speed only: a run resumes under another value, and a model field
     changed the same way is still refused."""
-    import dataclasses
-
-    ref_dir, ref = uninterrupted
-    train_ds, test_ds = splits
+    _, ref = uninterrupted
     _run(splits, tmp_path, 4)
-    kw = {"checkpoint_every": 2, "eval_every": 4, "log_every": 2, "log": lambda s: None}
-    fast = dataclasses.replace(CFG, scan_unroll=4)
-    resumed = train(fast, train_ds, test_ds, str(tmp_path), num_steps=8, seed=5, **kw)
+    resumed = _run(splits, tmp_path, 8, config=dataclasses.replace(CFG, scan_unroll=4))
     assert resumed.step == 8
     for x, y in zip(jax.tree.leaves(resumed.params), jax.tree.leaves(ref.params), strict=True):
         np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-4, atol=1e-6)
     wider = dataclasses.replace(CFG, preco_hidden_size=CFG.preco_hidden_size + 1)
     with pytest.raises(TrainingError, match="preco_hidden_size"):
-        train(wider, train_ds, test_ds, str(tmp_path), num_steps=10, seed=5, **kw)
+        _run(splits, tmp_path, 10, config=wider)
 
 
 def test_data_order_is_a_seeded_permutation_per_epoch():
