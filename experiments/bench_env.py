@@ -40,7 +40,7 @@ def main(argv):
 
     import envs
     from envs.mujoco_backend import MujocoBackend
-    from preco_jax import collect, policies
+    from preco_jax.collection import collect, policies, rollout
 
     device = jax.devices()[0]
     print(
@@ -56,12 +56,12 @@ def main(argv):
         for b in map(int, batches):
             targets, acts = collect.draw_episodes(env, policy, 0, 0, b, _STEPS.value + 1)
             t0 = time.perf_counter()
-            jax.block_until_ready(collect._mjx_rollout_jit(env, targets, acts))
+            jax.block_until_ready(rollout.mjx_rollout_jit(env, targets, acts))
             compile_s = time.perf_counter() - t0
             best = float("inf")
             for _ in range(_REPEATS.value):
                 t0 = time.perf_counter()
-                jax.block_until_ready(collect._mjx_rollout_jit(env, targets, acts))
+                jax.block_until_ready(rollout.mjx_rollout_jit(env, targets, acts))
                 best = min(best, time.perf_counter() - t0)
             ctrl = b * _STEPS.value / best
             rows.append({"backend": "mjx", "device": device.device_kind, "shapes": shape_set, "batch": b,

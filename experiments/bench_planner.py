@@ -41,10 +41,10 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 from absl import app, flags  # noqa: E402
 
-from preco_jax import objectives  # noqa: E402
 from preco_jax.config import get_preset  # noqa: E402
-from preco_jax.planner import PlannerConfig, make_planner  # noqa: E402
-from preco_jax.preco import make_preco  # noqa: E402
+from preco_jax.control import objectives  # noqa: E402
+from preco_jax.control.planner import PlannerConfig, make_planner  # noqa: E402
+from preco_jax.model.preco import make_preco  # noqa: E402
 
 _BATCHES = flags.DEFINE_list("batches", ["1", "64", "1024"], "Batch sizes (environments).")
 _HORIZON = flags.DEFINE_integer("horizon", 100, "Planning horizon T.")
@@ -251,7 +251,7 @@ def _make_torch_plan(torch, step_cost, config, device, variant):
             total_cost = compile_(total_cost)
 
     def plan(h, u_init, u_prev):
-        """Same algorithm as preco_jax.planner (reset Adam each replan); returns
+        """Same algorithm as preco_jax.control.planner (reset Adam each replan); returns
         (controls [B, T, A], objective [iterations + 1, B])."""
         with torch.no_grad():
             u = project(u_init, u_prev).clone()

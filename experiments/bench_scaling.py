@@ -9,12 +9,12 @@ For each N in ``--devices`` (default: 1, 2, 4, ... and the local device count), 
 mesh of the first N local devices (``sharding.data_mesh``), with the work per device fixed
 (weak scaling):
 
-  env    MJX rollout of the hand (``collect.mjx_rollout``, episodes split over the mesh):
+  env    MJX rollout of the hand (``rollout.mjx_rollout``, episodes split over the mesh):
          ``--per_device_batch`` episodes per device, ``--steps`` control steps of the grasp
          policy's actions; physics steps/s = episodes x control steps x substeps / time, as
          in ``bench_env`` (``--shapes``: its ``all`` union model or the ``box``-only one).
          One compile, then the best of ``--repeats`` runs.
-  train  ``sharding.make_sharded_train_step`` for ``--preset`` on random data (as
+  train  ``train.make_sharded_train_step`` for ``--preset`` on random data (as
          ``bench_train``): ``--per_device_train_batch`` sequences of ``--T`` steps per
          device; ``.lower().compile()`` time, ``--warmup`` untimed steps, then the best of
          ``--repeats`` runs of ``--train_steps`` steps; sequences/s = batch x steps/s.
@@ -73,7 +73,8 @@ def _env_row(mesh, n: int) -> dict:
     from jax.sharding import PartitionSpec as P
 
     import envs
-    from preco_jax import collect, policies, sharding
+    from preco_jax import sharding
+    from preco_jax.collection import collect, policies, rollout
 
     classes = {"all": (0, 1, 2), "box": (0,)}[_SHAPES.value]
     env = envs.make("mpl_hand", shape_classes=classes)
@@ -82,7 +83,7 @@ def _env_row(mesh, n: int) -> dict:
     targets, acts = collect.draw_episodes(env, policy, 0, 0, b, steps + 1)
     batch = NamedSharding(mesh, P(sharding.AXIS))
     rollout = jax.jit(
-        functools.partial(collect.mjx_rollout, env), in_shardings=batch, out_shardings=batch
+        functools.partial(rollout.mjx_rollout, env), in_shardings=batch, out_shardings=batch
     )
     targets, acts = sharding.shard_batch((targets, acts), mesh)
     t0 = time.perf_counter()
@@ -107,8 +108,9 @@ def _train_row(mesh, n: int) -> dict:
 
     from preco_jax import sharding
     from preco_jax.config import get_preset
-    from preco_jax.preco import compute_normalizer, make_preco
-    from preco_jax.train import TrainState, make_optimizer
+    from preco_jax.model.preco import compute_normalizer, make_preco
+    from preco_jax.training import train
+    from preco_jax.training.train import TrainState, make_optimizer
 
     b = n * _PER_DEVICE_TRAIN.value
     config = get_preset(_PRESET.value, batch_size=b)
@@ -122,7 +124,7 @@ def _train_row(mesh, n: int) -> dict:
     state = sharding.replicate(state, mesh)
     xs, us = sharding.shard_batch((xs, us), mesh)
     t0 = time.perf_counter()
-    step = sharding.make_sharded_train_step(config, mesh).lower(state, xs, us).compile()
+    step = train.make_sharded_train_step(config, mesh).lower(state, xs, us).compile()
     compile_s = time.perf_counter() - t0
     sps, state, out = bench_common.time_train_steps(
         step, state, xs, us, _WARMUP.value, _REPEATS.value, _TRAIN_STEPS.value

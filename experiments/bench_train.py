@@ -9,7 +9,7 @@ global-norm clip -> Adam, on a batch of ``--batch`` episodes of ``--T`` steps, f
 Both variants compute the same loss: mean NLL over every valid (start s, horizon k) pair plus
 the x_0 prior term.
 
-  vectorised  ``preco_jax.train.make_train_step``: filter once, then all T starts at once
+  vectorised  ``preco_jax.training.train.make_train_step``: filter once, then all T starts at once
               (``vmap`` over starts of one ``lax.scan`` over the K horizons), padded and
               masked; each horizon step ``jax.checkpoint``ed if the preset's ``remat``.
   naive       what one would write first: filter once, then a Python ``for`` loop over the
@@ -56,7 +56,7 @@ _OUT = flags.DEFINE_string("out", None, "Write the results as JSON here.")
 
 
 def _make_step(loss_fn, optimizer):
-    """The same step as ``preco_jax.train.make_train_step``, around another loss."""
+    """The same step as ``preco_jax.training.train.make_train_step``, around another loss."""
     import jax
     import optax
 
@@ -123,9 +123,9 @@ def main(argv):
     import numpy as np
 
     from preco_jax.config import get_preset
-    from preco_jax.overshoot import make_overshoot, naive_overshoot_loss
-    from preco_jax.preco import compute_normalizer, make_preco
-    from preco_jax.train import TrainState, make_optimizer, make_train_step
+    from preco_jax.model.overshoot import make_overshoot, naive_overshoot_loss
+    from preco_jax.model.preco import compute_normalizer, make_preco
+    from preco_jax.training.train import TrainState, make_optimizer, make_train_step
 
     overrides = {"batch_size": _BATCH.value}
     if _K.value is not None:

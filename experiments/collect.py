@@ -52,7 +52,8 @@ def main(argv):
     import numpy as np
 
     import envs
-    from preco_jax import collect, sharding
+    from preco_jax import sharding
+    from preco_jax.collection import collect
 
     if _MERGE.value:
         collect.merge_process_files(_OUT.value, _MERGE.value)

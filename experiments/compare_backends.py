@@ -27,14 +27,14 @@ def main(argv):
 
     import envs
     from envs.mujoco_backend import MujocoBackend
-    from preco_jax import collect, policies
+    from preco_jax.collection import collect, policies, rollout
 
     env = envs.make("mpl_hand")
     n, t = _EPISODES.value, _STEPS.value
     policy = policies.make_policy("grasp", env, t)
     targets, acts = collect.draw_episodes(env, policy, _SEED.value, 0, n, t)
     classes = collect.episode_shape_classes(env, 0, n)
-    obs_mjx, con_mjx = collect.mjx_rollout_by_shape(env, targets, acts, classes)
+    obs_mjx, con_mjx = rollout.mjx_rollout_by_shape(env, targets, acts, classes)
     obs_c, con_c = MujocoBackend(env).rollout(targets, np.asarray(acts))
     first = int(np.argmax(con_c.any(0))) if con_c.any() else t
     print(f"MJX dtype {'float64' if _X64.value else 'float32'}; first contact at step {first}; "

@@ -2,7 +2,7 @@
 
   python -m experiments.grasp_quality --data=runs/grasp.npz
 
-Prints ``preco_jax.grasp_quality.grasp_quality`` as JSON.
+Prints ``preco_jax.collection.grasp_quality.grasp_quality`` as JSON.
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ _OUT = flags.DEFINE_string("out", None, "Also write the JSON here.")
 def main(argv):
     del argv
     from preco_jax import data
-    from preco_jax.grasp_quality import grasp_quality
+    from preco_jax.collection.grasp_quality import grasp_quality
 
     text = json.dumps(grasp_quality(data.load(_DATA.value), _MIN_DIGITS.value), indent=1)
     print(text)

@@ -28,7 +28,7 @@ import time
 from absl import app, flags
 
 from experiments import distributed_flags
-from experiments.passive_report import fmt, read_json, write_json, write_outputs
+from preco_jax.passive.report import fmt, read_json, write_json, write_outputs
 
 _PRESET = flags.DEFINE_enum(
     "preset", "tiny", ["smoke", "tiny", "medium", "paper"], "experiment size"
@@ -190,11 +190,14 @@ def run_seed(preset: Preset, root: str, seed: int, deadline: float | None, log=p
     import numpy as np
 
     import envs
-    from preco_jax import collect, data, diagnostics, evaluation
-    from preco_jax.checkpoint import make_checkpointer
+    from preco_jax import data
+    from preco_jax.collection import collect
     from preco_jax.config import get_preset
-    from preco_jax.preco import compute_normalizer, make_preco
-    from preco_jax.train import data_ids, train
+    from preco_jax.diagnostics import evaluation
+    from preco_jax.diagnostics import probes as diagnostics
+    from preco_jax.model.preco import compute_normalizer, make_preco
+    from preco_jax.training.checkpoint import make_checkpointer
+    from preco_jax.training.train import data_ids, train
 
     os.makedirs(root, exist_ok=True)
     st = _Stages(root, deadline)
@@ -297,7 +300,7 @@ def run_seed(preset: Preset, root: str, seed: int, deadline: float | None, log=p
         return preco_params
 
     def do_eval_preco():
-        from preco_jax import model_eval
+        from preco_jax.training import model_eval
 
         r = model_eval.report(preco, get_preco_params(), train_ds, test_ds,
                               os.path.join(preco_dir, "eval"))  # fmt: skip
@@ -416,7 +419,8 @@ def render_first_test_episode(preset_name: str, workdir: str, seed: int, log=pri
     """Re-simulates seed ``seed``'s first test episode and renders it to
     ``workdir/episode0.gif`` (+ ``episode0_sheet.png``); returns the GIF's path."""
     import envs
-    from preco_jax import collect, data
+    from preco_jax import data
+    from preco_jax.collection import collect
 
     preset = PRESETS[preset_name]
     ds = data.load(os.path.join(workdir, f"seed_{seed}", "data.npz"))

@@ -83,7 +83,7 @@ def _scripted_reference(env, rewards, finite) -> dict:
     import numpy as np
 
     from envs.mpl_hand import fingertip_touch_indices
-    from preco_jax import collect
+    from preco_jax.collection import collect
 
     n, t = rewards.shape
     ref = collect.collect_chunk(env, "grasp", "mujoco", _SEED.value, 0, n, t)
@@ -127,10 +127,11 @@ def _main() -> None:
 
     import envs
     from envs.mpl_hand import fingertip_touch_indices
-    from preco_jax import control, objectives
     from preco_jax import data as data_lib
-    from preco_jax.planner import PlannerConfig, make_planner
-    from preco_jax.preco import make_preco
+    from preco_jax.control import closed_loop as control
+    from preco_jax.control import objectives
+    from preco_jax.control.planner import PlannerConfig, make_planner
+    from preco_jax.model.preco import make_preco
 
     config, params, step = control.load_params(_WORKDIR.value)
     env_kw = {} if _SHAPE.value < 0 else {"shape_classes": (_SHAPE.value,)}
@@ -217,7 +218,7 @@ def _main() -> None:
 
 
 def main(argv) -> None:
-    from preco_jax.checkpoint import CheckpointError
+    from preco_jax.training.checkpoint import CheckpointError
 
     if len(argv) > 1:
         print(f"error: unexpected arguments {' '.join(argv[1:])}", file=sys.stderr)

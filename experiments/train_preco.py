@@ -63,10 +63,11 @@ def _parse_overrides(items: list[str]) -> dict:
 
 def _main(argv) -> None:
     del argv
-    from preco_jax import data, model_eval, synthetic
+    from preco_jax import data, synthetic
     from preco_jax.config import get_preset
-    from preco_jax.preco import make_preco
-    from preco_jax.train import train
+    from preco_jax.model.preco import make_preco
+    from preco_jax.training import model_eval
+    from preco_jax.training.train import train
 
     if _WORKDIR.value is None:
         raise ValueError("--workdir is required")
@@ -135,8 +136,8 @@ def _main(argv) -> None:
 
 def main(argv) -> None:
     distributed_flags.initialize()
-    from preco_jax.checkpoint import CheckpointError
-    from preco_jax.train import NonFiniteError
+    from preco_jax.training.checkpoint import CheckpointError
+    from preco_jax.training.train import NonFiniteError
 
     logging.set_verbosity(logging.WARNING)  # orbax logs every save at INFO
     try:

@@ -8,10 +8,10 @@ Public API of the dynamics model (no MuJoCo needed):
   overshoot   make_overshoot, Overshoot, SequenceNLL
   synthetic   generate_synthetic (a preco_jax.data.Dataset), SyntheticConfig
   train       make_train_step, make_optimizer, TrainingError, NonFiniteError
-              (the loop itself: preco_jax.train.train; the name is the module's)
+              (the loop itself: preco_jax.training.train.train; the name is the module's)
   checkpoint  make_checkpointer, CheckpointError
   model_eval  make_evaluator, fit_baselines, baseline_nll, report
-  planner     PlannerConfig, make_planner, project (objectives: preco_jax.objectives)
+  planner     PlannerConfig, make_planner, project (objectives: preco_jax.control.objectives)
 
 Modules that need MuJoCo (``collect``, ``control``, ``grasp_quality``) and the diagnostics
 (``diagnostics``, ``evaluation``) are imported by name: ``from preco_jax import control``.
@@ -22,24 +22,24 @@ The last three import orbax and matplotlib, so they load on first attribute acce
 import importlib
 
 from preco_jax.config import PRESETS, ConfigError, PreCoConfig, get_preset
-from preco_jax.mdn import Mixture, log_prob, renyi2_entropy
-from preco_jax.overshoot import Overshoot, SequenceNLL, make_overshoot
-from preco_jax.planner import PlannerConfig, make_planner, project
-from preco_jax.preco import PreCo, compute_normalizer, make_preco
+from preco_jax.control.planner import PlannerConfig, make_planner, project
+from preco_jax.model.mdn import Mixture, log_prob, renyi2_entropy
+from preco_jax.model.overshoot import Overshoot, SequenceNLL, make_overshoot
+from preco_jax.model.preco import PreCo, compute_normalizer, make_preco
 from preco_jax.synthetic import SyntheticConfig
 from preco_jax.synthetic import generate as generate_synthetic
 
 _LAZY = {
-    "make_train_step": "preco_jax.train",
-    "make_optimizer": "preco_jax.train",
-    "TrainingError": "preco_jax.train",
-    "NonFiniteError": "preco_jax.train",
-    "make_checkpointer": "preco_jax.checkpoint",
-    "CheckpointError": "preco_jax.checkpoint",
-    "make_evaluator": "preco_jax.model_eval",
-    "fit_baselines": "preco_jax.model_eval",
-    "baseline_nll": "preco_jax.model_eval",
-    "report": "preco_jax.model_eval",
+    "make_train_step": "preco_jax.training.train",
+    "make_optimizer": "preco_jax.training.train",
+    "TrainingError": "preco_jax.training.train",
+    "NonFiniteError": "preco_jax.training.train",
+    "make_checkpointer": "preco_jax.training.checkpoint",
+    "CheckpointError": "preco_jax.training.checkpoint",
+    "make_evaluator": "preco_jax.training.model_eval",
+    "fit_baselines": "preco_jax.training.model_eval",
+    "baseline_nll": "preco_jax.training.model_eval",
+    "report": "preco_jax.training.model_eval",
 }
 
 

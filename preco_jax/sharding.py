@@ -28,17 +28,13 @@ Several hosts (the binaries take ``--coordinator_address``, ``--num_processes``,
 
 from __future__ import annotations
 
-import functools
 import os
-from collections.abc import Callable
 from typing import Any
 
 import jax
 import numpy as np
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
-
-from preco_jax.config import PreCoConfig
 
 AXIS = "data"
 
@@ -49,11 +45,13 @@ def data_mesh(devices: list[jax.Device] | None = None) -> Mesh:
     return Mesh(np.asarray(devices), (AXIS,))
 
 
-def _batch_sharding(mesh: Mesh) -> NamedSharding:
+def batch_sharding(mesh: Mesh) -> NamedSharding:
+    """Leading (batch) axis split over ``"data"``, the rest whole."""
     return NamedSharding(mesh, P(AXIS))
 
 
-def _replicated(mesh: Mesh) -> NamedSharding:
+def replicated(mesh: Mesh) -> NamedSharding:
+    """A full copy on every device of ``mesh``."""
     return NamedSharding(mesh, P())
 
 
@@ -72,7 +70,7 @@ def shard_batch(tree: Any, mesh: Mesh) -> Any:
       ValueError: if the global batch does not divide the mesh's device count.
     """
     n_dev = mesh.devices.size
-    sharding = _batch_sharding(mesh)
+    sharding = batch_sharding(mesh)
     procs = len({d.process_index for d in mesh.devices.flat})
 
     def place(x):
@@ -95,74 +93,7 @@ def replicate(tree: Any, mesh: Mesh) -> Any:
     supplies its own (equal) value: a leaf already on one local device cannot be spread to
     other hosts' devices.
     """
-    return jax.device_put(jax.device_get(tree), _replicated(mesh))
-
-
-@functools.lru_cache(maxsize=8)
-def make_sharded_train_step(config: PreCoConfig, mesh: Mesh | None = None) -> Callable:
-    """``train.make_train_step(config)`` with the batch sharded and the state replicated.
-
-    Returns ``step(state, xs [B,T,D], us [B,T,A]) -> (state, metrics)``; ``state`` and the
-    metrics come back replicated. ``B`` must divide the device count. Inputs not yet placed
-    are placed by the jit (host arrays are fine on one process).
-    """
-    from preco_jax import train  # here, not at the top: train imports this module
-
-    mesh = data_mesh() if mesh is None else mesh
-    rep, batch = _replicated(mesh), _batch_sharding(mesh)
-    donate = () if jax.default_backend() == "cpu" else (0,)
-    return jax.jit(
-        train.make_train_step(config),
-        in_shardings=(rep, batch, batch),
-        out_shardings=(rep, rep),
-        donate_argnums=donate,
-    )
-
-
-@functools.lru_cache(maxsize=8)
-def _sharded_rollout_jit(rollout_fn: Callable, env: Any, mesh: Mesh) -> Callable:
-    batch = _batch_sharding(mesh)
-    return jax.jit(
-        functools.partial(rollout_fn, env), in_shardings=(batch, batch), out_shardings=batch
-    )
-
-
-def sharded_mjx_rollout(
-    env: Any,
-    targets: Any,
-    actions: Any,
-    mesh: Mesh | None = None,
-    rollout_fn: Callable | None = None,
-):
-    """``collect.mjx_rollout`` with the episodes split over ``"data"``; results on the host.
-
-    Any ``N`` works: the episodes are padded to a multiple of the mesh's devices in this
-    process by repeating the last one (a real episode, so the padding cannot go unstable
-    where the data does not), and the padding is dropped from the results.
-
-    Args:
-      env: the hand (static, hashable), e.g. ``env.for_shape(k)``.
-      targets: ``Target`` pytree, leaves ``[N, ...]``; actions ``[N, T, A]``.
-      mesh: from ``data_mesh()`` (default).
-      rollout_fn: ``(env, targets, actions) -> outputs`` vmapped over episodes (default
-        ``collect.mjx_rollout``; tests pass a cheap stand-in).
-
-    Returns:
-      ``rollout_fn``'s outputs as numpy, e.g. ``(obs [N, T, D], contact [N, T])``.
-    """
-    if rollout_fn is None:
-        from preco_jax import collect  # MuJoCo/MJX imports only when rolling out the hand
-
-        rollout_fn = collect.mjx_rollout
-    mesh = data_mesh() if mesh is None else mesh
-    n = np.shape(actions)[0]
-    n_local = sum(d.process_index == jax.process_index() for d in mesh.devices.flat)
-    take = np.minimum(np.arange(n + (-n % n_local)), n - 1)  # 0..n-1, then n-1 repeated
-    targets, actions = jax.tree.map(lambda x: x[take], (targets, actions))
-    targets, actions = shard_batch((targets, actions), mesh)
-    out = _sharded_rollout_jit(rollout_fn, env, mesh)(targets, actions)
-    out = jax.device_get(out)  # multi-host: each process gets its addressable rows only
-    return jax.tree.map(lambda x: x[:n], out)
+    return jax.device_put(jax.device_get(tree), replicated(mesh))
 
 
 def initialize_distributed(

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from preco_jax.config import get_preset
-from preco_jax.overshoot import make_overshoot, naive_overshoot_loss
-from preco_jax.preco import compute_normalizer, make_preco
+from preco_jax.model.overshoot import make_overshoot, naive_overshoot_loss
+from preco_jax.model.preco import compute_normalizer, make_preco
 
 
 @pytest.mark.parametrize("k", [3, 8])  # 8 > T - 1: the deepest horizons have no valid pair

@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 import envs
-from preco_jax import collect, data
+from preco_jax import data
+from preco_jax.collection import collect
 
 
 @pytest.fixture(scope="module")

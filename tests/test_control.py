@@ -15,11 +15,13 @@ import pytest
 import envs
 from envs.mpl_hand import fingertip_touch_indices
 from envs.mujoco_backend import MujocoBackend
-from preco_jax import collect, control, objectives, policies
 from preco_jax import data as data_lib
+from preco_jax.collection import collect, policies
 from preco_jax.config import get_preset
-from preco_jax.planner import PlannerConfig, make_planner, project
-from preco_jax.preco import compute_normalizer, make_preco
+from preco_jax.control import closed_loop as control
+from preco_jax.control import objectives
+from preco_jax.control.planner import PlannerConfig, make_planner, project
+from preco_jax.model.preco import compute_normalizer, make_preco
 
 T, H, ITERS, N = 4, 3, 2, 2
 BOX, SLEW = 1.0, 0.1
@@ -162,8 +164,8 @@ def test_dataset_follows_collection_conventions(setup, tmp_path):
 
 
 def test_load_params_round_trip_and_errors(setup, tmp_path):
-    from preco_jax.checkpoint import make_checkpointer
-    from preco_jax.train import TrainState, make_optimizer
+    from preco_jax.training.checkpoint import make_checkpointer
+    from preco_jax.training.train import TrainState, make_optimizer
 
     model, params = setup["model"], setup["params"]
     with pytest.raises(FileNotFoundError, match="run.json"):

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 
 from preco_jax import data as data_lib
-from preco_jax import diagnostics
 from preco_jax.config import get_preset
-from preco_jax.preco import make_preco
+from preco_jax.diagnostics import probes as diagnostics
+from preco_jax.model.preco import make_preco
 
 N, T, D, A = 12, 8, 5, 2
 

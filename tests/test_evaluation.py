@@ -5,7 +5,7 @@ import os
 
 import numpy as np
 
-from preco_jax import evaluation
+from preco_jax.diagnostics import evaluation
 
 
 def test_bootstrap_ci_covers_known_mean_at_about_nominal_rate():

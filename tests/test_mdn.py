@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from jax.test_util import check_grads
 
-from preco_jax import mdn
+from preco_jax.model import mdn
 
 
 def _random_mixture(seed, shape, k, dtype=np.float64):

@@ -13,8 +13,8 @@ from envs import mpl_hand_model as hm
 from envs.mpl_hand import fingertip_touch_indices
 from envs.mujoco_backend import MujocoBackend
 from envs.target import MODEL_FIELDS, model_fields
-from preco_jax import collect, policies
-from preco_jax.grasp_quality import grasp_quality
+from preco_jax.collection import collect, policies, rollout
+from preco_jax.collection.grasp_quality import grasp_quality
 
 T_MJX = 30  # control steps of the shared MJX rollout: the grasp closes on the target by then
 
@@ -30,7 +30,7 @@ def mjx_vs_c(env):
     n = 3
     policy = policies.make_policy("grasp", env, T_MJX)
     targets, acts = collect.draw_episodes(env, policy, 7, 0, n, T_MJX)
-    obs_mjx, con_mjx = jax.device_get(collect._mjx_rollout_jit(env, targets, acts))
+    obs_mjx, con_mjx = jax.device_get(rollout.mjx_rollout_jit(env, targets, acts))
     obs_c, con_c = MujocoBackend(env).rollout(targets, np.asarray(acts))
     return targets, np.asarray(acts), obs_mjx, con_mjx, obs_c, con_c
 

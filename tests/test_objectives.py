@@ -1,12 +1,12 @@
-"""Tests for preco_jax.objectives: values against brute force, gradients, index selection."""
+"""Tests for preco_jax.control.objectives: values against brute force, gradients, index selection."""
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from preco_jax import objectives
-from preco_jax.mdn import Mixture
-from preco_jax.planner import PlannerConfig, make_planner
+from preco_jax.control import objectives
+from preco_jax.control.planner import PlannerConfig, make_planner
+from preco_jax.model.mdn import Mixture
 
 D, K, S, A = 4, 2, 5, 3
 

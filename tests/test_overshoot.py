@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from preco_jax.config import get_preset
-from preco_jax.overshoot import make_overshoot
-from preco_jax.preco import make_preco
+from preco_jax.model.overshoot import make_overshoot
+from preco_jax.model.preco import make_preco
 
 D, A, T = 3, 2, 5
 

@@ -1,11 +1,11 @@
-"""Tests for preco_jax.planner: projection, projected-Adam shooting, warm start, batching."""
+"""Tests for preco_jax.control.planner: projection, projected-Adam shooting, warm start, batching."""
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from preco_jax.planner import PlannerConfig, make_planner, project
+from preco_jax.control.planner import PlannerConfig, make_planner, project
 
 BOX, SLEW = 1.0, 0.1
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import envs
-from preco_jax import policies
+from preco_jax.collection import policies
 
 
 @pytest.fixture(scope="module")

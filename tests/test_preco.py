@@ -7,9 +7,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from preco_jax import mdn
 from preco_jax.config import ConfigError, PreCoConfig, get_preset
-from preco_jax.preco import compute_normalizer, make_preco
+from preco_jax.model import mdn
+from preco_jax.model.preco import compute_normalizer, make_preco
 
 CFG = get_preset("tiny", observation_size=3, action_size=2, likelihood_num_components=3)
 T = 6

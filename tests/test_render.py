@@ -9,7 +9,7 @@ from PIL import Image
 
 import envs
 from envs import render
-from preco_jax import collect, policies
+from preco_jax.collection import collect, policies
 
 ok, reason = render.gl_available()
 pytestmark = pytest.mark.skipif(not ok, reason=reason)

@@ -10,7 +10,7 @@ By default the MJX hand rollout is NOT run: its two compiles (sharded and plain)
 ``sharded_mjx_rollout`` with a cheap stand-in rollout function (a vmapped linear
 ``lax.scan``), which exercises the same placing, jit and gather code but no physics. Set
 ``PRECO_TEST_MJX_SHARDING=1`` to also compare the real MJX rollout (4 episodes, 6 steps),
-and ``collect.mjx_rollout_by_shape`` on 3 of them (padded to 4).
+and ``rollout.mjx_rollout_by_shape`` on 3 of them (padded to 4).
 """
 
 import dataclasses
@@ -31,8 +31,8 @@ def _initial_state(config, ds):
     import jax
     import jax.numpy as jnp
 
-    from preco_jax import train
-    from preco_jax.preco import compute_normalizer
+    from preco_jax.model.preco import compute_normalizer
+    from preco_jax.training import train
 
     params = train._jitted_init(config)(
         jax.random.PRNGKey(0), compute_normalizer(ds.observations, ds.actions)
@@ -48,7 +48,7 @@ def _initial_state(config, ds):
 
 
 def _standin_rollout(decay, targets, actions):
-    """Stand-in for ``collect.mjx_rollout``: x_{t+1} = decay x_t + u_t from x_0 = target."""
+    """Stand-in for ``rollout.mjx_rollout``: x_{t+1} = decay x_t + u_t from x_0 = target."""
     import jax
 
     def one(x0, us):
@@ -63,7 +63,7 @@ def _standin_rollout(decay, targets, actions):
 
 @dataclasses.dataclass(frozen=True)
 class _FakeHand:
-    """What ``collect.mjx_rollout_by_shape`` uses of the hand, for a stand-in rollout."""
+    """What ``rollout.mjx_rollout_by_shape`` uses of the hand, for a stand-in rollout."""
 
     shape: int = -1
     observation_size: int = 2
@@ -73,7 +73,7 @@ class _FakeHand:
 
 
 def _standin_hand_rollout(env, targets, actions):
-    """Stand-in for ``collect.mjx_rollout``: obs [N, T, 2] depend on the class model used."""
+    """Stand-in for ``rollout.mjx_rollout``: obs [N, T, 2] depend on the class model used."""
     obs = _standin_rollout(0.9, targets, actions) + env.shape
     return obs, obs[..., 0] > 0
 
@@ -84,8 +84,9 @@ def _train_checks():
 
     import jax
 
-    from preco_jax import data, synthetic, train
+    from preco_jax import data, synthetic
     from preco_jax.config import get_preset
+    from preco_jax.training import train
 
     config = get_preset("tiny", batch_size=N_DEV)  # the config _multi_device_checks compiled
     ds = synthetic.generate(synthetic.SyntheticConfig(num_episodes=12, episode_length=12))
@@ -118,20 +119,20 @@ def _train_checks():
 
 
 def _collect_checks():
-    """``collect.mjx_rollout_by_shape`` on 4 devices: sub-batches of 3, 2, 2 episodes are
+    """``rollout.mjx_rollout_by_shape`` on 4 devices: sub-batches of 3, 2, 2 episodes are
     padded to 4, and the output is each episode's own rollout through its class's model."""
-    from preco_jax import collect
+    from preco_jax.collection import rollout
 
     rng = np.random.default_rng(1)
     classes = np.array([0, 1, 2, 0, 1, 2, 0])
     x0 = rng.normal(size=(7, 2)).astype(np.float32)
     u = rng.normal(size=(7, 5, 2)).astype(np.float32)
-    real = collect.mjx_rollout
-    collect.mjx_rollout = _standin_hand_rollout  # the sharded path looks it up per call
+    real = rollout.mjx_rollout
+    rollout.mjx_rollout = _standin_hand_rollout  # the sharded path looks it up per call
     try:
-        obs, con = collect.mjx_rollout_by_shape(_FakeHand(), x0, u, classes)
+        obs, con = rollout.mjx_rollout_by_shape(_FakeHand(), x0, u, classes)
     finally:
-        collect.mjx_rollout = real
+        rollout.mjx_rollout = real
     want = np.concatenate(
         [
             np.asarray(_standin_hand_rollout(_FakeHand(int(k)), x0[i : i + 1], u[i : i + 1])[0])
@@ -147,8 +148,9 @@ def _multi_device_checks():
     import jax
     from jax.sharding import PartitionSpec as P
 
-    from preco_jax import synthetic, train
+    from preco_jax import synthetic
     from preco_jax.config import get_preset
+    from preco_jax.training import train
 
     assert jax.device_count() == N_DEV, jax.devices()
     mesh = sharding.data_mesh()
@@ -162,7 +164,7 @@ def _multi_device_checks():
     assert len({s.device for s in shards}) == N_DEV
     assert all(s.data.shape == (1,) + xs.shape[1:] for s in shards)
 
-    plain, sharded = train.make_train_step(config), sharding.make_sharded_train_step(config, mesh)
+    plain, sharded = train.make_train_step(config), train.make_sharded_train_step(config, mesh)
     s_plain = _initial_state(config, ds)
     s_shard = sharding.replicate(_initial_state(config, ds), mesh)
     for _ in range(3):
@@ -193,10 +195,12 @@ def _multi_device_checks():
     else:
         raise AssertionError("shard_batch accepted a batch of 3 on 4 devices")
 
+    from preco_jax.collection import rollout
+
     rng = np.random.default_rng(0)
     x0 = rng.normal(size=(8, 3)).astype(np.float32)
     u = rng.normal(size=(8, 5, 3)).astype(np.float32)
-    got = sharding.sharded_mjx_rollout(0.9, x0, u, mesh, rollout_fn=_standin_rollout)
+    got = rollout.sharded_mjx_rollout(0.9, x0, u, mesh, rollout_fn=_standin_rollout)
     want = np.asarray(jax.jit(_standin_rollout, static_argnums=0)(0.9, x0, u))
     assert isinstance(got, np.ndarray)
     np.testing.assert_allclose(got, want, rtol=1e-6)
@@ -211,20 +215,20 @@ def _mjx_check(mesh):
     import jax
 
     import envs
-    from preco_jax import collect, policies
+    from preco_jax.collection import collect, policies, rollout
 
     env = envs.make("mpl_hand").for_shape(0)
     targets, acts = collect.draw_episodes(
         env, policies.make_policy("grasp", env, 6), 0, 0, N_DEV, 6
     )
-    obs, con = sharding.sharded_mjx_rollout(env, targets, acts, mesh)
-    obs_1, con_1 = jax.device_get(collect._mjx_rollout_jit(env, targets, acts))
+    obs, con = rollout.sharded_mjx_rollout(env, targets, acts, mesh)
+    obs_1, con_1 = jax.device_get(rollout.mjx_rollout_jit(env, targets, acts))
     np.testing.assert_allclose(obs, obs_1, rtol=1e-4, atol=1e-4)
     np.testing.assert_array_equal(con, con_1)
     # The collection path: 3 episodes padded to 4 (same shapes, so no new compile).
     first3 = jax.tree.map(lambda x: x[:3], targets)
     classes = collect.episode_shape_classes(env, 0, 3)
-    obs_3, con_3 = collect.mjx_rollout_by_shape(env, first3, acts[:3], classes)
+    obs_3, con_3 = rollout.mjx_rollout_by_shape(env, first3, acts[:3], classes)
     np.testing.assert_allclose(obs_3, obs_1[:3], rtol=1e-4, atol=1e-4)
     np.testing.assert_array_equal(con_3, con_1[:3])
     print("MJX OK")
@@ -265,7 +269,8 @@ def test_process_shard_rejects_bad_index():
 
 def test_process_shares_of_a_collection_merge_into_the_one_process_dataset(tmp_path):
     import envs
-    from preco_jax import collect, data
+    from preco_jax import data
+    from preco_jax.collection import collect
 
     env = envs.make("mpl_hand")
 
@@ -302,7 +307,7 @@ def test_binaries_can_start_jax_distributed_after_their_imports():
     # constant anywhere in the import graph would break every multi-host launch.
     code = (
         "import socket, envs, preco_jax, experiments.passive, experiments.distributed_flags\n"
-        "import preco_jax.collect, preco_jax.diagnostics, preco_jax.control\n"
+        "import preco_jax.collection.collect, preco_jax.diagnostics.probes, preco_jax.control.closed_loop\n"
         "s = socket.socket(); s.bind(('localhost', 0)); port = s.getsockname()[1]; s.close()\n"
         "from preco_jax import sharding\n"
         "assert sharding.initialize_distributed(f'localhost:{port}', 1, 0)\n"

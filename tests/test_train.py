@@ -11,11 +11,12 @@ import jax
 import numpy as np
 import pytest
 
-from preco_jax import data, model_eval, synthetic
-from preco_jax.checkpoint import CheckpointError
+from preco_jax import data, synthetic
 from preco_jax.config import get_preset
-from preco_jax.preco import make_preco
-from preco_jax.train import NonFiniteError, TrainingError, batch_indices, train
+from preco_jax.model.preco import make_preco
+from preco_jax.training import model_eval
+from preco_jax.training.checkpoint import CheckpointError
+from preco_jax.training.train import NonFiniteError, TrainingError, batch_indices, train
 
 CFG = get_preset("tiny")  # one config for every run here: the train step compiles once
 

@@ -10,7 +10,7 @@ T timesteps. Statistics (paper Fig. 4):
                  with a bootstrap band over episodes.
   ecdf           the empirical CDF of losses at chosen timesteps.
 
-Phases index ``preco_jax.policies.PHASES``; ``phase_markers`` gives the centres of the
+Phases index ``preco_jax.collection.policies.PHASES``; ``phase_markers`` gives the centres of the
 runs of the modal phase that are fully ``open`` (solid lines) and fully ``closed`` (dashed).
 Every figure is written as PNG together with a JSON of all plotted numbers.
 """
@@ -23,7 +23,7 @@ from collections.abc import Callable, Mapping, Sequence
 
 import numpy as np
 
-from preco_jax.policies import PHASES
+from preco_jax.collection.policies import PHASES
 
 COLORS = {"mlp": "#6ccc80", "randlstm": "#e9c040", "lstm": "#d02e33", "diagnostic": "#2115a0"}
 LABELS = {

@@ -33,8 +33,8 @@ def write_outputs(workdir: str, preset_name: str, preset, seeds, records) -> dic
     the ``experiments.passive.Preset`` dataclass (printed in the report)."""
     import numpy as np
 
-    from preco_jax import evaluation
-    from preco_jax.diagnostics import KINDS
+    from preco_jax.diagnostics import evaluation
+    from preco_jax.diagnostics.probes import KINDS
 
     sums = {s: read_json(os.path.join(workdir, f"seed_{s}", "eval", "summary.json")) for s in seeds}
     for summary in sums.values():  # recomputed so a rerun picks up a changed definition

@@ -15,7 +15,7 @@ in the paper:
   any function of the state (e.g. a diagnostic's output), ``from_function``.
 
 ``H_2(f) = -log int f(x)^2 dx`` is the closed-form Renyi-2 entropy of a Gaussian mixture,
-``preco_jax.mdn.renyi2_entropy``; it is imported when an entropy objective is built, so this
+``preco_jax.model.mdn.renyi2_entropy``; it is imported when an entropy objective is built, so this
 module imports without the model code.
 """
 
@@ -49,7 +49,7 @@ def _mixture_mean(logits: Array, means: Array) -> Array:
 
 
 def _entropy_cost(decode: Decode, weights: Array | None, sign: float) -> Cost:
-    from preco_jax.mdn import renyi2_entropy  # lazy: see module docstring
+    from preco_jax.model.mdn import renyi2_entropy  # lazy: see module docstring
 
     w = None if weights is None else jnp.asarray(weights)
 

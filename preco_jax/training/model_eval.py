@@ -24,10 +24,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from preco_jax import data as data_lib
-from preco_jax import mdn
 from preco_jax.config import PreCoConfig
-from preco_jax.overshoot import finalize, make_overshoot
-from preco_jax.preco import Params, PreCo, compute_normalizer, make_preco
+from preco_jax.model import mdn
+from preco_jax.model.overshoot import finalize, make_overshoot
+from preco_jax.model.preco import Params, PreCo, compute_normalizer, make_preco
 
 _LOG_2PI = np.log(2 * np.pi)
 

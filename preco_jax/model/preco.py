@@ -42,9 +42,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from preco_jax import mdn
 from preco_jax.config import PreCoConfig
-from preco_jax.networks import PreCoNet
+from preco_jax.model import mdn
+from preco_jax.model.networks import PreCoNet
 
 Params = dict[str, Any]
 _MIN_STD = 1e-6  # statistics below this (constant channels) are replaced by 1

@@ -27,7 +27,7 @@ import chex
 import jax
 import jax.numpy as jnp
 
-from preco_jax.preco import Params, PreCo
+from preco_jax.model.preco import Params, PreCo
 
 
 class SequenceNLL(NamedTuple):

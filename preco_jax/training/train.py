@@ -39,13 +39,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+from jax.sharding import Mesh
 
 from preco_jax import data as data_lib
-from preco_jax import model_eval, sharding
-from preco_jax.checkpoint import make_checkpointer
+from preco_jax import sharding
 from preco_jax.config import EXECUTION_FIELDS, PreCoConfig
-from preco_jax.overshoot import make_overshoot
-from preco_jax.preco import compute_normalizer, make_preco
+from preco_jax.model.overshoot import make_overshoot
+from preco_jax.model.preco import compute_normalizer, make_preco
+from preco_jax.training import model_eval
+from preco_jax.training.checkpoint import make_checkpointer
 
 
 class TrainingError(ValueError):
@@ -81,12 +83,8 @@ def make_optimizer(config: PreCoConfig) -> optax.GradientTransformation:
     return optax.chain(optax.clip_by_global_norm(config.grad_clip_norm), adam)
 
 
-@functools.lru_cache(maxsize=8)
-def make_train_step(config: PreCoConfig) -> Callable[[TrainState, jax.Array, jax.Array], Any]:
-    """The jitted step ``(state, xs [B,T,D], us [B,T,A]) -> (state, metrics)``.
-
-    Cached per config, so runs in one process (tests, resumes) compile it once.
-    """
+def _train_step_fn(config: PreCoConfig) -> Callable:
+    """The unjitted step ``(state, xs [B,T,D], us [B,T,A]) -> (state, metrics)``."""
     overshoot = make_overshoot(make_preco(config))
     optimizer = make_optimizer(config)
 
@@ -103,8 +101,37 @@ def make_train_step(config: PreCoConfig) -> Callable[[TrainState, jax.Array, jax
         }
         return state.replace(params=params, opt_state=opt_state, step=state.step + 1), out
 
+    return step_fn
+
+
+@functools.lru_cache(maxsize=8)
+def make_train_step(config: PreCoConfig) -> Callable[[TrainState, jax.Array, jax.Array], Any]:
+    """The jitted step ``(state, xs [B,T,D], us [B,T,A]) -> (state, metrics)``.
+
+    Cached per config, so runs in one process (tests, resumes) compile it once.
+    """
     donate = () if jax.default_backend() == "cpu" else (0,)
-    return jax.jit(step_fn, donate_argnums=donate)
+    return jax.jit(_train_step_fn(config), donate_argnums=donate)
+
+
+@functools.lru_cache(maxsize=8)
+def make_sharded_train_step(config: PreCoConfig, mesh: Mesh | None = None) -> Callable:
+    """``make_train_step(config)`` with the batch split over ``mesh`` and the state replicated.
+
+    Returns ``step(state, xs [B,T,D], us [B,T,A]) -> (state, metrics)``; ``state`` and the
+    metrics come back replicated. ``B`` must divide the device count. The loss is one mean
+    over the whole batch, so XLA's partitioner all-reduces per-device partial sums and the
+    gradient is that of the global mean. Host arrays are placed by the jit (one process).
+    """
+    mesh = sharding.data_mesh() if mesh is None else mesh
+    rep, batch = sharding.replicated(mesh), sharding.batch_sharding(mesh)
+    donate = () if jax.default_backend() == "cpu" else (0,)
+    return jax.jit(
+        _train_step_fn(config),
+        in_shardings=(rep, batch, batch),
+        out_shardings=(rep, rep),
+        donate_argnums=donate,
+    )
 
 
 @functools.lru_cache(maxsize=8)
@@ -304,7 +331,7 @@ def train(
         kind = mesh.devices.flat[0].device_kind
         log(f"training on {n_dev} {'device' if n_dev == 1 else 'devices'} ({kind})")
         state = sharding.replicate(state, mesh)
-        step_fn = sharding.make_sharded_train_step(config, mesh)
+        step_fn = make_sharded_train_step(config, mesh)
         # This process's rows of each batch (all of them with one process).
         rows = sharding.process_shard(config.batch_size, jax.process_index(), jax.process_count())
         evaluator = model_eval.cached_evaluator(config, config.eval_batch_size)

@@ -42,11 +42,12 @@ from flax import struct
 
 from envs.mpl_hand import MplHand, fingertip_touch_indices
 from envs.target import Target
-from preco_jax import collect, mdn, policies
 from preco_jax import data as data_lib
+from preco_jax.collection import collect, policies
 from preco_jax.config import PreCoConfig
-from preco_jax.planner import Planner, PlannerConfig, PlannerState, project
-from preco_jax.preco import Params, PreCo, make_preco
+from preco_jax.control.planner import Planner, PlannerConfig, PlannerState, project
+from preco_jax.model import mdn
+from preco_jax.model.preco import Params, PreCo, make_preco
 
 Array = jax.Array
 
@@ -312,8 +313,8 @@ def load_params(workdir: str) -> tuple[PreCoConfig, Params, int]:
       FileNotFoundError: no ``run.json`` / no checkpoint in ``workdir``.
       checkpoint.CheckpointError: no checkpoint reads and verifies.
     """
-    from preco_jax.checkpoint import make_checkpointer  # orbax: imported on use
-    from preco_jax.train import TrainState, make_optimizer
+    from preco_jax.training.checkpoint import make_checkpointer  # orbax: imported on use
+    from preco_jax.training.train import TrainState, make_optimizer
 
     run_file = os.path.join(workdir, "run.json")
     if not os.path.exists(run_file):

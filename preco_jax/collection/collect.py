@@ -9,7 +9,7 @@ the same command skips the chunks already there, and the final dataset is assemb
 written to ``out`` once every chunk exists.
 
 MJX on several local devices: each shape class's sub-batch is split over them
-(``sharding.sharded_mjx_rollout``). Several processes: each collects a contiguous range of
+(``rollout.mjx_rollout_by_shape``). Several processes: each collects a contiguous range of
 the (global) episode indices into ``process_path(out, i, P)``; ``merge_process_files``
 joins them into the dataset one process would have written.
 """
@@ -31,9 +31,9 @@ import numpy as np
 
 from envs.mpl_hand import MplHand
 from envs.mujoco_backend import MujocoBackend
-from envs.target import Target
 from preco_jax import data as data_lib
-from preco_jax import policies, sharding
+from preco_jax.collection import policies
+from preco_jax.collection.rollout import mjx_rollout_by_shape
 
 BACKENDS = ("mujoco", "mjx")
 
@@ -59,58 +59,6 @@ def _draw(env: MplHand, policy: policies.Policy, keys, shape_classes, episode_le
     targets = jax.vmap(env.sample_target)(target_keys, shape_classes)
     acts = jax.vmap(lambda k: policies.actions(policy, k, episode_length))(policy_keys)
     return targets, acts
-
-
-def mjx_rollout(env: MplHand, targets: Target, actions: jax.Array):
-    """Open-loop MJX rollout: targets [N], actions [N, T, A] -> (obs [N, T, D], contact [N, T])."""
-
-    def one(target, us):
-        state = env.reset_with_target(jax.random.PRNGKey(0), target)
-
-        def body(s, u):
-            s2 = env.step(s, u)
-            return s2, (s2.obs, s2.contact)
-
-        _, (obs, con) = jax.lax.scan(body, state, us[:-1])
-        return (
-            jnp.concatenate([state.obs[None], obs]),
-            jnp.concatenate([state.contact[None], con]),
-        )
-
-    return jax.vmap(one)(targets, actions)
-
-
-_mjx_rollout_jit = jax.jit(mjx_rollout, static_argnums=0)
-
-
-def mjx_rollout_by_shape(env: MplHand, targets: Target, actions, classes: np.ndarray):
-    """``mjx_rollout`` with each class's episodes run through its single-shape model.
-
-    With several local devices each class's episodes are split over them (padded to a
-    multiple of the device count, the padding dropped), so the output holds the same
-    episodes in the same order whatever the device count. Only this process's devices:
-    with several processes each rolls out its own episodes.
-
-    Args:
-      targets: ``Target`` pytree, leaves ``[N, ...]``; actions ``[N, T, A]``; classes ``[N]``.
-
-    Returns:
-      ``(obs [N, T, D] float32, contact [N, T] bool)`` as numpy.
-    """
-    devices = jax.local_devices()
-    mesh = sharding.data_mesh(devices) if len(devices) > 1 else None
-    obs = np.empty(actions.shape[:2] + (env.observation_size,), np.float32)
-    con = np.empty(actions.shape[:2], bool)
-    for k in np.unique(classes):
-        idx = np.flatnonzero(classes == k)
-        sub = jax.tree.map(lambda x, idx=idx: x[idx], targets)
-        env_k = env.for_shape(int(k))
-        if mesh is None:
-            o, c = jax.device_get(_mjx_rollout_jit(env_k, sub, actions[idx]))
-        else:
-            o, c = sharding.sharded_mjx_rollout(env_k, sub, actions[idx], mesh, mjx_rollout)
-        obs[idx], con[idx] = o, c
-    return obs, con
 
 
 # A commanded-open step counts as ``open`` only once the digits are back at rest: every

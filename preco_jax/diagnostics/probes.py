@@ -38,7 +38,7 @@ import numpy as np
 import optax
 
 from preco_jax import data as data_lib
-from preco_jax.preco import PreCo
+from preco_jax.model.preco import PreCo
 
 KINDS = ("diagnostic", "mlp", "lstm", "randlstm")
 
