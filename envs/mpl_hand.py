@@ -16,15 +16,21 @@ hand feels the target (the hand collides with nothing else: no self or table con
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
+import io
 
 import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
 from flax import struct
-from mujoco import mjx
+
+with contextlib.redirect_stdout(io.StringIO()):
+    # MJX prints the absence of its optional Warp backend on stdout, which would corrupt
+    # the JSON that binaries print there.
+    from mujoco import mjx
 
 from envs import mpl_hand_model as hm
 from envs.target import MODEL_FIELDS, Target, TargetRanges, model_fields, sample_target, target_qpos

@@ -1,0 +1,106 @@
+"""What every binary shares: one-line errors, exit statuses, and machine-readable output.
+
+Exit statuses: 0 finished; ``budget.EXIT_RERUN`` (75) stopped at ``--time_budget_s``,
+rerun the same command to continue; 2 bad flags or arguments; 1 any other failure (bad
+data, a corrupt checkpoint, a non-finite loss...). A failure prints one line, ``error:
+...``, on stderr, never a traceback: the exceptions below are the project's way of saying
+what is wrong with the input. Anything else is a bug and keeps its traceback.
+
+    from experiments import cli
+
+    def main(argv):
+        ...  # parse flags into a config, call one library function, print
+
+    if __name__ == "__main__":
+        cli.run(main)
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+from collections.abc import Callable
+from typing import Any
+
+from absl import app, flags
+
+EXIT_ERROR = 1
+EXIT_USAGE = 2
+
+
+class UsageError(ValueError):
+    """A flag or argument is wrong; the message says which and how to fix it."""
+
+
+def _expected_errors() -> tuple[type[BaseException], ...]:
+    # Imported here so that --help and flag errors never start JAX or orbax.
+    from preco_jax.training.checkpoint import CheckpointError
+    from preco_jax.training.train import NonFiniteError
+
+    return (ValueError, OSError, FloatingPointError, CheckpointError, NonFiniteError)
+
+
+def fail(message: str, status: int = EXIT_ERROR) -> None:
+    """Prints ``error: message`` (first line only) on stderr and exits with ``status``."""
+    line = str(message).strip().splitlines()[0] if str(message).strip() else "failed"
+    print(f"error: {line}", file=sys.stderr, flush=True)
+    sys.exit(status)
+
+
+def _parse_flags(argv: list[str]) -> list[str]:
+    try:
+        return flags.FLAGS(argv)
+    except flags.Error as e:
+        fail(f"{e} (see --help)", EXIT_USAGE)
+        raise  # unreachable: fail exits
+
+
+def run(main: Callable[[list[str]], Any]) -> None:
+    """``absl.app.run(main)`` with the project's exit statuses and one-line errors."""
+
+    def wrapped(argv):
+        from absl import logging
+
+        from preco_jax import budget
+
+        logging.set_verbosity(logging.WARNING)  # orbax logs every checkpoint at INFO
+        if len(argv) > 1:
+            fail(f"unexpected arguments {' '.join(argv[1:])} (flags are --name=value)", EXIT_USAGE)
+        try:
+            main(argv)
+        except budget.BudgetExceeded:
+            print("time budget reached; rerun the same command to continue", flush=True)
+            sys.exit(budget.EXIT_RERUN)
+        except UsageError as e:
+            fail(str(e), EXIT_USAGE)
+        except _expected_errors() as e:
+            fail(str(e))
+
+    app.run(wrapped, flags_parser=_parse_flags)
+
+
+def require(flag_value: Any, name: str) -> Any:
+    """``flag_value`` unless it is unset; else a ``UsageError`` naming ``--name``."""
+    if flag_value is None or flag_value == "":
+        raise UsageError(f"--{name} is required")
+    return flag_value
+
+
+def input_file(path: str | None, name: str) -> str:
+    """Checks that the file flag ``--name`` is set and names an existing file."""
+    path = require(path, name)
+    if not os.path.isfile(path):
+        raise UsageError(f"--{name}={path}: no such file")
+    return path
+
+
+def emit_json(obj: Any, out: str | None) -> None:
+    """Machine-readable results: to ``out`` (atomically) if given, else alone on stdout."""
+    from preco_jax import io
+
+    if out:
+        io.write_json(out, obj)
+        print(f"wrote {out}", flush=True)
+    else:
+        print(json.dumps(io.to_jsonable(obj), indent=1, sort_keys=True), flush=True)
