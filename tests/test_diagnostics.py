@@ -5,6 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from preco_jax import budget
 from preco_jax import data as data_lib
 from preco_jax.config import get_preset
 from preco_jax.diagnostics import probes as diagnostics
@@ -56,7 +57,7 @@ def test_diagnostic_leaves_dynamics_params_bitwise_unchanged_and_learns_head(tmp
     probe, params = _init("diagnostic", preco, preco_params)
     head_before = _bits(params["trainable"])
     trained, losses = diagnostics.train_probe(
-        probe, params, _dataset(), 6, seed=0, state_path=str(tmp_path / "d.msgpack"),
+        probe, params, _dataset(), 6, seed=0, checkpoint_dir=str(tmp_path / "d"),
         chunk_steps=3, log=lambda s: None,
     )  # fmt: skip
     assert _bits(trained["frozen"]["preco"]) == before
@@ -89,16 +90,33 @@ def test_resume_matches_uninterrupted(tmp_path):
     straight, _ = diagnostics.train_probe(
         probe, params, ds, 6, seed=3, chunk_steps=3, log=lambda s: None
     )
-    path = str(tmp_path / "m.msgpack")
-    diagnostics.train_probe(
-        probe, params, ds, 3, seed=3, state_path=path, chunk_steps=3, log=lambda s: None
-    )
+    path = str(tmp_path / "m")
+    with pytest.raises(budget.BudgetExceeded):  # stops after its first saved chunk
+        diagnostics.train_probe(probe, params, ds, 6, seed=3, checkpoint_dir=path,
+                                chunk_steps=3, log=lambda s: None, deadline=budget.Deadline(0.0))  # fmt: skip
+    assert diagnostics.saved_step(path) == 3
+    logs = []
     resumed, losses = diagnostics.train_probe(
-        probe, params, ds, 6, seed=3, state_path=path, chunk_steps=3, log=lambda s: None
+        probe, params, ds, 6, seed=3, checkpoint_dir=path, chunk_steps=3, log=logs.append
     )
+    assert any("resuming at step 3/6" in m for m in logs)
     assert len(losses) == 2
     assert _bits(resumed) == _bits(straight)
-    assert _bits(diagnostics.load_params(path, params)) == _bits(straight)
+    assert _bits(diagnostics.load_params(probe, path, params)) == _bits(straight)
+
+
+def test_a_corrupt_probe_checkpoint_falls_back_to_the_previous_one(tmp_path):
+    ds = _dataset()
+    probe, params = _init("mlp")
+    path = tmp_path / "m"
+    diagnostics.train_probe(probe, params, ds, 6, seed=3, checkpoint_dir=str(path),
+                            chunk_steps=3, log=lambda s: None)  # fmt: skip
+    at_3, _ = diagnostics.train_probe(probe, params, ds, 3, seed=3, log=lambda s: None)
+    for f in (path / "6").rglob("*"):  # damage every data file of the newest checkpoint
+        if f.is_file() and f.stat().st_size > 64 and "meta" not in f.parts:
+            f.write_bytes(b"\0" * f.stat().st_size)
+    loaded = diagnostics.load_params(probe, str(path), params)
+    assert _bits(loaded) == _bits(at_3)
 
 
 def test_lstm_remembers_what_mlp_cannot():

@@ -8,7 +8,8 @@ import sys
 
 import pytest
 
-from experiments import passive
+from preco_jax import budget
+from preco_jax.passive import sizes, stages
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -22,7 +23,7 @@ def _cli(*args):
 @pytest.fixture(scope="module")
 def smoke_dir(tmp_path_factory):
     d = str(tmp_path_factory.mktemp("passive"))
-    r = _cli("--preset=smoke", f"--workdir={d}")
+    r = _cli("--size=smoke", f"--workdir={d}")
     assert r.returncode == 0, r.stderr[-2000:]
     return d, r.stdout
 
@@ -31,22 +32,24 @@ def test_smoke_pipeline_writes_every_artefact(smoke_dir):
     d, _ = smoke_dir
     with open(os.path.join(d, "metrics.json")) as f:
         m = json.load(f)
-    t = passive.PRESETS["smoke"].episode_length
+    t = sizes.SIZES["smoke"].episode_length
     for k in ("diagnostic", "mlp", "lstm", "randlstm"):
         assert len(m[k]) == t and all(isinstance(v, float) for v in m[k])
     assert len(m["phase"]) == t and set(m["phase"]) <= {"open", "closing", "closed", "opening"}
     s0 = os.path.join(d, "seed_0")
     for name in ("fig4.png", "fig4.json", "accuracy.png", "accuracy.json", "eval/summary.json",
-                 "eval/diagnostic.npz", "data.npz", "probes/randlstm.msgpack"):  # fmt: skip
+                 "eval/diagnostic.npz", "data.npz", "probes/randlstm/4"):  # fmt: skip
         assert os.path.getsize(os.path.join(s0, name)) > 0, name
     report = open(os.path.join(d, "report.md")).read()
     assert "seed_0/fig4.png" in report and "Stage wall times" in report
+    assert "ln 3 = 1.099" in report and "**Verdict**: seed 0:" in report
+    assert m["per_seed"]["0"]["verdict"]["sentence"] in report
 
 
 def test_rerun_skips_finished_stages(smoke_dir):
     d, _ = smoke_dir
     before = os.path.getmtime(os.path.join(d, "seed_0", "stages", "train_preco.json"))
-    r = _cli("--preset=smoke", f"--workdir={d}")
+    r = _cli("--size=smoke", f"--workdir={d}")
     assert r.returncode == 0, r.stderr[-2000:]
     for stage in ("collect", "train_preco", "probe_lstm", "evaluate", "figures"):
         assert f"[{stage}] done earlier" in r.stdout
@@ -54,26 +57,26 @@ def test_rerun_skips_finished_stages(smoke_dir):
 
 
 def test_bad_flags_give_one_line_errors(tmp_path):
-    for args, msg in ((["--preset=smoke"], "--workdir is required"),
-                      (["--preset=smoke", f"--workdir={tmp_path}", "--seeds=0,x"], "--seeds must be")):  # fmt: skip
+    for args, msg in ((["--size=smoke"], "--workdir is required"),
+                      (["--size=smoke", f"--workdir={tmp_path}", "--seeds=0,x"], "--seeds must be"),
+                      (["--size=huge", f"--workdir={tmp_path}"], "size")):  # fmt: skip
         r = _cli(*args)
-        assert r.returncode == 1
-        assert r.stderr.strip().splitlines()[-1].startswith("error: ") and msg in r.stderr
-    r = _cli("--preset=huge", f"--workdir={tmp_path}")
-    assert r.returncode != 0 and "preset" in r.stderr
+        assert r.returncode == 2, r.stderr
+        assert r.stderr.strip().splitlines() == [r.stderr.strip()] and r.stderr.startswith("error: ")
+        assert msg in r.stderr
 
 
-def test_workdir_of_another_preset_is_refused(smoke_dir):
+def test_workdir_of_another_size_is_refused(smoke_dir):
     d, _ = smoke_dir
-    with pytest.raises(ValueError, match="another preset"):
-        passive.run("tiny", d, [0], log=lambda s: None)
+    with pytest.raises(ValueError, match="another size"):
+        stages.run("small", d, [0], log=lambda s: None)
 
 
 def test_time_budget_stops_between_chunks_and_reruns_reproduce(smoke_dir, tmp_path):
     # A budget that every chunk crosses: each call stops after one chunk of one stage, and the
     # reruns must end with the uninterrupted run's numbers (the resume paths are bitwise).
-    # Some calls also start without data.npz, as a workdir carried between machines without
-    # its dataset does: the re-collected data must be the same, or the curves would differ.
+    # Some calls also start without data.npz, as after a user deleted the dataset: the
+    # re-collected data must be the same, or the curves would differ.
     d, _ = smoke_dir
     data_path = tmp_path / "seed_0" / "data.npz"
     calls = 0
@@ -82,11 +85,9 @@ def test_time_budget_stops_between_chunks_and_reruns_reproduce(smoke_dir, tmp_pa
         if calls in (2, 4):  # in train_preco and in the probes
             data_path.unlink()
         try:
-            metrics = passive.run(
-                "smoke", str(tmp_path), [0], time_budget_s=1e-9, log=lambda s: None
-            )
+            metrics = stages.run("smoke", str(tmp_path), [0], lambda s: None, budget.Deadline(0.0))
             break
-        except passive.BudgetExceeded:
+        except budget.BudgetExceeded:
             assert calls < 40
     assert calls > 5
     assert os.path.exists(tmp_path / "seed_0" / "stages" / "train_preco.json")
@@ -97,8 +98,8 @@ def test_time_budget_stops_between_chunks_and_reruns_reproduce(smoke_dir, tmp_pa
         assert metrics[k] == ref[k], k
 
 
-def _carried_without_data(smoke_dir, dest, edit):
-    """``dest`` as the smoke workdir carried without its dataset, its collect record edited."""
+def _without_data(smoke_dir, dest, edit):
+    """``dest`` as the smoke workdir with its dataset deleted, its collect record edited."""
     d, _ = smoke_dir
     os.makedirs(dest / "seed_0" / "stages")
     with open(os.path.join(d, "seed_0", "stages", "collect.json")) as f:
@@ -112,7 +113,7 @@ def _carried_without_data(smoke_dir, dest, edit):
     return dest / "seed_0"
 
 
-def _other_bits(rec):  # as if another host's MuJoCo had produced the original trajectories
+def _other_bits(rec):  # as if another CPU's MuJoCo had produced the original trajectories
     rec["fingerprint"] = "0" * 16
 
 
@@ -138,16 +139,16 @@ def _old_record(rec):  # a workdir from before targets fingerprints were recorde
      (_old_record, "no targets fingerprint")],
 )  # fmt: skip
 def test_recollected_data_that_differ_are_refused(smoke_dir, tmp_path, edit, why):
-    seed_dir = _carried_without_data(smoke_dir, tmp_path, edit)
+    seed_dir = _without_data(smoke_dir, tmp_path, edit)
     with pytest.raises(ValueError, match=f"re-collected data differ.*{why}"):
-        passive.run("smoke", str(tmp_path), [0], log=lambda s: None)
+        stages.run("smoke", str(tmp_path), [0], log=lambda s: None)
     assert (seed_dir / "data.npz.mismatch").exists() and not (seed_dir / "data.npz").exists()
 
 
 def test_recollected_data_differing_only_in_bits_are_used_and_recorded(smoke_dir, tmp_path):
-    # As if the PreCo had been trained on another host's bits of the same targets: its
+    # As if the PreCo had been trained on another CPU's bits of the same targets: its
     # run.json names other data, which train.py alone would refuse to resume on.
-    seed_dir = _carried_without_data(smoke_dir, tmp_path, _other_bits)
+    seed_dir = _without_data(smoke_dir, tmp_path, _other_bits)
     shutil.copytree(os.path.join(smoke_dir[0], "seed_0", "preco"), seed_dir / "preco")
     with open(seed_dir / "preco" / "run.json") as f:
         run = json.load(f)
@@ -155,8 +156,8 @@ def test_recollected_data_differing_only_in_bits_are_used_and_recorded(smoke_dir
     with open(seed_dir / "preco" / "run.json", "w") as f:
         json.dump(run, f)
     logs = []
-    with pytest.raises(passive.BudgetExceeded):  # stops in the first probe, after resuming
-        passive.run("smoke", str(tmp_path), [0], time_budget_s=1e-9, log=logs.append)
+    with pytest.raises(budget.BudgetExceeded):  # stops in the first probe, after resuming
+        stages.run("smoke", str(tmp_path), [0], logs.append, budget.Deadline(0.0))
     assert any("continuing on them" in m for m in logs)
     assert (seed_dir / "stages" / "train_preco.json").exists()
     assert (seed_dir / "data.npz").exists() and not (seed_dir / "data.npz.mismatch").exists()
@@ -166,6 +167,6 @@ def test_recollected_data_differing_only_in_bits_are_used_and_recorded(smoke_dir
     assert entry["run_data_before"] == {"train_data": "other host 1", "test_data": "other host 2"}
     with open(os.path.join(smoke_dir[0], "seed_0", "preco", "run.json")) as f:
         ref = json.load(f)
-    with open(seed_dir / "preco" / "run.json") as f:  # this host's bits are the smoke run's
+    with open(seed_dir / "preco" / "run.json") as f:  # this machine's bits are the smoke run's
         now = json.load(f)
     assert [now[k] for k in ("train_data", "test_data")] == [ref["train_data"], ref["test_data"]]

@@ -31,14 +31,15 @@ from typing import Any, NamedTuple
 
 import chex
 import flax.linen as nn
-import flax.serialization
 import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
 
+from preco_jax import budget
 from preco_jax import data as data_lib
 from preco_jax.model.preco import PreCo
+from preco_jax.training.checkpoint import CheckpointError, make_checkpointer
 
 KINDS = ("diagnostic", "mlp", "lstm", "randlstm")
 
@@ -248,17 +249,19 @@ def _train_chunk(probe: Probe, num_steps: int):
     return jax.jit(run), opt
 
 
-def _read_saved(state_path: str | None) -> dict | None:
-    if state_path is None or not os.path.exists(state_path):
-        return None
-    with open(state_path, "rb") as f:
-        return flax.serialization.msgpack_restore(f.read())
+class ProbeState(NamedTuple):
+    """What a probe's training checkpoints: resuming from it continues bitwise."""
+
+    params: Any
+    opt_state: Any
+    rng: jax.Array  # uint32 [2], the batch-sampling key
+    step: jax.Array  # int32 []
 
 
-def saved_step(state_path: str) -> int:
-    """Steps done by the probe training state saved at ``state_path`` (0 if none)."""
-    saved = _read_saved(state_path)
-    return 0 if saved is None else int(saved["step"])
+def _initial_state(probe: Probe, params: Any, seed: int) -> ProbeState:
+    _, opt = _train_chunk(probe, 1)
+    return ProbeState(params, opt.init(params["trainable"]), jax.random.PRNGKey(seed),
+                      jnp.asarray(0, jnp.int32))  # fmt: skip
 
 
 def train_probe(
@@ -267,68 +270,77 @@ def train_probe(
     train_ds: data_lib.Dataset,
     num_steps: int,
     seed: int,
-    state_path: str | None = None,
+    checkpoint_dir: str | None = None,
     chunk_steps: int = 100,
     log: Callable[[str], None] = print,
+    deadline: budget.Deadline = budget.NO_DEADLINE,
 ) -> tuple[Any, list[float]]:
     """Trains ``params["trainable"]`` for ``num_steps`` Adam steps on random episode batches.
 
-    If ``state_path`` is given, the state is saved there (atomically) after every
-    ``chunk_steps`` and a rerun resumes from it. Returns ``(params, mean loss per chunk)``.
+    With ``checkpoint_dir``, the state is checkpointed there (the verified orbax checkpointer
+    of ``training.checkpoint``, newest 2 kept) after every ``chunk_steps``; a rerun resumes
+    from the newest one and ends bitwise where an uninterrupted run would. ``deadline`` is
+    checked after each saved chunk (``budget.BudgetExceeded``). Returns ``(params, mean
+    loss per chunk)``; raises FloatingPointError on a non-finite loss.
     """
     if num_steps < 1 or chunk_steps < 1:
         raise ValueError(f"num_steps and chunk_steps must be >= 1, got {num_steps}, {chunk_steps}")
-    _, opt = _train_chunk(probe, chunk_steps)
-    state = {
-        "params": params,
-        "opt_state": opt.init(params["trainable"]),
-        "rng": jax.random.PRNGKey(seed),
-        "step": 0,
-        "losses": np.zeros(0, np.float32),
-    }
-    saved = _read_saved(state_path)
-    if saved is not None:
-        state = flax.serialization.from_state_dict(state, {**saved, "losses": state["losses"]})
-        state["losses"] = np.asarray(saved["losses"], np.float32).reshape(-1)
-        state["step"] = int(saved["step"])
-        log(f"[{probe.kind}] resuming at step {state['step']}")
-    xs = jnp.asarray(train_ds.observations)
-    us = jnp.asarray(train_ds.actions)
-    y = {k: jnp.asarray(v) for k, v in episode_targets(train_ds).items()}
-    while state["step"] < num_steps:
-        n = min(chunk_steps, num_steps - state["step"])
-        run, _ = _train_chunk(probe, n)
-        p, o, r, losses = run(state["params"], state["opt_state"], state["rng"], xs, us, y)
-        state = {
-            "params": p,
-            "opt_state": o,
-            "rng": r,
-            "step": state["step"] + n,
-            "losses": np.concatenate([state["losses"], [float(jnp.mean(losses))]]),
-        }
-        if not np.isfinite(state["losses"][-1]):
-            raise FloatingPointError(f"[{probe.kind}] non-finite loss at step {state['step']}")
-        log(f"[{probe.kind}] step {state['step']}/{num_steps} loss {state['losses'][-1]:.4f}")
-        if state_path is not None:
-            _save_atomic(state_path, state)
-    return state["params"], [float(v) for v in state["losses"]]
+    state = _initial_state(probe, params, seed)
+    losses: list[float] = []
+    ckpt = None if checkpoint_dir is None else make_checkpointer(checkpoint_dir, max_to_keep=2)
+    try:
+        if ckpt is not None:
+            restored = ckpt.restore_latest(state)
+            if restored is not None:
+                state, meta = restored
+                state = ProbeState(*state)
+                losses = [float(v) for v in meta["losses"]]
+                log(f"[{probe.kind}] resuming at step {int(state.step)}/{num_steps}")
+        xs = jnp.asarray(train_ds.observations)
+        us = jnp.asarray(train_ds.actions)
+        y = {k: jnp.asarray(v) for k, v in episode_targets(train_ds).items()}
+        while int(state.step) < num_steps:
+            n = min(chunk_steps, num_steps - int(state.step))
+            run, _ = _train_chunk(probe, n)
+            p, o, r, chunk_losses = run(state.params, state.opt_state, state.rng, xs, us, y)
+            state = ProbeState(p, o, r, state.step + n)
+            losses.append(float(jnp.mean(chunk_losses)))
+            step = int(state.step)
+            if not np.isfinite(losses[-1]):
+                raise FloatingPointError(f"[{probe.kind}] non-finite loss at step {step}")
+            log(f"[{probe.kind}] step {step}/{num_steps} loss {losses[-1]:.4f}")
+            if ckpt is not None:
+                ckpt.save(step, state, {"losses": losses})
+                if step < num_steps:
+                    deadline.check()
+        return jax.device_get(state.params), losses
+    finally:
+        if ckpt is not None:
+            ckpt.close()
 
 
-def _save_atomic(path: str, state: dict[str, Any]) -> None:
-    blob = flax.serialization.msgpack_serialize(
-        jax.device_get(flax.serialization.to_state_dict(state))
-    )
-    tmp = path + ".tmp"
-    with open(tmp, "wb") as f:
-        f.write(blob)
-    os.replace(tmp, path)
+def saved_step(checkpoint_dir: str) -> int:
+    """Steps done by the probe training checkpointed in ``checkpoint_dir`` (0 if none)."""
+    if not os.path.isdir(checkpoint_dir):
+        return 0
+    ckpt = make_checkpointer(checkpoint_dir)
+    try:
+        return max(ckpt.steps(), default=0)
+    finally:
+        ckpt.close()
 
 
-def load_params(path: str, template: Any) -> Any:
-    """The params saved by ``train_probe`` at ``path``, in the structure of ``template``."""
-    with open(path, "rb") as f:
-        saved = flax.serialization.msgpack_restore(f.read())
-    return flax.serialization.from_state_dict(template, saved["params"])
+def load_params(probe: Probe, checkpoint_dir: str, template: Any) -> Any:
+    """The params of the newest verified checkpoint of ``train_probe`` in ``checkpoint_dir``,
+    in the structure of ``template`` (the probe's initial params)."""
+    ckpt = make_checkpointer(checkpoint_dir)
+    try:
+        restored = ckpt.restore_latest(_initial_state(probe, template, 0))
+    finally:
+        ckpt.close()
+    if restored is None:
+        raise CheckpointError(f"{checkpoint_dir}: no probe checkpoint")
+    return ProbeState(*restored[0]).params
 
 
 def make_eval_fn(probe: Probe, batch_size: int = 64):

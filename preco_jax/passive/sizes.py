@@ -1,0 +1,98 @@
+"""Sizes of the passive experiment: how much data, model and training each run gets.
+
+A size fixes everything but the seed: the dataset (episodes, length, test split), the PreCo
+model (the paper's ``passive`` preset of Table 2 with ``preco`` overrides), its training,
+the probes' training and the bootstrap. The model preset names (``passive``, ``active``,
+``shadow``, ``tiny``) are the paper's table; these names are run sizes:
+
+  smoke   seconds: the tests' pipeline check (12 episodes of 30 steps)
+  small   minutes on a 2-core CPU: 200 episodes, a 32-unit PreCo, K = 4
+  medium  under an hour on a 2-core CPU: 900 episodes, the paper's layers at 64 units, K = 10
+  paper   the paper's setting (Table 2, passive): 6000 episodes, 128 units, K = 30; a GPU run
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+from preco_jax.config import ConfigError, PreCoConfig, get_preset
+
+
+@dataclasses.dataclass(frozen=True)
+class PassiveSize:
+    """One row of the size table; see the module docstring."""
+
+    num_episodes: int
+    episode_length: int
+    test_fraction: float
+    preco: dict[str, Any]  # overrides of the paper's ``passive`` model preset
+    preco_steps: int
+    preco_chunk: int  # steps between checkpoints / evaluations (and budget checks)
+    probe_hidden: int
+    probe_steps: int
+    probe_chunk: int
+    probe_batch: int
+    probe_lr: float
+    num_boot: int  # bootstrap resamples of the test episodes
+    collect_chunk: int  # episodes per resumable collection chunk
+
+    def preco_config(self, scan_unroll: int = 1) -> PreCoConfig:
+        """The PreCo model and training config; ``scan_unroll`` changes speed only."""
+        return get_preset("passive", **self.preco, scan_unroll=scan_unroll)
+
+    def probe_config(self, scan_unroll: int = 1):
+        """The ``probes.ProbeConfig`` shared by the diagnostic and its baselines."""
+        from preco_jax.diagnostics.probes import ProbeConfig  # jax and flax: on first use
+
+        return ProbeConfig(hidden_size=self.probe_hidden, batch_size=self.probe_batch,
+                           learning_rate=self.probe_lr, scan_unroll=scan_unroll)  # fmt: skip
+
+
+_SMALL_WIDTHS = dict(
+    control_embed_hidden_size=32, control_embed_size=16, sensor_embed_hidden_size=64,
+    sensor_embed_size=32, preco_hidden_size=32, mean_hidden_size=64,
+    likelihood_mixture_hidden_size=32, stddev_depth=0, stddev_hidden_size=16,
+)  # fmt: skip
+_WIDTHS = (
+    "control_embed_hidden_size", "control_embed_size", "sensor_embed_hidden_size",
+    "sensor_embed_size", "preco_hidden_size", "mean_hidden_size", "stddev_hidden_size",
+    "likelihood_mixture_hidden_size",
+)  # fmt: skip
+
+SIZES: dict[str, PassiveSize] = {
+    "smoke": PassiveSize(
+        num_episodes=12, episode_length=30, test_fraction=0.25,
+        preco={**_SMALL_WIDTHS, "num_overshoot_steps": 3, "batch_size": 4, "remat": False,
+               "adam_learning_rate": 3e-3, "eval_batch_size": 8},
+        preco_steps=3, preco_chunk=2, probe_hidden=16, probe_steps=4, probe_chunk=2,
+        probe_batch=4, probe_lr=1e-3, num_boot=50, collect_chunk=12,
+    ),
+    "small": PassiveSize(
+        num_episodes=200, episode_length=200, test_fraction=0.25,
+        preco={**_SMALL_WIDTHS, "num_overshoot_steps": 4, "batch_size": 8, "remat": False,
+               "adam_learning_rate": 3e-3, "eval_batch_size": 50},
+        preco_steps=450, preco_chunk=150, probe_hidden=32, probe_steps=600, probe_chunk=300,
+        probe_batch=16, probe_lr=3e-3, num_boot=500, collect_chunk=200,
+    ),
+    # Not a paper setting: the paper's layer layout at 64 units, K = 10, sized for a CPU.
+    "medium": PassiveSize(
+        num_episodes=900, episode_length=200, test_fraction=1 / 6,
+        preco={**{k: 64 for k in _WIDTHS}, "num_overshoot_steps": 10, "batch_size": 16,
+               "remat": False, "adam_learning_rate": 1e-3, "eval_batch_size": 50},
+        preco_steps=3000, preco_chunk=500, probe_hidden=64, probe_steps=2000, probe_chunk=500,
+        probe_batch=32, probe_lr=1e-3, num_boot=500, collect_chunk=300,
+    ),
+    # Paper Table 2, passive: 132 sensors, 13 actions, 128 units, K = 30, lr 2.5e-4.
+    "paper": PassiveSize(
+        num_episodes=6000, episode_length=200, test_fraction=1 / 6, preco={"batch_size": 16},
+        preco_steps=20000, preco_chunk=1000, probe_hidden=128, probe_steps=5000,
+        probe_chunk=1000, probe_batch=32, probe_lr=1e-3, num_boot=1000, collect_chunk=500,
+    ),
+}  # fmt: skip
+
+
+def get_size(name: str) -> PassiveSize:
+    if name not in SIZES:
+        raise ConfigError(f"unknown passive size {name!r}; choose one of {', '.join(SIZES)}")
+    return SIZES[name]

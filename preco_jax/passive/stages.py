@@ -1,0 +1,403 @@
+"""The passive awareness experiment's stages (paper Section 6.2, Fig. 4), one function each.
+
+Per seed, in ``<workdir>/seed_<s>/``:
+
+  collect        scripted grasps on the C MuJoCo hand            -> data.npz
+  train_preco    the PreCo model, overshooting loss              -> preco/ (train.py's run dir)
+  eval_preco     its test NLL against persistence, by sensor kind -> preco/eval/
+  probe_<kind>   the diagnostic and the MLP, LSTM, RandLSTM baselines -> probes/<kind>/
+  evaluate       per-timestep losses on the test split, statistics -> eval/
+  figures        Fig. 4 and accuracy figures                     -> fig4.png, accuracy.png
+
+then ``report.write_outputs`` writes ``<workdir>/metrics.json`` and ``report.md`` across
+seeds. A finished stage writes ``stages/<name>.json`` (its record and wall time); a rerun
+skips it. An unfinished stage resumes from its own checkpoints. ``deadline`` is checked
+between chunks, after their results are saved (``budget.BudgetExceeded``: rerun to go on).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import time
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import numpy as np
+
+from preco_jax import budget, data, io
+from preco_jax.diagnostics import probes as probes_lib
+from preco_jax.passive.sizes import PassiveSize, get_size
+
+Log = Callable[[str], None]
+
+
+class Stages:
+    """Which stages of one seed are finished: ``stages/<name>.json`` holds each record."""
+
+    def __init__(self, root: str, log: Log):
+        self.dir = os.path.join(root, "stages")
+        os.makedirs(self.dir, exist_ok=True)
+        self.log = log
+
+    def _path(self, name: str) -> str:
+        return os.path.join(self.dir, f"{name}.json")
+
+    def done(self, name: str) -> bool:
+        return os.path.exists(self._path(name))
+
+    def record(self, name: str) -> dict:
+        return io.read_json(self._path(name))
+
+    def run(self, name: str, fn: Callable[[], dict | None]) -> dict:
+        """``fn()``'s record, or the saved one when the stage finished earlier. The wall
+        time adds up over the calls a budgeted run needed."""
+        if self.done(name):
+            rec = self.record(name)
+            self.log(f"[{name}] done earlier ({rec['wall_s']:.1f} s), skipping")
+            return rec
+        partial = os.path.join(self.dir, f"{name}.partial.json")
+        spent = io.read_json(partial)["wall_s"] if os.path.exists(partial) else 0.0
+        t0 = time.time()
+        try:
+            info = fn() or {}
+        except budget.BudgetExceeded:
+            io.write_json(partial, {"wall_s": spent + time.time() - t0})
+            raise
+        rec = {"wall_s": spent + time.time() - t0, "resumed": spent > 0, **info}
+        io.write_json(self._path(name), rec)
+        if os.path.exists(partial):
+            os.unlink(partial)
+        self.log(f"[{name}] finished in {rec['wall_s']:.1f} s")
+        return rec
+
+
+# ---------------------------------------------------------------------------- collect
+
+
+def collect_data(size: PassiveSize, seed: int, path: str, log: Log,
+                 deadline: budget.Deadline = budget.NO_DEADLINE) -> dict:  # fmt: skip
+    """Collects the seed's grasp dataset into ``path``; returns its record (fingerprints and
+    sensor statistics, to recognise the same data if it is ever re-collected)."""
+    import envs
+    from preco_jax.collection import collect
+
+    ds = collect.collect(envs.make("mpl_hand"), "grasp", size.num_episodes, size.episode_length,
+                         "mujoco", seed, path, chunk_size=size.collect_chunk, log=log)  # fmt: skip
+    return {"num_episodes": ds.num_episodes, "contact_fraction": float(ds.contact.mean()),
+            "fingerprint": data.fingerprint(ds), "targets_fingerprint": data.targets_fingerprint(ds),
+            "sensor_stats": data.sensor_statistics(ds)}  # fmt: skip
+
+
+# How far re-collected per-sensor means and stds may move, in units of the original std,
+# before they count as other data. MuJoCo trajectories are not bitwise across CPUs and
+# builds (contacts amplify rounding); a changed policy or env moves them far more.
+STATS_TOL = 0.05
+
+
+def recollection_mismatch(original: dict, again: dict) -> str:
+    """Why re-collected data (``again``) are not the original's, or '' when they have the
+    same targets and the same sensor distribution (their bits may differ across hosts)."""
+    if "targets_fingerprint" not in original or "sensor_stats" not in original:
+        return "the original record has no targets fingerprint or sensor statistics"
+    if again["targets_fingerprint"] != original["targets_fingerprint"]:
+        return "other targets"
+    a, b = original["sensor_stats"], again["sensor_stats"]
+    if len(a["mean"]) != len(b["mean"]):
+        return "another number of sensors"
+    std = np.maximum(np.asarray(a["std"]), 1e-6)
+    dev = max(np.max(np.abs(np.subtract(b["mean"], a["mean"])) / std),
+              np.max(np.abs(np.subtract(b["std"], a["std"])) / std))  # fmt: skip
+    if not dev <= STATS_TOL:
+        return f"sensor statistics moved by {dev:.3g} std (> {STATS_TOL})"
+    return ""
+
+
+def recollect_missing(
+    size: PassiveSize, seed: int, root: str, record: dict, log: Log
+) -> dict | None:
+    """Re-collects a deleted ``data.npz`` from the seed and checks it is the original data.
+
+    Returns None when the data are bitwise the original, else a note of the accepted
+    difference (same targets, statistics within ``STATS_TOL``), which is also appended to
+    ``stages/recollections.json``; other data are moved to ``data.npz.mismatch`` and refused.
+    """
+    path = os.path.join(root, "data.npz")
+    log(f"[collect] {path} is missing: re-collecting it from the seed")
+    again = collect_data(size, seed, path, log)
+    if again["fingerprint"] == record.get("fingerprint"):
+        return None
+    why = recollection_mismatch(record, again)
+    if why:
+        os.replace(path, path + ".mismatch")
+        raise ValueError(f"{path}: re-collected data differ from the original (fingerprint "
+                         f"{again['fingerprint']} vs {record.get('fingerprint')}: {why}); moved to "
+                         "data.npz.mismatch, the workdir's models were trained on other data")  # fmt: skip
+    log(f"[collect] re-collected data differ from the original in the last bits (same "
+        f"targets, sensor statistics within {STATS_TOL} std): continuing on them")  # fmt: skip
+    note = {"time": time.time(), "fingerprint": again["fingerprint"],
+            "original": record["fingerprint"]}  # fmt: skip
+    notes_path = os.path.join(root, "stages", "recollections.json")
+    notes = io.read_json(notes_path) if os.path.exists(notes_path) else []
+    io.write_json(notes_path, [*notes, note])
+    return note
+
+
+def split(size: PassiveSize, seed: int, root: str) -> tuple[data.Dataset, data.Dataset]:
+    """The seed's (train, test) episodes of ``root/data.npz``."""
+    return data.split(data.load(os.path.join(root, "data.npz")), size.test_fraction, seed)
+
+
+# ---------------------------------------------------------------------------- PreCo
+
+
+def train_preco(preco, train_ds, test_ds, root: str, size: PassiveSize, seed: int, log: Log,
+                deadline: budget.Deadline = budget.NO_DEADLINE):  # fmt: skip
+    """Trains (or resumes, or just loads when finished) the seed's PreCo in ``root/preco``."""
+    from preco_jax.training import checkpoint
+    from preco_jax.training.train import train
+
+    workdir = os.path.join(root, "preco")
+    ckpt = checkpoint.make_checkpointer(os.path.join(workdir, "checkpoints"))
+    try:
+        step = max(ckpt.steps(), default=0)
+    finally:
+        ckpt.close()
+    while True:
+        step = min(size.preco_steps, step + size.preco_chunk)
+        r = train(preco.config, train_ds, test_ds, workdir, num_steps=step, seed=seed,
+                  checkpoint_every=size.preco_chunk, eval_every=size.preco_chunk,
+                  log_every=max(1, size.preco_chunk // 3), log=log)  # fmt: skip
+        if step >= size.preco_steps:
+            return r
+        deadline.check()
+
+
+def preco_record(result) -> dict:
+    return {"steps": result.step, "test_loss": result.test_metrics.get("loss")}
+
+
+def repoint_preco_run(root: str, train_ds, test_ds, note: dict) -> None:
+    """Names re-collected data (checked to be the same targets and distribution) as the
+    PreCo run's data, which ``train`` would otherwise refuse to resume on."""
+    from preco_jax.training.train import data_ids
+
+    run_path = os.path.join(root, "preco", "run.json")
+    if os.path.exists(run_path):
+        info = io.read_json(run_path)
+        note["run_data_before"] = {k: info.get(k) for k in ("train_data", "test_data")}
+        io.write_json(run_path, {**info, **data_ids(train_ds, test_ds)})
+        notes_path = os.path.join(root, "stages", "recollections.json")
+        io.write_json(notes_path, [*io.read_json(notes_path)[:-1], note])
+
+
+def evaluate_preco(preco, params, train_ds, test_ds, root: str) -> dict:
+    """Test NLL per horizon against persistence; one-step NLL by sensor kind."""
+    from preco_jax.training import model_eval
+
+    r = model_eval.report(preco, params, train_ds, test_ds, os.path.join(root, "preco", "eval"))
+    return {"nll_h1": r["model_nll_per_horizon"][0],
+            "persistence_h1": r["persistence_nll_per_horizon"][0],
+            "one_step_by_group": r["one_step_by_group"]}  # fmt: skip
+
+
+# ---------------------------------------------------------------------------- probes
+
+
+class ProbeInputs(NamedTuple):
+    """What the probes of one seed are built from."""
+
+    preco: Any
+    preco_params: Any
+    obs_mean: np.ndarray  # [D] training-split sensor statistics (the baselines' inputs)
+    obs_std: np.ndarray
+    size_mean: np.ndarray  # [3] training-split target half-extents (the size target)
+    size_std: np.ndarray
+    state_mean: np.ndarray  # [S] training-split PreCo state statistics (the diagnostic's)
+    state_std: np.ndarray
+
+
+def probe_inputs(preco, preco_params, train_ds: data.Dataset) -> ProbeInputs:
+    from preco_jax.model.preco import compute_normalizer
+
+    nz = compute_normalizer(train_ds.observations, train_ds.actions)
+    target_size = np.asarray(train_ds.labels["size"], np.float64)
+    state_mean, state_std = probes_lib.state_statistics(preco, preco_params, train_ds)
+    return ProbeInputs(preco, preco_params, nz["obs_mean"], nz["obs_std"], target_size.mean(0),
+                       np.maximum(target_size.std(0), 1e-6), state_mean, state_std)  # fmt: skip
+
+
+def make_probe(kind: str, inputs: ProbeInputs, size: PassiveSize, seed: int, scan_unroll: int = 1):
+    """Probe ``kind`` and its initial params (init key fixed by seed and kind)."""
+    import jax
+
+    probe = probes_lib.make_probe(kind, size.probe_config(scan_unroll), inputs.preco)
+    kw = {"size_mean": inputs.size_mean, "size_std": inputs.size_std}
+    if kind == "diagnostic":
+        kw.update(preco_params=inputs.preco_params, feat_mean=inputs.state_mean,
+                  feat_std=inputs.state_std)  # fmt: skip
+    else:
+        kw.update(obs_mean=inputs.obs_mean, obs_std=inputs.obs_std)
+    k = probes_lib.KINDS.index(kind)
+    return probe, probe.init(jax.random.PRNGKey(1000 * seed + k), **kw)
+
+
+def train_probe(kind: str, inputs: ProbeInputs, train_ds, root: str, size: PassiveSize, seed: int,
+                log: Log, deadline: budget.Deadline = budget.NO_DEADLINE, scan_unroll: int = 1) -> dict:  # fmt: skip
+    """Trains (or resumes) probe ``kind`` in ``root/probes/<kind>``."""
+    probe, params = make_probe(kind, inputs, size, seed, scan_unroll)
+    k = probes_lib.KINDS.index(kind)
+    _, losses = probes_lib.train_probe(
+        probe, params, train_ds, size.probe_steps, seed + 17 * k,
+        checkpoint_dir=os.path.join(root, "probes", kind), chunk_steps=size.probe_chunk,
+        log=log, deadline=deadline,
+    )  # fmt: skip
+    return {"steps": size.probe_steps, "train_loss_per_chunk": losses}
+
+
+def evaluate_probes(inputs: ProbeInputs, test_ds, root: str, size: PassiveSize, seed: int,
+                    scan_unroll: int = 1) -> dict:  # fmt: skip
+    """Every probe's per-timestep test losses (``eval/<kind>.npz``) and their statistics
+    (``eval/summary.json``)."""
+    from preco_jax.diagnostics import evaluation
+
+    eval_dir = os.path.join(root, "eval")
+    os.makedirs(eval_dir, exist_ok=True)
+    results = {}
+    for kind in probes_lib.KINDS:
+        probe, template = make_probe(kind, inputs, size, seed, scan_unroll)
+        params = probes_lib.load_params(probe, os.path.join(root, "probes", kind), template)
+        results[kind] = probes_lib.make_eval_fn(probe)(params, test_ds)
+        for name, v in results[kind].items():
+            if not np.all(np.isfinite(v)):
+                raise FloatingPointError(
+                    f"probe {kind}: non-finite test {name} on {test_ds.num_episodes} episodes"
+                )
+        np.savez(os.path.join(eval_dir, f"{kind}.npz"), **results[kind])
+    summary = evaluation.summarize(results, test_ds.labels["shape_class"], test_ds.labels["phase"],
+                                   size.num_boot, seed)  # fmt: skip
+    io.write_json(os.path.join(eval_dir, "summary.json"), summary)
+    return {"num_test_episodes": test_ds.num_episodes}
+
+
+def draw_figures(root: str, size_name: str, seed: int) -> dict:
+    """``fig4.png`` and ``accuracy.png`` (and their numbers as JSON) from ``eval/summary.json``."""
+    from preco_jax.diagnostics import evaluation
+
+    summary = io.read_json(os.path.join(root, "eval", "summary.json"))
+    title = f"passive, size {size_name}, seed {seed} (n={summary['num_episodes']} test episodes)"
+    evaluation.plot_fig4(summary, os.path.join(root, "fig4.png"), title)
+    evaluation.plot_accuracy(summary, os.path.join(root, "accuracy.png"), title)
+    return {}
+
+
+# ---------------------------------------------------------------------------- one seed, all seeds
+
+LATER_STAGES = ("train_preco", "eval_preco", *(f"probe_{k}" for k in probes_lib.KINDS),
+                "evaluate", "figures")  # fmt: skip
+
+
+def run_seed(size_name: str, root: str, seed: int, log: Log = print,
+             deadline: budget.Deadline = budget.NO_DEADLINE, scan_unroll: int = 1) -> dict:  # fmt: skip
+    """Runs (or resumes) every stage of one seed in ``root``; returns the stage records."""
+    from preco_jax.model.preco import make_preco
+
+    size = get_size(size_name)
+    st = Stages(root, log)
+    data_path = os.path.join(root, "data.npz")
+    rec = {"collect": st.run("collect", lambda: collect_data(size, seed, data_path, log, deadline))}
+    if all(st.done(name) for name in LATER_STAGES):  # nothing left that needs the data
+        return {**rec, **{name: st.record(name) for name in LATER_STAGES}}
+    note = (
+        None
+        if os.path.exists(data_path)
+        else recollect_missing(size, seed, root, rec["collect"], log)
+    )
+    train_ds, test_ds = split(size, seed, root)
+    if note is not None:
+        repoint_preco_run(root, train_ds, test_ds, note)
+    preco = make_preco(size.preco_config(scan_unroll))
+
+    def fit():  # trains, resumes, or loads the finished run
+        return train_preco(preco, train_ds, test_ds, root, size, seed, log, deadline)
+
+    rec["train_preco"] = st.run("train_preco", lambda: preco_record(fit()))
+    params = fit().params
+    rec["eval_preco"] = st.run(
+        "eval_preco", lambda: evaluate_preco(preco, params, train_ds, test_ds, root)
+    )
+    inputs = probe_inputs(preco, params, train_ds)
+    for kind in probes_lib.KINDS:
+        fresh = not st.done(f"probe_{kind}")
+        rec[f"probe_{kind}"] = st.run(f"probe_{kind}", lambda kind=kind: train_probe(
+            kind, inputs, train_ds, root, size, seed, log, deadline, scan_unroll))  # fmt: skip
+        if fresh:  # a skipped stage spent nothing: checking there would stop every rerun
+            deadline.check()
+    rec["evaluate"] = st.run(
+        "evaluate", lambda: evaluate_probes(inputs, test_ds, root, size, seed, scan_unroll)
+    )
+    rec["figures"] = st.run("figures", lambda: draw_figures(root, size_name, seed))
+    return rec
+
+
+def parse_seeds(text: str) -> list[int]:
+    """``"0,1,2"`` -> ``[0, 1, 2]``: distinct non-negative integers."""
+    try:
+        seeds = [int(s) for s in text.split(",") if s.strip()]
+    except ValueError:
+        raise ValueError(f"--seeds must be comma-separated integers, got {text!r}") from None
+    if not seeds or len(set(seeds)) != len(seeds) or min(seeds) < 0:
+        raise ValueError(f"--seeds must be distinct non-negative integers, got {text!r}")
+    return seeds
+
+
+def run(size_name: str, workdir: str, seeds: list[int], log: Log = print,
+        deadline: budget.Deadline = budget.NO_DEADLINE, scan_unroll: int = 1) -> dict:  # fmt: skip
+    """The whole experiment; returns the metrics written to ``workdir/metrics.json``.
+
+    ``scan_unroll`` changes the speed, not the results, so a run may resume under another.
+    """
+    from preco_jax.passive import report
+
+    size = get_size(size_name)
+    os.makedirs(workdir, exist_ok=True)
+    spec_path = os.path.join(workdir, "experiment.json")
+    spec = {"size": size_name, **json.loads(json.dumps(dataclasses.asdict(size)))}
+    if os.path.exists(spec_path) and io.read_json(spec_path) != spec:
+        raise ValueError(
+            f"{workdir} holds a run of another size or configuration; use a new --workdir"
+        )
+    io.write_json(spec_path, spec)
+    t0 = time.time()
+    records = {}
+    for s in seeds:
+        log(f"=== seed {s} ===")
+        records[s] = run_seed(
+            size_name, os.path.join(workdir, f"seed_{s}"), s, log, deadline, scan_unroll
+        )
+    metrics = report.write_outputs(workdir, size_name, size, seeds, records)
+    log(f"total {time.time() - t0:.1f} s; report: {os.path.join(workdir, 'report.md')}")
+    return metrics
+
+
+def render_first_test_episode(size_name: str, workdir: str, seed: int, log: Log = print) -> str:
+    """Re-simulates seed ``seed``'s first test episode and renders it to
+    ``workdir/episode0.gif`` (+ ``episode0_sheet.png``); returns the GIF's path. Needs
+    OpenGL (``MUJOCO_GL=egl`` headless): raises ValueError naming what is missing."""
+    import envs
+    from preco_jax.collection import collect
+
+    size = get_size(size_name)
+    _, test_ds = split(size, seed, os.path.join(workdir, f"seed_{seed}"))
+    i = int(test_ds.labels["episode_index"][0])
+    path = os.path.join(workdir, "episode0.gif")
+    try:
+        sheet = collect.render_episode(
+            envs.make("mpl_hand"), "grasp", seed, i, size.episode_length, path
+        )
+    except RuntimeError as e:  # no OpenGL: the results are complete without the animation
+        raise ValueError(f"rendering needs OpenGL: {e}") from None
+    shape = envs.mpl_hand_model.SHAPE_NAMES[int(test_ds.labels["shape_class"][0])]
+    log(f"rendered test episode {i} (a {shape}) to {path} and {sheet}")
+    return path
