@@ -4,6 +4,7 @@ import json
 import os
 
 import numpy as np
+import pytest
 
 from preco_jax.diagnostics import evaluation
 
@@ -26,17 +27,37 @@ def test_bootstrap_ci_brackets_the_estimate_per_timestep():
     assert np.all(lo <= est) and np.all(est <= hi) and lo.shape == (7,)
 
 
-def test_prob_better_equals_brute_force_count():
+def test_prob_better_equals_brute_force_count_with_ties_as_half():
     rng = np.random.default_rng(2)
-    b = rng.integers(0, 4, (23, 9)).astype(float)  # ties included: they do not count
+    b = rng.integers(0, 4, (23, 9)).astype(float)  # many ties
     d = rng.integers(0, 4, (23, 9)).astype(float)
     brute = np.zeros(9)
     for t in range(9):
-        brute[t] = sum(1 for n in range(23) if b[n, t] < d[n, t]) / 23
-    np.testing.assert_array_equal(evaluation.prob_better(b, d), brute)
+        brute[t] = sum(1.0 if b[n, t] < d[n, t] else 0.5 if b[n, t] == d[n, t] else 0.0
+                       for n in range(23)) / 23  # fmt: skip
+    np.testing.assert_allclose(evaluation.prob_better(b, d), brute)
     p, lo, hi = evaluation.prob_better_ci(b, d, num_boot=100)
-    np.testing.assert_array_equal(p, brute)
+    np.testing.assert_allclose(p, brute)
     assert np.all(lo <= p) and np.all(p <= hi)
+
+
+def test_prob_better_ties_count_half():
+    # Every probe at uniform: CE = ln 3 exactly for all, so neither is better.
+    u = np.full((7, 4), np.log(3.0), np.float32)
+    np.testing.assert_array_equal(evaluation.prob_better(u, u.copy()), 0.5)
+    p, lo, hi = evaluation.prob_better_ci(u, u.copy(), num_boot=50)
+    for v in (p, lo, hi):
+        np.testing.assert_array_equal(v, 0.5)
+    # Hand-computed mix: win, tie, loss, tie, win -> (1 + .5 + 0 + .5 + 1) / 5 = 0.6.
+    b = np.array([[1.0], [2.0], [3.0], [4.0], [0.0]])
+    d = np.array([[2.0], [2.0], [1.0], [4.0], [1.0]])
+    assert evaluation.prob_better(b, d)[0] == 0.6
+    assert evaluation.prob_better(d, b)[0] == 0.4  # the two orders sum to one
+
+
+def test_prob_better_refuses_mismatched_shapes():
+    with pytest.raises(ValueError, match="shapes differ"):
+        evaluation.prob_better(np.zeros((3, 2)), np.zeros((3, 3)))
 
 
 def test_ecdf_and_phases():
@@ -67,12 +88,28 @@ def test_summary_and_figures_write_png_and_json(tmp_path):
     assert set(s["prob_better"]) == {"mlp", "lstm", "randlstm"}
     assert s["open_phase"]["num_open_timesteps"] == 2  # the pre-grasp open run is excluded
     assert set(s["models"]["mlp"]["by_shape"]) == {"box", "cylinder", "ellipsoid"}
-    evaluation.plot_fig4(s, str(tmp_path / "fig4.png"))
-    evaluation.plot_accuracy(s, str(tmp_path / "acc.png"))
+    assert s["class_names"] == ["box", "cylinder", "ellipsoid"]
+    assert np.isclose(s["chance"]["ce"], np.log(3)) and np.isclose(s["chance"]["accuracy"], 1 / 3)
+    title = "passive, size small, seed 0"
+    evaluation.plot_fig4(s, str(tmp_path / "fig4.png"), title)
+    evaluation.plot_accuracy(s, str(tmp_path / "acc.png"), title)
     for name in ("fig4", "acc"):
         assert os.path.getsize(tmp_path / f"{name}.png") > 1000
         with open(tmp_path / f"{name}.json") as f:
-            assert json.load(f)["phase"] == s["phase"]
+            j = json.load(f)
+        assert j["phase"] == s["phase"] and j["title"] == title and j["chance"] == s["chance"]
+    assert not [p for p in os.listdir(tmp_path) if p.endswith(".tmp")]
+
+
+def test_summarize_refuses_labels_out_of_range():
+    n, t = 4, 3
+    r = {"ce": np.ones((n, t)), "correct": np.ones((n, t), bool), "size_se": np.ones((n, t)),
+         "yaw_se": np.ones((n, t))}  # fmt: skip
+    phase = np.zeros((n, t), int)
+    with pytest.raises(ValueError, match=r"shape_class values \[3\] outside 0..2"):
+        evaluation.summarize({"mlp": r}, np.array([0, 1, 2, 3]), phase, num_boot=5)
+    with pytest.raises(ValueError, match="mlp ce is"):
+        evaluation.summarize({"mlp": {**r, "ce": np.ones((n, t + 1))}}, np.zeros(n, int), phase, 5)
 
 
 def test_open_episode_summary_uses_each_episodes_own_open_steps():
@@ -90,6 +127,107 @@ def test_open_episode_summary_uses_each_episodes_own_open_steps():
     per_ep = {k: np.array([v[0, 6:].mean(), v[2, 7:].mean()]) for k, v in ce.items()}
     for k, v in per_ep.items():
         assert np.isclose(out["median_ce"][k]["median"], np.median(v))
-        brute = np.mean(v < per_ep["diagnostic"]) if k != "diagnostic" else None
+        d = per_ep["diagnostic"]
+        brute = np.mean((v < d) + 0.5 * (v == d)) if k != "diagnostic" else None
         if brute is not None:
             assert np.isclose(out["prob_better"][k]["p"], brute)
+
+
+def _entry(median, lo, hi):
+    return {"median": median, "lo": lo, "hi": hi}
+
+
+def _open(diag, mlp, rand, lstm=(0.2, 0.15, 0.25), pb=None, n=40):
+    """A hand-made ``open_episode_summary``: CIs as (median, lo, hi), P(better) as (p, lo, hi)."""
+    med = {"diagnostic": diag, "mlp": mlp, "randlstm": rand, "lstm": lstm}
+    out = {"num_episodes": n, "num_steps": 5 * n,
+           "median_ce": {k: _entry(*v) for k, v in med.items()}}  # fmt: skip
+    if pb is not None:
+        out["prob_better"] = {
+            k: dict(zip(("p", "lo", "hi"), v, strict=True)) for k, v in pb.items()
+        }
+    return out
+
+
+def test_verdict_supports_when_diagnostic_clearly_below_mlp_and_randlstm():
+    o = _open((0.4, 0.35, 0.45), (0.9, 0.8, 1.0), (0.8, 0.7, 0.9),
+              pb={"mlp": (0.1, 0.05, 0.15), "randlstm": (0.2, 0.1, 0.3), "lstm": (0.7, 0.6, 0.8)})  # fmt: skip
+    v = evaluation.headline_verdict(o)
+    assert v["code"] == "supports" and not v["diagnostic_at_chance"]
+    assert np.isclose(v["chance"], 1.0986, atol=1e-4) and "1.099" in v["criterion"]
+    assert v["comparisons"] == {"mlp": "diagnostic_better", "randlstm": "diagnostic_better",
+                                "lstm": "baseline_better"}  # fmt: skip
+    assert "supports" in v["sentence"] and "0.400 [0.350, 0.450]" in v["sentence"]
+    assert "0.100 [0.050, 0.150]" in v["sentence"] and "upper bound" in v["sentence"]
+
+
+def test_verdict_contradicts_when_a_baseline_is_clearly_better():
+    o = _open((0.9, 0.8, 1.0), (0.4, 0.35, 0.45), (0.95, 0.85, 1.05),
+              pb={"mlp": (0.8, 0.7, 0.9), "randlstm": (0.5, 0.4, 0.6)})  # fmt: skip
+    v = evaluation.headline_verdict(o)
+    assert v["code"] == "contradicts" and v["comparisons"]["mlp"] == "baseline_better"
+    assert "MLP" in v["sentence"] and "contradicts" in v["sentence"]
+
+
+def test_verdict_inconclusive_when_cis_overlap_or_p_band_reaches_half():
+    v = evaluation.headline_verdict(_open((0.5, 0.4, 0.75), (0.8, 0.7, 0.9), (0.9, 0.8, 1.0)))
+    assert v["code"] == "inconclusive" and v["comparisons"]["mlp"] == "unclear"
+    assert v["comparisons"]["randlstm"] == "diagnostic_better"
+    assert "not clearly below the MLP" in v["sentence"]
+    # Medians separated, but the paired P(baseline better) band reaches 0.5.
+    o = _open((0.4, 0.35, 0.45), (0.9, 0.8, 1.0), (0.8, 0.7, 0.9),
+              pb={"mlp": (0.4, 0.3, 0.55), "randlstm": (0.2, 0.1, 0.3)})  # fmt: skip
+    assert evaluation.headline_verdict(o)["code"] == "inconclusive"
+
+
+def test_verdict_says_when_everything_is_at_chance():
+    # All probes output uniform: every CE is ln 3 (float32), every comparison a tie.
+    n, t = 6, 5
+    phase = np.tile([0, 1, 2, 3, 0], (n, 1))
+    u = np.full((n, t), np.log(3.0), np.float32)
+    exact = evaluation.open_episode_summary(
+        {k: {"ce": u} for k in ("diagnostic", "mlp", "lstm", "randlstm")}, phase, 50
+    )
+    assert exact["prob_better"]["mlp"] == {"p": 0.5, "lo": 0.5, "hi": 0.5, "tie": 1.0}
+    v = evaluation.headline_verdict(exact)
+    assert v["code"] == "inconclusive" and v["diagnostic_at_chance"]
+    assert "at chance" in v["sentence"] and "ln 3 = 1.099 nats" in v["sentence"]
+    # Below both baselines, but only because they are worse than chance: still not support.
+    v = evaluation.headline_verdict(_open((1.09, 1.05, 1.12), (1.5, 1.4, 1.6), (1.4, 1.3, 1.5)))
+    assert v["code"] == "inconclusive" and v["diagnostic_at_chance"]
+    assert v["comparisons"]["mlp"] == "diagnostic_better"
+
+
+def test_verdict_no_open_steps_and_bad_input():
+    v = evaluation.headline_verdict({"num_episodes": 0, "num_steps": 0, "median_ce": {}})
+    assert v["code"] == "no_open_steps" and "1.099" in v["criterion"]
+    o = _open((0.4, 0.35, 0.45), (0.9, 0.8, 1.0), (0.8, 0.7, 0.9))
+    del o["median_ce"]["randlstm"]
+    with pytest.raises(ValueError, match="no open-phase CE for randlstm"):
+        evaluation.headline_verdict(o)
+    o = _open((None, 0.35, 0.45), (0.9, 0.8, 1.0), (0.8, 0.7, 0.9))  # NaN written as null
+    with pytest.raises(ValueError, match="diagnostic median CE is not finite"):
+        evaluation.headline_verdict(o)
+    with pytest.raises(ValueError, match="num_classes must be at least 2"):
+        evaluation.headline_verdict(o, num_classes=1)
+    assert np.isclose(evaluation.headline_verdict(
+        {"num_episodes": 0, "median_ce": {}}, num_classes=4)["chance"], np.log(4))  # fmt: skip
+
+
+def test_verdict_from_summarize_of_a_run_that_keeps_the_shape():
+    # The diagnostic stays low after the grasp; the memoryless baselines return to chance.
+    rng = np.random.default_rng(5)
+    n, t = 30, 9
+    phase = np.tile([0, 0, 1, 2, 2, 3, 0, 0, 0], (n, 1))
+    after = np.arange(t) >= 6
+    ce = {"diagnostic": np.where(after, 0.3, 0.2), "lstm": np.where(after, 0.2, 0.2),
+          "mlp": np.where(after, 1.1, 0.2), "randlstm": np.where(after, 1.0, 0.2)}  # fmt: skip
+    results = {
+        k: {"ce": v * rng.uniform(0.8, 1.2, (n, t)), "correct": rng.random((n, t)) < 0.5,
+            "size_se": rng.random((n, t)), "yaw_se": rng.random((n, t))}
+        for k, v in ce.items()
+    }  # fmt: skip
+    s = evaluation.summarize(results, np.arange(n) % 3, phase, num_boot=100)
+    v = evaluation.headline_verdict(s["open_exact"], len(s["class_names"]))
+    assert v["code"] == "supports", v["sentence"]
+    assert s["open_exact"]["num_steps"] == 3 * n
