@@ -110,7 +110,9 @@ def write_outputs(workdir: str, size_name: str, size, seeds, records) -> dict:
     }
     for summary in sums.values():  # recomputed so a rerun picks up a changed definition
         summary["open_phase"] = evaluation.open_phase_summary(summary)
-        summary["verdict"] = evaluation.headline_verdict(summary.get("open_exact") or {})
+        summary["verdict"] = evaluation.headline_verdict(
+            summary["open_exact"], len(summary.get("class_names", evaluation.SHAPE_NAMES))
+        )
     metrics = _metrics(size_name, seeds, sums)
     io.write_json(os.path.join(workdir, "metrics.json"), metrics)
 

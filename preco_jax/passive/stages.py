@@ -308,7 +308,7 @@ def run_seed(size_name: str, root: str, seed: int, log: Log = print,
     data_path = os.path.join(root, "data.npz")
     rec = {"collect": st.run("collect", lambda: collect_data(size, seed, data_path, log, deadline))}
     if all(st.done(name) for name in LATER_STAGES):  # nothing left that needs the data
-        return {**rec, **{name: st.record(name) for name in LATER_STAGES}}
+        return {**rec, **{name: st.run(name, dict) for name in LATER_STAGES}}
     note = (
         None
         if os.path.exists(data_path)
@@ -386,18 +386,17 @@ def render_first_test_episode(size_name: str, workdir: str, seed: int, log: Log 
     ``workdir/episode0.gif`` (+ ``episode0_sheet.png``); returns the GIF's path. Needs
     OpenGL (``MUJOCO_GL=egl`` headless): raises ValueError naming what is missing."""
     import envs
-    from preco_jax.collection import collect
+    from envs.mpl_hand_model import SHAPE_NAMES
+    from preco_jax.collection.render import render_episode
 
     size = get_size(size_name)
     _, test_ds = split(size, seed, os.path.join(workdir, f"seed_{seed}"))
     i = int(test_ds.labels["episode_index"][0])
     path = os.path.join(workdir, "episode0.gif")
     try:
-        sheet = collect.render_episode(
-            envs.make("mpl_hand"), "grasp", seed, i, size.episode_length, path
-        )
+        sheet = render_episode(envs.make("mpl_hand"), "grasp", seed, i, size.episode_length, path)
     except RuntimeError as e:  # no OpenGL: the results are complete without the animation
         raise ValueError(f"rendering needs OpenGL: {e}") from None
-    shape = envs.mpl_hand_model.SHAPE_NAMES[int(test_ds.labels["shape_class"][0])]
+    shape = SHAPE_NAMES[int(test_ds.labels["shape_class"][0])]
     log(f"rendered test episode {i} (a {shape}) to {path} and {sheet}")
     return path
