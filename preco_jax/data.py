@@ -5,15 +5,22 @@ Notation: ``N`` episodes of ``T`` control steps, ``D`` sensor values, ``A`` acti
 after x_t was observed (so x_{t+1} is its consequence); ``contact[n, t]`` says whether the
 hand touched the target while producing x_t.
 
-Format (version 1): one ``.npz`` file (a zip of ``.npy`` arrays, loaded with
-``allow_pickle=False`` so a file can never run code) holding
+Format (version 1): one ``.npz`` file (a zip of ``.npy`` arrays) holding
 
   observations   float32 [N, T, D]
   actions        float32 [N, T, A]
   contact        bool    [N, T]
   label/<name>   [N, ...] hidden target properties, at least ``label/shape_class`` int32 [N]
+                 in 0..NUM_SHAPE_CLASSES-1; ``label/phase`` (scripted grasps) int [N, T]
+                 in 0..NUM_PHASES-1
   sensor_names   unicode [D]
-  meta           unicode scalar: JSON with format_version, env_config, policy, seed, ...
+  meta           unicode scalar: JSON with format_version (the integer 1), env_config,
+                 policy, seed, ...
+
+``load`` reads the zip member by member: each must be a ``.npy`` array of plain numbers,
+booleans or strings (never pickled objects, so a file can never run code) whose header
+agrees with the bytes stored, checked before anything is allocated, so a forged header
+cannot ask for terabytes.
 
 Writes go to a temporary file in the same directory followed by ``os.replace``, so a reader
 sees either the old file or the complete new one, never a partial write.
@@ -24,9 +31,11 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import math
 import os
 import tempfile
 import zipfile
+import zlib
 from collections.abc import Mapping
 from typing import Any
 
@@ -34,6 +43,19 @@ import numpy as np
 
 FORMAT_VERSION = 1
 _REQUIRED = ("observations", "actions", "contact", "sensor_names", "meta", "label/shape_class")
+
+# The hand's target shapes (``envs.mpl_hand_model.SHAPE_NAMES``: box, cylinder, ellipsoid)
+# and grasp phases (``collection.policies.PHASES``: open, closing, closed, opening). Copies,
+# because importing either module starts JAX and MuJoCo and this one must stay light;
+# tests/test_data.py checks that they agree.
+NUM_SHAPE_CLASSES = 3
+NUM_PHASES = 4
+
+# dtype kinds a member may have: bool, integers, floats, complex, unicode. Anything else
+# (objects, which need pickle; structured records; bytes; datetimes) is not dataset data.
+_PLAIN_KINDS = "biufcU"
+# Deflate cannot expand data by more than about 1032:1; a member claiming more is forged.
+_MAX_DEFLATE_RATIO = 1100
 
 
 class DatasetError(ValueError):
@@ -70,8 +92,13 @@ class Dataset:
         )
 
 
+def _is_format_version(v: Any) -> bool:
+    return type(v) is int and v == FORMAT_VERSION  # not True, 1.0 or "1"
+
+
 def validate(ds: Dataset, where: str = "dataset") -> Dataset:
-    """Checks shapes, dtypes, finiteness and metadata; raises DatasetError naming the problem."""
+    """Checks shapes, dtypes, finiteness, label ranges and metadata; raises DatasetError
+    naming the problem."""
     obs, act, con = ds.observations, ds.actions, ds.contact
     if obs.ndim != 3:
         raise DatasetError(f"{where}: observations must be [N, T, D], got shape {obs.shape}")
@@ -95,16 +122,39 @@ def validate(ds: Dataset, where: str = "dataset") -> Dataset:
             raise DatasetError(f"{where}: label '{k}' must have leading size {n}, got {v.shape}")
         if np.issubdtype(v.dtype, np.floating) and not np.all(np.isfinite(v)):
             raise DatasetError(f"{where}: label '{k}' has a non-finite value")
-    if not np.issubdtype(ds.labels["shape_class"].dtype, np.integer):
-        raise DatasetError(f"{where}: label 'shape_class' must be integer")
+    _check_class_label(ds.labels["shape_class"], "shape_class", (n,), NUM_SHAPE_CLASSES, where)
+    if "phase" in ds.labels:
+        _check_class_label(ds.labels["phase"], "phase", (n, t), NUM_PHASES, where)
+    bad_names = [s for s in ds.sensor_names if not isinstance(s, str)]
+    if bad_names:
+        raise DatasetError(
+            f"{where}: sensor_names must be strings, got {type(bad_names[0]).__name__} "
+            f"{bad_names[0]!r}"
+        )
     if len(ds.sensor_names) != d:
         raise DatasetError(f"{where}: {len(ds.sensor_names)} sensor_names for {d} sensor values")
     version = ds.meta.get("format_version", FORMAT_VERSION)
-    if version != FORMAT_VERSION:
+    if not _is_format_version(version):
         raise DatasetError(
-            f"{where}: format_version {version} unsupported (expected {FORMAT_VERSION})"
+            f"{where}: format_version {version!r} unsupported (expected the integer "
+            f"{FORMAT_VERSION})"
         )
     return ds
+
+
+def _check_class_label(v: np.ndarray, name: str, shape, num: int, where: str) -> None:
+    """An integer class label of ``shape`` with values in 0..num-1."""
+    if v.shape != shape:
+        raise DatasetError(f"{where}: label '{name}' must be {list(shape)}, got shape {v.shape}")
+    if not np.issubdtype(v.dtype, np.integer):
+        raise DatasetError(f"{where}: label '{name}' must be integer, got {v.dtype}")
+    out = (v < 0) | (v >= num)
+    if np.any(out):
+        bad = np.argwhere(out)[0]
+        raise DatasetError(
+            f"{where}: label '{name}' is {v[tuple(bad)]} at index {tuple(int(i) for i in bad)},"
+            f" outside 0..{num - 1}"
+        )
 
 
 def save(path: str | os.PathLike, ds: Dataset) -> None:
@@ -144,32 +194,98 @@ def load(path: str | os.PathLike) -> Dataset:
     if not os.path.exists(path):
         raise DatasetError(f"{path}: no such dataset file")
     try:
-        with np.load(path, allow_pickle=False) as z:
-            missing = [k for k in _REQUIRED if k not in z.files]
-            if missing:
-                raise DatasetError(f"{path}: missing required key(s) {', '.join(missing)}")
-            arrays = {k: z[k] for k in z.files}
+        arrays = _read_npz(path)
     except DatasetError:
         raise
-    except (zipfile.BadZipFile, OSError, EOFError, ValueError) as e:
+    except (zipfile.BadZipFile, zlib.error, OSError, EOFError, ValueError) as e:
         raise DatasetError(f"{path}: not a readable dataset (truncated or corrupt): {e}") from None
+    meta_arr, names = arrays["meta"], arrays["sensor_names"]
+    if meta_arr.dtype.kind != "U" or meta_arr.ndim != 0:
+        raise DatasetError(
+            f"{path}: meta must be a JSON string, got {meta_arr.dtype} {meta_arr.shape}"
+        )
     try:
-        meta = json.loads(str(arrays["meta"]))
+        meta = json.loads(str(meta_arr))
     except json.JSONDecodeError as e:
         raise DatasetError(f"{path}: meta is not valid JSON: {e}") from None
     if not isinstance(meta, dict):
         raise DatasetError(f"{path}: meta must be a JSON object")
     if "format_version" not in meta:
         raise DatasetError(f"{path}: meta lacks format_version")
+    if names.dtype.kind != "U" or names.ndim != 1:
+        raise DatasetError(
+            f"{path}: sensor_names must be a [D] array of strings, got {names.dtype} {names.shape}"
+        )
     ds = Dataset(
         observations=arrays["observations"],
         actions=arrays["actions"],
         contact=arrays["contact"],
         labels={k[len("label/") :]: v for k, v in arrays.items() if k.startswith("label/")},
-        sensor_names=tuple(str(s) for s in arrays["sensor_names"]),
+        sensor_names=tuple(str(s) for s in names),
         meta=meta,
     )
     return validate(ds, where=path)
+
+
+def _read_npz(path: str) -> dict[str, np.ndarray]:
+    """The arrays of the ``.npz`` at ``path``, each member's header checked before reading."""
+    with open(path, "rb") as f:
+        head = f.read(6)
+    not_npz = "not an .npz dataset (a zip of .npy arrays)"
+    if head == b"\x93NUMPY":
+        raise DatasetError(f"{path}: a single .npy array, {not_npz}")
+    if head[:4] not in (b"PK\x03\x04", b"PK\x05\x06"):  # a zip's first entry, or an empty zip
+        raise DatasetError(f"{path}: {not_npz}" + ("" if head else " (the file is empty)"))
+    arrays = {}
+    with zipfile.ZipFile(path) as z:
+        for info in z.infolist():
+            name = info.filename
+            if not name.endswith(".npy"):
+                raise DatasetError(f"{path}: member '{name}' is not a .npy array")
+            key = name[: -len(".npy")]
+            if key in arrays:
+                raise DatasetError(f"{path}: member '{name}' appears twice")
+            arrays[key] = _read_member(z, info, f"{path}: member '{name}'")
+    missing = [k for k in _REQUIRED if k not in arrays]
+    if missing:
+        raise DatasetError(f"{path}: missing required key(s) {', '.join(missing)}")
+    return arrays
+
+
+def _read_member(z: zipfile.ZipFile, info: zipfile.ZipInfo, where: str) -> np.ndarray:
+    """One ``.npy`` member: its header must declare a plain dtype and exactly the bytes the
+    zip stores, so that a forged shape is refused before numpy allocates it."""
+    if info.compress_type == zipfile.ZIP_STORED:
+        forged = info.file_size != info.compress_size
+    else:
+        forged = info.file_size > _MAX_DEFLATE_RATIO * info.compress_size + 1024
+    if forged:
+        raise DatasetError(
+            f"{where}: claims {info.file_size} bytes from {info.compress_size} stored (corrupt)"
+        )
+    with z.open(info) as f:
+        try:
+            version = np.lib.format.read_magic(f)
+        except ValueError:
+            raise DatasetError(f"{where} is not a .npy array") from None
+        if version == (1, 0):
+            shape, fortran, dtype = np.lib.format.read_array_header_1_0(f)
+        elif version == (2, 0):
+            shape, fortran, dtype = np.lib.format.read_array_header_2_0(f)
+        else:
+            raise DatasetError(f"{where}: unsupported .npy format version {version}")
+        header_size = f.tell()
+    if dtype.kind not in _PLAIN_KINDS or dtype.fields is not None or dtype.subdtype is not None:
+        what = "an object array (would need pickle)" if dtype.hasobject else f"of dtype {dtype}"
+        raise DatasetError(f"{where} is {what}, not a plain array of numbers or strings")
+    declared = math.prod(shape) * dtype.itemsize
+    if header_size + declared != info.file_size:
+        raise DatasetError(
+            f"{where}: header declares shape {shape} {dtype} ({declared} bytes) but the member "
+            f"holds {info.file_size - header_size} bytes of data"
+        )
+    with z.open(info) as f:
+        return np.lib.format.read_array(f, allow_pickle=False)
 
 
 def fingerprint(ds: Dataset) -> str:
