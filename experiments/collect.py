@@ -3,7 +3,10 @@
   python -m experiments.collect --policy=grasp --num_episodes=12 --episode_length=200 \
       --backend=mujoco --out=runs/grasp.npz --render=runs/episode0.gif
 
-Rerunning the same command resumes a killed collection (finished chunks are kept).
+Rerunning the same command resumes a killed collection (finished chunks are kept). With
+``--time_budget_s`` it stops after the chunk that crosses the budget and exits with status
+75; rerun the same command to continue. Bad flags or input: one ``error:`` line, status 2
+(flags) or 1.
 
 Several hosts (``experiments/distributed_flags.py``): run the same command on each with
 ``--coordinator_address=host0:1234 --num_processes=P --process_id=i``; process i collects
@@ -16,9 +19,9 @@ one-process dataset:
 
 from __future__ import annotations
 
-from absl import app, flags
+from absl import flags
 
-from experiments import distributed_flags
+from experiments import cli, distributed_flags
 
 _POLICY = flags.DEFINE_enum(
     "policy", "grasp", ["grasp", "indnoise", "cornoise"], "Collection policy."
@@ -36,6 +39,12 @@ _CHUNK = flags.DEFINE_integer("chunk_size", 256, "Episodes per resumable chunk."
 _RENDER = flags.DEFINE_string(
     "render", None, "If set, render episode 0 to this .gif (+ a .png contact sheet)."
 )
+_BUDGET = flags.DEFINE_float(
+    "time_budget_s",
+    0.0,
+    "Stop after the chunk crossing this many seconds (0: none); exit 75.",
+    lower_bound=0.0,
+)
 _MERGE = flags.DEFINE_integer(
     "merge_processes",
     None,
@@ -52,29 +61,39 @@ def main(argv):
     import numpy as np
 
     import envs
-    from preco_jax import sharding
+    from envs.mpl_hand_model import SHAPE_NAMES
+    from preco_jax import budget, sharding
     from preco_jax.collection import collect
 
+    deadline = budget.Deadline.after(_BUDGET.value)
     if _MERGE.value:
         collect.merge_process_files(_OUT.value, _MERGE.value)
         return
+    if _RENDER.value:  # before collecting, not after an hour of it
+        from envs import render
+
+        ok, reason = render.gl_available()
+        if not ok:
+            cli.fail(f"--render: {reason}")
     env = envs.make("mpl_hand")
     index, count = jax.process_index(), jax.process_count()
     out = collect.process_path(_OUT.value, index, count)  # --out itself with one process
     episodes = sharding.process_shard(_NUM_EPISODES.value, index, count)
     ds = collect.collect(env, _POLICY.value, _NUM_EPISODES.value, _EPISODE_LENGTH.value, _BACKEND.value,
-                         _SEED.value, out, chunk_size=_CHUNK.value, episodes=episodes)  # fmt: skip
+                         _SEED.value, out, chunk_size=_CHUNK.value, episodes=episodes,
+                         deadline=deadline)  # fmt: skip
     touch = ds.observations[..., env.sensor_slices["touch"]]
+    per_shape = np.bincount(ds.labels["shape_class"], minlength=len(SHAPE_NAMES)).tolist()
     print(f"contact in {ds.contact.mean():.1%} of steps; max touch {touch.max():.2f}; "
-          f"shape classes {np.bincount(ds.labels['shape_class'], minlength=3).tolist()}")  # fmt: skip
+          f"episodes per shape {dict(zip(SHAPE_NAMES, per_shape, strict=True))}")  # fmt: skip
     if _RENDER.value and index == 0:
         try:
             sheet = collect.render_episode(env, _POLICY.value, _SEED.value, int(ds.labels["episode_index"][0]),
                                            _EPISODE_LENGTH.value, _RENDER.value)  # fmt: skip
         except RuntimeError as e:
-            raise SystemExit(f"--render: {e}") from None
+            cli.fail(f"--render: {e}")
         print(f"rendered {_RENDER.value} and {sheet}")
 
 
 if __name__ == "__main__":
-    app.run(main)
+    cli.run(main)

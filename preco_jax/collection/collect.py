@@ -4,9 +4,12 @@ Episode ``i`` of a run with seed ``s`` draws its target and policy noise from
 ``fold_in(PRNGKey(s), i)``, so the result does not depend on the chunk size or on where a
 killed run resumed, and the two backends see the same targets and actions.
 
-Chunks are written as complete datasets under ``<out>.parts/`` (atomically); a rerun of
-the same command skips the chunks already there, and the final dataset is assembled and
-written to ``out`` once every chunk exists.
+Chunks are written as complete datasets under ``<out>.parts/`` (atomically), next to a
+``spec.json`` of the collection; a rerun of the same command (after a kill, or a stop at
+its ``deadline``) keeps the chunks already there, and the final dataset is assembled and
+written to ``out`` once every chunk exists. A damaged chunk (truncated, unreadable, or not
+the episodes it should hold) is moved aside to ``<chunk>.damaged`` and collected again:
+each episode is a function of the seed, so the result is the same.
 
 MJX on several local devices: each shape class's sub-batch is split over them
 (``rollout.mjx_rollout_by_shape``). Several processes: each collects a contiguous range of
@@ -18,8 +21,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import glob
-import json
 import os
 import shutil
 import sys
@@ -31,6 +32,7 @@ import numpy as np
 
 from envs.mpl_hand import MplHand
 from envs.mujoco_backend import MujocoBackend
+from preco_jax import budget, io
 from preco_jax import data as data_lib
 from preco_jax.collection import policies
 from preco_jax.collection.rollout import mjx_rollout_by_shape
@@ -53,12 +55,27 @@ def episode_shape_classes(env: MplHand, start: int, count: int) -> np.ndarray:
     return classes[np.arange(start, start + count) % len(classes)]
 
 
-@functools.partial(jax.jit, static_argnums=(0, 1, 4))
-def _draw(env: MplHand, policy: policies.Policy, keys, shape_classes, episode_length: int):
+def _draw_unjitted(env, policy: policies.Policy, keys, shape_classes, episode_length: int):
     target_keys, policy_keys = keys
     targets = jax.vmap(env.sample_target)(target_keys, shape_classes)
     acts = jax.vmap(lambda k: policies.actions(policy, k, episode_length))(policy_keys)
     return targets, acts
+
+
+_draw = jax.jit(_draw_unjitted, static_argnums=(0, 1, 4))
+
+
+@functools.partial(jax.jit, static_argnums=(0, 1, 4))
+def _draw_named(env: MplHand, policy_name: str, keys, shape_classes, episode_length: int):
+    # A Policy holds fresh closures each time it is made, so as a static argument it would
+    # miss jit's cache on every chunk; the policy's name does not.
+    policy = policies.make_policy(policy_name, env, episode_length)
+    return _draw_unjitted(env, policy, keys, shape_classes, episode_length)
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _commanded_phases(cfg: policies.GraspConfig, policy_keys):
+    return jax.vmap(lambda k: policies.commanded_phases(cfg, k))(policy_keys)
 
 
 # A commanded-open step counts as ``open`` only once the digits are back at rest: every
@@ -83,7 +100,7 @@ def grasp_phases(
     reference open pose (its last step before the first closing) is ``opening``.
     """
     cfg = policies.hand_grasp_config(env, episode_length)
-    phase = np.asarray(jax.vmap(lambda k: policies.commanded_phases(cfg, k))(policy_keys), np.int8)
+    phase = np.asarray(_commanded_phases(cfg, policy_keys), np.int8)
     obs = np.asarray(observations)
     if obs.shape[:2] != phase.shape:
         raise ValueError(f"grasp_phases: observations {obs.shape} do not match {phase.shape}")
@@ -113,9 +130,9 @@ def collect_chunk(
     env, policy_name, backend, seed, start, count, episode_length
 ) -> data_lib.Dataset:
     """Episodes start..start+count-1 as a Dataset (unstable episodes dropped, counted in meta)."""
-    policy = policies.make_policy(policy_name, env, episode_length)
     classes = episode_shape_classes(env, start, count)
-    targets, acts = draw_episodes(env, policy, seed, start, count, episode_length)
+    keys = episode_keys(seed, start, count)
+    targets, acts = _draw_named(env, policy_name, keys, classes, episode_length)
     if backend == "mujoco":
         obs, con = MujocoBackend(env).rollout(targets, np.asarray(acts))
     elif backend == "mjx":
@@ -130,8 +147,7 @@ def collect_chunk(
         "episode_index": np.arange(start, start + count, dtype=np.int64),
     }
     if policy_name == "grasp":
-        keys = episode_keys(seed, start, count)[1]
-        labels["phase"] = grasp_phases(env, keys, episode_length, obs)
+        labels["phase"] = grasp_phases(env, keys[1], episode_length, obs)
     ok = np.all(np.isfinite(obs), axis=(1, 2))
     ds = data_lib.Dataset(
         observations=np.asarray(obs, np.float32), actions=np.asarray(acts, np.float32),
@@ -152,16 +168,28 @@ def collect(
     chunk_size: int = 256,
     log=print,
     episodes: slice | None = None,
+    *,
+    deadline: budget.Deadline = budget.NO_DEADLINE,
 ) -> data_lib.Dataset:
     """Collects ``num_episodes`` episodes into ``out`` (resuming finished chunks).
 
     ``episodes`` (e.g. ``sharding.process_shard(num_episodes, i, P)``) restricts the run to
     that contiguous range of episode indices, recorded as ``meta["episode_range"]``.
+    ``deadline`` is checked after each saved chunk but the last: once past, this raises
+    ``budget.BudgetExceeded`` and the same call run again continues from the saved chunks.
+
+    Raises:
+      ValueError: bad sizes, policy or backend, or ``<out>.parts`` holds the chunks of
+        another collection.
+      OSError: ``out``'s folder cannot be created or written.
     """
     if num_episodes < 1 or episode_length < 2 or chunk_size < 1:
         raise ValueError(
             "collect: num_episodes >= 1, episode_length >= 2 and chunk_size >= 1 required"
         )
+    if backend not in BACKENDS:
+        raise ValueError(f"collect: unknown backend {backend!r}; expected one of {BACKENDS}")
+    policies.make_policy(policy, env, episode_length)  # an unknown name fails before any write
     first, stop, stride = (episodes or slice(None)).indices(num_episodes)
     if stride != 1 or stop <= first:
         raise ValueError(
@@ -175,46 +203,147 @@ def collect(
     if (first, stop) != (0, num_episodes):
         meta["episode_range"] = [first, stop]
     parts_dir = out + ".parts"
-    os.makedirs(parts_dir, exist_ok=True)
-    spec_path = os.path.join(parts_dir, "spec.json")
-    if os.path.exists(spec_path):
-        with open(spec_path) as f:
-            if json.load(f) != meta:
-                raise ValueError(
-                    f"{parts_dir} holds chunks of a different collection; move it away or pick another --out"
-                )
-    else:
-        with open(spec_path, "w") as f:
-            json.dump(meta, f, sort_keys=True)
+    _open_parts(out, parts_dir, meta)
     starts = range(first, stop, chunk_size)
-    t0, done = time.time(), 0
+    n, total = len(starts), stop - first
+
+    def count(i):
+        return min(chunk_size, stop - starts[i])
+
+    chunks = {}  # chunk index -> Dataset
     for i, start in enumerate(starts):
-        path = os.path.join(parts_dir, f"chunk_{i:05d}.npz")
-        count = min(chunk_size, stop - start)
-        if os.path.exists(path):
-            data_lib.load(path)  # a damaged chunk raises here instead of joining the dataset
-            log(f"[collect] chunk {i + 1}/{len(starts)} already done, skipping")
+        path = _chunk_path(parts_dir, i)
+        if not os.path.exists(path):
             continue
-        ds = collect_chunk(env, policy, backend, seed, start, count, episode_length)
-        data_lib.save(path, ds)
-        done += count
-        rate = done / (time.time() - t0)
-        log(
-            f"[collect] chunk {i + 1}/{len(starts)}: {start + count - first}/{stop - first} episodes, {rate:.1f} episodes/s"
-        )
+        try:
+            chunks[i] = _load_chunk(path, env, episode_length, start, count(i))
+        except data_lib.DatasetError as e:
+            aside = _move_aside(path)
+            log(f"[collect] chunk {i + 1}/{n} is damaged ({_first_line(e)}); moved it to "
+                f"{os.path.basename(aside)}, collecting it again")  # fmt: skip
+    done = sum(count(i) for i in chunks)
+    if chunks:
+        log(f"[collect] resuming: {len(chunks)}/{n} chunks ({done}/{total} episodes) already "
+            f"in {parts_dir}")  # fmt: skip
+    todo = [i for i in range(n) if i not in chunks]
+    if todo:
+        log(f"[collect] collecting {total - done} {policy} episodes of {episode_length} steps "
+            f"on {backend} in {len(todo)} chunk(s) (the first includes compilation)")  # fmt: skip
+    # The rate leaves out the first chunk of the run once there are others: it includes
+    # the compilation, and an ETA from it would overstate the rest many times.
+    t0, fresh = time.time(), 0
+    for j, i in enumerate(todo):
+        ds = collect_chunk(env, policy, backend, seed, starts[i], count(i), episode_length)
+        data_lib.save(_chunk_path(parts_dir, i), ds)
+        chunks[i] = ds
+        done, now = done + count(i), time.time()
+        if j == 0:
+            rate, t0 = count(i) / max(now - t0, 1e-6), now
+        else:
+            fresh += count(i)
+            rate = fresh / max(now - t0, 1e-6)
+        log(f"[collect] chunk {i + 1}/{n}: {done}/{total} episodes, {rate:.1f} episodes/s, "
+            f"ETA {_duration((total - done) / rate)}")  # fmt: skip
         sys.stdout.flush()
-    parts = [data_lib.load(p) for p in sorted(glob.glob(os.path.join(parts_dir, "chunk_*.npz")))]
+        if j + 1 < len(todo):
+            deadline.check()
+    parts = [chunks[i] for i in range(n)]
     dropped = sum(p.meta.get("num_unstable_dropped", 0) for p in parts)
     full = data_lib.concatenate(parts)
     full = data_lib.Dataset(**{**vars(full), "meta": {**meta, "num_unstable_dropped": dropped}})
     data_lib.save(out, full)
-    shutil.rmtree(parts_dir)
+    _close_parts(parts_dir, n, log)
     if dropped:
         log(
             f"[collect] dropped {dropped} episode(s) whose simulation went unstable (non-finite sensors)"
         )
     log(f"[collect] wrote {out}: {full.num_episodes} episodes x {full.episode_length} steps")
     return full
+
+
+def _chunk_path(parts_dir: str, i: int) -> str:
+    return os.path.join(parts_dir, f"chunk_{i:05d}.npz")
+
+
+def _open_parts(out: str, parts_dir: str, meta: dict) -> None:
+    """Creates ``parts_dir`` with the collection's ``spec.json``, or checks the one there."""
+    if os.path.isdir(out):
+        raise OSError(f"collect: {out} is a folder, not a dataset file path")
+    spec_path = os.path.join(parts_dir, "spec.json")
+    try:
+        os.makedirs(parts_dir, exist_ok=True)
+        if not os.path.exists(spec_path):
+            io.write_json(spec_path, meta)
+            return
+        spec = io.read_json(spec_path)
+    except OSError as e:
+        raise OSError(f"collect: cannot write {parts_dir} ({e.strerror or e})") from None
+    want = io.to_jsonable(meta)
+    if spec != want:
+        keys = sorted(k for k in set(want) | set(spec if isinstance(spec, dict) else {})
+                      if not isinstance(spec, dict) or spec.get(k) != want.get(k))  # fmt: skip
+        raise ValueError(
+            f"{parts_dir} holds chunks of another collection (it differs in "
+            f"{', '.join(keys)}); move it away or write to another path"
+        )
+
+
+def _load_chunk(path: str, env: MplHand, episode_length: int, start: int, count: int):
+    """The chunk at ``path``, which must hold episodes start..start+count-1 (less the
+    unstable ones it counts); a DatasetError otherwise."""
+    ds = data_lib.load(path)
+    index = ds.labels.get("episode_index")
+    dropped = ds.meta.get("num_unstable_dropped", 0)
+    fits = (
+        ds.sensor_names == env.sensor_names
+        and ds.episode_length == episode_length
+        and index is not None
+        and isinstance(dropped, int)
+        and ds.num_episodes + dropped == count
+        and np.all(np.diff(index) > 0)
+        and np.all((index >= start) & (index < start + count))
+    )
+    if not fits:
+        raise data_lib.DatasetError(
+            f"{path}: does not hold episodes {start}..{start + count - 1} of {episode_length} steps"
+        )
+    return ds
+
+
+def _move_aside(path: str) -> str:
+    """Renames ``path`` to ``path.damaged`` (``.damaged1``, ... if taken); returns the name."""
+    aside, k = path + ".damaged", 0
+    while os.path.exists(aside):
+        k += 1
+        aside = f"{path}.damaged{k}"
+    os.replace(path, aside)
+    return aside
+
+
+def _close_parts(parts_dir: str, n: int, log) -> None:
+    """Removes the chunks and spec once the dataset is written; keeps damaged chunk files
+    (and so the folder) for the user to look at."""
+    for i in range(n):
+        os.unlink(_chunk_path(parts_dir, i))
+    os.unlink(os.path.join(parts_dir, "spec.json"))
+    kept = [f for f in os.listdir(parts_dir) if ".damaged" in f]
+    if not kept:
+        shutil.rmtree(parts_dir)  # what a killed write left (.tmp-* files) goes too
+    else:
+        log(f"[collect] kept {len(kept)} damaged chunk file(s) in {parts_dir}")
+
+
+def _first_line(e: BaseException) -> str:
+    return (str(e).strip().splitlines() or [type(e).__name__])[0]
+
+
+def _duration(seconds: float) -> str:
+    s = int(round(seconds))
+    if s < 60:
+        return f"{s}s"
+    if s < 3600:
+        return f"{s // 60}m{s % 60:02d}s"
+    return f"{s // 3600}h{s % 3600 // 60:02d}m"
 
 
 def process_path(out: str, process_index: int, process_count: int) -> str:
