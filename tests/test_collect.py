@@ -152,7 +152,7 @@ def test_chunks_of_another_collection_are_refused(env, tmp_path):
 def test_unwritable_out_is_one_line(env, tmp_path):
     blocker = tmp_path / "a_file"
     blocker.write_text("")
-    with pytest.raises(OSError, match=r"collect: cannot write .*a_file/x.npz.parts") as e:
+    with pytest.raises(OSError, match=r"collect: cannot create or write .*a_file/x.npz.parts") as e:
         _run(env, blocker / "x.npz")
     assert "\n" not in str(e.value)
     with pytest.raises(OSError, match="is a folder"):

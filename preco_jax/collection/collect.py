@@ -277,11 +277,11 @@ def _open_parts(out: str, parts_dir: str, meta: dict) -> None:
             return
         spec = io.read_json(spec_path)
     except OSError as e:
-        raise OSError(f"collect: cannot write {parts_dir} ({e.strerror or e})") from None
+        raise OSError(f"collect: cannot create or write {parts_dir} ({e.strerror or e})") from None
     want = io.to_jsonable(meta)
     if spec != want:
-        keys = sorted(k for k in set(want) | set(spec if isinstance(spec, dict) else {})
-                      if not isinstance(spec, dict) or spec.get(k) != want.get(k))  # fmt: skip
+        spec = spec if isinstance(spec, dict) else {}
+        keys = sorted(k for k in set(want) | set(spec) if spec.get(k) != want.get(k))
         raise ValueError(
             f"{parts_dir} holds chunks of another collection (it differs in "
             f"{', '.join(keys)}); move it away or write to another path"
