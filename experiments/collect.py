@@ -64,6 +64,7 @@ def main(argv):
     from envs.mpl_hand_model import SHAPE_NAMES
     from preco_jax import budget, sharding
     from preco_jax.collection import collect
+    from preco_jax.collection.render import render_episode
 
     deadline = budget.Deadline.after(_BUDGET.value)
     if _MERGE.value:
@@ -88,7 +89,7 @@ def main(argv):
           f"episodes per shape {dict(zip(SHAPE_NAMES, per_shape, strict=True))}")  # fmt: skip
     if _RENDER.value and index == 0:
         try:
-            sheet = collect.render_episode(env, _POLICY.value, _SEED.value, int(ds.labels["episode_index"][0]),
+            sheet = render_episode(env, _POLICY.value, _SEED.value, int(ds.labels["episode_index"][0]),
                                            _EPISODE_LENGTH.value, _RENDER.value)  # fmt: skip
         except RuntimeError as e:
             cli.fail(f"--render: {e}")

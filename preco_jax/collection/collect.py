@@ -390,23 +390,3 @@ def merge_process_files(out: str, process_count: int, log=print) -> data_lib.Dat
     data_lib.save(out, full)
     log(f"[collect] merged {process_count} process files into {out}: {full.num_episodes} episodes")
     return full
-
-
-def render_episode(env: MplHand, policy_name: str, seed: int, episode_index: int,
-                   episode_length: int, path: str) -> str:  # fmt: skip
-    """Renders collected episode ``episode_index`` (re-simulated from its seed) to ``path``
-    (.gif) plus a ``_sheet.png`` contact sheet; returns the sheet's path. Needs OpenGL
-    (``MUJOCO_GL=egl`` headless); raises RuntimeError naming what is missing."""
-    from envs import render
-
-    ok, reason = render.gl_available()
-    if not ok:
-        raise RuntimeError(reason)
-    policy = policies.make_policy(policy_name, env, episode_length)
-    targets, actions = draw_episodes(env, policy, seed, episode_index, 1, episode_length)
-    target = jax.tree.map(lambda x: x[0], targets)
-    frames = render.episode_frames(env, target, np.asarray(actions[0]), every=2)
-    render.write_gif(path, frames, fps=1 / (2 * env.dt))
-    sheet = os.path.splitext(path)[0] + "_sheet.png"
-    render.write_contact_sheet(sheet, frames[:: max(1, len(frames) // 24)][:24])
-    return sheet

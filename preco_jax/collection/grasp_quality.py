@@ -26,7 +26,13 @@ def grasp_quality(ds: Dataset, min_digits: int = 4, num_cycles: int = 3) -> dict
     for c in range(num_cycles):
         sl = slice(c * length, (c + 1) * length)
         closed = phase[:, sl] == 2
-        digits = np.stack([(obs[:, sl][..., idx].max(-1) * closed).max(1) > 0 for idx in digit_touch_indices().values()], -1)
+        digits = np.stack(
+            [
+                (obs[:, sl][..., idx].max(-1) * closed).max(1) > 0
+                for idx in digit_touch_indices().values()
+            ],
+            -1,
+        )
         ok = digits.sum(-1) >= min_digits
         out["cycles"].append({
             "cycle": c, "fraction_ok": float(ok.mean()),

@@ -67,7 +67,9 @@ def make_grasp_policy(cfg: GraspConfig) -> Policy:
     def init(rng):
         k_b, k_a = jax.random.split(rng)
         bounds = _cycle_boundaries(k_b, cfg)
-        amp = jax.random.uniform(k_a, (cfg.num_cycles, u_open.shape[0]), minval=cfg.amplitude[0], maxval=cfg.amplitude[1])
+        amp = jax.random.uniform(
+            k_a, (cfg.num_cycles, u_open.shape[0]), minval=cfg.amplitude[0], maxval=cfg.amplitude[1]
+        )
         return {"bounds": bounds, "amp": amp}
 
     def act(pstate, t):
@@ -145,7 +147,9 @@ def actions(policy: Policy, rng: jax.Array, episode_length: int) -> jax.Array:
     return us
 
 
-def hand_grasp_config(env, episode_length: int, num_cycles: int = 3, mcp: float = 1.3, wrist_flex: float = 0.25) -> GraspConfig:
+def hand_grasp_config(
+    env, episode_length: int, num_cycles: int = 3, mcp: float = 1.3, wrist_flex: float = 0.25
+) -> GraspConfig:
     """Grasp poses for the MPL hand, in actuator units mapped to normalised actions."""
     lo, hi = np.asarray(env._ctrl_lo), np.asarray(env._ctrl_hi)
     open_ctrl = np.zeros_like(lo)
