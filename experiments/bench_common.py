@@ -1,18 +1,40 @@
-"""Pieces the benchmark binaries share: incremental JSON results and train-step timing."""
+"""Pieces the benchmark binaries share: progress on stderr, incremental JSON results and
+train-step timing.
+
+A benchmark's JSON result goes to ``--out`` (rewritten after every row, so a run cut short
+keeps what it measured) or, without ``--out``, alone on stdout at the end
+(``cli.emit_json``); progress lines and tables go to stderr so stdout stays parseable.
+"""
 
 from __future__ import annotations
 
-import json
-import os
+import sys
 import time
 
 
+def log(*args, **kwargs) -> None:
+    """``print`` to stderr (flushed): human-readable progress, never mixed into the JSON."""
+    kwargs.pop("flush", None)
+    print(*args, file=sys.stderr, flush=True, **kwargs)
+
+
+def preset(name: str, **overrides):
+    """``config.get_preset``; a bad name or value is a usage error (exit 2)."""
+    from experiments import cli
+    from preco_jax.config import ConfigError, get_preset
+
+    try:
+        return get_preset(name, **overrides)
+    except ConfigError as e:
+        raise cli.UsageError(str(e)) from None
+
+
 def write_json(path: str | None, obj) -> None:
-    """Rewrites ``path`` (if given) after every row, so a run cut short keeps what it measured."""
+    """Rewrites ``path`` (if given) atomically after every row."""
     if path:
-        os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-        with open(path, "w") as f:
-            json.dump(obj, f, indent=1)
+        from preco_jax import io
+
+        io.write_json(path, obj)
 
 
 def time_train_steps(compiled, state, xs, us, warmup: int, repeats: int, steps: int):

@@ -11,6 +11,8 @@ the same rollout and objective.
 
     python -m experiments.bench_planner --out=runs/bench_planner.json
 
+Progress goes to stderr; the JSON result to ``--out`` or, without it, alone on stdout.
+
 Columns: ms per replan (median over ``--repeats``), replans/s (= batch / time: each env gets
 one new plan), env-steps planned/s (= batch * horizon / time) and model steps/s (= batch *
 horizon * (iterations + 1) / time: predictor + decoder evaluations, each of the first
@@ -28,7 +30,6 @@ with the horizon, not in the default list). ``first_call_s`` includes compilatio
 from __future__ import annotations
 
 import functools
-import json
 import os
 import statistics
 import time
@@ -39,8 +40,9 @@ os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
-from absl import app, flags  # noqa: E402
+from absl import flags  # noqa: E402
 
+from experiments import bench_common, cli  # noqa: E402
 from preco_jax.config import get_preset  # noqa: E402
 from preco_jax.control import objectives  # noqa: E402
 from preco_jax.control.planner import PlannerConfig, make_planner  # noqa: E402
@@ -277,7 +279,7 @@ def _torch_setup(jax_setup):
     try:
         import torch
     except ImportError:
-        print("PyTorch is not installed: skipping the torch variants.")
+        bench_common.log("PyTorch is not installed: skipping the torch variants.")
         return None
     device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
     torch.set_float32_matmul_precision("high" if _PRECISION.value == "tf32" else "highest")
@@ -367,7 +369,7 @@ def main(argv):
         info["torch_version"] = torch.__version__
         info["torch_device"] = torch.cuda.get_device_name() if device.type == "cuda" else "cpu"
         info["crosscheck"] = _crosscheck(jax_setup, torch_setup, horizon)
-        print("cross-check JAX vs torch:", info["crosscheck"])
+        bench_common.log("cross-check JAX vs torch:", info["crosscheck"])
     rows = []
     for variant in _VARIANTS.value:
         for batch in batches:
@@ -378,18 +380,14 @@ def main(argv):
             else:
                 row = _bench_torch(torch_setup, variant, batch, horizon, iterations)
             rows.append(row)
-            print(
+            bench_common.log(
                 f"{row['variant']:>14} batch {batch:>5}: {row['ms_per_replan']:10.2f} ms/replan "
                 f"{row['replans_per_s']:12.1f} replans/s {row['env_steps_planned_per_s']:14.0f} "
                 f"env-steps planned/s  (first call {row['first_call_s']:.1f} s)",
                 flush=True,
             )
-    if _OUT.value:
-        os.makedirs(os.path.dirname(_OUT.value) or ".", exist_ok=True)
-        with open(_OUT.value, "w") as f:
-            json.dump({"info": info, "results": rows}, f, indent=2)
-        print("wrote", _OUT.value)
+    cli.emit_json({"info": info, "results": rows}, _OUT.value)
 
 
 if __name__ == "__main__":
-    app.run(main)
+    cli.run(main)

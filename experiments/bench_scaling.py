@@ -28,9 +28,9 @@ from __future__ import annotations
 import os
 import time
 
-from absl import app, flags
+from absl import flags
 
-from experiments import bench_common
+from experiments import bench_common, cli
 
 _DEVICES = flags.DEFINE_list("devices", None, "Device counts N (default: 1, 2, 4, ... and all).")
 _BENCHES = flags.DEFINE_list("benchmarks", ["env", "train"], "Which to run: env, train.")
@@ -57,10 +57,10 @@ def _device_counts(available: int) -> list[int]:
         counts = sorted({int(n) for n in _DEVICES.value})
         skipped = [n for n in counts if n > available]
         if skipped:
-            print(f"skipping --devices {skipped}: only {available} local devices")
+            bench_common.log(f"skipping --devices {skipped}: only {available} local devices")
         counts = [n for n in counts if n <= available]
     if not counts or counts[0] < 1:
-        raise app.UsageError(f"--devices must name counts in 1..{available}")
+        raise cli.UsageError(f"--devices must name counts in 1..{available}")
     return counts
 
 
@@ -102,29 +102,23 @@ def _env_row(mesh, n: int) -> dict:
 
 def _train_row(mesh, n: int) -> dict:
     """Sequences/s of the sharded train step at ``n x per_device_train_batch`` sequences."""
-    import jax
-    import jax.numpy as jnp
     import numpy as np
 
     from preco_jax import sharding
-    from preco_jax.config import get_preset
     from preco_jax.model.preco import compute_normalizer, make_preco
     from preco_jax.training import train
-    from preco_jax.training.train import TrainState, make_optimizer
 
     b = n * _PER_DEVICE_TRAIN.value
-    config = get_preset(_PRESET.value, batch_size=b)
+    preco = make_preco(bench_common.preset(_PRESET.value, batch_size=b))
+    config = preco.config
     rng = np.random.default_rng(0)
     xs = rng.standard_normal((b, _T.value, config.observation_size)).astype(np.float32)
     us = rng.uniform(-1, 1, (b, _T.value, config.action_size)).astype(np.float32)
-    params = jax.jit(make_preco(config).init)(jax.random.PRNGKey(0), compute_normalizer(xs, us))
-    zero = jnp.asarray(0, jnp.int32)
-    state = TrainState(params=params, opt_state=make_optimizer(config).init(params), step=zero,
-                       rng=jax.random.PRNGKey(1), epoch=zero, position=zero)  # fmt: skip
+    state = train.init_state(preco, 0, compute_normalizer(xs, us))
     state = sharding.replicate(state, mesh)
     xs, us = sharding.shard_batch((xs, us), mesh)
     t0 = time.perf_counter()
-    step = train.make_sharded_train_step(config, mesh).lower(state, xs, us).compile()
+    step = train.make_sharded_train_step(preco, mesh).lower(state, xs, us).compile()
     compile_s = time.perf_counter() - t0
     sps, state, out = bench_common.time_train_steps(
         step, state, xs, us, _WARMUP.value, _REPEATS.value, _TRAIN_STEPS.value
@@ -143,7 +137,7 @@ def main(argv):
     local = jax.local_devices()
     counts = _device_counts(len(local))
     kind = local[0].device_kind
-    print(f"device: {len(local)} x {kind} ({jax.default_backend()}), jax {jax.__version__}, "
+    bench_common.log(f"device: {len(local)} x {kind} ({jax.default_backend()}), jax {jax.__version__}, "
           f"host cores {os.cpu_count()}; N = {counts}", flush=True)  # fmt: skip
     result = {"device": kind, "backend": jax.default_backend(), "jax": jax.__version__,
               "local_devices": len(local), "per_device_batch": _PER_DEVICE.value,
@@ -152,7 +146,7 @@ def main(argv):
     benches = {"env": _env_row, "train": _train_row}
     for name in _BENCHES.value:
         if name not in benches:
-            raise app.UsageError(f"--benchmarks: unknown {name!r}; expected env, train")
+            raise cli.UsageError(f"--benchmarks: unknown {name!r}; expected env, train")
     one = {}  # bench -> throughput on 1 device
     for n in counts:
         mesh = sharding.data_mesh(local[:n])
@@ -162,16 +156,19 @@ def main(argv):
                 one[name] = row["throughput"]
             row["efficiency"] = row["throughput"] / (n * one[name]) if name in one else None
             result["rows"].append(row)
-            print(row, flush=True)
+            bench_common.log(row, flush=True)
             bench_common.write_json(_OUT.value, result)
-    print(f"\n{len(local)} x {kind}")
-    print("| bench | devices | global batch | compile s | throughput | unit | efficiency |")
-    print("|---|---|---|---|---|---|---|")
+    bench_common.log(f"\n{len(local)} x {kind}")
+    bench_common.log(
+        "| bench | devices | global batch | compile s | throughput | unit | efficiency |"
+    )
+    bench_common.log("|---|---|---|---|---|---|---|")
     for r in result["rows"]:
         eff = "n/a" if r["efficiency"] is None else f"{r['efficiency']:.2f}"
-        print(f"| {r['bench']} | {r['devices']} | {r['global_batch']} | {r['compile_s']:.1f} | "
+        bench_common.log(f"| {r['bench']} | {r['devices']} | {r['global_batch']} | {r['compile_s']:.1f} | "
               f"{r['throughput']:,.0f} | {r['unit']} | {eff} |")  # fmt: skip
+    cli.emit_json(result, _OUT.value)
 
 
 if __name__ == "__main__":
-    app.run(main)
+    cli.run(main)

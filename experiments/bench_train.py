@@ -1,7 +1,7 @@
 """Benchmark (not a test): PreCo train steps/s, vectorised overshooting vs a naive per-start loop.
 
     python -m experiments.bench_train --out=runs/bench_train.json
-    python -m experiments.bench_train --batch=2 --T=40 --steps=5   # quick CPU check
+    python -m experiments.bench_train --batch=2 --T=40 --steps=5   # quick CPU check; JSON on stdout
 
 One train step = overshooting loss (paper Section 4, K = ``num_overshoot_steps``) -> grads ->
 global-norm clip -> Adam, on a batch of ``--batch`` episodes of ``--T`` steps, for the
@@ -35,9 +35,9 @@ import dataclasses
 import os
 import time
 
-from absl import app, flags
+from absl import flags
 
-from experiments import bench_common
+from experiments import bench_common, cli
 
 _PRESET = flags.DEFINE_string("preset", "passive", "Model preset (preco_jax.config).")
 _BATCH = flags.DEFINE_integer("batch", 16, "Episodes per train step.", lower_bound=1)
@@ -122,7 +122,6 @@ def main(argv):
     import jax.numpy as jnp
     import numpy as np
 
-    from preco_jax.config import get_preset
     from preco_jax.model.overshoot import make_overshoot, naive_overshoot_loss
     from preco_jax.model.preco import compute_normalizer, make_preco
     from preco_jax.training.train import TrainState, make_optimizer, make_train_step
@@ -134,14 +133,14 @@ def main(argv):
         overrides["remat"] = _REMAT.value
     if _UNROLL.value is not None:
         overrides["scan_unroll"] = _UNROLL.value
-    config = get_preset(_PRESET.value, **overrides)
+    config = bench_common.preset(_PRESET.value, **overrides)
     k, b, t = config.num_overshoot_steps, config.batch_size, _T.value
     t_naive = min(t, _NAIVE_T.value or t)
     dev = jax.devices()[0]
-    print(
+    bench_common.log(
         f"device: {dev.device_kind} ({jax.default_backend()}), jax {jax.__version__}, host cores {os.cpu_count()}"
     )
-    print(f"preset {_PRESET.value}: B={b} T={t} (naive T={t_naive}) K={k} D={config.observation_size} "
+    bench_common.log(f"preset {_PRESET.value}: B={b} T={t} (naive T={t_naive}) K={k} D={config.observation_size} "
           f"A={config.action_size} remat={config.remat} scan_unroll={config.scan_unroll}", flush=True)  # fmt: skip
 
     rng = np.random.default_rng(_SEED.value)
@@ -171,18 +170,18 @@ def main(argv):
         vec_loss = make_overshoot(preco).loss
         result["check"] = _check(config, params, xs, us, naive_loss, vec_loss)
         c = result["check"]
-        print(f"check (T={t_naive}, highest precision): loss vectorised {c['loss_vectorised']:.6f} naive "
+        bench_common.log(f"check (T={t_naive}, highest precision): loss vectorised {c['loss_vectorised']:.6f} naive "
               f"{c['loss_naive']:.6f} (rel diff {c['loss_rel_diff']:.1e}); per-horizon max |diff| "
               f"{c['nll_per_horizon_max_abs_diff']:.1e}; grad rel diff {c['grad_rel_diff']:.1e}; "
               f"{'PASSED' if c['passed'] else 'FAILED'} ({c['seconds']:.1f} s incl. compiles)", flush=True)  # fmt: skip
         if not c["passed"]:
-            raise SystemExit("naive and vectorised losses disagree; not timing")
+            raise ValueError("naive and vectorised losses disagree; not timing")
 
     jobs = []
     if "vectorised" in _VARIANTS.value:
-        jobs.append(("vectorised", t, make_train_step(config)))
+        jobs.append(("vectorised", t, make_train_step(preco)))
         if t_naive < t and "naive" in _VARIANTS.value:
-            jobs.append(("vectorised", t_naive, make_train_step(config)))
+            jobs.append(("vectorised", t_naive, make_train_step(preco)))
     if "naive" in _VARIANTS.value:
         jobs.append(("naive", t_naive, _make_step(naive_loss, optimizer)))
     for variant, tt, step in jobs:
@@ -191,7 +190,7 @@ def main(argv):
         row = {"variant": variant, "T": tt, "compile_s": compile_s, "steps_per_s": sps,
                "sequences_per_s": b * sps, "ms_per_step": 1e3 / sps, "final_loss": loss}  # fmt: skip
         result["rows"].append(row)
-        print(row, flush=True)
+        bench_common.log(row, flush=True)
         bench_common.write_json(_OUT.value, result)
 
     rows = {(r["variant"], r["T"]): r for r in result["rows"]}
@@ -200,16 +199,16 @@ def main(argv):
             rows[("vectorised", t_naive)]["steps_per_s"] / rows[("naive", t_naive)]["steps_per_s"]
         )
         result["speedup_at_T"] = t_naive
-    bench_common.write_json(_OUT.value, result)
-    print(f"\n{dev.device_kind}, preset {_PRESET.value}, B={b}, K={k}")
-    print("| variant | T | compile s | ms/step | train steps/s | sequences/s |")
-    print("|---|---|---|---|---|---|")
+    bench_common.log(f"\n{dev.device_kind}, preset {_PRESET.value}, B={b}, K={k}")
+    bench_common.log("| variant | T | compile s | ms/step | train steps/s | sequences/s |")
+    bench_common.log("|---|---|---|---|---|---|")
     for r in result["rows"]:
-        print(f"| {r['variant']} | {r['T']} | {r['compile_s']:.1f} | {r['ms_per_step']:.1f} | "
+        bench_common.log(f"| {r['variant']} | {r['T']} | {r['compile_s']:.1f} | {r['ms_per_step']:.1f} | "
               f"{r['steps_per_s']:.2f} | {r['sequences_per_s']:.1f} |")  # fmt: skip
     if "speedup" in result:
-        print(f"speedup vectorised / naive at T={t_naive}: {result['speedup']:.2f}x")
+        bench_common.log(f"speedup vectorised / naive at T={t_naive}: {result['speedup']:.2f}x")
+    cli.emit_json(result, _OUT.value)
 
 
 if __name__ == "__main__":
-    app.run(main)
+    cli.run(main)

@@ -12,15 +12,17 @@ Loads the newest good checkpoint of a ``train_preco`` workdir, runs the episodes
   planned_vs_realised.png   episode 0: realised sensors, plans from t=0 and t=T/2, and
                             one-step predictions
 
-Bad flags or a missing checkpoint stop with one line on stderr and exit status 1.
+Exit status 0 done, 2 bad flags (a missing --workdir or --out), 1 other failures (no
+checkpoint, non-finite model params), each with one line on stderr.
 """
 
 from __future__ import annotations
 
 import os
-import sys
 
-from absl import app, flags, logging
+from absl import flags
+
+from experiments import cli
 
 _OBJECTIVES = ("max_entropy", "min_entropy", "max_fingertip")
 _WORKDIR = flags.DEFINE_string("workdir", None, "train_preco workdir holding the checkpoint")
@@ -93,33 +95,32 @@ def _scripted_reference(env, rewards, finite) -> dict:
     mpc = np.where(finite, rewards[:, : t - 1].sum(1), np.nan)
     both = np.isfinite(scripted) & np.isfinite(mpc)
 
-    def listed(a):
-        return [float(v) if np.isfinite(v) else None for v in a]
-
     return {
         "reference": "scripted grasp on the same targets; rewards over x_1..x_{T-1}",
-        "mpc_reward_per_episode_to_T-1": listed(mpc),
-        "scripted_reward_per_episode": listed(scripted),
+        "mpc_reward_per_episode_to_T-1": mpc,
+        "scripted_reward_per_episode": scripted,
         "mean_mpc_over_scripted": float(mpc[both].mean() / scripted[both].mean())
         if both.any()
         else None,
     }
 
 
-def _main() -> None:
-    if _WORKDIR.value is None or _OUT.value is None:
-        raise ValueError("--workdir and --out are required")
+def main(argv) -> None:
+    del argv
+    workdir = cli.require(_WORKDIR.value, "workdir")
+    out = cli.require(_OUT.value, "out")
+    if not os.path.isdir(workdir):
+        raise cli.UsageError(f"--workdir={workdir}: no such folder")
     if _OBJECTIVE.value not in _OBJECTIVES:
-        raise ValueError(
+        raise cli.UsageError(
             f"--objective must be one of {', '.join(_OBJECTIVES)}, got {_OBJECTIVE.value!r}"
         )
     if _NUM_EPISODES.value < 1:
-        raise ValueError(f"--num_episodes must be >= 1, got {_NUM_EPISODES.value}")
+        raise cli.UsageError(f"--num_episodes must be >= 1, got {_NUM_EPISODES.value}")
     if _SHAPE.value not in (-1, 0, 1, 2):
-        raise ValueError(f"--shape_class must be -1 (all), 0, 1 or 2, got {_SHAPE.value}")
+        raise cli.UsageError(f"--shape_class must be -1 (all), 0, 1 or 2, got {_SHAPE.value}")
     os.environ.setdefault("MUJOCO_GL", "egl")
     import dataclasses
-    import json
     import time
 
     import jax
@@ -128,21 +129,23 @@ def _main() -> None:
     import envs
     from envs.mpl_hand import fingertip_touch_indices
     from preco_jax import data as data_lib
+    from preco_jax import io
     from preco_jax.control import closed_loop as control
     from preco_jax.control import objectives
     from preco_jax.control.planner import PlannerConfig, make_planner
     from preco_jax.model.preco import make_preco
+    from preco_jax.training import train as train_lib
 
-    config, params, step = control.load_params(_WORKDIR.value)
+    model = make_preco(train_lib.read_run_config(workdir))
+    params, step = train_lib.load_params(model, workdir)
     env_kw = {} if _SHAPE.value < 0 else {"shape_classes": (_SHAPE.value,)}
     env = envs.make("mpl_hand", **env_kw)
     unknown = [s for s in _SENSORS.value if s not in env.sensor_names]
     if unknown:
-        raise ValueError(f"--plot_sensors: unknown sensor(s) {', '.join(unknown)}")
+        raise cli.UsageError(f"--plot_sensors: unknown sensor(s) {', '.join(unknown)}")
     pcfg = PlannerConfig(horizon=_HORIZON.value, action_size=env.action_size,
                          iterations=_ITERATIONS.value, learning_rate=_LR.value)  # fmt: skip
     ccfg = control.ControlConfig(num_steps=_NUM_STEPS.value, noise=_NOISE.value)
-    model = make_preco(config)
     cost = {
         "max_entropy": lambda: objectives.make_max_entropy(model.decode),
         "min_entropy": lambda: objectives.make_min_entropy(model.decode),
@@ -151,7 +154,7 @@ def _main() -> None:
         ),
     }[_OBJECTIVE.value]()
     planner = make_planner(pcfg, model.predict, cost)
-    print(f"checkpoint step {step} of {_WORKDIR.value}; objective {_OBJECTIVE.value}; "
+    print(f"checkpoint step {step} of {workdir}; objective {_OBJECTIVE.value}; "
           f"{_NUM_EPISODES.value} episodes x {_NUM_STEPS.value} steps, H={pcfg.horizon}, "
           f"{pcfg.iterations} iterations", flush=True)  # fmt: skip
 
@@ -160,16 +163,16 @@ def _main() -> None:
         env, model, planner, pcfg, ccfg, params, _SEED.value, _NUM_EPISODES.value
     )
     wall = time.perf_counter() - t0
-    os.makedirs(_OUT.value, exist_ok=True)
+    os.makedirs(out, exist_ok=True)
     meta = {
         "env": "mpl_hand", "env_config": repr(env.config), "policy": f"mpc:{_OBJECTIVE.value}",
         "seed": _SEED.value, "backend": "mjx", "episode_length": _NUM_STEPS.value,
         "num_episodes": _NUM_EPISODES.value, "control_period_s": env.dt,
-        "checkpoint": os.path.abspath(_WORKDIR.value), "checkpoint_step": step,
+        "checkpoint": os.path.abspath(workdir), "checkpoint_step": step,
         "planner_config": dataclasses.asdict(pcfg), "control_config": dataclasses.asdict(ccfg),
     }  # fmt: skip
     ds = control.to_dataset(env, traj, targets, np.arange(_NUM_EPISODES.value), meta)
-    data_lib.save(os.path.join(_OUT.value, "trajectories.npz"), ds)
+    data_lib.save(os.path.join(out, "trajectories.npz"), ds)
 
     rewards = np.asarray(traj.rewards, np.float64)  # [N, T]
     finite = np.all(np.isfinite(rewards), axis=1)
@@ -178,29 +181,28 @@ def _main() -> None:
         "num_episodes": _NUM_EPISODES.value, "num_steps": _NUM_STEPS.value,
         "horizon": pcfg.horizon, "iterations": pcfg.iterations, "noise": _NOISE.value,
         "reward": "sum of the 5 distal touch sensors of x_{t+1}, summed over t (per episode)",
-        "reward_per_episode": [float(r) if f else None for r, f in zip(rewards.sum(1), finite, strict=True)],
+        "reward_per_episode": np.where(finite, rewards.sum(1), np.nan),
         "mean_reward_per_episode": float(rewards[finite].sum(1).mean()) if finite.any() else None,
         "mean_reward_per_step": float(rewards[finite].mean()) if finite.any() else None,
         "contact_fraction": float(np.mean(traj.contact)),
         "planner_objective_mean_first_iterate": float(np.nanmean(traj.objective[..., 0])),
         "planner_objective_mean_returned": float(np.nanmean(traj.objective[..., -1])),
         "num_unstable_dropped": ds.meta["num_unstable_dropped"],
+        "steps_with_non_finite_planner_input": int((~traj.plan_input_finite).sum()),
         "shape_class": np.asarray(targets.shape_class).tolist(), "wall_s_incl_compile": wall,
     }  # fmt: skip
     if _SCRIPTED.value:
         summary.update(_scripted_reference(env, rewards, finite))
-    tmp = os.path.join(_OUT.value, "reward.json.tmp")
-    with open(tmp, "w") as f:
-        json.dump(summary, f, indent=1)
-    os.replace(tmp, os.path.join(_OUT.value, "reward.json"))
+    summary = io.to_jsonable(summary)  # NaN (an unstable episode) -> null
+    io.write_json(os.path.join(out, "reward.json"), summary)
     print(f"fingertip reward per episode {summary['reward_per_episode']} (mean per step "
           f"{summary['mean_reward_per_step']}); contact in {summary['contact_fraction']:.1%} of "
-          f"steps; {wall:.1f} s incl. compile -> {_OUT.value}", flush=True)  # fmt: skip
+          f"steps; {wall:.1f} s incl. compile -> {out}", flush=True)  # fmt: skip
     if _SCRIPTED.value:
         print(f"scripted grasp on the same targets: {summary['scripted_reward_per_episode']}; "
               f"mean MPC / scripted (x_1..x_T-1) {summary['mean_mpc_over_scripted']}")  # fmt: skip
 
-    png = os.path.join(_OUT.value, "planned_vs_realised.png")
+    png = os.path.join(out, "planned_vs_realised.png")
     _plot(traj, list(env.sensor_names), _SENSORS.value, png, env.dt)
     print(f"wrote {png}")
     if _RENDER.value:
@@ -212,24 +214,10 @@ def _main() -> None:
         else:
             target = jax.tree.map(lambda x: x[0], targets)
             frames = render.episode_frames(env, target, np.asarray(traj.actions[0]), every=2)
-            gif = os.path.join(_OUT.value, "episode0.gif")
+            gif = os.path.join(out, "episode0.gif")
             render.write_gif(gif, frames, fps=1 / (2 * env.dt))
             print(f"wrote {gif} (C MuJoCo replay of episode 0's executed actions)")
 
 
-def main(argv) -> None:
-    from preco_jax.training.checkpoint import CheckpointError
-
-    if len(argv) > 1:
-        print(f"error: unexpected arguments {' '.join(argv[1:])}", file=sys.stderr)
-        sys.exit(1)
-    logging.set_verbosity(logging.WARNING)
-    try:
-        _main()
-    except (ValueError, CheckpointError, OSError) as e:  # FileNotFoundError is an OSError
-        print(f"error: {e}", file=sys.stderr, flush=True)
-        sys.exit(1)
-
-
 if __name__ == "__main__":
-    app.run(main)
+    cli.run(main)

@@ -5,8 +5,6 @@ One compiled program serves every test: a random tiny-preset model (D=132, A=13)
 (box) hand. Later runs reuse it with other inputs (same shapes, no recompilation).
 """
 
-import json
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -64,6 +62,7 @@ def test_shapes_and_finite(setup):
     assert tr.objective.shape == (N, T, ITERS + 1) and tr.rewards.shape == (N, T)
     for leaf in jax.tree.leaves(tr):
         assert np.all(np.isfinite(leaf))
+    assert tr.plan_input_finite.shape == (N, T) and tr.plan_input_finite.all()
 
 
 def test_executed_actions_are_feasible_and_follow_plan_plus_cornoise(setup):
@@ -163,24 +162,14 @@ def test_dataset_follows_collection_conventions(setup, tmp_path):
     assert back.meta["num_unstable_dropped"] == 0 and back.meta["policy"] == "mpc:test"
 
 
-def test_load_params_round_trip_and_errors(setup, tmp_path):
-    from preco_jax.training.checkpoint import make_checkpointer
-    from preco_jax.training.train import TrainState, make_optimizer
-
-    model, params = setup["model"], setup["params"]
-    with pytest.raises(FileNotFoundError, match="run.json"):
-        control.load_params(str(tmp_path / "missing"))
-    (tmp_path / "run.json").write_text(json.dumps({"config": json.loads(model.config.to_json())}))
-    with pytest.raises(FileNotFoundError, match="checkpoints"):
-        control.load_params(str(tmp_path))
-    state = TrainState(
-        params, make_optimizer(model.config).init(params), jnp.asarray(7, jnp.int32),
-        jax.random.PRNGKey(1), jnp.asarray(0, jnp.int32), jnp.asarray(0, jnp.int32),
-    )  # fmt: skip
-    ckpt = make_checkpointer(str(tmp_path / "checkpoints"))
-    ckpt.save(7, state, {})
-    ckpt.close()
-    config, loaded, step = control.load_params(str(tmp_path))
-    assert config == model.config and step == 7
-    for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(loaded), strict=True):
-        np.testing.assert_array_equal(a, b)
+def test_run_episodes_refuses_non_finite_params(setup):
+    env, model, params = setup["env"], setup["model"], setup["params"]
+    bad = jax.tree.map(lambda x: x, params)
+    bad["net"]["predictor"]["hi"]["kernel"] = (
+        bad["net"]["predictor"]["hi"]["kernel"].at[0, 0].set(jnp.nan)
+    )
+    cfg = control.ControlConfig(num_steps=T, noise=True)
+    with pytest.raises(ValueError, match=r"model params\['net'\]\['predictor'\]\['hi'\]"):
+        control.run_episodes(env, model, setup["planner"], setup["pcfg"], cfg, bad, 0, 1)
+    with pytest.raises(ValueError, match="initial_action must be finite"):
+        control.ControlConfig(initial_action=float("nan"))

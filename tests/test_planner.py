@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from preco_jax.control.planner import PlannerConfig, make_planner, project
+from preco_jax.control.planner import PlannerConfig, check_finite, make_planner, project
 
 BOX, SLEW = 1.0, 0.1
 
@@ -277,3 +277,42 @@ def test_closed_loop_in_compiled_scan_follows_slew_and_replans():
     _assert_feasible(us, jnp.zeros(3))
     assert np.all(np.isfinite(np.asarray(objectives)))
     assert np.abs(np.asarray(us)).max() > 0.05  # it actually moves
+
+
+def test_non_finite_input_is_repaired_reported_and_refused_at_the_boundary():
+    """A NaN in the warm start is replaced by 0 (the plan equals the one from the repaired
+    warm start); a NaN state leaves the repaired warm start unoptimised; both stay finite."""
+    config = PlannerConfig(horizon=6, action_size=3, iterations=4, learning_rate=0.1)
+    planner = make_planner(config, _tanh_dynamics, _tanh_cost)
+    params = _tanh_params(5)
+    plan = jax.jit(planner.plan)
+    h0 = jnp.array([0.1, -0.2, 0.3, 0.0])
+    clean = planner.init(jnp.full(3, 0.2))
+    poisoned = clean._replace(
+        controls=clean.controls.at[2, 1].set(jnp.nan).at[4].set(jnp.inf),
+        u_prev=clean.u_prev.at[0].set(jnp.nan),
+    )
+    repaired = clean._replace(
+        controls=clean.controls.at[2, 1].set(0.0).at[4].set(0.0), u_prev=clean.u_prev.at[0].set(0.0)
+    )
+    s_bad, r_bad = plan(params, poisoned, h0)
+    s_ref, r_ref = plan(params, repaired, h0)
+    assert int(r_bad.repaired) == 1 + 3 + 1 and int(r_ref.repaired) == 0
+    assert bool(r_bad.finite_state) and int(r_bad.skipped) == 0
+    np.testing.assert_array_equal(r_bad.controls, r_ref.controls)
+    np.testing.assert_array_equal(s_bad.u_prev, s_ref.u_prev)
+    _assert_feasible(r_bad.controls, repaired.u_prev)
+
+    s_nan, r_nan = plan(params, clean, h0.at[1].set(jnp.nan))
+    assert not bool(r_nan.finite_state) and int(r_nan.skipped) == config.iterations
+    np.testing.assert_array_equal(r_nan.controls, project(clean.controls, clean.u_prev))
+    assert np.all(np.isfinite(np.asarray(s_nan.controls)))
+    assert all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree.leaves(s_nan.opt_state))
+    # The next solve from a finite state is the clean one again: nothing NaN was carried.
+    _, r_next = plan(params, planner.shift(s_nan, r_nan.controls[0]), h0)
+    _, r_want = plan(params, planner.shift(clean, r_nan.controls[0]), h0)
+    np.testing.assert_array_equal(r_next.controls, r_want.controls)
+
+    check_finite({"h": h0}, "planner input")  # finite: no error
+    with pytest.raises(ValueError, match=r"planner input\['h'\]: 1 non-finite value\(s\) of 4"):
+        check_finite({"h": h0.at[1].set(jnp.nan)}, "planner input")

@@ -1,4 +1,5 @@
-"""Training: learning, bitwise resume, NaN stop, corrupt checkpoints, bad input, evaluation."""
+"""Training: learning, bitwise resume, budgets, NaN stop, corrupt checkpoints, bad input,
+evaluation, loading a trained workdir."""
 
 import dataclasses
 import glob
@@ -11,14 +12,16 @@ import jax
 import numpy as np
 import pytest
 
-from preco_jax import data, synthetic
+from preco_jax import budget, data, synthetic
 from preco_jax.config import get_preset
 from preco_jax.model.preco import make_preco
 from preco_jax.training import model_eval
+from preco_jax.training import train as train_lib
 from preco_jax.training.checkpoint import CheckpointError
 from preco_jax.training.train import NonFiniteError, TrainingError, batch_indices, train
 
-CFG = get_preset("tiny")  # one config for every run here: the train step compiles once
+CFG = get_preset("tiny")
+PRECO = make_preco(CFG)  # one model for every run here: the train step compiles once
 
 
 @pytest.fixture(scope="module")
@@ -27,10 +30,10 @@ def splits():
     return data.split(ds, 0.1, seed=0)
 
 
-def _run(splits, workdir, num_steps, config=CFG, **kw):
+def _run(splits, workdir, num_steps, preco=PRECO, **kw):
     train_ds, test_ds = splits
     kw = {"checkpoint_every": 2, "eval_every": 4, "log_every": 2, "log": lambda s: None, **kw}
-    return train(config, train_ds, test_ds, str(workdir), num_steps=num_steps, seed=5, **kw)
+    return train(preco, train_ds, test_ds, str(workdir), num_steps=num_steps, seed=5, **kw)
 
 
 def _metrics(workdir):
@@ -59,7 +62,20 @@ def _crash_at(step_index):
 @pytest.fixture(scope="module")
 def uninterrupted(splits, tmp_path_factory):
     workdir = tmp_path_factory.mktemp("uninterrupted")
-    return workdir, _run(splits, workdir, 8)
+    logs = []
+    result = _run(splits, workdir, 8, log=logs.append)
+    return workdir, result, logs
+
+
+def test_progress_lines_of_a_fresh_run(uninterrupted):
+    _, _, logs = uninterrupted
+    assert logs[0].startswith("new run in ") and not any("resuming" in s for s in logs)
+    compile_at = next(i for i, s in enumerate(logs) if s.startswith("compiling the train step"))
+    first_step = next(i for i, s in enumerate(logs) if s.startswith("step "))
+    assert compile_at < first_step
+    assert logs[first_step].startswith("step 2/8 | train nll ")
+    last = [s for s in logs if s.startswith("step 8/8 | train")][0]
+    assert "steps/s" in last and "| ETA 0:00:00" in last
 
 
 def test_training_loss_falls_and_beats_the_marginal_baseline(splits, tmp_path):
@@ -74,7 +90,7 @@ def test_training_loss_falls_and_beats_the_marginal_baseline(splits, tmp_path):
     assert test["nll_per_horizon"][0] < base["marginal"][0] - 0.2
     # The report writes the figure and its numbers next to each other.
     out = tmp_path / "eval"
-    r = model_eval.report(make_preco(CFG), result.params, train_ds, test_ds, str(out))
+    r = model_eval.report(PRECO, result.params, train_ds, test_ds, str(out))
     assert os.path.getsize(out / "eval.png") > 1000
     with open(out / "eval.json") as f:
         saved = json.load(f)
@@ -92,7 +108,7 @@ def test_training_loss_falls_and_beats_the_marginal_baseline(splits, tmp_path):
 
 
 def test_resume_reproduces_uninterrupted_params_bitwise(splits, uninterrupted, tmp_path):
-    ref_dir, ref = uninterrupted
+    ref_dir, ref, _ = uninterrupted
     with pytest.raises(_Crash):
         _run(splits, tmp_path, 8, batch_transform=_crash_at(4))  # dies after checkpoint 4
     ckpts = tmp_path / "checkpoints"
@@ -111,15 +127,35 @@ def test_resume_reproduces_uninterrupted_params_bitwise(splits, uninterrupted, t
 def test_resume_under_another_scan_unroll_is_the_same_run(splits, uninterrupted, tmp_path):
     """scan_unroll is speed only: a run resumes under another value, and a model field
     changed the same way is still refused."""
-    _, ref = uninterrupted
+    _, ref, _ = uninterrupted
     _run(splits, tmp_path, 4)
-    resumed = _run(splits, tmp_path, 8, config=dataclasses.replace(CFG, scan_unroll=4))
+    unrolled = make_preco(dataclasses.replace(CFG, scan_unroll=4))
+    resumed = _run(splits, tmp_path, 8, preco=unrolled)
     assert resumed.step == 8
     for x, y in zip(jax.tree.leaves(resumed.params), jax.tree.leaves(ref.params), strict=True):
         np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-4, atol=1e-6)
-    wider = dataclasses.replace(CFG, preco_hidden_size=CFG.preco_hidden_size + 1)
+    wider = make_preco(dataclasses.replace(CFG, preco_hidden_size=CFG.preco_hidden_size + 1))
     with pytest.raises(TrainingError, match="preco_hidden_size"):
-        _run(splits, tmp_path, 10, config=wider)
+        _run(splits, tmp_path, 10, preco=wider)
+
+
+def test_deadline_stops_after_a_checkpoint_and_a_rerun_resumes_bitwise(
+    splits, uninterrupted, tmp_path
+):
+    _, ref, _ = uninterrupted
+    logs = []
+    with pytest.raises(budget.BudgetExceeded):
+        _run(splits, tmp_path, 8, deadline=budget.Deadline(at=0.0), log=logs.append)
+    assert sorted(int(p) for p in os.listdir(tmp_path / "checkpoints")) == [2]
+    assert logs[-1].startswith("time budget reached at step 2/8")
+    # An expired deadline does not stop a run that has just finished its last step.
+    logs = []
+    resumed = _run(splits, tmp_path, 8, log=logs.append)
+    assert any(s.startswith("resuming from") and s.endswith("(step 2/8)") for s in logs)
+    _assert_same_params(resumed.params, ref.params)
+    again = _run(splits, tmp_path, 8, deadline=budget.Deadline(at=0.0))
+    assert again.step == 8 and again.test_metrics["step"] == 8
+    _assert_same_params(again.params, ref.params)
 
 
 def test_data_order_is_a_seeded_permutation_per_epoch():
@@ -145,12 +181,57 @@ def test_nan_stops_at_once_and_keeps_the_last_good_checkpoint(splits, tmp_path):
         _run(splits, tmp_path, 8, batch_transform=poison)
     msg = str(err.value)
     assert "\n" not in msg and "step 6" in msg and str(tmp_path / "checkpoints" / "4") in msg
+    assert msg.startswith("non-finite loss nan")
     assert sorted(int(p) for p in os.listdir(tmp_path / "checkpoints")) == [2, 4]
     # The kept checkpoint is intact: rerunning resumes from it and finishes.
     logs = []
     result = _run(splits, tmp_path, 6, log=logs.append)
-    assert any("resuming from" in s and s.endswith("(step 4)") for s in logs)
+    assert any("resuming from" in s and s.endswith("(step 4/6)") for s in logs)
     assert all(np.all(np.isfinite(x)) for x in jax.tree.leaves(result.params))
+
+
+def test_non_finite_gradient_is_named_as_such(splits, tmp_path, monkeypatch):
+    """A finite loss with a non-finite gradient norm says "gradient", not "loss"."""
+    real = train_lib.make_sharded_train_step
+
+    def with_inf_gradient(preco, mesh=None):
+        step = real(preco, mesh)
+
+        def patched(state, xs, us):
+            state, out = step(state, xs, us)
+            return state, {**out, "grad_norm": np.float32(np.inf)}
+
+        return patched
+
+    monkeypatch.setattr(train_lib, "make_sharded_train_step", with_inf_gradient)
+    with pytest.raises(
+        NonFiniteError, match=r"^non-finite gradient \(norm inf; the loss .* is finite\) at step 1"
+    ):
+        _run(splits, tmp_path, 2)
+
+
+def test_non_finite_test_evaluation_is_an_error(splits, tmp_path):
+    """Test values that overflow float32 once normalised make every test NLL inf/NaN: the
+    run stops naming the step instead of logging n/a and finishing."""
+    train_ds, test_ds = splits
+    huge = dataclasses.replace(test_ds, observations=test_ds.observations * np.float32(3e37))
+    assert np.all(np.isfinite(huge.observations))
+    with pytest.raises(NonFiniteError, match=r"non-finite test NLL .* at step 2: the test data"):
+        train(PRECO, train_ds, huge, str(tmp_path), num_steps=4, seed=5, checkpoint_every=2,
+              eval_every=2, log_every=2, log=lambda s: None)  # fmt: skip
+    assert not os.path.exists(tmp_path / "checkpoints" / "2")  # stopped before saving step 2
+
+
+def test_trained_workdir_loads_its_config_and_newest_params(uninterrupted, tmp_path):
+    ref_dir, ref, _ = uninterrupted
+    assert train_lib.read_run_config(str(ref_dir)) == CFG
+    params, step = train_lib.load_params(PRECO, str(ref_dir))
+    assert step == 8
+    _assert_same_params(params, ref.params)
+    with pytest.raises(FileNotFoundError, match="run.json"):
+        train_lib.read_run_config(str(tmp_path))
+    with pytest.raises(FileNotFoundError, match="checkpoints"):
+        train_lib.load_params(PRECO, str(tmp_path))
 
 
 def _corrupt(step_dir):
@@ -168,7 +249,7 @@ def _corrupt(step_dir):
 def test_corrupt_checkpoint_falls_back_with_a_message(splits, uninterrupted, tmp_path, capsys):
     import shutil
 
-    ref_dir, ref = uninterrupted
+    ref_dir, ref, _ = uninterrupted
     work = tmp_path / "run"
     shutil.copytree(ref_dir, work)
     _corrupt(work / "checkpoints" / "8")
@@ -176,7 +257,7 @@ def test_corrupt_checkpoint_falls_back_with_a_message(splits, uninterrupted, tmp
     result = _run(splits, work, 8, log=logs.append)
     err = capsys.readouterr().err
     assert "checkpoints/8 is corrupt" in err and "falling back to" in err
-    assert any(s.endswith("(step 6)") for s in logs)
+    assert any(s.endswith("(step 6/8)") for s in logs)
     assert os.path.isdir(str(work / "checkpoints") + "_corrupt/8")
     _assert_same_params(result.params, ref.params)  # recomputed steps 7-8 identically
     # With every checkpoint corrupt, a clear error names them.
@@ -189,25 +270,27 @@ def test_corrupt_checkpoint_falls_back_with_a_message(splits, uninterrupted, tmp
 
 def test_bad_inputs_give_clear_errors(splits, tmp_path):
     train_ds, test_ds = splits
-    wide = get_preset("tiny", observation_size=7)
+    wide = make_preco(get_preset("tiny", observation_size=7))
     with pytest.raises(TrainingError, match="5 sensor values per step.*observation_size=7"):
         train(wide, train_ds, test_ds, str(tmp_path / "a"), num_steps=1)
+    big_batch = make_preco(get_preset("tiny", batch_size=100))
     with pytest.raises(TrainingError, match="fewer than batch_size"):
-        train(get_preset("tiny", batch_size=100), train_ds, test_ds, str(tmp_path / "b"), 1)
+        train(big_batch, train_ds, test_ds, str(tmp_path / "b"), 1)
     _run(splits, tmp_path / "c", 2)
+    other_lr = make_preco(get_preset("tiny", adam_learning_rate=0.1))
     with pytest.raises(TrainingError, match="holds a different run"):
-        train(get_preset("tiny", adam_learning_rate=0.1), train_ds, test_ds, str(tmp_path / "c"), 2)
+        train(other_lr, train_ds, test_ds, str(tmp_path / "c"), 2)
 
 
 @pytest.mark.parametrize(
-    "args, message",
+    "args, status, message",
     [
-        (["--data=/nonexistent/x.npz"], "no such dataset file"),
-        (["--synthetic", "--preset=passive"], "observation_size=132"),
-        (["--synthetic", "--data=/x.npz"], "exactly one of"),
+        (["--data=/nonexistent/x.npz"], 2, "--data=/nonexistent/x.npz: no such file"),
+        (["--synthetic", "--override=hidden=3"], 2, "PreCoConfig has no such field"),
+        (["--synthetic", "--preset=passive"], 1, "observation_size=132"),
     ],
 )
-def test_binary_reports_bad_input_in_one_line(tmp_path, args, message):
+def test_binary_reports_bad_input_in_one_line(tmp_path, args, status, message):
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     proc = subprocess.run(
         [sys.executable, "-m", "experiments.train_preco", f"--workdir={tmp_path}/w", *args],
@@ -217,7 +300,7 @@ def test_binary_reports_bad_input_in_one_line(tmp_path, args, message):
         env={**os.environ, "JAX_PLATFORMS": "cpu"},
         timeout=120,
     )
-    assert proc.returncode == 1
+    assert proc.returncode == status, proc.stderr
     lines = [s for s in proc.stderr.splitlines() if s.strip()]
     assert lines[-1].startswith("error: ") and message in lines[-1], proc.stderr
 

@@ -29,8 +29,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import json
-import os
+import math
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
@@ -44,10 +43,9 @@ from envs.mpl_hand import MplHand, fingertip_touch_indices
 from envs.target import Target
 from preco_jax import data as data_lib
 from preco_jax.collection import collect, policies
-from preco_jax.config import PreCoConfig
-from preco_jax.control.planner import Planner, PlannerConfig, PlannerState, project
+from preco_jax.control.planner import Planner, PlannerConfig, PlannerState, check_finite, project
 from preco_jax.model import mdn
-from preco_jax.model.preco import Params, PreCo, make_preco
+from preco_jax.model.preco import Params, PreCo
 
 Array = jax.Array
 
@@ -78,6 +76,8 @@ class ControlConfig:
             raise ValueError(f"num_steps must be >= 1, got {self.num_steps}")
         if not (0.0 <= self.noise_damping <= 1.0 and self.noise_sd >= 0.0):
             raise ValueError(f"need 0 <= noise_damping <= 1 and noise_sd >= 0: {self}")
+        if not math.isfinite(self.initial_action):
+            raise ValueError(f"initial_action must be finite, got {self.initial_action}")
 
 
 @struct.dataclass
@@ -105,6 +105,9 @@ class Trajectory(NamedTuple):
       unless ``config.record_plan_means``.
     predicted_means: [T, D] one-step prediction of x_t, ``mean Dec(h^p_t)``, before seeing it.
     hidden: [T, S] corrected states h^c_t the plans start from.
+    plan_input_finite: [T] bool, the planner's input at step t (h^c_t and the warm start)
+      was finite; where not, the planner repaired it (``planner.PlanResult``), e.g. after
+      the simulation diverged.
     """
 
     observations: Array
@@ -117,6 +120,7 @@ class Trajectory(NamedTuple):
     plan_means: Array | None
     predicted_means: Array
     hidden: Array
+    plan_input_finite: Array
 
 
 class Controller(NamedTuple):
@@ -211,6 +215,7 @@ def make_controller(
             plan_means=plan_means,
             predicted_means=_mixture_means(model.decode(params, state.h_pred)),
             hidden=h_c,
+            plan_input_finite=res.finite_state & (res.repaired == 0),
         )
         new_state = ControlState(env_state, h_p, planner.shift(pstate, u_t), noise_state)
         return new_state, out
@@ -282,10 +287,15 @@ def run_episodes(
 
     Targets and noise keys are those of ``collect.episode_keys``/``episode_shape_classes``,
     so episode i faces the same target as in a passive collection with the same seed.
+    Compiled controllers are cached per (env, model, planner, configs).
 
     Returns:
       (targets [N], Trajectory [N, ...] as numpy), in episode order.
+
+    Raises:
+      ValueError: ``params`` hold NaN or inf (the plans would be meaningless).
     """
+    check_finite(params, "model params")
     target_keys, noise_keys = collect.episode_keys(seed, start, num_episodes)
     classes = collect.episode_shape_classes(env, start, num_episodes)
     targets = jax.jit(jax.vmap(env.sample_target))(target_keys, jnp.asarray(classes))
@@ -304,41 +314,3 @@ def run_episodes(
 
     traj = jax.tree.map(gather, *[p[1] for p in parts.values()])
     return jax.device_get(targets), traj
-
-
-def load_params(workdir: str) -> tuple[PreCoConfig, Params, int]:
-    """Model config, params and step of the newest good checkpoint of a ``train_preco`` run.
-
-    Raises:
-      FileNotFoundError: no ``run.json`` / no checkpoint in ``workdir``.
-      checkpoint.CheckpointError: no checkpoint reads and verifies.
-    """
-    from preco_jax.training.checkpoint import make_checkpointer  # orbax: imported on use
-    from preco_jax.training.train import TrainState, make_optimizer
-
-    run_file = os.path.join(workdir, "run.json")
-    if not os.path.exists(run_file):
-        raise FileNotFoundError(f"{workdir}: no run.json (not a train_preco workdir)")
-    try:
-        with open(run_file) as f:
-            config = PreCoConfig.from_dict(json.load(f)["config"])
-    except (json.JSONDecodeError, KeyError, TypeError) as e:
-        raise ValueError(f"{run_file}: unreadable run description ({e!r})") from None
-    ckpt_dir = os.path.join(workdir, "checkpoints")
-    if not os.path.isdir(ckpt_dir):
-        raise FileNotFoundError(f"{workdir}: no checkpoints/ folder")
-    params = jax.eval_shape(make_preco(config).init, jax.random.PRNGKey(0))
-    opt_state = jax.eval_shape(make_optimizer(config).init, params)
-    scalar = jax.ShapeDtypeStruct((), jnp.int32)
-    template = TrainState(
-        params, opt_state, scalar, jax.ShapeDtypeStruct((2,), jnp.uint32), scalar, scalar
-    )
-    ckpt = make_checkpointer(ckpt_dir)
-    try:
-        restored = ckpt.restore_latest(template)
-    finally:
-        ckpt.close()
-    if restored is None:
-        raise FileNotFoundError(f"{ckpt_dir}: no checkpoint")
-    state, meta = restored
-    return config, jax.tree.map(jnp.asarray, state.params), int(meta["step"])

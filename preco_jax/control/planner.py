@@ -33,6 +33,16 @@ outermost loop, e.g. ``jax.jit(planner.plan_batch)`` or inside a jitted closed-l
 action repeated) and records ``u`` as the executed action. The matching hidden states need
 not be stored: the first iteration of the next call re-unrolls them from the new corrected
 ``h_init`` (if that equals the predicted ``h_1`` they are exactly the old ``h_{2:T}``).
+
+Non-finite input. Inside ``jit`` nothing can raise, and one NaN would spread through the
+projection's scan and Adam's moments into the rest of the plan and every later one. So
+``plan`` repairs what it can and reports what it did (``PlanResult.repaired``,
+``finite_state``, ``skipped``): non-finite entries of the warm start (``controls``,
+``u_prev``) are replaced by 0 before projecting, and an Adam step whose gradient is not
+finite (always so when ``h_init`` is not finite) is skipped, so the returned controls are
+always finite and feasible. With a non-finite ``h_init`` the plan is the repaired warm
+start and its ``costs`` are NaN. Python callers refuse non-finite inputs up front with
+``check_finite``.
 """
 
 from __future__ import annotations
@@ -44,6 +54,7 @@ from typing import Any, NamedTuple
 import chex
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 
 Array = jax.Array
@@ -104,12 +115,19 @@ class PlanResult(NamedTuple):
     costs: [T] per-step cost ``C(h_{t+1}, u_t)`` of ``controls``.
     objective: [iterations + 1] total cost of the iterate before each Adam step, then of the
       returned plan (``objective[0]`` is the warm start, ``objective[-1] == costs.sum()``).
+    repaired: [] int32, non-finite warm-start entries (``controls`` and ``u_prev``) that
+      were replaced by 0 before solving; 0 for finite input.
+    finite_state: [] bool, ``h_init`` was finite (if not, the plan is the warm start).
+    skipped: [] int32, Adam steps skipped because the gradient was not finite.
     """
 
     controls: Array
     hidden_states: HiddenState
     costs: Array
     objective: Array
+    repaired: Array
+    finite_state: Array
+    skipped: Array
 
 
 class Planner(NamedTuple):
@@ -175,6 +193,30 @@ def project(u: Array, u_prev: Array, box: float = 1.0, slew: float = 0.1) -> Arr
     return u_proj
 
 
+def check_finite(tree: Any, what: str) -> None:
+    """Raises ValueError naming ``what`` (and the leaf) if ``tree`` holds NaN or inf.
+
+    For Python callers of the planner or closed loop (host check, outside ``jit``)."""
+    for path, leaf in jax.tree_util.tree_flatten_with_path(tree)[0]:
+        arr = np.asarray(leaf)
+        if np.issubdtype(arr.dtype, np.inexact) and not np.all(np.isfinite(arr)):
+            bad = int(arr.size - np.isfinite(arr).sum())
+            raise ValueError(
+                f"{what}{jax.tree_util.keystr(path)}: {bad} non-finite value(s) of {arr.size}"
+            )
+
+
+def _all_finite(tree: Any) -> Array:
+    leaves = jax.tree.leaves(tree)
+    return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves]))
+
+
+def _repair(x: Array) -> tuple[Array, Array]:
+    """``x`` with non-finite entries replaced by 0, and their count."""
+    ok = jnp.isfinite(x)
+    return jnp.where(ok, x, jnp.zeros_like(x)), jnp.sum(~ok).astype(jnp.int32)
+
+
 def _shift_time(x: Array) -> Array:
     """[T, ...] -> [T, ...]: drops the first step and repeats the last."""
     return jnp.concatenate([x[1:], x[-1:]], axis=0)
@@ -223,23 +265,34 @@ def make_planner(config: PlannerConfig, dynamics: Dynamics, cost: Cost) -> Plann
     def plan(params, state, h_init):
         chex.assert_shape(state.controls, (horizon, action_size))
         chex.assert_shape(state.u_prev, (action_size,))
-        controls = _project(state.controls, state.u_prev)
+        warm, bad_controls = _repair(state.controls)
+        u_prev, bad_prev = _repair(state.u_prev)
+        finite_state = _all_finite(h_init)
+        controls = _project(warm, u_prev)
         opt_state = optimizer.init(controls) if config.reset_optimizer else state.opt_state
+        if not config.reset_optimizer:  # carried moments may hold what the controls held
+            opt_state = jax.tree.map(lambda x: _repair(x)[0], opt_state)
 
         def iteration(carry, _):
             u, opt = carry
             value, grad = value_and_grad(u, params, h_init)
-            updates, opt = optimizer.update(grad, opt, u)
-            u = _project(optax.apply_updates(u, updates), state.u_prev)
-            return (u, opt), value
+            updates, new_opt = optimizer.update(grad, opt, u)
+            new_u = _project(optax.apply_updates(u, updates), u_prev)
+            ok = finite_state & jnp.all(jnp.isfinite(grad))
+            u, opt = jax.tree.map(lambda a, b: jnp.where(ok, a, b), (new_u, new_opt), (u, opt))
+            return (u, opt), (value, ~ok)
 
-        (controls, opt_state), objective = jax.lax.scan(
+        (controls, opt_state), (objective, skipped) = jax.lax.scan(
             iteration, (controls, opt_state), None, length=config.iterations
         )
         hidden_states, costs = rollout(params, h_init, controls)
         objective = jnp.concatenate([objective, jnp.sum(costs)[None]])
-        new_state = PlannerState(controls, opt_state, state.u_prev)
-        return new_state, PlanResult(controls, hidden_states, costs, objective)
+        new_state = PlannerState(controls, opt_state, u_prev)
+        result = PlanResult(
+            controls, hidden_states, costs, objective, repaired=bad_controls + bad_prev,
+            finite_state=finite_state, skipped=jnp.sum(skipped).astype(jnp.int32),
+        )  # fmt: skip
+        return new_state, result
 
     plan_batch = jax.vmap(plan, in_axes=(None, 0, 0))
 

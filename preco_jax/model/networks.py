@@ -22,6 +22,8 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from preco_jax.config import PreCoConfig
+
 ACTIVATIONS: dict[str, Callable[[jax.Array], jax.Array]] = {
     "relu": nn.relu,
     "elu": nn.elu,
@@ -52,52 +54,35 @@ class MLP(nn.Module):
 class PreCoNet(nn.Module):
     """Embeddings, predictor/corrector LSTM cores and MDN heads; unbatched, normalised units.
 
-    Attributes are the ``PreCoConfig`` fields of the same names (the factory passes them).
+    ``config`` gives the layer sizes (``PreCoConfig`` fields of the paper's names), the
+    observation size D, the number of components K, ``min_stddev`` and the activation.
     """
 
-    control_embed_depth: int
-    control_embed_hidden_size: int
-    control_embed_size: int
-    sensor_embed_depth: int
-    sensor_embed_hidden_size: int
-    sensor_embed_size: int
-    preco_hidden_size: int
-    mean_depth: int
-    mean_hidden_size: int
-    stddev_depth: int
-    stddev_hidden_size: int
-    likelihood_mixture_depth: int
-    likelihood_mixture_hidden_size: int
-    likelihood_num_components: int
-    observation_size: int
-    min_stddev: float
-    activation: str
+    config: PreCoConfig
 
     def setup(self):
-        d, k = self.observation_size, self.likelihood_num_components
+        c = self.config
+        d, k = c.observation_size, c.likelihood_num_components
         self.control_embed = MLP(
-            self.control_embed_depth,
-            self.control_embed_hidden_size,
-            self.control_embed_size,
-            self.activation,
+            c.control_embed_depth,
+            c.control_embed_hidden_size,
+            c.control_embed_size,
+            c.activation,
             activate_output=True,
         )
         self.sensor_embed = MLP(
-            self.sensor_embed_depth,
-            self.sensor_embed_hidden_size,
-            self.sensor_embed_size,
-            self.activation,
+            c.sensor_embed_depth,
+            c.sensor_embed_hidden_size,
+            c.sensor_embed_size,
+            c.activation,
             activate_output=True,
         )
-        self.predictor = nn.OptimizedLSTMCell(self.preco_hidden_size)
-        self.corrector = nn.OptimizedLSTMCell(self.preco_hidden_size)
-        self.mean_head = MLP(self.mean_depth, self.mean_hidden_size, d * k, self.activation)
-        self.stddev_head = MLP(self.stddev_depth, self.stddev_hidden_size, d * k, self.activation)
+        self.predictor = nn.OptimizedLSTMCell(c.preco_hidden_size)
+        self.corrector = nn.OptimizedLSTMCell(c.preco_hidden_size)
+        self.mean_head = MLP(c.mean_depth, c.mean_hidden_size, d * k, c.activation)
+        self.stddev_head = MLP(c.stddev_depth, c.stddev_hidden_size, d * k, c.activation)
         self.mixture_head = MLP(
-            self.likelihood_mixture_depth,
-            self.likelihood_mixture_hidden_size,
-            d * k,
-            self.activation,
+            c.likelihood_mixture_depth, c.likelihood_mixture_hidden_size, d * k, c.activation
         )
 
     def predict(self, carry: tuple[jax.Array, jax.Array], u: jax.Array):
@@ -112,9 +97,9 @@ class PreCoNet(nn.Module):
 
     def decode(self, h: jax.Array):
         """Dec: LSTM output ``h: [H]`` -> normalised ``(logits, means, stddevs)``, each ``[D, K]``."""
-        shape = (self.observation_size, self.likelihood_num_components)
+        shape = (self.config.observation_size, self.config.likelihood_num_components)
         means = self.mean_head(h).reshape(shape)
-        stddevs = nn.softplus(self.stddev_head(h).reshape(shape)) + self.min_stddev
+        stddevs = nn.softplus(self.stddev_head(h).reshape(shape)) + self.config.min_stddev
         logits = self.mixture_head(h).reshape(shape)
         return logits, means, stddevs
 

@@ -89,28 +89,14 @@ def compute_normalizer(observations: np.ndarray, actions: np.ndarray) -> dict[st
 
 
 def make_preco(config: PreCoConfig) -> PreCo:
-    """Builds the PreCo model functions for ``config``."""
+    """Builds the PreCo model functions for ``config`` (``.config`` of the result).
+
+    Build it once at the top of a program and pass the ``PreCo`` down: training, evaluation
+    and control take the model, not its config, and cache their compiled functions on it.
+    """
     d, a, hs = config.observation_size, config.action_size, config.preco_hidden_size
     s_size = config.state_size
-    net = PreCoNet(
-        control_embed_depth=config.control_embed_depth,
-        control_embed_hidden_size=config.control_embed_hidden_size,
-        control_embed_size=config.control_embed_size,
-        sensor_embed_depth=config.sensor_embed_depth,
-        sensor_embed_hidden_size=config.sensor_embed_hidden_size,
-        sensor_embed_size=config.sensor_embed_size,
-        preco_hidden_size=config.preco_hidden_size,
-        mean_depth=config.mean_depth,
-        mean_hidden_size=config.mean_hidden_size,
-        stddev_depth=config.stddev_depth,
-        stddev_hidden_size=config.stddev_hidden_size,
-        likelihood_mixture_depth=config.likelihood_mixture_depth,
-        likelihood_mixture_hidden_size=config.likelihood_mixture_hidden_size,
-        likelihood_num_components=config.likelihood_num_components,
-        observation_size=d,
-        min_stddev=config.min_stddev,
-        activation=config.activation,
-    )
+    net = PreCoNet(config)
 
     def _split(h):
         return h[:hs], h[hs:]

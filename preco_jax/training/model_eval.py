@@ -14,7 +14,6 @@ std of the dimension), so a constant sensor gives the same finite score to every
 from __future__ import annotations
 
 import functools
-import json
 import os
 from collections.abc import Callable
 from typing import Any, NamedTuple
@@ -24,10 +23,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from preco_jax import data as data_lib
-from preco_jax.config import PreCoConfig
+from preco_jax import io
 from preco_jax.model import mdn
 from preco_jax.model.overshoot import finalize, make_overshoot
-from preco_jax.model.preco import Params, PreCo, compute_normalizer, make_preco
+from preco_jax.model.preco import Params, PreCo, compute_normalizer
 
 _LOG_2PI = np.log(2 * np.pi)
 
@@ -68,14 +67,14 @@ def make_evaluator(
     return evaluate
 
 
-def cached_evaluator(config: PreCoConfig, batch_size: int, horizon: int | None = None):
-    """``make_evaluator`` for ``make_preco(config)``, built (and compiled) once per process."""
-    return _cached_evaluator(config, batch_size, horizon or config.num_overshoot_steps)
+def cached_evaluator(preco: PreCo, batch_size: int, horizon: int | None = None):
+    """``make_evaluator(preco, ...)``, built (and compiled) once per model object."""
+    return _cached_evaluator(preco, batch_size, horizon or preco.config.num_overshoot_steps)
 
 
 @functools.lru_cache(maxsize=8)
-def _cached_evaluator(config: PreCoConfig, batch_size: int, horizon: int):
-    return make_evaluator(make_preco(config), batch_size, horizon)
+def _cached_evaluator(preco: PreCo, batch_size: int, horizon: int):
+    return make_evaluator(preco, batch_size, horizon)
 
 
 class Baselines(NamedTuple):
@@ -98,11 +97,6 @@ def fit_baselines(train_ds: data_lib.Dataset, horizon: int, min_stddev: float) -
             r = flat.std(0)  # no pair this far apart in training; fall back to the marginal
         persistence.append(np.maximum(r, floor))
     return Baselines(flat.mean(0), np.maximum(flat.std(0), floor), np.stack(persistence))
-
-
-def _json_list(a) -> list[float | None]:
-    """Floats for JSON, None where not finite (strict JSON has no NaN)."""
-    return [float(v) if np.isfinite(v) else None for v in np.asarray(a, np.float64)]
 
 
 def _gauss_nll(x, m, s):
@@ -231,7 +225,8 @@ def report(
 ) -> dict[str, Any]:
     """Writes ``eval.json`` and ``eval.png`` to ``out_dir``; returns the numbers.
 
-    ``eval.json`` also holds ``one_step_by_group`` (see that function).
+    ``eval.json`` also holds ``one_step_by_group`` (see that function). NLLs that are not
+    finite (a horizon no test pair reaches) are ``null`` there and ``None`` in the result.
 
     The figure filters test episode ``episode`` up to t = T/3, then rolls out open-loop for
     ``rollout_length`` steps (default ``horizon``), for the sensors named in ``dims``
@@ -245,7 +240,7 @@ def report(
     config = preco.config
     horizon = horizon or config.num_overshoot_steps
     batch_size = batch_size or config.eval_batch_size
-    model = cached_evaluator(config, batch_size, horizon)(params, test_ds)
+    model = cached_evaluator(preco, batch_size, horizon)(params, test_ds)
     fitted = fit_baselines(train_ds, horizon, config.min_stddev)
     base = baseline_nll(fitted, test_ds)
     by_group = one_step_by_group(preco, params, fitted, test_ds, batch_size)
@@ -294,11 +289,11 @@ def report(
 
     result = {
         "horizon": list(range(1, horizon + 1)),
-        "model_nll_per_horizon": _json_list(model["nll_per_horizon"]),
-        "model_nll_prior": float(model["nll_prior"]),
-        "model_loss": float(model["loss"]),
-        "marginal_nll_per_horizon": _json_list(base["marginal"]),
-        "persistence_nll_per_horizon": _json_list(base["persistence"]),
+        "model_nll_per_horizon": model["nll_per_horizon"],
+        "model_nll_prior": model["nll_prior"],
+        "model_loss": model["loss"],
+        "marginal_nll_per_horizon": base["marginal"],
+        "persistence_nll_per_horizon": base["persistence"],
         "one_step_by_group": by_group,
         "figure": {
             "episode": episode,
@@ -310,6 +305,6 @@ def report(
         "num_test_episodes": test_ds.num_episodes,
         "units": "nats per sensor dimension",
     }
-    with open(os.path.join(out_dir, "eval.json"), "w") as f:
-        json.dump(result, f, indent=1)
+    result = io.to_jsonable(result)  # NaN (a horizon without pairs) -> None
+    io.write_json(os.path.join(out_dir, "eval.json"), result)
     return result

@@ -10,13 +10,18 @@ command resumes and ends bitwise where an uninterrupted run would (CPU):
                               time, dropping the remainder
   epoch, position             the data cursor
 
-Workdir layout: ``run.json`` (config, seed, data fingerprint; a rerun must match it),
-``checkpoints/<step>/`` (see ``checkpoint.py``; the newest 3 kept), ``metrics.jsonl`` (one
-JSON object per line: ``{"step", "split": "train"|"test", ...}``; lines past the restored
-step are dropped on resume so the file always describes one run).
+Workdir layout: ``run.json`` and ``metrics.jsonl`` (see ``workdir.py``; a rerun must match
+the run description), ``checkpoints/<step>/`` (see ``checkpoint.py``; the newest 3 kept).
 
 A non-finite loss or gradient stops the run before anything is saved for that step and
-raises ``NonFiniteError`` naming the last good checkpoint.
+raises ``NonFiniteError`` naming the last good checkpoint; so does a non-finite test
+evaluation (test data the model cannot score, e.g. values beyond float32 after
+normalisation). A ``deadline`` (``budget.Deadline``) is checked after each checkpoint save
+and raises ``budget.BudgetExceeded``; rerunning resumes from that checkpoint.
+
+The model is built once by the caller (``make_preco``) and passed in; the jitted step,
+initialiser and evaluator are cached per ``PreCo`` object, so reruns in one process (a
+resume, a chunked run, tests) compile once.
 
 Data parallel (``sharding.py``): the step runs over a 1-D mesh of all devices (or the
 ``devices`` given), each batch split over them and the state replicated; ``batch_size``
@@ -28,7 +33,6 @@ several processes every process draws the same batch indices and feeds its
 from __future__ import annotations
 
 import functools
-import json
 import os
 import time
 from collections.abc import Callable, Sequence
@@ -41,17 +45,15 @@ import numpy as np
 import optax
 from jax.sharding import Mesh
 
+from preco_jax import budget, io, sharding
 from preco_jax import data as data_lib
-from preco_jax import sharding
-from preco_jax.config import EXECUTION_FIELDS, PreCoConfig
+from preco_jax.config import PreCoConfig
 from preco_jax.model.overshoot import make_overshoot
-from preco_jax.model.preco import compute_normalizer, make_preco
+from preco_jax.model.preco import Params, PreCo, compute_normalizer
 from preco_jax.training import model_eval
+from preco_jax.training import workdir as workdir_lib
 from preco_jax.training.checkpoint import make_checkpointer
-
-
-class TrainingError(ValueError):
-    """Bad training input (data, config, workdir); the message says what to fix."""
+from preco_jax.training.workdir import TrainingError, data_ids, read_run_config  # noqa: F401
 
 
 class NonFiniteError(RuntimeError):
@@ -83,10 +85,10 @@ def make_optimizer(config: PreCoConfig) -> optax.GradientTransformation:
     return optax.chain(optax.clip_by_global_norm(config.grad_clip_norm), adam)
 
 
-def _train_step_fn(config: PreCoConfig) -> Callable:
+def _train_step_fn(preco: PreCo) -> Callable:
     """The unjitted step ``(state, xs [B,T,D], us [B,T,A]) -> (state, metrics)``."""
-    overshoot = make_overshoot(make_preco(config))
-    optimizer = make_optimizer(config)
+    overshoot = make_overshoot(preco)
+    optimizer = make_optimizer(preco.config)
 
     def step_fn(state: TrainState, xs, us):
         (loss, metrics), grads = jax.value_and_grad(overshoot.loss, has_aux=True)(
@@ -104,19 +106,22 @@ def _train_step_fn(config: PreCoConfig) -> Callable:
     return step_fn
 
 
-@functools.lru_cache(maxsize=8)
-def make_train_step(config: PreCoConfig) -> Callable[[TrainState, jax.Array, jax.Array], Any]:
-    """The jitted step ``(state, xs [B,T,D], us [B,T,A]) -> (state, metrics)``.
+def _donate() -> tuple[int, ...]:
+    return () if jax.default_backend() == "cpu" else (0,)
 
-    Cached per config, so runs in one process (tests, resumes) compile it once.
+
+@functools.lru_cache(maxsize=8)
+def make_train_step(preco: PreCo) -> Callable[[TrainState, jax.Array, jax.Array], Any]:
+    """The jitted step ``(state, xs [B,T,D], us [B,T,A]) -> (state, metrics)`` of ``preco``.
+
+    Cached per model object, so runs in one process (tests, resumes) compile it once.
     """
-    donate = () if jax.default_backend() == "cpu" else (0,)
-    return jax.jit(_train_step_fn(config), donate_argnums=donate)
+    return jax.jit(_train_step_fn(preco), donate_argnums=_donate())
 
 
 @functools.lru_cache(maxsize=8)
-def make_sharded_train_step(config: PreCoConfig, mesh: Mesh | None = None) -> Callable:
-    """``make_train_step(config)`` with the batch split over ``mesh`` and the state replicated.
+def make_sharded_train_step(preco: PreCo, mesh: Mesh | None = None) -> Callable:
+    """``make_train_step(preco)`` with the batch split over ``mesh`` and the state replicated.
 
     Returns ``step(state, xs [B,T,D], us [B,T,A]) -> (state, metrics)``; ``state`` and the
     metrics come back replicated. ``B`` must divide the device count. The loss is one mean
@@ -125,18 +130,30 @@ def make_sharded_train_step(config: PreCoConfig, mesh: Mesh | None = None) -> Ca
     """
     mesh = sharding.data_mesh() if mesh is None else mesh
     rep, batch = sharding.replicated(mesh), sharding.batch_sharding(mesh)
-    donate = () if jax.default_backend() == "cpu" else (0,)
     return jax.jit(
-        _train_step_fn(config),
+        _train_step_fn(preco),
         in_shardings=(rep, batch, batch),
         out_shardings=(rep, rep),
-        donate_argnums=donate,
+        donate_argnums=_donate(),
     )
 
 
 @functools.lru_cache(maxsize=8)
-def _jitted_init(config: PreCoConfig):
-    return jax.jit(make_preco(config).init)
+def jitted_init(preco: PreCo) -> Callable[..., Params]:
+    """``jax.jit(preco.init)``, compiled once per model object."""
+    return jax.jit(preco.init)
+
+
+def init_state(preco: PreCo, seed: int, normalizer: dict[str, Any]) -> TrainState:
+    """The state of step 0: params from ``PRNGKey(seed)`` with ``normalizer`` (as from
+    ``compute_normalizer`` on the training split), fresh Adam moments, the data key and
+    cursor at the start."""
+    k_init, k_data = jax.random.split(jax.random.PRNGKey(seed))
+    params = jitted_init(preco)(k_init, normalizer)
+    zero = jnp.asarray(0, jnp.int32)
+    opt_state = make_optimizer(preco.config).init(params)
+    return TrainState(params=params, opt_state=opt_state, step=zero, rng=k_data, epoch=zero,
+                      position=zero)  # fmt: skip
 
 
 def batch_indices(rng: np.ndarray, epoch: int, position: int, n: int, batch_size: int):
@@ -170,88 +187,58 @@ def check_data(config: PreCoConfig, ds: data_lib.Dataset, where: str) -> None:
         raise TrainingError(f"{where}: episodes of {t} step(s); need at least 2")
 
 
-def _write_json_atomic(path: str, obj: Any) -> None:
-    tmp = path + ".tmp"
-    with open(tmp, "w") as f:
-        json.dump(obj, f, indent=1, sort_keys=True)
-    os.replace(tmp, path)
+def load_params(preco: PreCo, workdir: str) -> tuple[Params, int]:
+    """Params and step of the newest good checkpoint of a ``train`` workdir of ``preco``.
 
-
-def data_ids(train_ds: data_lib.Dataset, test_ds: data_lib.Dataset) -> dict[str, str]:
-    """How ``run.json`` names the data a run trains and evaluates on; resuming on data with
-    other ids is refused."""
-    return {
-        "train_data": f"{train_ds.observations.shape} {data_lib.fingerprint(train_ds)}",
-        "test_data": f"{test_ds.observations.shape} {data_lib.fingerprint(test_ds)}",
-    }
-
-
-def _check_run_file(workdir: str, run_info: dict[str, Any]) -> None:
-    path = os.path.join(workdir, "run.json")
-    if not os.path.exists(path):
-        _write_json_atomic(path, run_info)
-        return
+    Raises:
+      FileNotFoundError: no ``checkpoints/`` folder or no checkpoint in it.
+      checkpoint.CheckpointError: no checkpoint reads and verifies.
+      NonFiniteError: the checkpoint's params hold NaN or inf.
+    """
+    ckpt_dir = os.path.join(workdir, "checkpoints")
+    if not os.path.isdir(ckpt_dir):
+        raise FileNotFoundError(f"{workdir}: no checkpoints/ folder")
+    params = jax.eval_shape(preco.init, jax.random.PRNGKey(0))
+    opt_state = jax.eval_shape(make_optimizer(preco.config).init, params)
+    scalar = jax.ShapeDtypeStruct((), jnp.int32)
+    key = jax.ShapeDtypeStruct((2,), jnp.uint32)
+    template = TrainState(params, opt_state, scalar, key, scalar, scalar)
+    ckpt = make_checkpointer(ckpt_dir)
     try:
-        with open(path) as f:
-            old = json.load(f)
-    except (OSError, json.JSONDecodeError) as e:
-        raise TrainingError(f"{path}: unreadable run description ({e})") from None
-    old, new = _flatten(old), _flatten(run_info)
-    diff = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
-    if diff:
-        k = diff[0]
-        raise TrainingError(
-            f"{workdir} holds a different run ({k}: {old.get(k)!r} there, {new.get(k)!r} "
-            "now); use a new --workdir or the original settings"
-        )
+        restored = ckpt.restore_latest(template)
+    finally:
+        ckpt.close()
+    if restored is None:
+        raise FileNotFoundError(f"{ckpt_dir}: no checkpoint")
+    state, meta = restored
+    params = jax.tree.map(jnp.asarray, state.params)
+    bad = _nonfinite_leaves(params)
+    if bad:
+        raise NonFiniteError(f"{ckpt_dir}/{meta['step']}: non-finite params in {bad[0]}")
+    return params, int(meta["step"])
 
 
-def _flatten(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
-    out = {}
-    for k, v in d.items():
-        if isinstance(v, dict):
-            out.update(_flatten(v, f"{prefix}{k}."))
-        else:
-            out[f"{prefix}{k}"] = v
-    return out
-
-
-def _truncate_metrics(path: str, step: int) -> None:
-    if not os.path.exists(path):
-        return
-    keep = []
-    with open(path) as f:
-        for line in f:
-            try:
-                if json.loads(line).get("step", 0) <= step:
-                    keep.append(line if line.endswith("\n") else line + "\n")
-            except json.JSONDecodeError:
-                pass  # a line cut by a crash
-    tmp = path + ".tmp"
-    with open(tmp, "w") as f:
-        f.writelines(keep)
-    os.replace(tmp, path)
-
-
-def _append_metrics(path: str, record: dict[str, Any]) -> None:
-    with open(path, "a") as f:
-        f.write(json.dumps(record, sort_keys=True) + "\n")
+def _nonfinite_leaves(tree: Any) -> list[str]:
+    """Key paths of the leaves of ``tree`` holding NaN or inf (host check)."""
+    leaves = jax.tree_util.tree_flatten_with_path(tree)[0]
+    return [
+        jax.tree_util.keystr(path)
+        for path, leaf in leaves
+        if not np.all(np.isfinite(np.asarray(leaf)))
+    ]
 
 
 def _fmt(v) -> str:
     return "n/a" if v is None or not np.isfinite(v) else f"{float(v):.4f}"
 
 
-def _to_py(x):
-    """JSON-ready floats; None where not finite (strict JSON has no NaN)."""
-    x = np.asarray(x, np.float64)
-    if x.ndim:
-        return [float(v) if np.isfinite(v) else None for v in x]
-    return float(x) if np.isfinite(x) else None
+def _duration(seconds: float) -> str:
+    s = int(round(seconds))
+    return f"{s // 3600}:{s // 60 % 60:02d}:{s % 60:02d}"
 
 
 def train(
-    config: PreCoConfig,
+    preco: PreCo,
     train_ds: data_lib.Dataset,
     test_ds: data_lib.Dataset,
     workdir: str,
@@ -265,13 +252,16 @@ def train(
     | None = None,
     log: Callable[[str], None] = print,
     devices: Sequence[jax.Device] | None = None,
+    deadline: budget.Deadline = budget.NO_DEADLINE,
 ) -> TrainResult:
-    """Trains (or resumes) in ``workdir`` until ``num_steps``; returns the final params.
+    """Trains (or resumes) ``preco`` in ``workdir`` until ``num_steps``; returns the params.
 
     ``batch_transform(step, xs, us) -> (xs, us)`` may alter a batch before the step (fault
     injection in tests). ``devices`` (default ``jax.devices()``, every process's) share
-    each batch. Raises TrainingError, NonFiniteError, CheckpointError.
+    each batch. ``deadline`` is checked after each checkpoint save. Raises TrainingError,
+    NonFiniteError, CheckpointError, budget.BudgetExceeded.
     """
+    config = preco.config
     for name, v in (("num_steps", num_steps), ("checkpoint_every", checkpoint_every)):
         if v < 1:
             raise TrainingError(f"{name} must be >= 1, got {v}")
@@ -292,30 +282,10 @@ def train(
             f"use a multiple of {n_dev}"
         )
     os.makedirs(workdir, exist_ok=True)
-    _check_run_file(
-        workdir,
-        {
-            "config": {
-                k: v for k, v in json.loads(config.to_json()).items() if k not in EXECUTION_FIELDS
-            },
-            "seed": seed,
-            **data_ids(train_ds, test_ds),
-        },
-    )
+    workdir_lib.check_run_file(workdir, workdir_lib.run_info(config, seed, train_ds, test_ds))
     metrics_path = os.path.join(workdir, "metrics.jsonl")
 
-    optimizer = make_optimizer(config)
-    k_init, k_data = jax.random.split(jax.random.PRNGKey(seed))
-    nz = compute_normalizer(train_ds.observations, train_ds.actions)
-    params = _jitted_init(config)(k_init, nz)
-    state = TrainState(
-        params=params,
-        opt_state=optimizer.init(params),
-        step=jnp.asarray(0, jnp.int32),
-        rng=k_data,
-        epoch=jnp.asarray(0, jnp.int32),
-        position=jnp.asarray(0, jnp.int32),
-    )
+    state = init_state(preco, seed, compute_normalizer(train_ds.observations, train_ds.actions))
     ckpt = make_checkpointer(os.path.join(workdir, "checkpoints"), max_to_keep=max_to_keep)
     last_good = None
     try:
@@ -323,46 +293,56 @@ def train(
         if restored is not None:
             state, meta = restored
             last_good = os.path.join(ckpt.directory, str(meta["step"]))
-            log(f"resuming from {last_good} (step {meta['step']})")
-            _truncate_metrics(metrics_path, int(meta["step"]))
+            log(f"resuming from {last_good} (step {meta['step']}/{num_steps})")
+            train_metrics, test_metrics = workdir_lib.truncate_metrics(
+                metrics_path, int(meta["step"])
+            )
         else:
-            _truncate_metrics(metrics_path, 0)
+            log(f"new run in {workdir}")
+            train_metrics, test_metrics = workdir_lib.truncate_metrics(metrics_path, 0)
+        step = int(state.step)
+        if step >= num_steps:
+            log(f"already trained to step {step}; nothing to do for num_steps={num_steps}")
+            return TrainResult(jax.device_get(state.params), step, train_metrics, test_metrics)
 
         kind = mesh.devices.flat[0].device_kind
         log(f"training on {n_dev} {'device' if n_dev == 1 else 'devices'} ({kind})")
         state = sharding.replicate(state, mesh)
-        step_fn = make_sharded_train_step(config, mesh)
+        step_fn = make_sharded_train_step(preco, mesh)
         # This process's rows of each batch (all of them with one process).
         rows = sharding.process_shard(config.batch_size, jax.process_index(), jax.process_count())
-        evaluator = model_eval.cached_evaluator(config, config.eval_batch_size)
-        step = int(state.step)
+        evaluator = model_eval.cached_evaluator(preco, config.eval_batch_size)
         epoch, position = int(state.epoch), int(state.position)
         rng = np.asarray(state.rng)
         obs, act = train_ds.observations, train_ds.actions
-        train_metrics: dict[str, Any] = {}
-        test_metrics: dict[str, Any] = {}
-        interval_loss, interval_n, t_last, excluded = 0.0, 0, time.perf_counter(), 0.0
-        first, timed_n = True, 0
+        interval_loss, interval_n, timed_n, excluded = 0.0, 0, 0, 0.0
+        t_last = t_start = None  # set after the first (compiling) step
+        first_step, first_eval = step + 1, True
         while step < num_steps:
             idx, epoch, position = batch_indices(rng, epoch, position, n, config.batch_size)
             xs, us = obs[idx[rows]], act[idx[rows]]
             if batch_transform is not None:
                 xs, us = batch_transform(step, xs, us)
+            if t_last is None:
+                log("compiling the train step (first call; can take a minute on CPU)")
+                t_compile = time.perf_counter()
             state, out = step_fn(state, *sharding.shard_batch((xs, us), mesh))
             loss, gnorm = float(out["loss"]), float(out["grad_norm"])
             if not (np.isfinite(loss) and np.isfinite(gnorm)):
+                what = f"non-finite loss {loss}"
+                if np.isfinite(loss):
+                    what = f"non-finite gradient (norm {gnorm}; the loss {loss:.4f} is finite)"
                 raise NonFiniteError(
-                    f"non-finite loss {loss} (grad norm {gnorm}) at step {step + 1}; stopped. "
-                    f"Last good checkpoint: {last_good or 'none'}"
+                    f"{what} at step {step + 1}; stopped. Last good checkpoint: {last_good or 'none'}"
                 )
             step += 1
             interval_loss += loss
             interval_n += 1
-            if first:  # the first call compiles; keep it out of steps/s
+            if t_last is None:  # the first call compiles; keep it out of steps/s
                 log(
-                    f"compiled and ran the first train step in {time.perf_counter() - t_last:.1f} s"
+                    f"compiled and ran the first train step in {time.perf_counter() - t_compile:.1f} s"
                 )
-                first, t_last = False, time.perf_counter()
+                t_last = t_start = time.perf_counter()
             else:
                 timed_n += 1
             # Placed like the rest of the state: an unplaced scalar would retrace the step.
@@ -372,40 +352,54 @@ def train(
                 now = time.perf_counter()
                 sps = timed_n / max(now - t_last - excluded, 1e-9) if timed_n else None
                 nll_h = np.asarray(out["nll_per_horizon"])
-                train_metrics = {
+                train_metrics = io.to_jsonable({
                     "step": step,
                     "split": "train",
                     "loss": interval_loss / interval_n,
                     "grad_norm": gnorm,
-                    "nll_per_horizon": _to_py(nll_h),
+                    "nll_per_horizon": nll_h,
                     "steps_per_sec": sps,
                     "epoch": epoch,
-                }
-                _append_metrics(metrics_path, train_metrics)
+                })  # fmt: skip
+                io.append_jsonl(metrics_path, train_metrics)
+                # ETA from the whole run's pace since the compile, evaluations included.
+                done = step - first_step
+                eta = (num_steps - step) * (now - t_start) / done if done else None
+                speed = f"{sps:.2f} steps/s" if sps else "steps/s n/a (compile step)"
                 log(
-                    f"step {step:6d} | train nll {train_metrics['loss']:.4f} (h1 {_fmt(nll_h[0])}, "
-                    f"h{len(nll_h)} {_fmt(nll_h[-1])}) | "
-                    + (f"{sps:.2f} steps/s" if sps else "steps/s n/a (compile step)")
+                    f"step {step}/{num_steps} | train nll {train_metrics['loss']:.4f} "
+                    f"(h1 {_fmt(nll_h[0])}, h{len(nll_h)} {_fmt(nll_h[-1])}) | {speed}"
+                    + (f" | ETA {_duration(eta)}" if eta is not None else "")
                 )
                 interval_loss, interval_n, timed_n = 0.0, 0, 0
                 t_last, excluded = time.perf_counter(), 0.0
             if step % eval_every == 0 or step == num_steps:
                 t_eval = time.perf_counter()
+                if first_eval:
+                    log(f"evaluating on {test_ds.num_episodes} test episodes (first call compiles)")
+                    first_eval = False
                 ev = evaluator(state.params, test_ds)
-                test_metrics = {
-                    "step": step,
-                    "split": "test",
-                    **{k: _to_py(v) for k, v in ev.items()},
-                }
-                _append_metrics(metrics_path, test_metrics)
+                if not np.isfinite(ev["loss"]):
+                    raise NonFiniteError(
+                        f"non-finite test NLL ({float(ev['loss'])}) at step {step}: the test "
+                        "data hold values the model cannot score (e.g. beyond float32 range "
+                        f"after normalisation). Last good checkpoint: {last_good or 'none'}"
+                    )
+                test_metrics = io.to_jsonable({"step": step, "split": "test", **ev})
+                io.append_jsonl(metrics_path, test_metrics)
                 per_h = test_metrics["nll_per_horizon"]
                 log(
-                    f"step {step:6d} | test  nll {_fmt(test_metrics['loss'])} "
+                    f"step {step}/{num_steps} | test  nll {_fmt(test_metrics['loss'])} "
                     f"(h1 {_fmt(per_h[0])}, h{len(per_h)} {_fmt(per_h[-1])})"
                 )
                 excluded += time.perf_counter() - t_eval  # steps/s counts training only
             if step % checkpoint_every == 0 or step == num_steps:
+                t_save = time.perf_counter()
                 last_good = ckpt.save(step, state, {"epoch": epoch, "position": position})
+                excluded += time.perf_counter() - t_save
+                if step < num_steps and deadline.expired():
+                    log(f"time budget reached at step {step}/{num_steps}; saved {last_good}")
+                    raise budget.BudgetExceeded
         return TrainResult(jax.device_get(state.params), step, train_metrics, test_metrics)
     finally:
         ckpt.close()

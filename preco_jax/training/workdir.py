@@ -1,0 +1,105 @@
+"""The files of a training workdir besides its checkpoints: ``run.json`` and ``metrics.jsonl``.
+
+``run.json`` names the run: the model config (without ``EXECUTION_FIELDS``, which change
+speed only), the seed and the ids of the training and test data (shape and fingerprint).
+A rerun in the same workdir must match it, so a resumed run is the same run.
+``metrics.jsonl`` holds one JSON object per line (``{"step", "split": "train"|"test",
+...}``); on resume the lines past the restored step are dropped, so the file always
+describes one run, and a line cut by a kill is skipped.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from typing import Any
+
+from preco_jax import data as data_lib
+from preco_jax import io
+from preco_jax.config import EXECUTION_FIELDS, PreCoConfig
+
+
+class TrainingError(ValueError):
+    """Bad training input (data, config, workdir); the message says what to fix."""
+
+
+def data_ids(train_ds: data_lib.Dataset, test_ds: data_lib.Dataset) -> dict[str, str]:
+    """How ``run.json`` names the data a run trains and evaluates on; resuming on data with
+    other ids is refused."""
+    return {
+        "train_data": f"{train_ds.observations.shape} {data_lib.fingerprint(train_ds)}",
+        "test_data": f"{test_ds.observations.shape} {data_lib.fingerprint(test_ds)}",
+    }
+
+
+def run_info(config: PreCoConfig, seed: int, train_ds, test_ds) -> dict[str, Any]:
+    """What ``run.json`` records of a run."""
+    model = {k: v for k, v in json.loads(config.to_json()).items() if k not in EXECUTION_FIELDS}
+    return {"config": model, "seed": seed, **data_ids(train_ds, test_ds)}
+
+
+def check_run_file(workdir: str, run_info: dict[str, Any]) -> None:
+    """Writes ``run.json`` for a new run; else raises TrainingError unless it matches."""
+    path = os.path.join(workdir, "run.json")
+    if not os.path.exists(path):
+        io.write_json(path, run_info)
+        return
+    try:
+        old = io.read_json(path)
+    except (OSError, ValueError) as e:
+        raise TrainingError(f"{path}: unreadable run description ({e})") from None
+    old, new = _flatten(old), _flatten(io.to_jsonable(run_info))
+    diff = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
+    if diff:
+        k = diff[0]
+        raise TrainingError(
+            f"{workdir} holds a different run ({k}: {old.get(k)!r} there, {new.get(k)!r} "
+            "now); use a new --workdir or the original settings"
+        )
+
+
+def _flatten(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flatten(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def read_run_config(workdir: str) -> PreCoConfig:
+    """The model config a ``train`` workdir was trained with (its ``run.json``).
+
+    Execution-only fields (``EXECUTION_FIELDS``) are not recorded and take their defaults.
+    Raises FileNotFoundError (no ``run.json``) or TrainingError (unreadable).
+    """
+    path = os.path.join(workdir, "run.json")
+    if not os.path.exists(path):
+        raise FileNotFoundError(f"{workdir}: no run.json (not a train_preco workdir)")
+    try:
+        return PreCoConfig.from_dict(io.read_json(path)["config"])
+    except (ValueError, KeyError, TypeError) as e:
+        raise TrainingError(f"{path}: unreadable run description ({e})") from None
+
+
+def truncate_metrics(path: str, step: int) -> tuple[dict[str, Any], dict[str, Any]]:
+    """Drops the lines past ``step``; returns the last kept train and test records."""
+    last = {"train": {}, "test": {}}
+    if not os.path.exists(path):
+        return last["train"], last["test"]
+    keep = []
+    with open(path) as f:
+        for line in f:
+            try:
+                record = json.loads(line)
+            except json.JSONDecodeError:
+                continue  # a line cut by a crash
+            if record.get("step", 0) <= step:
+                keep.append(line if line.endswith("\n") else line + "\n")
+                last[record.get("split", "train")] = record
+    tmp = path + ".tmp"
+    with open(tmp, "w") as f:
+        f.writelines(keep)
+    os.replace(tmp, path)
+    return last["train"], last["test"]
