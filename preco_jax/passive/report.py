@@ -113,7 +113,7 @@ def write_outputs(workdir: str, size_name: str, size, seeds, records) -> dict:
         summary["verdict"] = evaluation.headline_verdict(
             summary["open_exact"], len(summary.get("class_names", evaluation.SHAPE_NAMES))
         )
-    metrics = _metrics(size_name, seeds, sums)
+    metrics = io.to_jsonable(_metrics(size_name, seeds, sums))
     io.write_json(os.path.join(workdir, "metrics.json"), metrics)
 
     lines = [f"# Passive awareness experiment (paper Fig. 4), size `{size_name}`", ""]
