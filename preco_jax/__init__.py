@@ -1,79 +1,68 @@
 """preco-jax: Learning Awareness Models (Amos et al., ICLR 2018) in JAX.
 
-Public API of the dynamics model (no MuJoCo needed):
+The package, by what each part is (README's layout table has every module):
 
-  config      PreCoConfig, get_preset, PRESETS, parse_overrides
-  mdn         Mixture, log_prob, renyi2_entropy, sample, mean, variance, cdf, quantile
+  config, data, io, budget, sharding, synthetic    leaf modules the rest builds on
+  model/        mdn, networks, preco (the PreCo model), overshoot (its loss)
+  training/     train (resumable loop), checkpoint (verified orbax), model_eval, workdir
+  control/      planner (projected-Adam MPC), objectives, closed_loop (on the MJX hand)
+  collection/   policies, collect, rollout, grasp_quality, render
+  diagnostics/  probes (diagnostic and baselines), evaluation (Fig. 4), linear
+  passive/      the passive experiment: sizes, stages, report
+
+The names below are the model-side API, importable from the package itself:
+
+  config      PreCoConfig, get_preset, PRESETS, parse_overrides, ConfigError
+  mdn         Mixture, log_prob, renyi2_entropy
   preco       PreCo, make_preco, compute_normalizer
   overshoot   make_overshoot, Overshoot, SequenceNLL
   synthetic   generate_synthetic (a preco_jax.data.Dataset), SyntheticConfig
   train       make_train_step, make_optimizer, init_state, load_params, read_run_config,
-              TrainingError, NonFiniteError (the loop itself: preco_jax.training.train.train;
-              the name is the module's). All take the model built once by make_preco.
+              TrainingError, NonFiniteError (the loop itself: preco_jax.training.train.train).
+              All take the model built once by make_preco.
   checkpoint  make_checkpointer, CheckpointError
   model_eval  make_evaluator, fit_baselines, baseline_nll, report
-  planner     PlannerConfig, make_planner, project, check_finite (objectives:
-              preco_jax.control.objectives)
+  planner     PlannerConfig, make_planner, project, check_finite
 
-Modules that need MuJoCo (``collect``, ``control``, ``grasp_quality``) and the diagnostics
-(``diagnostics``, ``evaluation``) are imported by name: ``from preco_jax import control``.
-
-The last three import orbax and matplotlib, so they load on first attribute access.
+Every name loads its module on first access, so ``import preco_jax`` (and the ``--help``
+of every binary) starts neither JAX nor orbax.
 """
 
 import importlib
 
-from preco_jax.config import PRESETS, ConfigError, PreCoConfig, get_preset, parse_overrides
-from preco_jax.control.planner import PlannerConfig, check_finite, make_planner, project
-from preco_jax.model.mdn import Mixture, log_prob, renyi2_entropy
-from preco_jax.model.overshoot import Overshoot, SequenceNLL, make_overshoot
-from preco_jax.model.preco import PreCo, compute_normalizer, make_preco
-from preco_jax.synthetic import SyntheticConfig
-from preco_jax.synthetic import generate as generate_synthetic
-
 _LAZY = {
-    "make_train_step": "preco_jax.training.train",
-    "make_optimizer": "preco_jax.training.train",
-    "init_state": "preco_jax.training.train",
-    "load_params": "preco_jax.training.train",
-    "read_run_config": "preco_jax.training.workdir",
-    "TrainingError": "preco_jax.training.workdir",
-    "NonFiniteError": "preco_jax.training.train",
-    "make_checkpointer": "preco_jax.training.checkpoint",
-    "CheckpointError": "preco_jax.training.checkpoint",
-    "make_evaluator": "preco_jax.training.model_eval",
-    "fit_baselines": "preco_jax.training.model_eval",
-    "baseline_nll": "preco_jax.training.model_eval",
-    "report": "preco_jax.training.model_eval",
+    **dict.fromkeys(
+        ("PRESETS", "ConfigError", "PreCoConfig", "get_preset", "parse_overrides"),
+        "preco_jax.config",
+    ),
+    **dict.fromkeys(
+        ("PlannerConfig", "check_finite", "make_planner", "project"), "preco_jax.control.planner"
+    ),
+    **dict.fromkeys(("Mixture", "log_prob", "renyi2_entropy"), "preco_jax.model.mdn"),
+    **dict.fromkeys(("Overshoot", "SequenceNLL", "make_overshoot"), "preco_jax.model.overshoot"),
+    **dict.fromkeys(("PreCo", "compute_normalizer", "make_preco"), "preco_jax.model.preco"),
+    "SyntheticConfig": "preco_jax.synthetic",
+    **dict.fromkeys(
+        ("make_train_step", "make_optimizer", "init_state", "load_params", "NonFiniteError"),
+        "preco_jax.training.train",
+    ),
+    **dict.fromkeys(("read_run_config", "TrainingError"), "preco_jax.training.workdir"),
+    **dict.fromkeys(("make_checkpointer", "CheckpointError"), "preco_jax.training.checkpoint"),
+    **dict.fromkeys(
+        ("make_evaluator", "fit_baselines", "baseline_nll", "report"),
+        "preco_jax.training.model_eval",
+    ),
 }
+_RENAMED = {"generate_synthetic": ("preco_jax.synthetic", "generate")}
 
 
 def __getattr__(name):
     if name in _LAZY:
         return getattr(importlib.import_module(_LAZY[name]), name)
+    if name in _RENAMED:
+        module, attr = _RENAMED[name]
+        return getattr(importlib.import_module(module), attr)
     raise AttributeError(f"module 'preco_jax' has no attribute {name!r}")
 
 
-__all__ = [
-    "PRESETS",
-    "ConfigError",
-    "Mixture",
-    "Overshoot",
-    "PreCo",
-    "PreCoConfig",
-    "PlannerConfig",
-    "SequenceNLL",
-    "SyntheticConfig",
-    "check_finite",
-    "compute_normalizer",
-    "generate_synthetic",
-    "get_preset",
-    "log_prob",
-    "make_overshoot",
-    "make_planner",
-    "make_preco",
-    "parse_overrides",
-    "project",
-    "renyi2_entropy",
-    *_LAZY,
-]
+__all__ = sorted([*_LAZY, *_RENAMED])

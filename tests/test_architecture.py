@@ -98,3 +98,12 @@ def test_library_never_imports_the_binaries():
 def test_sharding_is_a_leaf():
     deps = _graph()["preco_jax.sharding"]
     assert not deps, f"preco_jax.sharding imports {sorted(deps)}"
+
+
+def test_importing_the_package_starts_no_jax():
+    import subprocess
+    import sys
+
+    code = "import sys, preco_jax, preco_jax.config; assert 'jax' not in sys.modules, 'jax'"
+    r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr

@@ -155,23 +155,11 @@ def split(size: PassiveSize, seed: int, root: str) -> tuple[data.Dataset, data.D
 def train_preco(preco, train_ds, test_ds, root: str, size: PassiveSize, seed: int, log: Log,
                 deadline: budget.Deadline = budget.NO_DEADLINE):  # fmt: skip
     """Trains (or resumes, or just loads when finished) the seed's PreCo in ``root/preco``."""
-    from preco_jax.training import checkpoint
     from preco_jax.training.train import train
 
-    workdir = os.path.join(root, "preco")
-    ckpt = checkpoint.make_checkpointer(os.path.join(workdir, "checkpoints"))
-    try:
-        step = max(ckpt.steps(), default=0)
-    finally:
-        ckpt.close()
-    while True:
-        step = min(size.preco_steps, step + size.preco_chunk)
-        r = train(preco.config, train_ds, test_ds, workdir, num_steps=step, seed=seed,
-                  checkpoint_every=size.preco_chunk, eval_every=size.preco_chunk,
-                  log_every=max(1, size.preco_chunk // 3), log=log)  # fmt: skip
-        if step >= size.preco_steps:
-            return r
-        deadline.check()
+    return train(preco, train_ds, test_ds, os.path.join(root, "preco"), size.preco_steps,
+                 seed=seed, checkpoint_every=size.preco_chunk, eval_every=size.preco_chunk,
+                 log_every=max(1, size.preco_chunk // 3), log=log, deadline=deadline)  # fmt: skip
 
 
 def preco_record(result) -> dict:
@@ -181,7 +169,7 @@ def preco_record(result) -> dict:
 def repoint_preco_run(root: str, train_ds, test_ds, note: dict) -> None:
     """Names re-collected data (checked to be the same targets and distribution) as the
     PreCo run's data, which ``train`` would otherwise refuse to resume on."""
-    from preco_jax.training.train import data_ids
+    from preco_jax.training.workdir import data_ids
 
     run_path = os.path.join(root, "preco", "run.json")
     if os.path.exists(run_path):
@@ -302,6 +290,7 @@ def run_seed(size_name: str, root: str, seed: int, log: Log = print,
              deadline: budget.Deadline = budget.NO_DEADLINE, scan_unroll: int = 1) -> dict:  # fmt: skip
     """Runs (or resumes) every stage of one seed in ``root``; returns the stage records."""
     from preco_jax.model.preco import make_preco
+    from preco_jax.training.train import load_params
 
     size = get_size(size_name)
     st = Stages(root, log)
@@ -319,11 +308,9 @@ def run_seed(size_name: str, root: str, seed: int, log: Log = print,
         repoint_preco_run(root, train_ds, test_ds, note)
     preco = make_preco(size.preco_config(scan_unroll))
 
-    def fit():  # trains, resumes, or loads the finished run
-        return train_preco(preco, train_ds, test_ds, root, size, seed, log, deadline)
-
-    rec["train_preco"] = st.run("train_preco", lambda: preco_record(fit()))
-    params = fit().params
+    rec["train_preco"] = st.run("train_preco", lambda: preco_record(
+        train_preco(preco, train_ds, test_ds, root, size, seed, log, deadline)))  # fmt: skip
+    params, _ = load_params(preco, os.path.join(root, "preco"))
     rec["eval_preco"] = st.run(
         "eval_preco", lambda: evaluate_preco(preco, params, train_ds, test_ds, root)
     )
