@@ -1,0 +1,210 @@
+"""Closed-loop MPC episodes from a trained PreCo workdir, with their reward and outputs.
+
+``run(workdir, out, config)`` loads the newest good checkpoint of a ``train_preco`` workdir,
+plans on the MJX hand (``closed_loop.run_episodes``) and writes to ``out``:
+
+  trajectories.npz          executed episodes, ``preco_jax.data`` format
+  reward.json               true fingertip pressure per episode and step, planner objective,
+                            and (``compare_scripted``) the scripted grasp on the same targets
+  planned_vs_realised.png   episode 0: realised sensors, plans from t=0 and t=T/2, one-step
+                            predictions
+  episode0.gif              episode 0 replayed on C MuJoCo (``render``; skipped without GL)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import time
+from collections.abc import Callable
+
+import jax
+import numpy as np
+
+import envs
+from envs.mpl_hand import fingertip_touch_indices
+from preco_jax import data as data_lib
+from preco_jax import io
+from preco_jax.collection import collect
+from preco_jax.control import closed_loop, objectives
+from preco_jax.control.planner import PlannerConfig, make_planner
+from preco_jax.model.preco import make_preco
+from preco_jax.training import train as train_lib
+
+OBJECTIVES = ("max_entropy", "min_entropy", "max_fingertip")
+DEFAULT_PLOT_SENSORS = ("touch_index_distal", "touch_thumb_distal", "jointpos_index_MCP",
+                        "jointpos_thumb_MCP")  # fmt: skip
+
+
+@dataclasses.dataclass(frozen=True)
+class MpcRunConfig:
+    """What ``run`` plans and writes; see ``experiments/plan.py``'s flags."""
+
+    objective: str = "max_fingertip"
+    num_episodes: int = 2
+    num_steps: int = 50
+    horizon: int = 20
+    iterations: int = 10
+    learning_rate: float = 0.1
+    noise: bool = False
+    shape_class: int = -1  # -1: every class
+    seed: int = 0
+    render: bool = True
+    compare_scripted: bool = True
+    plot_sensors: tuple[str, ...] = DEFAULT_PLOT_SENSORS
+
+    def __post_init__(self):
+        if self.objective not in OBJECTIVES:
+            raise ValueError(
+                f"objective must be one of {', '.join(OBJECTIVES)}, got {self.objective!r}"
+            )
+        if self.num_episodes < 1 or self.num_steps < 2:
+            raise ValueError("num_episodes >= 1 and num_steps >= 2 required")
+        if self.shape_class not in (-1, 0, 1, 2):
+            raise ValueError(f"shape_class must be -1 (all), 0, 1 or 2, got {self.shape_class}")
+
+
+def _objective(name: str, model):
+    if name == "max_entropy":
+        return objectives.make_max_entropy(model.decode)
+    if name == "min_entropy":
+        return objectives.make_min_entropy(model.decode)
+    return objectives.make_max_fingertip_pressure(model.decode, fingertip_touch_indices())
+
+
+def run(workdir: str, out: str, config: MpcRunConfig, log: Callable[[str], None] = print) -> dict:
+    """Plans ``config.num_episodes`` episodes with the workdir's model; returns (and writes
+    to ``out/reward.json``) the reward summary. Raises ValueError / CheckpointError naming
+    what is wrong with the workdir or the config."""
+    from envs import render
+
+    model = make_preco(train_lib.read_run_config(workdir))
+    params, step = train_lib.load_params(model, workdir)
+    env_kw = {} if config.shape_class < 0 else {"shape_classes": (config.shape_class,)}
+    env = envs.make("mpl_hand", **env_kw)
+    unknown = [s for s in list(config.plot_sensors) if s not in env.sensor_names]
+    if unknown:
+        raise ValueError(f"plot_sensors: unknown sensor(s) {', '.join(unknown)}")
+    pcfg = PlannerConfig(horizon=config.horizon, action_size=env.action_size,
+                         iterations=config.iterations, learning_rate=config.learning_rate)  # fmt: skip
+    ccfg = closed_loop.ControlConfig(num_steps=config.num_steps, noise=config.noise)
+    planner = make_planner(pcfg, model.predict, _objective(config.objective, model))
+    log(f"checkpoint step {step} of {workdir}; objective {config.objective}; "
+          f"{config.num_episodes} episodes x {config.num_steps} steps, H={pcfg.horizon}, "
+          f"{pcfg.iterations} iterations")  # fmt: skip
+
+    t0 = time.perf_counter()
+    targets, traj = closed_loop.run_episodes(
+        env, model, planner, pcfg, ccfg, params, config.seed, config.num_episodes
+    )
+    wall = time.perf_counter() - t0
+    os.makedirs(out, exist_ok=True)
+    meta = {
+        "env": "mpl_hand", "env_config": repr(env.config), "policy": f"mpc:{config.objective}",
+        "seed": config.seed, "backend": "mjx", "episode_length": config.num_steps,
+        "num_episodes": config.num_episodes, "control_period_s": env.dt,
+        "checkpoint": os.path.abspath(workdir), "checkpoint_step": step,
+        "planner_config": dataclasses.asdict(pcfg), "control_config": dataclasses.asdict(ccfg),
+    }  # fmt: skip
+    ds = closed_loop.to_dataset(env, traj, targets, np.arange(config.num_episodes), meta)
+    data_lib.save(os.path.join(out, "trajectories.npz"), ds)
+
+    rewards = np.asarray(traj.rewards, np.float64)  # [N, T]
+    finite = np.all(np.isfinite(rewards), axis=1)
+    summary = {
+        "objective": config.objective, "checkpoint": meta["checkpoint"], "checkpoint_step": step,
+        "num_episodes": config.num_episodes, "num_steps": config.num_steps,
+        "horizon": pcfg.horizon, "iterations": pcfg.iterations, "noise": config.noise,
+        "reward": "sum of the 5 distal touch sensors of x_{t+1}, summed over t (per episode)",
+        "reward_per_episode": np.where(finite, rewards.sum(1), np.nan),
+        "mean_reward_per_episode": float(rewards[finite].sum(1).mean()) if finite.any() else None,
+        "mean_reward_per_step": float(rewards[finite].mean()) if finite.any() else None,
+        "contact_fraction": float(np.mean(traj.contact)),
+        "planner_objective_mean_first_iterate": float(np.nanmean(traj.objective[..., 0])),
+        "planner_objective_mean_returned": float(np.nanmean(traj.objective[..., -1])),
+        "num_unstable_dropped": ds.meta["num_unstable_dropped"],
+        "steps_with_non_finite_planner_input": int((~traj.plan_input_finite).sum()),
+        "shape_class": np.asarray(targets.shape_class).tolist(), "wall_s_incl_compile": wall,
+    }  # fmt: skip
+    if config.compare_scripted:
+        summary.update(scripted_reference(env, rewards, finite, config.seed))
+    summary = io.to_jsonable(summary)  # NaN (an unstable episode) -> null
+    io.write_json(os.path.join(out, "reward.json"), summary)
+    log(f"fingertip reward per episode {summary['reward_per_episode']} (mean per step "
+          f"{summary['mean_reward_per_step']}); contact in {summary['contact_fraction']:.1%} of "
+          f"steps; {wall:.1f} s incl. compile -> {out}")  # fmt: skip
+    if config.compare_scripted:
+        log(f"scripted grasp on the same targets: {summary['scripted_reward_per_episode']}; "
+              f"mean MPC / scripted (x_1..x_T-1) {summary['mean_mpc_over_scripted']}")  # fmt: skip
+
+    png = os.path.join(out, "planned_vs_realised.png")
+    plot_planned_vs_realised(traj, list(env.sensor_names), list(config.plot_sensors), png, env.dt)
+    log(f"wrote {png}")
+    if config.render:
+        ok, reason = render.gl_available()
+        if not ok:
+            log(f"skipping the GIF: {reason}")
+        else:
+            target = jax.tree.map(lambda x: x[0], targets)
+            frames = render.episode_frames(env, target, np.asarray(traj.actions[0]), every=2)
+            gif = os.path.join(out, "episode0.gif")
+            render.write_gif(gif, frames, fps=1 / (2 * env.dt))
+            log(f"wrote {gif} (C MuJoCo replay of episode 0's executed actions)")
+    return summary
+
+
+def scripted_reference(env, rewards: np.ndarray, finite: np.ndarray, seed: int) -> dict:
+    """The scripted grasp (the passive data's policy) on the same targets, as a reference.
+
+    ``rewards [N, T]`` are the MPC episodes' per-step rewards, ``finite [N]`` which of them
+    stayed stable. The scripted episodes hold x_0..x_{T-1}, so both rewards are summed over
+    x_1..x_{T-1}."""
+    n, t = rewards.shape
+    ref = collect.collect_chunk(env, "grasp", "mujoco", seed, 0, n, t)
+    scripted = np.full(n, np.nan)
+    idx = np.asarray(ref.labels["episode_index"])
+    scripted[idx] = ref.observations[:, 1:, fingertip_touch_indices()].sum((1, 2))
+    mpc = np.where(finite, rewards[:, : t - 1].sum(1), np.nan)
+    both = np.isfinite(scripted) & np.isfinite(mpc)
+
+    return {
+        "reference": "scripted grasp on the same targets; rewards over x_1..x_{T-1}",
+        "mpc_reward_per_episode_to_T-1": mpc,
+        "scripted_reward_per_episode": scripted,
+        "mean_mpc_over_scripted": float(mpc[both].mean() / scripted[both].mean())
+        if both.any()
+        else None,
+    }
+
+
+def plot_planned_vs_realised(
+    traj, names: list[str], sensors: list[str], path: str, dt: float
+) -> None:
+    """Episode 0: realised sensors, the plans made at t=0 and t=T/2, one-step predictions."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    t_len, h = traj.plan_controls.shape[1:3]
+    mid = t_len // 2
+    real = np.concatenate([traj.observations[0], traj.final_observation[0][None]])
+    fig, axes = plt.subplots(len(sensors), 1, figsize=(8, 2.2 * len(sensors)), sharex=True)
+    for ax, name in zip(np.atleast_1d(axes), sensors, strict=True):
+        i = names.index(name)
+        ax.plot(np.arange(t_len + 1) * dt, real[:, i], "k", label="realised")
+        for s, c in ((0, "tab:blue"), (mid, "tab:orange")):
+            ts = (s + 1 + np.arange(h)) * dt
+            ax.plot(
+                ts, traj.plan_means[0, s, :, i], "--", color=c, label=f"plan at t={s * dt:.2f}s"
+            )
+        ax.plot(np.arange(t_len) * dt, traj.predicted_means[0, :, i], ":", color="tab:green",
+                label="one-step prediction")  # fmt: skip
+        ax.set_ylabel(name, fontsize=8)
+    np.atleast_1d(axes)[0].legend(fontsize=7, loc="best")
+    np.atleast_1d(axes)[-1].set_xlabel("time (s)")
+    fig.tight_layout()
+    tmp = path + ".tmp.png"
+    fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+    os.replace(tmp, path)
