@@ -44,3 +44,13 @@ class Deadline:
 
 
 NO_DEADLINE = Deadline()
+
+
+def format_duration(seconds: float) -> str:
+    """``75`` -> ``"1m15s"``, ``5400`` -> ``"1h30m"``: for progress lines and ETAs."""
+    s = int(round(max(seconds, 0.0)))
+    if s < 60:
+        return f"{s}s"
+    if s < 3600:
+        return f"{s // 60}m{s % 60:02d}s"
+    return f"{s // 3600}h{s % 3600 // 60:02d}m"

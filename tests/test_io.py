@@ -44,3 +44,13 @@ def test_deadline():
         budget.Deadline(at=0.0).check()
     with pytest.raises(ValueError, match=">= 0"):
         budget.Deadline.after(-1)
+
+
+def test_format_duration():
+    assert [budget.format_duration(s) for s in (0.4, 59, 75, 3599, 5400)] == [
+        "0s",
+        "59s",
+        "1m15s",
+        "59m59s",
+        "1h30m",
+    ]

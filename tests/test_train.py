@@ -75,7 +75,7 @@ def test_progress_lines_of_a_fresh_run(uninterrupted):
     assert compile_at < first_step
     assert logs[first_step].startswith("step 2/8 | train nll ")
     last = [s for s in logs if s.startswith("step 8/8 | train")][0]
-    assert "steps/s" in last and "| ETA 0:00:00" in last
+    assert "steps/s" in last and "| ETA 0s" in last
 
 
 def test_training_loss_falls_and_beats_the_marginal_baseline(splits, tmp_path):

@@ -243,7 +243,7 @@ def collect(
             fresh += count(i)
             rate = fresh / max(now - t0, 1e-6)
         log(f"[collect] chunk {i + 1}/{n}: {done}/{total} episodes, {rate:.1f} episodes/s, "
-            f"ETA {_duration((total - done) / rate)}")  # fmt: skip
+            f"ETA {budget.format_duration((total - done) / rate)}")  # fmt: skip
         sys.stdout.flush()
         if j + 1 < len(todo):
             deadline.check()
@@ -335,15 +335,6 @@ def _close_parts(parts_dir: str, n: int, log) -> None:
 
 def _first_line(e: BaseException) -> str:
     return (str(e).strip().splitlines() or [type(e).__name__])[0]
-
-
-def _duration(seconds: float) -> str:
-    s = int(round(seconds))
-    if s < 60:
-        return f"{s}s"
-    if s < 3600:
-        return f"{s // 60}m{s % 60:02d}s"
-    return f"{s // 3600}h{s % 3600 // 60:02d}m"
 
 
 def process_path(out: str, process_index: int, process_count: int) -> str:

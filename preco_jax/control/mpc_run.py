@@ -92,6 +92,8 @@ def run(workdir: str, out: str, config: MpcRunConfig, log: Callable[[str], None]
     log(f"checkpoint step {step} of {workdir}; objective {config.objective}; "
           f"{config.num_episodes} episodes x {config.num_steps} steps, H={pcfg.horizon}, "
           f"{pcfg.iterations} iterations")  # fmt: skip
+    log("compiling the closed loop (one program per target shape; about a minute each on a "
+        "2-core CPU), then planning")  # fmt: skip
 
     t0 = time.perf_counter()
     targets, traj = closed_loop.run_episodes(

@@ -26,6 +26,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import os
+import time
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
@@ -299,16 +300,25 @@ def train_probe(
         xs = jnp.asarray(train_ds.observations)
         us = jnp.asarray(train_ds.actions)
         y = {k: jnp.asarray(v) for k, v in episode_targets(train_ds).items()}
+        first, timed_steps, timed_s = True, 0, 0.0
         while int(state.step) < num_steps:
             n = min(chunk_steps, num_steps - int(state.step))
             run, _ = _train_chunk(probe, n)
+            if first:
+                log(f"[{probe.kind}] compiling the probe's training chunk (first call)")
+            t0 = time.perf_counter()
             p, o, r, chunk_losses = run(state.params, state.opt_state, state.rng, xs, us, y)
             state = ProbeState(p, o, r, state.step + n)
             losses.append(float(jnp.mean(chunk_losses)))
             step = int(state.step)
             if not np.isfinite(losses[-1]):
                 raise FloatingPointError(f"[{probe.kind}] non-finite loss at step {step}")
-            log(f"[{probe.kind}] step {step}/{num_steps} loss {losses[-1]:.4f}")
+            if not first:  # the first chunk's time is mostly compilation
+                timed_steps, timed_s = timed_steps + n, timed_s + time.perf_counter() - t0
+            eta = (f", ETA {budget.format_duration((num_steps - step) * timed_s / timed_steps)}"
+                   if timed_steps else "")  # fmt: skip
+            log(f"[{probe.kind}] step {step}/{num_steps} loss {losses[-1]:.4f}{eta}")
+            first = False
             if ckpt is not None:
                 ckpt.save(step, state, {"losses": losses})
                 if step < num_steps:

@@ -232,11 +232,6 @@ def _fmt(v) -> str:
     return "n/a" if v is None or not np.isfinite(v) else f"{float(v):.4f}"
 
 
-def _duration(seconds: float) -> str:
-    s = int(round(seconds))
-    return f"{s // 3600}:{s // 60 % 60:02d}:{s % 60:02d}"
-
-
 def train(
     preco: PreCo,
     train_ds: data_lib.Dataset,
@@ -369,7 +364,7 @@ def train(
                 log(
                     f"step {step}/{num_steps} | train nll {train_metrics['loss']:.4f} "
                     f"(h1 {_fmt(nll_h[0])}, h{len(nll_h)} {_fmt(nll_h[-1])}) | {speed}"
-                    + (f" | ETA {_duration(eta)}" if eta is not None else "")
+                    + (f" | ETA {budget.format_duration(eta)}" if eta is not None else "")
                 )
                 interval_loss, interval_n, timed_n = 0.0, 0, 0
                 t_last, excluded = time.perf_counter(), 0.0
