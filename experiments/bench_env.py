@@ -14,9 +14,9 @@ from __future__ import annotations
 import os
 import time
 
-from absl import app, flags
+from absl import flags
 
-from experiments import bench_common
+from experiments import bench_common, cli
 
 _BATCHES = flags.DEFINE_list("batches", ["1", "64", "1024", "4096", "8192"], "MJX batch sizes.")
 _STEPS = flags.DEFINE_integer("steps", 50, "Control steps per rollout.", lower_bound=1)
@@ -33,8 +33,26 @@ _SINGLE_SHAPE_BATCHES = flags.DEFINE_list(
 _OUT = flags.DEFINE_string("out", None, "Write the table as JSON here.")
 
 
+_CLASSES = {"all": (0, 1, 2), "box": (0,), "cylinder": (1,), "ellipsoid": (2,)}
+
+
+def _sizes(values: list[str], name: str) -> list[int]:
+    try:
+        sizes = [int(v) for v in values]
+    except ValueError:
+        raise cli.UsageError(f"--{name} must be comma-separated integers, got {values}") from None
+    if not sizes or min(sizes) < 1:
+        raise cli.UsageError(f"--{name} must be positive integers, got {values}")
+    return sizes
+
+
 def main(argv):
     del argv
+    batches = _sizes(_BATCHES.value, "batches")
+    single_batches = _sizes(_SINGLE_SHAPE_BATCHES.value, "single_shape_batches")
+    unknown = [s for s in _SHAPE_SETS.value if s not in _CLASSES]
+    if unknown:
+        raise cli.UsageError(f"--shape_sets: unknown {unknown}; choose from {', '.join(_CLASSES)}")
     import jax
     import numpy as np
 
@@ -48,12 +66,10 @@ def main(argv):
     )
     rows = []
     for shape_set in _SHAPE_SETS.value:
-        classes = {"all": (0, 1, 2), "box": (0,), "cylinder": (1,), "ellipsoid": (2,)}[shape_set]
-        env = envs.make("mpl_hand", shape_classes=classes)
-        batches = _BATCHES.value if shape_set == "all" else _SINGLE_SHAPE_BATCHES.value
+        env = envs.make("mpl_hand", shape_classes=_CLASSES[shape_set])
         ncon = env.reset(jax.random.PRNGKey(0)).data._impl.ncon
         policy = policies.make_policy("grasp", env, _STEPS.value + 1)
-        for b in map(int, batches):
+        for b in batches if shape_set == "all" else single_batches:
             targets, acts = collect.draw_episodes(env, policy, 0, 0, b, _STEPS.value + 1)
             t0 = time.perf_counter()
             jax.block_until_ready(rollout.mjx_rollout_jit(env, targets, acts))
@@ -94,4 +110,4 @@ def main(argv):
 
 
 if __name__ == "__main__":
-    app.run(main)
+    cli.run(main)

@@ -1,20 +1,24 @@
 """MJX against C MuJoCo on the same grasp episodes: sensor differences per group.
 
-  python -m experiments.compare_backends --episodes=2 --steps=40 [--x64]
+  python -m experiments.compare_backends --episodes=2 --steps=40 [--x64] [--out=diff.json]
 
 Prints, per sensor group, the largest absolute difference at reset, before the first
-hand-target contact, and over the whole rollout. ``--x64`` runs MJX in float64, which
-separates float32 rounding from real modelling differences.
+hand-target contact, and over the whole rollout (and writes them as JSON to ``--out``).
+``--x64`` runs MJX in float64, which separates float32 rounding from real modelling
+differences.
 """
 
 from __future__ import annotations
 
-from absl import app, flags
+from absl import flags
+
+from experiments import cli
 
 _EPISODES = flags.DEFINE_integer("episodes", 2, "Episodes to compare.", lower_bound=1)
 _STEPS = flags.DEFINE_integer("steps", 40, "Control steps per episode.", lower_bound=2)
 _X64 = flags.DEFINE_bool("x64", False, "Run MJX in float64.")
 _SEED = flags.DEFINE_integer("seed", 0, "Episode seed.")
+_OUT = flags.DEFINE_string("out", None, "Also write the differences as JSON here.")
 
 
 def main(argv):
@@ -40,11 +44,22 @@ def main(argv):
     print(f"MJX dtype {'float64' if _X64.value else 'float32'}; first contact at step {first}; "
           f"contact flags agree on {(con_mjx == con_c).mean():.1%} of steps")  # fmt: skip
     print(f"{'group':14s} {'reset':>9s} {'pre-contact':>12s} {'all':>9s} {'scale':>9s}")
+    groups = {}
     for name, sl in env.sensor_slices.items():
         d = np.abs(obs_mjx[..., sl] - obs_c[..., sl])
         pre = d[:, :first].max() if first > 0 else float("nan")
-        print(f"{name:14s} {d[:, 0].max():9.2e} {pre:12.2e} {d.max():9.2e} {np.abs(obs_c[..., sl]).max():9.2e}")
+        groups[name] = {"reset": float(d[:, 0].max()), "pre_contact": float(pre),
+                        "all": float(d.max()), "scale": float(np.abs(obs_c[..., sl]).max())}  # fmt: skip
+        g = groups[name]
+        print(
+            f"{name:14s} {g['reset']:9.2e} {g['pre_contact']:12.2e} {g['all']:9.2e} {g['scale']:9.2e}"
+        )
+    if _OUT.value:
+        result = {"mjx_dtype": "float64" if _X64.value else "float32", "episodes": n, "steps": t,
+                  "seed": _SEED.value, "first_contact_step": first,
+                  "contact_agreement": float((con_mjx == con_c).mean()), "groups": groups}  # fmt: skip
+        cli.emit_json(result, _OUT.value)
 
 
 if __name__ == "__main__":
-    app.run(main)
+    cli.run(main)

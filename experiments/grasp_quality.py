@@ -1,32 +1,34 @@
 """Grasp-quality figures of a grasp dataset: does the scripted grasp really touch the target?
 
-  python -m experiments.grasp_quality --data=runs/grasp.npz
+  python -m experiments.grasp_quality --data=runs/grasp.npz [--out=runs/grasp_quality.json]
 
-Prints ``preco_jax.collection.grasp_quality.grasp_quality`` as JSON.
+Writes ``preco_jax.collection.grasp_quality.grasp_quality`` as JSON to ``--out``, or
+alone on stdout.
 """
 
 from __future__ import annotations
 
-import json
+from absl import flags
 
-from absl import app, flags
+from experiments import cli
 
-_DATA = flags.DEFINE_string("data", None, "Grasp dataset (.npz) from experiments.collect --policy=grasp.", required=True)
-_MIN_DIGITS = flags.DEFINE_integer("min_digits", 4, "Digits that must touch at the grasp peak.")
-_OUT = flags.DEFINE_string("out", None, "Also write the JSON here.")
+_DATA = flags.DEFINE_string(
+    "data", None, "Grasp dataset (.npz) from experiments.collect --policy=grasp."
+)
+_MIN_DIGITS = flags.DEFINE_integer(
+    "min_digits", 4, "Digits that must touch at the grasp peak.", lower_bound=1, upper_bound=5
+)
+_OUT = flags.DEFINE_string("out", None, "Write the JSON here (else it goes alone to stdout).")
 
 
 def main(argv):
     del argv
+    path = cli.input_file(_DATA.value, "data")
     from preco_jax import data
     from preco_jax.collection.grasp_quality import grasp_quality
 
-    text = json.dumps(grasp_quality(data.load(_DATA.value), _MIN_DIGITS.value), indent=1)
-    print(text)
-    if _OUT.value:
-        with open(_OUT.value, "w") as f:
-            f.write(text + "\n")
+    cli.emit_json(grasp_quality(data.load(path), _MIN_DIGITS.value), _OUT.value)
 
 
 if __name__ == "__main__":
-    app.run(main)
+    cli.run(main)

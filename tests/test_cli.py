@@ -1,0 +1,167 @@
+"""The binaries' bad-input contract, and clean machine output.
+
+Every binary of ``experiments/``, given an invalid flag, and every one that reads an input
+file or a workdir, given a missing one, a text file and a plain ``.npy`` where a dataset
+(``.npz``) or a JSON file belongs, exits non-zero with exactly one line on stderr, starting
+``error:``, and no traceback. Each case is a subprocess (1-3 s of Python, absl and numpy
+start-up), so a module fixture starts them all at once, a few at a time, and the
+parametrised tests read the results.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from envs.mpl_hand import sensor_names
+from preco_jax import data
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+BINARIES = ("collect", "grasp_quality", "open_phase_leak", "train_preco", "plan", "passive",
+            "compare_backends", "bench_env", "bench_train", "bench_planner", "bench_scaling")  # fmt: skip
+BAD_FILES = ("missing", "text", "npy")
+_PARALLEL = 6  # subprocesses at a time: start-up is CPU-bound, and each holds ~200 MB
+_TIMEOUT_S = 240
+
+
+FILE_BINARIES = ("collect", "grasp_quality", "open_phase_leak", "train_preco", "plan", "passive")
+# What the error line must name: the bad file, or the workdir holding it.
+_NAMED = {"collect": "merged.proc0of2.npz", "grasp_quality": "bad.npz", "open_phase_leak": "bad.npz",
+          "train_preco": "bad.npz", "plan": "plan_workdir", "passive": "workdir"}  # fmt: skip
+
+
+def _write_bad_files(tmp) -> None:
+    """``tmp/<kind>/bad.npz`` (a dataset path) and ``bad.json`` (a JSON path) of each kind."""
+    for kind in BAD_FILES:
+        (tmp / kind).mkdir()
+    (tmp / "text" / "bad.npz").write_text("not a dataset\n")
+    (tmp / "text" / "bad.json").write_text("not JSON\n")
+    with open(tmp / "npy" / "bad.npz", "wb") as f:  # np.save on a file object keeps the name
+        np.save(f, np.zeros((2, 3), np.float32))
+    (tmp / "npy" / "bad.json").write_bytes((tmp / "npy" / "bad.npz").read_bytes())
+
+
+def _copy(src, dst) -> None:
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    if src.exists():
+        dst.write_bytes(src.read_bytes())
+
+
+def _bad_file_args(binary: str, kind: str, tmp) -> list[str]:
+    """Flags that hand ``binary`` an input of ``kind``: missing, a text file, a plain .npy."""
+    d = tmp / kind
+    bad, bad_json = d / "bad.npz", d / "bad.json"
+    if binary in ("grasp_quality", "open_phase_leak"):
+        return [f"--data={bad}"]
+    if binary == "train_preco":
+        return [f"--data={bad}", f"--workdir={d / 'train'}"]
+    if binary == "collect":  # a merge's inputs are the process files
+        for i in range(2):
+            _copy(bad, d / f"merged.proc{i}of2.npz")
+        return [f"--out={d / 'merged.npz'}", "--merge_processes=2"]
+    if binary == "plan":  # a train_preco workdir: missing, or its run.json not JSON
+        if kind != "missing":
+            _copy(bad_json, d / "plan_workdir" / "run.json")
+        return [f"--workdir={d / 'plan_workdir'}", f"--out={d / 'plan_out'}"]
+    if binary == "passive":  # its one input is its workdir, created if missing
+        if kind == "missing":  # ... unless a regular file is in the way
+            (d / "a_file").write_text("")
+            return [f"--workdir={d / 'a_file' / 'workdir'}"]
+        _copy(bad_json, d / "passive_workdir" / "experiment.json")
+        return [f"--workdir={d / 'passive_workdir'}"]
+    raise KeyError(binary)
+
+
+def _grasp_dataset(path) -> None:
+    """A small valid grasp-format dataset (noise sensors, a phase label)."""
+    rng = np.random.default_rng(0)
+    n, t, names = 9, 30, sensor_names()
+    phase = np.where(np.arange(t) % 10 < 5, 0, 2)[None].repeat(n, 0).astype(np.int32)
+    obs = rng.normal(size=(n, t, len(names))).astype(np.float32)
+    ds = data.Dataset(observations=obs, actions=np.zeros((n, t, 13), np.float32),
+                      contact=np.zeros((n, t), bool),
+                      labels={"shape_class": (np.arange(n) % 3).astype(np.int32), "phase": phase},
+                      sensor_names=names, meta={"format_version": 1})  # fmt: skip
+    data.save(path, ds)
+
+
+def _cases(tmp) -> dict[str, list[str]]:
+    _write_bad_files(tmp)
+    cases = {f"{b}-bad_flag": [b, "--no_such_flag=1"] for b in BINARIES}
+    for b in FILE_BINARIES:
+        for kind in BAD_FILES:
+            cases[f"{b}-{kind}"] = [b, *_bad_file_args(b, kind, tmp)]
+    good = tmp / "good" / "grasp.npz"
+    _grasp_dataset(good)
+    cases["grasp_quality-json"] = ["grasp_quality", f"--data={good}"]
+    cases["open_phase_leak-json"] = ["open_phase_leak", f"--data={good}", "--steps=20"]
+    return cases
+
+
+def _run_all(cases: dict[str, list[str]]) -> dict[str, subprocess.CompletedProcess]:
+    env = {**os.environ, "JAX_PLATFORMS": "cpu",
+           "PYTHONPATH": os.pathsep.join(filter(None, (ROOT, os.environ.get("PYTHONPATH"))))}  # fmt: skip
+    pending, running, done = list(cases.items()), {}, {}
+    deadline = time.monotonic() + _TIMEOUT_S
+    while pending or running:
+        while pending and len(running) < _PARALLEL:
+            name, (binary, *args) = pending.pop(0)
+            cmd = [sys.executable, "-m", f"experiments.{binary}", *args]
+            running[name] = (cmd, subprocess.Popen(cmd, cwd=ROOT, env=env, text=True,
+                                                   stdout=subprocess.PIPE, stderr=subprocess.PIPE))  # fmt: skip
+        for name, (cmd, p) in list(running.items()):
+            if p.poll() is not None or time.monotonic() > deadline:
+                if p.poll() is None:
+                    p.kill()
+                out, err = p.communicate()
+                done[name] = subprocess.CompletedProcess(cmd, p.returncode, out, err)
+                del running[name]
+        time.sleep(0.05)
+    return done
+
+
+@pytest.fixture(scope="module")
+def results(tmp_path_factory):
+    return _run_all(_cases(tmp_path_factory.mktemp("cli")))
+
+
+BAD_INPUT_CASES = [f"{b}-bad_flag" for b in BINARIES] + [
+    f"{b}-{kind}" for b in FILE_BINARIES for kind in BAD_FILES
+]
+
+
+@pytest.mark.parametrize("case", BAD_INPUT_CASES)
+def test_bad_input_gives_one_error_line_and_a_failure_status(results, case):
+    r = results[case]
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode not in (0, None, -9), (r.returncode, r.stderr[-2000:])
+    assert "Traceback" not in r.stderr, r.stderr[-3000:]
+    assert len(lines) == 1 and lines[0].startswith("error: "), r.stderr[-2000:]
+    binary, kind = case.rsplit("-", 1)
+    if kind == "bad_flag":
+        assert r.returncode == 2 and "no_such_flag" in lines[0], (r.returncode, lines)
+    else:
+        assert _NAMED[binary] in lines[0], lines[0]
+        assert "allow_pickle" not in lines[0], lines[0]  # no advice to run untrusted code
+
+
+def test_grasp_quality_prints_clean_json_keyed_by_shape_name(results):
+    r = results["grasp_quality-json"]
+    assert r.returncode == 0, r.stderr[-2000:]
+    q = json.loads(r.stdout)  # nothing but the JSON on stdout (no MJX notice)
+    assert q["episodes"] == 9 and len(q["cycles"]) == 3
+    assert set(q["cycles"][0]["by_shape"]) == {"box", "cylinder", "ellipsoid"}
+
+
+def test_open_phase_leak_prints_clean_json(results):
+    r = results["open_phase_leak-json"]
+    assert r.returncode == 0, r.stderr[-2000:]
+    out = json.loads(r.stdout)
+    assert out["chance_ce"] == pytest.approx(np.log(3))
+    assert out["groups"]["touch"]["dims"] == 19 and "test CE" in r.stderr  # the table
