@@ -20,11 +20,6 @@ T_MJX = 30  # control steps of the shared MJX rollout: the grasp closes on the t
 
 
 @pytest.fixture(scope="session")
-def env():
-    return envs.make("mpl_hand")
-
-
-@pytest.fixture(scope="session")
 def mjx_vs_c(env):
     """One compiled MJX rollout (the expensive part) and the C rollout of the same episodes."""
     n = 3
@@ -42,7 +37,9 @@ def test_layout(env):
     sizes = {k: s.stop - s.start for k, s in env.sensor_slices.items()}
     assert sizes == {"jointpos": 22, "jointvel": 22, "actuatorpos": 13, "actuatorvel": 13,
                      "actuatorfrc": 13, "accelerometer": 15, "gyro": 15, "touch": 19}  # fmt: skip
-    assert env.sensor_names[0] == "jointpos_wrist_PRO" and env.sensor_names[-1] == "touch_pinky_distal"
+    assert (
+        env.sensor_names[0] == "jointpos_wrist_PRO" and env.sensor_names[-1] == "touch_pinky_distal"
+    )
     # The model's own sensor order matches the names we hand out.
     m = env.mj_model
     expanded = []
@@ -50,7 +47,9 @@ def test_layout(env):
         name = mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_SENSOR, i)
         expanded += [f"{name}_{ax}" for ax in "xyz"] if m.sensor_dim[i] == 3 else [name]
     assert tuple(expanded) == env.sensor_names
-    assert [env.sensor_names[i] for i in fingertip_touch_indices()] == [f"touch_{d}_distal" for d in hm.DIGITS]
+    assert [env.sensor_names[i] for i in fingertip_touch_indices()] == [
+        f"touch_{d}_distal" for d in hm.DIGITS
+    ]
     assert env.dt == pytest.approx(0.02)
 
 
@@ -70,7 +69,10 @@ def test_coupling_one_motor_flexes_the_finger(env):
     d.ctrl[list(hm.ACTUATORS).index("index_MCP")] = 1.0
     for _ in range(200):
         mujoco.mj_step(m, d)
-    q = {j: d.qpos[m.jnt_qposadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, j)]] for j in hm.JOINTS}
+    q = {
+        j: d.qpos[m.jnt_qposadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, j)]]
+        for j in hm.JOINTS
+    }
     assert q["index_MCP"] == pytest.approx(1.0, abs=0.05)
     assert q["index_PIP"] == pytest.approx(q["index_MCP"], abs=0.03)
     assert q["index_DIP"] == pytest.approx(1.14 * q["index_PIP"], abs=0.03)
@@ -103,7 +105,9 @@ def test_model_fields_match_mj_setconst(env):
         ref = mujoco.MjModel.__copy__(m)
         mujoco.mj_setConst(ref, mujoco.MjData(ref))
         for k in MODEL_FIELDS:
-            np.testing.assert_allclose(getattr(m, k), getattr(ref, k), rtol=1e-5, atol=1e-7, err_msg=k)
+            np.testing.assert_allclose(
+                getattr(m, k), getattr(ref, k), rtol=1e-5, atol=1e-7, err_msg=k
+            )
 
 
 def test_targets_cover_shapes_and_labels_match_geometry(env):
@@ -140,11 +144,12 @@ def test_hidden_target_not_in_open_hand_observation(env):
     np.testing.assert_allclose(obs, np.broadcast_to(obs[:1], obs.shape), atol=1e-6)
 
 
-def test_grasp_quality_on_a_small_sample(env):
+def test_grasp_quality_on_a_small_sample(env, grasp_chunk):
     """At the grasp peak >= 4 of 5 digits touch in >= 80% of grasps; none when fully open."""
-    ds = collect.collect_chunk(env, "grasp", "mujoco", 0, 0, 24, 200)
+    ds = grasp_chunk
     assert ds.num_episodes == 24  # nothing went unstable
     q = grasp_quality(ds)
+    assert set(q["cycles"][0]["by_shape"]) == set(hm.SHAPE_NAMES)
     assert q["fraction_ok_all_cycles"] >= 0.8
     assert q["open_steps"] > 0 and q["open_steps_with_touch"] == 0
     assert q["cycles"][0]["fraction_ok"] >= 0.9  # the first grasp, before the target drifts
@@ -152,11 +157,11 @@ def test_grasp_quality_on_a_small_sample(env):
     assert touch[ds.labels["phase"] == 2].max() > 0.5
 
 
-def test_hand_opens_fully_between_grasps(env):
+def test_hand_opens_fully_between_grasps(grasp_chunk):
     """After each grasp the fingers come back to the open pose before the next one, so
     "open" steps carry no trace of the shape just held (too weak finger motors once kept
     the fingers bent by 0.1-0.5 rad, shape-dependently, through every open step)."""
-    ds = collect.collect_chunk(env, "grasp", "mujoco", 0, 0, 24, 200)
+    ds = grasp_chunk
     phase, cls = ds.labels["phase"], ds.labels["shape_class"]
     length = 200 // 3
     for c in (1, 2):  # open runs after a grasp
@@ -170,14 +175,14 @@ def test_hand_opens_fully_between_grasps(env):
     assert np.ptp(means, axis=0).max() < 2 * collect.OPEN_POS_TOL
 
 
-def test_mjx_reset_matches_c(env):
-    t = env.sample_target(jax.random.PRNGKey(5))
-    s = jax.jit(env.reset_with_target)(jax.random.PRNGKey(0), t)
-    batched = jax.tree.map(lambda x: np.asarray(x)[None], t)
-    _, _, obs0 = MujocoBackend(env).reset(batched)
-    np.testing.assert_allclose(np.asarray(s.obs), obs0[0], atol=1e-5)
-    assert not bool(s.contact)
-    assert s.obs.shape == (132,)
+def test_mjx_reset_matches_c(env, mjx_vs_c):
+    """The MJX reset (step 0 of the shared rollout: ``reset_with_target`` under vmap, no
+    compile of its own) equals C MuJoCo's reset of the same targets."""
+    targets, _, obs_mjx, con_mjx, _, _ = mjx_vs_c
+    _, _, obs0 = MujocoBackend(env).reset(targets)
+    assert obs_mjx.shape[-1] == 132 and obs0.shape == obs_mjx[:, 0].shape
+    np.testing.assert_allclose(obs_mjx[:, 0], obs0, atol=1e-5)
+    assert not con_mjx[:, 0].any()
 
 
 def test_backends_agree(env, mjx_vs_c):
@@ -192,7 +197,9 @@ def test_backends_agree(env, mjx_vs_c):
     np.testing.assert_allclose(obs_mjx[:, 0], obs_c[:, 0], atol=1e-5)  # reset: exact up to float32
     first_touch = int(np.argmax(con_c.any(0))) if con_c.any() else T_MJX
     assert first_touch > 3
-    np.testing.assert_allclose(obs_mjx[:, :first_touch, pos], obs_c[:, :first_touch, pos], atol=5e-3)
+    np.testing.assert_allclose(
+        obs_mjx[:, :first_touch, pos], obs_c[:, :first_touch, pos], atol=5e-3
+    )
     np.testing.assert_allclose(obs_mjx[..., pos], obs_c[..., pos], atol=0.06)
     assert (con_mjx == con_c).mean() >= 0.85
     assert con_c.any() and con_mjx.any()  # the grasp did reach the target in both

@@ -9,11 +9,6 @@ import envs
 from preco_jax.collection import policies
 
 
-@pytest.fixture(scope="module")
-def env():
-    return envs.make("mpl_hand")
-
-
 def _batch(policy, n, t, seed=0):
     keys = jax.random.split(jax.random.PRNGKey(seed), n)
     return np.asarray(jax.jit(jax.vmap(lambda k: policies.actions(policy, k, t)))(keys))
@@ -60,7 +55,9 @@ def test_grasp_cycles(env):
     for c in range(3):
         seg = travel[:, 50 * c : 50 * (c + 1)]
         assert np.all(seg[:, 0] == 0.0)  # each cycle starts open
-        assert np.all(seg.max(1) >= cfg.amplitude[0] - 1e-6) and np.all(seg.max(1) <= cfg.amplitude[1] + 1e-6)
+        assert np.all(seg.max(1) >= cfg.amplitude[0] - 1e-6) and np.all(
+            seg.max(1) <= cfg.amplitude[1] + 1e-6
+        )
     # Timing and amplitude differ between episodes.
     assert len({tuple(np.round(x, 4)) for x in travel}) == 8
 

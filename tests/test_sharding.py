@@ -1,12 +1,11 @@
 """Sharding: the 4-device sharded train step and ``train.train`` match one device; the
 sharded collection path pads and unpads; process shares and errors.
 
-The multi-device checks need ``--xla_force_host_platform_device_count=4`` before JAX starts,
-but pytest's process already has JAX up with one CPU device, so they run in a subprocess:
-this file run as a script (``python tests/test_sharding.py``) does them and prints ``OK``.
+The suite runs on 4 fake CPU devices (``tests/conftest.py`` sets
+``--xla_force_host_platform_device_count`` before JAX starts), so these run in-process.
 
 By default the MJX hand rollout is NOT run: its two compiles (sharded and plain) take
-~130 s on a 2-core CPU. The default sharded-vs-unsharded rollout check runs
+~130 s on a 2-core CPU. The sharded-vs-unsharded rollout checks run
 ``sharded_mjx_rollout`` with a cheap stand-in rollout function (a vmapped linear
 ``lax.scan``), which exercises the same placing, jit and gather code but no physics. Set
 ``PRECO_TEST_MJX_SHARDING=1`` to also compare the real MJX rollout (4 episodes, 6 steps),
@@ -18,21 +17,41 @@ import os
 import subprocess
 import sys
 
+import jax
 import numpy as np
 import pytest
+from jax.sharding import PartitionSpec as P
 
-from preco_jax import sharding
+from preco_jax import data, sharding, synthetic
+from preco_jax.collection import rollout
+from preco_jax.config import get_preset
+from preco_jax.training import train
 
 N_DEV = 4
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+# test_train.py's model and data shapes: the steps and evaluator compiled here are the ones
+# its runs use (the jitted functions are cached per config and mesh).
+CFG = get_preset("tiny")
+
+
+@pytest.fixture(scope="module")
+def splits():
+    ds = synthetic.generate(synthetic.SyntheticConfig(num_episodes=40, episode_length=20), seed=3)
+    return data.split(ds, 0.1, seed=0)
+
+
+@pytest.fixture(scope="module")
+def mesh():
+    assert jax.device_count() == N_DEV, (
+        f"expected {N_DEV} fake CPU devices from tests/conftest.py, got {jax.devices()}"
+    )
+    return sharding.data_mesh()
 
 
 def _initial_state(config, ds):
-    import jax
     import jax.numpy as jnp
 
     from preco_jax.model.preco import compute_normalizer
-    from preco_jax.training import train
 
     params = train._jitted_init(config)(
         jax.random.PRNGKey(0), compute_normalizer(ds.observations, ds.actions)
@@ -49,7 +68,6 @@ def _initial_state(config, ds):
 
 def _standin_rollout(decay, targets, actions):
     """Stand-in for ``rollout.mjx_rollout``: x_{t+1} = decay x_t + u_t from x_0 = target."""
-    import jax
 
     def one(x0, us):
         def body(x, u):
@@ -78,125 +96,51 @@ def _standin_hand_rollout(env, targets, actions):
     return obs, obs[..., 0] > 0
 
 
-def _train_checks():
-    """``train.train`` on all 4 devices ends where the same run on one device does."""
-    import tempfile
-
-    import jax
-
-    from preco_jax import data, synthetic
-    from preco_jax.config import get_preset
-    from preco_jax.training import train
-
-    config = get_preset("tiny", batch_size=N_DEV)  # the config _multi_device_checks compiled
-    ds = synthetic.generate(synthetic.SyntheticConfig(num_episodes=12, episode_length=12))
-    train_ds, test_ds = data.split(ds, 0.25, seed=0)
-    kw = {"num_steps": 3, "checkpoint_every": 3, "eval_every": 3, "log_every": 3}
-    with tempfile.TemporaryDirectory() as tmp:
-        runs, logs = {}, {}
-        for name, devices in (("one", jax.devices()[:1]), ("all", None)):
-            logs[name] = []
-            runs[name] = train.train(config, train_ds, test_ds, os.path.join(tmp, name),
-                                     log=logs[name].append, devices=devices, **kw)  # fmt: skip
-        assert "training on 1 device (cpu)" in logs["one"], logs["one"]
-        assert "training on 4 devices (cpu)" in logs["all"], logs["all"]
-        jax.tree.map(
-            lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6),
-            runs["all"].params,
-            runs["one"].params,
-        )
-        np.testing.assert_allclose(
-            runs["all"].test_metrics["loss"], runs["one"].test_metrics["loss"], rtol=1e-5
-        )
-        try:
-            train.train(get_preset("tiny", batch_size=6), train_ds, test_ds,
-                        os.path.join(tmp, "bad"), num_steps=1)  # fmt: skip
-        except train.TrainingError as e:
-            assert "batch_size=6" in str(e) and "4 devices" in str(e) and "\n" not in str(e), e
-        else:
-            raise AssertionError("train.train accepted batch_size=6 on 4 devices")
-        assert not os.path.exists(os.path.join(tmp, "bad"))  # refused before writing
-
-
-def _collect_checks():
-    """``rollout.mjx_rollout_by_shape`` on 4 devices: sub-batches of 3, 2, 2 episodes are
-    padded to 4, and the output is each episode's own rollout through its class's model."""
-    from preco_jax.collection import rollout
-
-    rng = np.random.default_rng(1)
-    classes = np.array([0, 1, 2, 0, 1, 2, 0])
-    x0 = rng.normal(size=(7, 2)).astype(np.float32)
-    u = rng.normal(size=(7, 5, 2)).astype(np.float32)
-    real = rollout.mjx_rollout
-    rollout.mjx_rollout = _standin_hand_rollout  # the sharded path looks it up per call
-    try:
-        obs, con = rollout.mjx_rollout_by_shape(_FakeHand(), x0, u, classes)
-    finally:
-        rollout.mjx_rollout = real
-    want = np.concatenate(
-        [
-            np.asarray(_standin_hand_rollout(_FakeHand(int(k)), x0[i : i + 1], u[i : i + 1])[0])
-            for i, k in enumerate(classes)
-        ]
-    )
-    assert obs.shape == (7, 5, 2) and con.shape == (7, 5), (obs.shape, con.shape)
-    np.testing.assert_allclose(obs, want, rtol=1e-5, atol=1e-6)
-    np.testing.assert_array_equal(con, obs[..., 0] > 0)
-
-
-def _multi_device_checks():
-    import jax
-    from jax.sharding import PartitionSpec as P
-
-    from preco_jax import synthetic
-    from preco_jax.config import get_preset
-    from preco_jax.training import train
-
-    assert jax.device_count() == N_DEV, jax.devices()
-    mesh = sharding.data_mesh()
-    config = get_preset("tiny", batch_size=N_DEV)
-    ds = synthetic.generate(synthetic.SyntheticConfig(num_episodes=N_DEV, episode_length=12))
-    xs, us = ds.observations.astype(np.float32), ds.actions.astype(np.float32)
-
+def test_shard_batch_puts_one_slice_on_each_device(mesh, splits):
+    xs = splits[0].observations[: 2 * N_DEV]
     placed = sharding.shard_batch(xs, mesh)
     assert placed.sharding.spec == P("data"), placed.sharding
     shards = placed.addressable_shards
     assert len({s.device for s in shards}) == N_DEV
-    assert all(s.data.shape == (1,) + xs.shape[1:] for s in shards)
+    assert all(s.data.shape == (2,) + xs.shape[1:] for s in shards)
+    with pytest.raises(ValueError, match="does not divide over 4 devices"):
+        sharding.shard_batch(xs[:3], mesh)
 
-    plain, sharded = train.make_train_step(config), train.make_sharded_train_step(config, mesh)
-    s_plain = _initial_state(config, ds)
-    s_shard = sharding.replicate(_initial_state(config, ds), mesh)
+
+def test_sharded_train_step_matches_one_device(mesh, splits):
+    train_ds = splits[0]
+    xs = train_ds.observations[: CFG.batch_size].astype(np.float32)
+    us = train_ds.actions[: CFG.batch_size].astype(np.float32)
+    one = sharding.data_mesh(jax.devices()[:1])
+    step_1, step_4 = (
+        train.make_sharded_train_step(CFG, one),
+        train.make_sharded_train_step(CFG, mesh),
+    )
+    s_1 = sharding.replicate(_initial_state(CFG, train_ds), one)
+    s_4 = sharding.replicate(_initial_state(CFG, train_ds), mesh)
     for _ in range(3):
-        s_plain, m_plain = plain(s_plain, xs, us)
-        s_shard, m_shard = sharded(s_shard, placed, sharding.shard_batch(us, mesh))
-        np.testing.assert_allclose(m_shard["loss"], m_plain["loss"], rtol=1e-5)
-    leaves = jax.tree.leaves(s_shard.params)
+        s_1, m_1 = step_1(s_1, *sharding.shard_batch((xs, us), one))
+        s_4, m_4 = step_4(s_4, *sharding.shard_batch((xs, us), mesh))
+        np.testing.assert_allclose(m_4["loss"], m_1["loss"], rtol=1e-5)
+    leaves = jax.tree.leaves(s_4.params)
     assert all(
         x.sharding.is_fully_replicated and len(x.sharding.device_set) == N_DEV for x in leaves
     )
     jax.tree.map(
         lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6),
-        jax.device_get(s_shard.params),
-        jax.device_get(s_plain.params),
+        jax.device_get(s_4.params),
+        jax.device_get(s_1.params),
     )
-    assert int(s_shard.step) == 3
+    assert int(s_4.step) == 3
     # The update moved the params (else equality above would be vacuous).
-    p0 = jax.device_get(_initial_state(config, ds).params)
+    p0 = jax.device_get(_initial_state(CFG, train_ds).params)
     assert any(
         not np.allclose(a, b)
-        for a, b in zip(jax.tree.leaves(p0), jax.tree.leaves(s_plain.params), strict=True)
+        for a, b in zip(jax.tree.leaves(p0), jax.tree.leaves(s_1.params), strict=True)
     )
 
-    try:
-        sharding.shard_batch(xs[:3], mesh)
-    except ValueError as e:
-        assert "does not divide over 4 devices" in str(e), e
-    else:
-        raise AssertionError("shard_batch accepted a batch of 3 on 4 devices")
 
-    from preco_jax.collection import rollout
-
+def test_sharded_rollout_matches_unsharded(mesh):
     rng = np.random.default_rng(0)
     x0 = rng.normal(size=(8, 3)).astype(np.float32)
     u = rng.normal(size=(8, 5, 3)).astype(np.float32)
@@ -204,18 +148,61 @@ def _multi_device_checks():
     want = np.asarray(jax.jit(_standin_rollout, static_argnums=0)(0.9, x0, u))
     assert isinstance(got, np.ndarray)
     np.testing.assert_allclose(got, want, rtol=1e-6)
-    _train_checks()
-    _collect_checks()
-    if "--mjx" in sys.argv:
-        _mjx_check(mesh)
-    print("OK")
 
 
-def _mjx_check(mesh):
-    import jax
+def test_train_on_4_devices_ends_where_one_device_does(mesh, splits, tmp_path):
+    train_ds, test_ds = splits
+    kw = {"num_steps": 3, "checkpoint_every": 3, "eval_every": 3, "log_every": 3}
+    runs, logs = {}, {}
+    for name, devices in (("one", jax.devices()[:1]), ("all", None)):
+        logs[name] = []
+        runs[name] = train.train(CFG, train_ds, test_ds, str(tmp_path / name),
+                                 log=logs[name].append, devices=devices, **kw)  # fmt: skip
+    assert "training on 1 device (cpu)" in logs["one"], logs["one"]
+    assert "training on 4 devices (cpu)" in logs["all"], logs["all"]
+    jax.tree.map(
+        lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6),
+        runs["all"].params,
+        runs["one"].params,
+    )
+    np.testing.assert_allclose(
+        runs["all"].test_metrics["loss"], runs["one"].test_metrics["loss"], rtol=1e-5
+    )
+    with pytest.raises(train.TrainingError) as e:
+        train.train(get_preset("tiny", batch_size=6), train_ds, test_ds, str(tmp_path / "bad"),
+                    num_steps=1)  # fmt: skip
+    assert "batch_size=6" in str(e.value) and "4 devices" in str(e.value)
+    assert "\n" not in str(e.value)
+    assert not (tmp_path / "bad").exists()  # refused before writing
 
+
+def test_rollout_by_shape_pads_each_class_to_the_devices(mesh, monkeypatch):
+    """``rollout.mjx_rollout_by_shape`` on 4 devices: sub-batches of 3, 2, 2 episodes are
+    padded to 4, and the output is each episode's own rollout through its class's model."""
+    rng = np.random.default_rng(1)
+    classes = np.array([0, 1, 2, 0, 1, 2, 0])
+    x0 = rng.normal(size=(7, 2)).astype(np.float32)
+    u = rng.normal(size=(7, 5, 2)).astype(np.float32)
+    want = np.concatenate(
+        [
+            np.asarray(_standin_hand_rollout(_FakeHand(int(k)), x0[i : i + 1], u[i : i + 1])[0])
+            for i, k in enumerate(classes)
+        ]
+    )
+    monkeypatch.setattr(rollout, "mjx_rollout", _standin_hand_rollout)  # looked up per call
+    obs, con = rollout.mjx_rollout_by_shape(_FakeHand(), x0, u, classes)
+    assert obs.shape == (7, 5, 2) and con.shape == (7, 5), (obs.shape, con.shape)
+    np.testing.assert_allclose(obs, want, rtol=1e-5, atol=1e-6)
+    np.testing.assert_array_equal(con, obs[..., 0] > 0)
+
+
+@pytest.mark.skipif(
+    os.environ.get("PRECO_TEST_MJX_SHARDING") != "1",
+    reason="two MJX hand compiles (~130 s on a 2-core CPU); set PRECO_TEST_MJX_SHARDING=1",
+)
+def test_sharded_mjx_rollout_matches_one_device(mesh):
     import envs
-    from preco_jax.collection import collect, policies, rollout
+    from preco_jax.collection import collect, policies
 
     env = envs.make("mpl_hand").for_shape(0)
     targets, acts = collect.draw_episodes(
@@ -231,28 +218,6 @@ def _mjx_check(mesh):
     obs_3, con_3 = rollout.mjx_rollout_by_shape(env, first3, acts[:3], classes)
     np.testing.assert_allclose(obs_3, obs_1[:3], rtol=1e-4, atol=1e-4)
     np.testing.assert_array_equal(con_3, con_1[:3])
-    print("MJX OK")
-
-
-def test_sharded_matches_unsharded_on_4_cpu_devices():
-    mjx = os.environ.get("PRECO_TEST_MJX_SHARDING") == "1"
-    env = {
-        **os.environ,
-        "XLA_FLAGS": f"--xla_force_host_platform_device_count={N_DEV}",
-        "JAX_PLATFORMS": "cpu",
-        "PYTHONPATH": os.pathsep.join(filter(None, (ROOT, os.environ.get("PYTHONPATH")))),
-    }
-    r = subprocess.run(
-        [sys.executable, os.path.abspath(__file__)] + (["--mjx"] if mjx else []),
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=600 if mjx else 300,
-    )
-    assert r.returncode == 0 and r.stdout.strip().endswith("OK"), (
-        r.stdout[-3000:] + r.stderr[-3000:]
-    )
-    assert ("MJX OK" in r.stdout) == mjx
 
 
 @pytest.mark.parametrize("n,count", [(0, 3), (7, 1), (10, 3), (2, 4), (64, 8)])
@@ -269,7 +234,6 @@ def test_process_shard_rejects_bad_index():
 
 def test_process_shares_of_a_collection_merge_into_the_one_process_dataset(tmp_path):
     import envs
-    from preco_jax import data
     from preco_jax.collection import collect
 
     env = envs.make("mpl_hand")
@@ -318,7 +282,3 @@ def test_binaries_can_start_jax_distributed_after_their_imports():
     r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
                        timeout=120)  # fmt: skip
     assert r.returncode == 0 and r.stdout.strip().endswith("OK"), r.stderr[-3000:]
-
-
-if __name__ == "__main__":
-    _multi_device_checks()

@@ -17,6 +17,7 @@ All are clipped to the box.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
@@ -160,8 +161,12 @@ def hand_grasp_config(env, episode_length: int, num_cycles: int = 3, mcp: float 
                        closed_action=to_u(closed_ctrl))  # fmt: skip
 
 
+@functools.lru_cache(maxsize=32)
 def make_policy(name: str, env, episode_length: int) -> Policy:
-    """``grasp`` | ``indnoise`` | ``cornoise`` for ``env``."""
+    """``grasp`` | ``indnoise`` | ``cornoise`` for ``env``.
+
+    Cached: the same arguments give the same ``Policy`` object, so the jitted functions that
+    take it as a static argument (``collect.draw_episodes``) compile once, not per chunk."""
     if name == "grasp":
         return make_grasp_policy(hand_grasp_config(env, episode_length))
     if name == "indnoise":
