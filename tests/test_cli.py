@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import subprocess
 import sys
 import time
@@ -165,3 +166,13 @@ def test_open_phase_leak_prints_clean_json(results):
     out = json.loads(r.stdout)
     assert out["chance_ce"] == pytest.approx(np.log(3))
     assert out["groups"]["touch"]["dims"] == 19 and "test CE" in r.stderr  # the table
+
+
+def test_every_binary_is_covered():
+    here = os.path.join(ROOT, "experiments")
+    main = re.compile(r'^if __name__ == "__main__":', re.M)
+    mains = {n[:-3] for n in os.listdir(here) if n.endswith(".py")
+             and main.search(open(os.path.join(here, n)).read())}  # fmt: skip
+    assert mains == set(BINARIES), (
+        "list new binaries in BINARIES (FILE_BINARIES if they read files)"
+    )
