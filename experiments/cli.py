@@ -34,11 +34,14 @@ class UsageError(ValueError):
 
 
 def _expected_errors() -> tuple[type[BaseException], ...]:
-    # Imported here so that --help and flag errors never start JAX or orbax.
-    from preco_jax.training.checkpoint import CheckpointError
-    from preco_jax.training.train import NonFiniteError
-
-    return (ValueError, OSError, FloatingPointError, CheckpointError, NonFiniteError)
+    # Read from the loaded modules: an exception cannot come from a module never imported,
+    # and importing them here would start JAX and orbax for a run that never needed them.
+    found = [
+        getattr(sys.modules.get(module), name, None)
+        for module, name in (("preco_jax.training.checkpoint", "CheckpointError"),
+                             ("preco_jax.training.train", "NonFiniteError"))
+    ]  # fmt: skip
+    return (ValueError, OSError, FloatingPointError, *(e for e in found if e is not None))
 
 
 def fail(message: str, status: int = EXIT_ERROR) -> None:

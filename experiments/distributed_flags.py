@@ -30,7 +30,13 @@ _PROCESS_ID = flags.DEFINE_integer(
 
 def initialize() -> bool:
     """``sharding.initialize_distributed`` with the flags; returns whether it started."""
-    from preco_jax import sharding  # after flag parsing: --help stays fast
+    import os
+
+    settings = (_COORDINATOR.value, _NUM_PROCESSES.value, _PROCESS_ID.value)
+    names = ("JAX_COORDINATOR_ADDRESS", "JAX_NUM_PROCESSES", "JAX_PROCESS_ID")
+    if all(v is None for v in settings) and not any(os.environ.get(n) for n in names):
+        return False  # one process: no need to start JAX before the binary checks its input
+    from preco_jax import sharding
 
     return sharding.initialize_distributed(
         _COORDINATOR.value, _NUM_PROCESSES.value, _PROCESS_ID.value

@@ -10,13 +10,13 @@ from preco_jax.model.overshoot import make_overshoot, naive_overshoot_loss
 from preco_jax.model.preco import compute_normalizer, make_preco
 
 
-@pytest.mark.parametrize("k", [3, 8])  # 8 > T - 1: the deepest horizons have no valid pair
+@pytest.mark.parametrize("k", [6])  # 6 > T - 1: horizons 1-4 have pairs, 5 and 6 none
 def test_naive_loss_and_gradient_equal_vectorised(k):
     cfg = get_preset("tiny", num_overshoot_steps=k)
     preco = make_preco(cfg)
     rng = np.random.default_rng(0)
-    xs = rng.normal(0.3, 2.0, (2, 7, cfg.observation_size)).astype(np.float32)
-    us = rng.uniform(-1, 1, (2, 7, cfg.action_size)).astype(np.float32)
+    xs = rng.normal(0.3, 2.0, (2, 5, cfg.observation_size)).astype(np.float32)
+    us = rng.uniform(-1, 1, (2, 5, cfg.action_size)).astype(np.float32)
     params = preco.init(jax.random.PRNGKey(1), compute_normalizer(xs, us))
     xs, us = jnp.asarray(xs), jnp.asarray(us)
     (l_v, m_v), g_v = jax.jit(jax.value_and_grad(make_overshoot(preco).loss, has_aux=True))(

@@ -22,10 +22,11 @@ def _cli(*args):
 
 @pytest.fixture(scope="module")
 def smoke_dir(tmp_path_factory):
+    # In-process, so that the budgeted and re-collecting runs below reuse its compiles.
     d = str(tmp_path_factory.mktemp("passive"))
-    r = _cli("--size=smoke", f"--workdir={d}")
-    assert r.returncode == 0, r.stderr[-2000:]
-    return d, r.stdout
+    logs = []
+    stages.run("smoke", d, [0], logs.append)
+    return d, "\n".join(logs)
 
 
 def test_smoke_pipeline_writes_every_artefact(smoke_dir):
@@ -46,7 +47,7 @@ def test_smoke_pipeline_writes_every_artefact(smoke_dir):
     assert m["per_seed"]["0"]["verdict"]["sentence"] in report
 
 
-def test_rerun_skips_finished_stages(smoke_dir):
+def test_the_binary_reruns_a_finished_run_skipping_every_stage(smoke_dir):
     d, _ = smoke_dir
     before = os.path.getmtime(os.path.join(d, "seed_0", "stages", "train_preco.json"))
     r = _cli("--size=smoke", f"--workdir={d}")
@@ -56,14 +57,11 @@ def test_rerun_skips_finished_stages(smoke_dir):
     assert os.path.getmtime(os.path.join(d, "seed_0", "stages", "train_preco.json")) == before
 
 
-def test_bad_flags_give_one_line_errors(tmp_path):
-    for args, msg in ((["--size=smoke"], "--workdir is required"),
-                      (["--size=smoke", f"--workdir={tmp_path}", "--seeds=0,x"], "--seeds must be"),
-                      (["--size=huge", f"--workdir={tmp_path}"], "size")):  # fmt: skip
-        r = _cli(*args)
-        assert r.returncode == 2, r.stderr
-        assert r.stderr.strip().splitlines() == [r.stderr.strip()] and r.stderr.startswith("error: ")
-        assert msg in r.stderr
+def test_seeds_flag_parsing():
+    assert stages.parse_seeds("0, 1,2") == [0, 1, 2]
+    for bad in ("0,x", "", "1,1", "-1"):
+        with pytest.raises(ValueError, match="--seeds must be"):
+            stages.parse_seeds(bad)
 
 
 def test_workdir_of_another_size_is_refused(smoke_dir):

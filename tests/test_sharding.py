@@ -25,13 +25,14 @@ from jax.sharding import PartitionSpec as P
 from preco_jax import data, sharding, synthetic
 from preco_jax.collection import rollout
 from preco_jax.config import get_preset
+from preco_jax.model.preco import make_preco
 from preco_jax.training import train
 
 N_DEV = 4
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-# test_train.py's model and data shapes: the steps and evaluator compiled here are the ones
-# its runs use (the jitted functions are cached per config and mesh).
+# test_train.py's model and data shapes.
 CFG = get_preset("tiny")
+PRECO = make_preco(CFG)  # jitted steps are cached per model object: they compile once here
 
 
 @pytest.fixture(scope="module")
@@ -48,22 +49,10 @@ def mesh():
     return sharding.data_mesh()
 
 
-def _initial_state(config, ds):
-    import jax.numpy as jnp
-
+def _initial_state(ds):
     from preco_jax.model.preco import compute_normalizer
 
-    params = train._jitted_init(config)(
-        jax.random.PRNGKey(0), compute_normalizer(ds.observations, ds.actions)
-    )
-    return train.TrainState(
-        params=params,
-        opt_state=train.make_optimizer(config).init(params),
-        step=jnp.asarray(0, jnp.int32),
-        rng=jax.random.PRNGKey(1),
-        epoch=jnp.asarray(0, jnp.int32),
-        position=jnp.asarray(0, jnp.int32),
-    )
+    return train.init_state(PRECO, 0, compute_normalizer(ds.observations, ds.actions))
 
 
 def _standin_rollout(decay, targets, actions):
@@ -113,11 +102,11 @@ def test_sharded_train_step_matches_one_device(mesh, splits):
     us = train_ds.actions[: CFG.batch_size].astype(np.float32)
     one = sharding.data_mesh(jax.devices()[:1])
     step_1, step_4 = (
-        train.make_sharded_train_step(CFG, one),
-        train.make_sharded_train_step(CFG, mesh),
+        train.make_sharded_train_step(PRECO, one),
+        train.make_sharded_train_step(PRECO, mesh),
     )
-    s_1 = sharding.replicate(_initial_state(CFG, train_ds), one)
-    s_4 = sharding.replicate(_initial_state(CFG, train_ds), mesh)
+    s_1 = sharding.replicate(_initial_state(train_ds), one)
+    s_4 = sharding.replicate(_initial_state(train_ds), mesh)
     for _ in range(3):
         s_1, m_1 = step_1(s_1, *sharding.shard_batch((xs, us), one))
         s_4, m_4 = step_4(s_4, *sharding.shard_batch((xs, us), mesh))
@@ -133,7 +122,7 @@ def test_sharded_train_step_matches_one_device(mesh, splits):
     )
     assert int(s_4.step) == 3
     # The update moved the params (else equality above would be vacuous).
-    p0 = jax.device_get(_initial_state(CFG, train_ds).params)
+    p0 = jax.device_get(_initial_state(train_ds).params)
     assert any(
         not np.allclose(a, b)
         for a, b in zip(jax.tree.leaves(p0), jax.tree.leaves(s_1.params), strict=True)
@@ -156,7 +145,7 @@ def test_train_on_4_devices_ends_where_one_device_does(mesh, splits, tmp_path):
     runs, logs = {}, {}
     for name, devices in (("one", jax.devices()[:1]), ("all", None)):
         logs[name] = []
-        runs[name] = train.train(CFG, train_ds, test_ds, str(tmp_path / name),
+        runs[name] = train.train(PRECO, train_ds, test_ds, str(tmp_path / name),
                                  log=logs[name].append, devices=devices, **kw)  # fmt: skip
     assert "training on 1 device (cpu)" in logs["one"], logs["one"]
     assert "training on 4 devices (cpu)" in logs["all"], logs["all"]
@@ -169,7 +158,7 @@ def test_train_on_4_devices_ends_where_one_device_does(mesh, splits, tmp_path):
         runs["all"].test_metrics["loss"], runs["one"].test_metrics["loss"], rtol=1e-5
     )
     with pytest.raises(train.TrainingError) as e:
-        train.train(get_preset("tiny", batch_size=6), train_ds, test_ds, str(tmp_path / "bad"),
+        train.train(make_preco(get_preset("tiny", batch_size=6)), train_ds, test_ds, str(tmp_path / "bad"),
                     num_steps=1)  # fmt: skip
     assert "batch_size=6" in str(e.value) and "4 devices" in str(e.value)
     assert "\n" not in str(e.value)

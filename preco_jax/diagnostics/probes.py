@@ -105,8 +105,12 @@ class _Lstm(nn.Module):
         return ys
 
 
+@functools.cache
 def make_probe(kind: str, config: ProbeConfig, preco: PreCo | None = None) -> Probe:
-    """Builds probe ``kind`` (one of ``KINDS``); ``diagnostic`` needs the ``preco`` model."""
+    """Builds probe ``kind`` (one of ``KINDS``); ``diagnostic`` needs the ``preco`` model.
+
+    Equal arguments give the same object, on which the compiled training and evaluation
+    functions are cached."""
     if kind not in KINDS:
         raise ValueError(f"unknown probe {kind!r}; expected one of {', '.join(KINDS)}")
     if kind == "diagnostic" and preco is None:
@@ -353,6 +357,7 @@ def load_params(probe: Probe, checkpoint_dir: str, template: Any) -> Any:
     return ProbeState(*restored[0]).params
 
 
+@functools.lru_cache(maxsize=16)
 def make_eval_fn(probe: Probe, batch_size: int = 64):
     """``(params, ds) -> dict of [N, T] numpy arrays`` (total, ce, size_se, yaw_se, correct)."""
     fn = jax.jit(jax.vmap(probe.loss, in_axes=(None, 0, 0, 0)))

@@ -88,11 +88,14 @@ def compute_normalizer(observations: np.ndarray, actions: np.ndarray) -> dict[st
     return {"obs_mean": om, "obs_std": os_, "act_mean": am, "act_std": as_}
 
 
+@functools.cache
 def make_preco(config: PreCoConfig) -> PreCo:
     """Builds the PreCo model functions for ``config`` (``.config`` of the result).
 
     Build it once at the top of a program and pass the ``PreCo`` down: training, evaluation
     and control take the model, not its config, and cache their compiled functions on it.
+    Equal configs give the same object, so a rerun in one process (a resumed budgeted run,
+    the tests) reuses those compiled functions.
     """
     d, a, hs = config.observation_size, config.action_size, config.preco_hidden_size
     s_size = config.state_size
