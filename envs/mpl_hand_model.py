@@ -5,11 +5,11 @@ from the wrist to the fingers, y towards the thumb (a right hand, palm down) and
 the back of the hand, so the palmar side faces -z, towards the table. Finger flexion
 joints turn about +y, which curls a finger towards -z.
 
-Kinematics follow ``shared/reference/mpl_hand_facts.md`` (segment lengths, joint ranges,
-actuator ranges, 22 joints, 13 actuators, 132 sensors in the original order). Every
-collision geom on the hand is a capsule because MJX has no box-cylinder or
-box-ellipsoid collision. The target body carries one geom per shape class in
-``shape_classes``; at reset all but the drawn class are shrunk to a point at the body
+Kinematics follow the Modular Prosthetic Limb model of MuJoCo's HAPTIX release (segment
+lengths, joint ranges, actuator ranges, 22 joints, 13 actuators, 132 sensors in the
+original order). Every collision geom on the hand is a capsule because MJX has no
+box-cylinder or box-ellipsoid collision. The target body carries one geom per shape class
+in ``shape_classes``; at reset all but the drawn class are shrunk to a point at the body
 centre, where they can touch nothing.
 """
 

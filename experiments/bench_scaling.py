@@ -3,7 +3,7 @@
   python -m experiments.bench_scaling --out=runs/bench_scaling.json
   XLA_FLAGS=--xla_force_host_platform_device_count=2 JAX_PLATFORMS=cpu \\
       python -m experiments.bench_scaling --per_device_batch=2 --steps=2 --T=20 \\
-      --preset=tiny --train_steps=2 --repeats=1 --out=/tmp/bench_scaling.json  # CPU check
+      --preset=tiny --train_steps=2 --repeats=1 --out=runs/bench_scaling.json  # CPU check
 
 For each N in ``--devices`` (default: 1, 2, 4, ... and the local device count), over a 1-D
 mesh of the first N local devices (``sharding.data_mesh``), with the work per device fixed
