@@ -145,8 +145,5 @@ def write_outputs(workdir: str, size_name: str, size, seeds, records) -> dict:
               "`seed_<s>/eval/summary.json`; per-episode losses in `seed_<s>/eval/<probe>.npz`.",
               "", "## Configuration", "", "```json",
               json.dumps(dataclasses.asdict(size), indent=1, sort_keys=True), "```", ""]  # fmt: skip
-    tmp = os.path.join(workdir, f"report.md.{os.getpid()}.tmp")
-    with open(tmp, "w") as f:
-        f.write("\n".join(lines))
-    os.replace(tmp, os.path.join(workdir, "report.md"))
+    io.write_text(os.path.join(workdir, "report.md"), "\n".join(lines))
     return metrics

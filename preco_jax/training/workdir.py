@@ -98,8 +98,5 @@ def truncate_metrics(path: str, step: int) -> tuple[dict[str, Any], dict[str, An
             if record.get("step", 0) <= step:
                 keep.append(line if line.endswith("\n") else line + "\n")
                 last[record.get("split", "train")] = record
-    tmp = path + ".tmp"
-    with open(tmp, "w") as f:
-        f.writelines(keep)
-    os.replace(tmp, path)
+    io.write_text(path, "".join(keep))
     return last["train"], last["test"]
