@@ -159,7 +159,7 @@ def _npy_header(shape, descr="<f4", payload=b"\0" * 16):
 
 def _npy(array):
     buf = io.BytesIO()
-    np.save(buf, array, allow_pickle=True)
+    np.save(buf, array)
     return buf.getvalue()
 
 
