@@ -312,7 +312,6 @@ def open_episode_summary(
 
 # The verdict compares the diagnostic with these; the LSTM is the upper bound, reported only.
 VERDICT_BASELINES = ("mlp", "randlstm")
-VERDICT_CODES = ("supports", "contradicts", "inconclusive", "no_open_steps")
 VERDICT_WORDS = {
     "supports": "supports the paper's claim",
     "contradicts": "contradicts the paper's claim",
