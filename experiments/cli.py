@@ -1,6 +1,6 @@
 """What every binary shares: one-line errors, exit statuses, and machine-readable output.
 
-Exit statuses: 0 finished; ``budget.EXIT_RERUN`` (75) stopped at ``--time_budget_s``,
+Exit statuses: 0 finished (or ``--help`` shown); ``budget.EXIT_RERUN`` (75) stopped at ``--time_budget_s``,
 rerun the same command to continue; 2 bad flags or arguments; 1 any other failure (bad
 data, a corrupt checkpoint, a non-finite loss...). A failure prints one line, ``error:
 ...``, on stderr, never a traceback: the exceptions below are the project's way of saying
@@ -51,12 +51,19 @@ def fail(message: str, status: int = EXIT_ERROR) -> None:
     sys.exit(status)
 
 
+_HELP_FLAGS = ("-h", "-?", "--help", "--helpshort", "--helpfull", "--helpxml")
+
+
 def _parse_flags(argv: list[str]) -> list[str]:
     try:
         return flags.FLAGS(argv)
     except flags.Error as e:
         fail(f"{e} (see --help)", EXIT_USAGE)
         raise  # unreachable: fail exits
+    except SystemExit as e:
+        if e.code == 1 and any(a.split("=")[0] in _HELP_FLAGS for a in argv[1:]):
+            sys.exit(0)  # absl exits 1 after printing the help a user asked for
+        raise
 
 
 def run(main: Callable[[list[str]], Any]) -> None:

@@ -100,6 +100,7 @@ def _cases(tmp) -> dict[str, list[str]]:
             cases[f"{b}-{kind}"] = [b, *_bad_file_args(b, kind, tmp)]
     good = tmp / "good" / "grasp.npz"
     _grasp_dataset(good)
+    cases["passive-help"] = ["passive", "--help"]
     cases["grasp_quality-json"] = ["grasp_quality", f"--data={good}"]
     cases["open_phase_leak-json"] = ["open_phase_leak", f"--data={good}", "--steps=20"]
     return cases
@@ -166,6 +167,12 @@ def test_open_phase_leak_prints_clean_json(results):
     out = json.loads(r.stdout)
     assert out["chance_ce"] == pytest.approx(np.log(3))
     assert out["groups"]["touch"]["dims"] == 19 and "test CE" in r.stderr  # the table
+
+
+def test_help_exits_zero_and_lists_the_flags(results):
+    r = results["passive-help"]
+    assert r.returncode == 0, r.stderr
+    assert "--size" in r.stdout and "--workdir" in r.stdout
 
 
 def test_every_binary_is_covered():
