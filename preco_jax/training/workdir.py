@@ -1,10 +1,11 @@
 """The files of a training workdir besides its checkpoints: ``run.json`` and ``metrics.jsonl``.
 
 ``run.json`` names the run: the model config (without ``EXECUTION_FIELDS``, which change
-speed only), the seed and the ids of the training and test data (shape and fingerprint).
+speed only), the seeds and the ids of each seed's training and test data (shape and
+fingerprint).
 A rerun in the same workdir must match it, so a resumed run is the same run.
-``metrics.jsonl`` holds one JSON object per line (``{"step", "split": "train"|"test",
-...}``); on resume the lines past the restored step are dropped, so the file always
+``metrics.jsonl`` holds one JSON object per line and seed (``{"step", "split":
+"train"|"test", "seed", ...}``); on resume the lines past the restored step are dropped, so the file always
 describes one run, and a line cut by a kill is skipped.
 """
 
@@ -32,10 +33,13 @@ def data_ids(train_ds: data_lib.Dataset, test_ds: data_lib.Dataset) -> dict[str,
     }
 
 
-def run_info(config: PreCoConfig, seed: int, train_ds, test_ds) -> dict[str, Any]:
-    """What ``run.json`` records of a run."""
+def run_info(config: PreCoConfig, seeds, train_sets, test_sets) -> dict[str, Any]:
+    """What ``run.json`` records of a run of ``seeds`` (one train and test set per seed)."""
     model = {k: v for k, v in json.loads(config.to_json()).items() if k not in EXECUTION_FIELDS}
-    return {"config": model, "seed": seed, **data_ids(train_ds, test_ds)}
+    ids = [data_ids(tr, te) for tr, te in zip(train_sets, test_sets, strict=True)]
+    return {"config": model, "seeds": list(seeds),
+            "train_data": [i["train_data"] for i in ids],
+            "test_data": [i["test_data"] for i in ids]}  # fmt: skip
 
 
 def check_run_file(workdir: str, run_info: dict[str, Any]) -> None:
@@ -83,11 +87,16 @@ def read_run_config(workdir: str) -> PreCoConfig:
         raise TrainingError(f"{path}: unreadable run description ({e})") from None
 
 
-def truncate_metrics(path: str, step: int) -> tuple[dict[str, Any], dict[str, Any]]:
-    """Drops the lines past ``step``; returns the last kept train and test records."""
-    last = {"train": {}, "test": {}}
+def truncate_metrics(path: str, step: int, seeds) -> tuple[list[dict], list[dict]]:
+    """Drops the lines past ``step``; returns the last kept train and test records of each
+    of ``seeds`` (``{}`` where none)."""
+    last = {(split, s): {} for split in ("train", "test") for s in seeds}
+
+    def result():
+        return [last["train", s] for s in seeds], [last["test", s] for s in seeds]
+
     if not os.path.exists(path):
-        return last["train"], last["test"]
+        return result()
     keep = []
     with open(path) as f:
         for line in f:
@@ -97,6 +106,6 @@ def truncate_metrics(path: str, step: int) -> tuple[dict[str, Any], dict[str, An
                 continue  # a line cut by a crash
             if record.get("step", 0) <= step:
                 keep.append(line if line.endswith("\n") else line + "\n")
-                last[record.get("split", "train")] = record
+                last[record.get("split", "train"), record.get("seed")] = record
     io.write_text(path, "".join(keep))
-    return last["train"], last["test"]
+    return result()
