@@ -4,8 +4,9 @@
     python -m experiments.passive --size=small --workdir=runs/p3 --seeds=0,1,2
     python -m experiments.passive --size=paper --workdir=runs/paper --time_budget_s=3600
 
-Per seed: collect grasp data -> train PreCo -> train the diagnostic and its baselines ->
-evaluate on the test split -> figures; then ``report.md`` and ``metrics.json`` across seeds
+Per seed: collect grasp data; then every seed's PreCo trains as one program, and so does
+each probe (the diagnostic and its baselines); per seed: evaluate on the test split ->
+figures; then ``report.md`` and ``metrics.json`` across seeds
 (``preco_jax/passive/stages.py`` says what each stage writes). Rerunning the same command
 skips finished stages and resumes an interrupted one. Exit status 0 when finished, 75 when
 ``--time_budget_s`` was reached (rerun to continue), 2 for bad flags, 1 for other failures.
@@ -34,6 +35,10 @@ _UNROLL = flags.DEFINE_integer(
     "scan_unroll", 1, "PreCo and LSTM scan steps per loop iteration: speed only, a run may "
     "resume under another value", lower_bound=1,
 )  # fmt: skip
+_SEED_BATCHING = flags.DEFINE_enum(
+    "seed_batching", "vmap", ["vmap", "map"], "PreCo seeds batched in one program (vmap) or "
+    "one after another inside it (map, bitwise the single-seed runs); speed only",
+)  # fmt: skip
 _RENDER = flags.DEFINE_bool(
     "render", False, "render the first test episode to WORKDIR/episode0.gif (needs OpenGL, "
     "e.g. MUJOCO_GL=egl)",
@@ -53,7 +58,7 @@ def main(argv) -> None:
         raise cli.UsageError(str(e)) from None
     log = lambda m: print(m, flush=True)  # noqa: E731
     metrics = stages.run(_SIZE.value, workdir, seeds, log, budget.Deadline.after(_BUDGET.value),
-                         _UNROLL.value)  # fmt: skip
+                         _UNROLL.value, _SEED_BATCHING.value)  # fmt: skip
     for s in seeds:
         o = metrics["per_seed"][str(s)]
         ce = (o["open_exact"] or {}).get("median_ce", {})

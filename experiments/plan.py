@@ -40,6 +40,9 @@ _LR = flags.DEFINE_float("learning_rate", 0.1, "planner Adam step size")
 _NOISE = flags.DEFINE_bool("noise", False, "add CorNoise to planned actions (data collection)")
 _SHAPE = flags.DEFINE_integer("shape_class", -1, "only this target class (0 box, 1 cyl, 2 ell)")
 _SEED = flags.DEFINE_integer("seed", 0, "seed of targets and noise (as experiments.collect)")
+_MODEL_SEED = flags.DEFINE_integer(
+    "model_seed", None, "which seed's PreCo of a multi-seed workdir (e.g. a passive run's preco/)"
+)
 _RENDER = flags.DEFINE_bool("render", True, "render episode 0 to a GIF")
 _SCRIPTED = flags.DEFINE_bool(
     "compare_scripted", True, "also run the scripted grasp on the same targets (C MuJoCo)"
@@ -63,7 +66,7 @@ def main(argv) -> None:
             objective=_OBJECTIVE.value, num_episodes=_NUM_EPISODES.value,
             num_steps=_NUM_STEPS.value, horizon=_HORIZON.value, iterations=_ITERATIONS.value,
             learning_rate=_LR.value, noise=_NOISE.value, shape_class=_SHAPE.value,
-            seed=_SEED.value, render=_RENDER.value, compare_scripted=_SCRIPTED.value,
+            seed=_SEED.value, model_seed=_MODEL_SEED.value, render=_RENDER.value, compare_scripted=_SCRIPTED.value,
             plot_sensors=tuple(_SENSORS.value),
         )  # fmt: skip
     except ValueError as e:

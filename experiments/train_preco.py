@@ -3,11 +3,12 @@
     python -m experiments.train_preco --preset=tiny --synthetic --workdir=runs/tiny \
         --num_steps=300
     python -m experiments.train_preco --preset=passive --data=runs/grasp.npz \
-        --workdir=runs/passive --num_steps=20000 --time_budget_s=3600
+        --workdir=runs/passive --num_steps=20000 --time_budget_s=3600 --seeds=0,1,2
 
-Writes ``run.json``, ``checkpoints/``, ``metrics.jsonl`` and, at the end, ``eval/eval.json``
-and ``eval/eval.png`` (test NLL per horizon against baselines; predicted bands) to the
-workdir. ``--override field=value`` (repeatable) sets any ``PreCoConfig`` field of the
+``--seeds`` trains several seeds as one program (each with its own init, data order and
+train/test split of the data); writes ``run.json``, ``checkpoints/``, ``metrics.jsonl``
+and, at the end, ``eval/eval.json`` and ``eval/eval.png`` (test NLL per horizon against
+baselines; predicted bands; ``eval/seed_<s>/`` with several seeds) to the workdir. ``--override field=value`` (repeatable) sets any ``PreCoConfig`` field of the
 preset, typed by the field. Exit status: 0 done, 75 stopped at ``--time_budget_s`` (rerun
 to continue), 2 bad flags, 1 other failure, with one line on stderr.
 
@@ -35,7 +36,13 @@ _SYN_LENGTH = flags.DEFINE_integer("synthetic_length", 40, "synthetic episode le
 _TEST_FRACTION = flags.DEFINE_float("test_fraction", 0.1, "episodes held out for testing")
 _WORKDIR = flags.DEFINE_string("workdir", None, "run directory (created; resumed if present)")
 _NUM_STEPS = flags.DEFINE_integer("num_steps", 1000, "total training steps")
-_SEED = flags.DEFINE_integer("seed", 0, "seed of init, data order and split")
+_SEEDS = flags.DEFINE_list("seeds", ["0"], "seeds trained as one program (init, data order, split)")
+_PER_CALL = flags.DEFINE_integer(
+    "steps_per_call", None, "train steps per device call (default: gcd of the three intervals)"
+)
+_SEED_BATCHING = flags.DEFINE_enum(
+    "seed_batching", "vmap", ["vmap", "map"], "seeds batched (vmap) or one after another (map)"
+)
 _CKPT_EVERY = flags.DEFINE_integer("checkpoint_every", 200, "steps between checkpoints")
 _EVAL_EVERY = flags.DEFINE_integer("eval_every", 200, "steps between test evaluations")
 _LOG_EVERY = flags.DEFINE_integer("log_every", 50, "steps between progress lines")
@@ -84,7 +91,7 @@ def _dataset():
         syn = synthetic.SyntheticConfig(
             num_episodes=_SYN_EPISODES.value, episode_length=_SYN_LENGTH.value
         )
-        return synthetic.generate(syn, seed=_SEED.value)
+        return synthetic.generate(syn, seed=0)
     parts = [data.load(p) for p in _DATA.value]
     return data.concatenate(parts, common_labels=True) if len(parts) > 1 else parts[0]
 
@@ -106,6 +113,12 @@ def _summary(r: dict, out: str) -> str:
 def main(argv) -> None:
     del argv
     workdir = cli.require(_WORKDIR.value, "workdir")
+    try:
+        seeds = [int(s) for s in _SEEDS.value]
+    except ValueError:
+        raise cli.UsageError(f"--seeds must be integers, got {','.join(_SEEDS.value)}") from None
+    if not seeds or len(set(seeds)) != len(seeds) or min(seeds) < 0:
+        raise cli.UsageError(f"--seeds must be distinct non-negative integers, got {seeds}")
     if not 0.0 < _TEST_FRACTION.value < 1.0:
         raise cli.UsageError(f"--test_fraction must be in (0, 1), got {_TEST_FRACTION.value}")
     _check_data_flags()
@@ -120,33 +133,35 @@ def main(argv) -> None:
     from preco_jax.training.train import train
 
     ds = _dataset()
-    train_ds, test_ds = data.split(ds, _TEST_FRACTION.value, _SEED.value)
+    splits = [data.split(ds, _TEST_FRACTION.value, s) for s in seeds]
     print(
-        f"preset {_PRESET.value}: {train_ds.num_episodes} train / {test_ds.num_episodes} test "
-        f"episodes of {ds.episode_length} steps, {ds.observations.shape[-1]} sensors, "
-        f"{ds.actions.shape[-1]} actions",
+        f"preset {_PRESET.value}: {splits[0][0].num_episodes} train / {splits[0][1].num_episodes} "
+        f"test episodes of {ds.episode_length} steps per seed, {ds.observations.shape[-1]} "
+        f"sensors, {ds.actions.shape[-1]} actions",
         flush=True,
     )
     preco = make_preco(config)
     result = train(
         preco,
-        train_ds,
-        test_ds,
+        [tr for tr, _ in splits],
+        [te for _, te in splits],
         workdir,
         num_steps=_NUM_STEPS.value,
-        seed=_SEED.value,
+        seeds=seeds,
         checkpoint_every=_CKPT_EVERY.value,
         eval_every=_EVAL_EVERY.value,
         log_every=_LOG_EVERY.value,
+        steps_per_call=_PER_CALL.value,
+        seed_batching=_SEED_BATCHING.value,
         log=lambda s: print(s, flush=True),
         deadline=deadline,
     )
     if _REPORT.value:
-        out = os.path.join(workdir, "eval")
-        r = model_eval.report(
-            preco, result.params, train_ds, test_ds, out, rollout_length=_REPORT_ROLLOUT.value
-        )
-        print(_summary(r, out), flush=True)
+        for i, (s, (train_ds, test_ds)) in enumerate(zip(seeds, splits, strict=True)):
+            out = os.path.join(workdir, "eval", *([f"seed_{s}"] if len(seeds) > 1 else []))
+            r = model_eval.report(preco, result.seed_params(i), train_ds, test_ds, out,
+                                  rollout_length=_REPORT_ROLLOUT.value)  # fmt: skip
+            print(_summary(r, out), flush=True)
 
 
 if __name__ == "__main__":

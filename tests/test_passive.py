@@ -39,8 +39,10 @@ def test_smoke_pipeline_writes_every_artefact(smoke_dir):
     assert len(m["phase"]) == t and set(m["phase"]) <= {"open", "closing", "closed", "opening"}
     s0 = os.path.join(d, "seed_0")
     for name in ("fig4.png", "fig4.json", "accuracy.png", "accuracy.json", "eval/summary.json",
-                 "eval/diagnostic.npz", "data.npz", "probes/randlstm/4"):  # fmt: skip
+                 "eval/diagnostic.npz", "data.npz", "preco_eval/eval.json"):  # fmt: skip
         assert os.path.getsize(os.path.join(s0, name)) > 0, name
+    for name in ("probes/randlstm/4", "preco/run.json", "stages/train_preco.json"):
+        assert os.path.exists(os.path.join(d, name)), name
     report = open(os.path.join(d, "report.md")).read()
     assert "seed_0/fig4.png" in report and "Stage wall times" in report
     assert "ln 3 = 1.099" in report and "**Verdict**: seed 0:" in report
@@ -49,12 +51,12 @@ def test_smoke_pipeline_writes_every_artefact(smoke_dir):
 
 def test_the_binary_reruns_a_finished_run_skipping_every_stage(smoke_dir):
     d, _ = smoke_dir
-    before = os.path.getmtime(os.path.join(d, "seed_0", "stages", "train_preco.json"))
+    before = os.path.getmtime(os.path.join(d, "stages", "train_preco.json"))
     r = _cli("--size=smoke", f"--workdir={d}")
     assert r.returncode == 0, r.stderr[-2000:]
     for stage in ("collect", "train_preco", "probe_lstm", "evaluate", "figures"):
         assert f"[{stage}] done earlier" in r.stdout
-    assert os.path.getmtime(os.path.join(d, "seed_0", "stages", "train_preco.json")) == before
+    assert os.path.getmtime(os.path.join(d, "stages", "train_preco.json")) == before
 
 
 def test_seeds_flag_parsing():
@@ -68,6 +70,8 @@ def test_workdir_of_another_size_is_refused(smoke_dir):
     d, _ = smoke_dir
     with pytest.raises(ValueError, match="another size"):
         stages.run("small", d, [0], log=lambda s: None)
+    with pytest.raises(ValueError, match=r"holds a run of seeds \[0\], not \[0, 1\]"):
+        stages.run("smoke", d, [0, 1], log=lambda s: None)
 
 
 def test_time_budget_stops_between_chunks_and_reruns_reproduce(smoke_dir, tmp_path):
@@ -88,8 +92,8 @@ def test_time_budget_stops_between_chunks_and_reruns_reproduce(smoke_dir, tmp_pa
         except budget.BudgetExceeded:
             assert calls < 40
     assert calls > 5
-    assert os.path.exists(tmp_path / "seed_0" / "stages" / "train_preco.json")
-    assert not [p for p in os.listdir(tmp_path / "seed_0" / "stages") if "partial" in p]
+    assert os.path.exists(tmp_path / "stages" / "train_preco.json")
+    assert not [p for p in os.listdir(tmp_path / "stages") if "partial" in p]
     with open(os.path.join(d, "metrics.json")) as f:
         ref = json.load(f)
     for k in ("diagnostic", "mlp", "lstm", "randlstm"):
@@ -147,24 +151,24 @@ def test_recollected_data_differing_only_in_bits_are_used_and_recorded(smoke_dir
     # As if the PreCo had been trained on another CPU's bits of the same targets: its
     # run.json names other data, which train.py alone would refuse to resume on.
     seed_dir = _without_data(smoke_dir, tmp_path, _other_bits)
-    shutil.copytree(os.path.join(smoke_dir[0], "seed_0", "preco"), seed_dir / "preco")
-    with open(seed_dir / "preco" / "run.json") as f:
+    shutil.copytree(os.path.join(smoke_dir[0], "preco"), tmp_path / "preco")
+    with open(tmp_path / "preco" / "run.json") as f:
         run = json.load(f)
-    run["train_data"], run["test_data"] = "other host 1", "other host 2"
-    with open(seed_dir / "preco" / "run.json", "w") as f:
+    run["train_data"], run["test_data"] = ["other host 1"], ["other host 2"]
+    with open(tmp_path / "preco" / "run.json", "w") as f:
         json.dump(run, f)
     logs = []
     with pytest.raises(budget.BudgetExceeded):  # stops in the first probe, after resuming
         stages.run("smoke", str(tmp_path), [0], logs.append, budget.Deadline(0.0))
     assert any("continuing on them" in m for m in logs)
-    assert (seed_dir / "stages" / "train_preco.json").exists()
+    assert (tmp_path / "stages" / "train_preco.json").exists()
     assert (seed_dir / "data.npz").exists() and not (seed_dir / "data.npz.mismatch").exists()
     with open(seed_dir / "stages" / "recollections.json") as f:
         (entry,) = json.load(f)
     assert entry["original"] == "0" * 16 and entry["fingerprint"] != entry["original"]
     assert entry["run_data_before"] == {"train_data": "other host 1", "test_data": "other host 2"}
-    with open(os.path.join(smoke_dir[0], "seed_0", "preco", "run.json")) as f:
+    with open(os.path.join(smoke_dir[0], "preco", "run.json")) as f:
         ref = json.load(f)
-    with open(seed_dir / "preco" / "run.json") as f:  # this machine's bits are the smoke run's
+    with open(tmp_path / "preco" / "run.json") as f:  # this machine's bits are the smoke run's
         now = json.load(f)
     assert [now[k] for k in ("train_data", "test_data")] == [ref["train_data"], ref["test_data"]]

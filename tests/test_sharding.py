@@ -1,4 +1,4 @@
-"""Sharding: the 4-device sharded train step and ``train.train`` match one device; the
+"""Sharding: the 4-device sharded train program and ``train.train`` match one device; the
 sharded collection path pads and unpads; process shares and errors.
 
 The suite runs on 4 fake CPU devices (``tests/conftest.py`` sets
@@ -26,7 +26,7 @@ from preco_jax import data, sharding, synthetic
 from preco_jax.collection import rollout
 from preco_jax.config import get_preset
 from preco_jax.model.preco import make_preco
-from preco_jax.training import train
+from preco_jax.training import program, seeds, train
 
 N_DEV = 4
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -96,21 +96,20 @@ def test_shard_batch_puts_one_slice_on_each_device(mesh, splits):
         sharding.shard_batch(xs[:3], mesh)
 
 
-def test_sharded_train_step_matches_one_device(mesh, splits):
+def test_sharded_train_program_matches_one_device(mesh, splits):
+    """A call of 3 steps with each batch split over 4 devices ends where one device does,
+    with the state replicated on every device."""
     train_ds = splits[0]
-    xs = train_ds.observations[: CFG.batch_size].astype(np.float32)
-    us = train_ds.actions[: CFG.batch_size].astype(np.float32)
+    state = seeds.stack([_initial_state(train_ds)])
+    data = program.TrainData(train_ds.observations, train_ds.actions,
+                             np.asarray([train_ds.num_episodes], np.int32))  # fmt: skip
     one = sharding.data_mesh(jax.devices()[:1])
-    step_1, step_4 = (
-        train.make_sharded_train_step(PRECO, one),
-        train.make_sharded_train_step(PRECO, mesh),
-    )
-    s_1 = sharding.replicate(_initial_state(train_ds), one)
-    s_4 = sharding.replicate(_initial_state(train_ds), mesh)
-    for _ in range(3):
-        s_1, m_1 = step_1(s_1, *sharding.shard_batch((xs, us), one))
-        s_4, m_4 = step_4(s_4, *sharding.shard_batch((xs, us), mesh))
-        np.testing.assert_allclose(m_4["loss"], m_1["loss"], rtol=1e-5)
+    runs = {}
+    for name, m in (("one", one), ("all", mesh)):
+        chunk = program.make_chunk(PRECO, 3, True, m)
+        runs[name] = chunk(sharding.replicate(state, m), sharding.replicate(data, m))
+    (s_1, m_1), (s_4, m_4) = runs["one"], runs["all"]
+    np.testing.assert_allclose(m_4["loss"], m_1["loss"], rtol=1e-5)
     leaves = jax.tree.leaves(s_4.params)
     assert all(
         x.sharding.is_fully_replicated and len(x.sharding.device_set) == N_DEV for x in leaves
@@ -120,9 +119,9 @@ def test_sharded_train_step_matches_one_device(mesh, splits):
         jax.device_get(s_4.params),
         jax.device_get(s_1.params),
     )
-    assert int(s_4.step) == 3
+    assert np.asarray(s_4.step).tolist() == [3]
     # The update moved the params (else equality above would be vacuous).
-    p0 = jax.device_get(_initial_state(train_ds).params)
+    p0 = jax.device_get(state.params)
     assert any(
         not np.allclose(a, b)
         for a, b in zip(jax.tree.leaves(p0), jax.tree.leaves(s_1.params), strict=True)
@@ -147,15 +146,15 @@ def test_train_on_4_devices_ends_where_one_device_does(mesh, splits, tmp_path):
         logs[name] = []
         runs[name] = train.train(PRECO, train_ds, test_ds, str(tmp_path / name),
                                  log=logs[name].append, devices=devices, **kw)  # fmt: skip
-    assert "training on 1 device (cpu)" in logs["one"], logs["one"]
-    assert "training on 4 devices (cpu)" in logs["all"], logs["all"]
+    assert any("on 1 device (cpu)" in s for s in logs["one"]), logs["one"]
+    assert any("on 4 devices (cpu)" in s for s in logs["all"]), logs["all"]
     jax.tree.map(
         lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6),
         runs["all"].params,
         runs["one"].params,
     )
     np.testing.assert_allclose(
-        runs["all"].test_metrics["loss"], runs["one"].test_metrics["loss"], rtol=1e-5
+        runs["all"].test_metrics[0]["loss"], runs["one"].test_metrics[0]["loss"], rtol=1e-5
     )
     with pytest.raises(train.TrainingError) as e:
         train.train(make_preco(get_preset("tiny", batch_size=6)), train_ds, test_ds, str(tmp_path / "bad"),

@@ -1,5 +1,5 @@
-"""Training: learning, bitwise resume, budgets, NaN stop, corrupt checkpoints, bad input,
-evaluation, loading a trained workdir."""
+"""Training: learning, seeds as one program, calls of several steps, bitwise resume,
+budgets, NaN stop, corrupt checkpoints, bad input, evaluation, loading a trained workdir."""
 
 import dataclasses
 import glob
@@ -9,6 +9,7 @@ import subprocess
 import sys
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -18,7 +19,8 @@ from preco_jax.model.preco import make_preco
 from preco_jax.training import model_eval
 from preco_jax.training import train as train_lib
 from preco_jax.training.checkpoint import CheckpointError
-from preco_jax.training.train import NonFiniteError, TrainingError, batch_indices, train
+from preco_jax.training import program
+from preco_jax.training.train import NonFiniteError, TrainingError, next_batch, train
 
 CFG = get_preset("tiny")
 PRECO = make_preco(CFG)  # one model for every run here: the train step compiles once
@@ -33,7 +35,8 @@ def splits():
 def _run(splits, workdir, num_steps, preco=PRECO, **kw):
     train_ds, test_ds = splits
     kw = {"checkpoint_every": 2, "eval_every": 4, "log_every": 2, "log": lambda s: None, **kw}
-    return train(preco, train_ds, test_ds, str(workdir), num_steps=num_steps, seed=5, **kw)
+    kw.setdefault("seeds", [5])
+    return train(preco, train_ds, test_ds, str(workdir), num_steps=num_steps, **kw)
 
 
 def _metrics(workdir):
@@ -50,13 +53,15 @@ class _Crash(Exception):
     pass
 
 
-def _crash_at(step_index):
-    def transform(step, xs, us):
-        if step == step_index:
-            raise _Crash(f"simulated crash before step {step + 1}")
-        return xs, us
+def _crash_after(step: int):
+    """A ``log`` that kills the run when it reports step ``step`` (after the checkpoint of
+    the step before, before its own)."""
 
-    return transform
+    def log(line):
+        if line.startswith(f"step {step}/"):
+            raise _Crash(f"simulated crash at step {step}")
+
+    return log
 
 
 @pytest.fixture(scope="module")
@@ -70,7 +75,8 @@ def uninterrupted(splits, tmp_path_factory):
 def test_progress_lines_of_a_fresh_run(uninterrupted):
     _, _, logs = uninterrupted
     assert logs[0].startswith("new run in ") and not any("resuming" in s for s in logs)
-    compile_at = next(i for i, s in enumerate(logs) if s.startswith("compiling the train step"))
+    assert "training 1 seed (5) on 4 devices (cpu), 2 steps per call" in logs
+    compile_at = next(i for i, s in enumerate(logs) if s.startswith("compiling the train program"))
     first_step = next(i for i, s in enumerate(logs) if s.startswith("step "))
     assert compile_at < first_step
     assert logs[first_step].startswith("step 2/8 | train nll ")
@@ -90,7 +96,7 @@ def test_training_loss_falls_and_beats_the_marginal_baseline(splits, tmp_path):
     assert test["nll_per_horizon"][0] < base["marginal"][0] - 0.2
     # The report writes the figure and its numbers next to each other.
     out = tmp_path / "eval"
-    r = model_eval.report(PRECO, result.params, train_ds, test_ds, str(out))
+    r = model_eval.report(PRECO, result.seed_params(0), train_ds, test_ds, str(out))
     assert os.path.getsize(out / "eval.png") > 1000
     with open(out / "eval.json") as f:
         saved = json.load(f)
@@ -110,7 +116,7 @@ def test_training_loss_falls_and_beats_the_marginal_baseline(splits, tmp_path):
 def test_resume_reproduces_uninterrupted_params_bitwise(splits, uninterrupted, tmp_path):
     ref_dir, ref, _ = uninterrupted
     with pytest.raises(_Crash):
-        _run(splits, tmp_path, 8, batch_transform=_crash_at(4))  # dies after checkpoint 4
+        _run(splits, tmp_path, 8, log=_crash_after(6))  # dies after checkpoint 4
     ckpts = tmp_path / "checkpoints"
     assert sorted(int(p) for p in os.listdir(ckpts)) == [2, 4]
     resumed = _run(splits, tmp_path, 8)  # the same command again
@@ -154,33 +160,37 @@ def test_deadline_stops_after_a_checkpoint_and_a_rerun_resumes_bitwise(
     assert any(s.startswith("resuming from") and s.endswith("(step 2/8)") for s in logs)
     _assert_same_params(resumed.params, ref.params)
     again = _run(splits, tmp_path, 8, deadline=budget.Deadline(at=0.0))
-    assert again.step == 8 and again.test_metrics["step"] == 8
+    assert again.step == 8 and again.test_metrics[0]["step"] == 8
     _assert_same_params(again.params, ref.params)
 
 
 def test_data_order_is_a_seeded_permutation_per_epoch():
-    rng = np.asarray(jax.random.PRNGKey(0))
+    rng = jax.random.PRNGKey(0)
     seen, epoch, pos = [], 0, 0
     for _ in range(6):
-        idx, epoch, pos = batch_indices(rng, epoch, pos, n=10, batch_size=3)
-        seen.append((epoch, tuple(idx)))
+        idx, epoch, pos = next_batch(rng, epoch, pos, 10, 10, batch_size=3)
+        seen.append((int(epoch), tuple(np.asarray(idx).tolist())))
+        # Padding the episode axis (a seed beside longer datasets) changes nothing.
+        padded = next_batch(rng, seen[-1][0], int(pos) - 3, 10, 17, batch_size=3)[0]
+        assert tuple(np.asarray(padded).tolist()) == seen[-1][1]
     # 3 batches per epoch (one episode dropped), disjoint within an epoch, reshuffled after.
     assert [e for e, _ in seen] == [0, 0, 0, 1, 1, 1]
     first = [i for e, b in seen if e == 0 for i in b]
     assert len(set(first)) == 9
     assert [b for e, b in seen if e == 1] != [b for e, b in seen if e == 0]
-    again = batch_indices(rng, 1, 3, n=10, batch_size=3)
-    assert tuple(again[0]) == seen[4][1]
+    again = next_batch(rng, 1, 3, 10, 10, batch_size=3)[0]
+    assert tuple(np.asarray(again).tolist()) == seen[4][1]
 
 
 def test_nan_stops_at_once_and_keeps_the_last_good_checkpoint(splits, tmp_path):
-    def poison(step, xs, us):
-        return (np.full_like(xs, np.nan), us) if step == 5 else (xs, us)
+    def poison(step, xs, us):  # traced: the NaN enters inside a call of 2 steps
+        return jnp.where(step == 5, jnp.nan, xs), us
 
     with pytest.raises(NonFiniteError) as err:
         _run(splits, tmp_path, 8, batch_transform=poison)
     msg = str(err.value)
-    assert "\n" not in msg and "step 6" in msg and str(tmp_path / "checkpoints" / "4") in msg
+    assert "\n" not in msg and "at step 6 (seed 5)" in msg
+    assert str(tmp_path / "checkpoints" / "4") in msg
     assert msg.startswith("non-finite loss nan")
     assert sorted(int(p) for p in os.listdir(tmp_path / "checkpoints")) == [2, 4]
     # The kept checkpoint is intact: rerunning resumes from it and finishes.
@@ -192,22 +202,27 @@ def test_nan_stops_at_once_and_keeps_the_last_good_checkpoint(splits, tmp_path):
 
 def test_non_finite_gradient_is_named_as_such(splits, tmp_path, monkeypatch):
     """A finite loss with a non-finite gradient norm says "gradient", not "loss"."""
-    real = train_lib.make_sharded_train_step
+    real = program.step_fn
 
-    def with_inf_gradient(preco, mesh=None):
-        step = real(preco, mesh)
+    def with_inf_gradient(preco):
+        step = real(preco)
 
         def patched(state, xs, us):
             state, out = step(state, xs, us)
-            return state, {**out, "grad_norm": np.float32(np.inf)}
+            return state, {**out, "grad_norm": jnp.float32(jnp.inf)}
 
         return patched
 
-    monkeypatch.setattr(train_lib, "make_sharded_train_step", with_inf_gradient)
-    with pytest.raises(
-        NonFiniteError, match=r"^non-finite gradient \(norm inf; the loss .* is finite\) at step 1"
-    ):
-        _run(splits, tmp_path, 2)
+    monkeypatch.setattr(program, "step_fn", with_inf_gradient)
+    program.make_chunk.cache_clear()  # build the chunk around the patched step
+    try:
+        with pytest.raises(
+            NonFiniteError,
+            match=r"^non-finite gradient \(norm inf; the loss .* is finite\) at step 1 \(seed 5\)",
+        ):
+            _run(splits, tmp_path, 2)
+    finally:
+        program.make_chunk.cache_clear()
 
 
 def test_non_finite_test_evaluation_is_an_error(splits, tmp_path):
@@ -216,10 +231,65 @@ def test_non_finite_test_evaluation_is_an_error(splits, tmp_path):
     train_ds, test_ds = splits
     huge = dataclasses.replace(test_ds, observations=test_ds.observations * np.float32(3e37))
     assert np.all(np.isfinite(huge.observations))
-    with pytest.raises(NonFiniteError, match=r"non-finite test NLL .* at step 2: the test data"):
-        train(PRECO, train_ds, huge, str(tmp_path), num_steps=4, seed=5, checkpoint_every=2,
+    with pytest.raises(NonFiniteError, match=r"non-finite test NLL .* at step 2 \(seed 5\): the test data"):
+        train(PRECO, train_ds, huge, str(tmp_path), num_steps=4, seeds=[5], checkpoint_every=2,
               eval_every=2, log_every=2, log=lambda s: None)  # fmt: skip
     assert not os.path.exists(tmp_path / "checkpoints" / "2")  # stopped before saving step 2
+
+
+def _same_bits(a, b) -> bool:
+    return all(
+        np.array_equal(np.asarray(x), np.asarray(y))
+        for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True)
+    )
+
+
+def test_seeds_trained_as_one_program_are_independent_runs(splits, uninterrupted, tmp_path):
+    """Seed 5 alone, and beside seeds 4 and 6 that have data of other lengths, is the same
+    run: bitwise with seeds mapped one after another, and with vmapped seeds bitwise beside
+    any others (alone XLA compiles the unbatched program: last-bit rounding only)."""
+    _, alone, _ = uninterrupted  # vmap, seeds=[5]
+    train_ds, test_ds = splits
+    others = [dataclasses.replace(train_ds, **{k: getattr(train_ds, k)[:n] for k in
+                                               ("observations", "actions", "contact")},
+                                  labels={k: v[:n] for k, v in train_ds.labels.items()})
+              for n in (9, 20)]  # fmt: skip
+    trains, tests = [others[0], train_ds, others[1]], [test_ds] * 3
+    kw = {"num_steps": 8, "log_every": 4}
+    alone_mapped = _run(splits, tmp_path / "map1", seeds=[5], seed_batching="map", **kw)
+    beside = train(PRECO, trains, tests, str(tmp_path / "map3"), seeds=[4, 5, 6],
+                   seed_batching="map", checkpoint_every=2, eval_every=4, log=lambda s: None, **kw)  # fmt: skip
+    assert beside.seeds == (4, 5, 6) and [r["seed"] for r in beside.test_metrics] == [4, 5, 6]
+    assert _same_bits(beside.seed_params(1), alone_mapped.seed_params(0))
+    assert not _same_bits(beside.seed_params(0), beside.seed_params(1))
+    vm3 = train(PRECO, trains, tests, str(tmp_path / "vm3"), seeds=[4, 5, 6],
+                checkpoint_every=2, eval_every=4, log=lambda s: None, **kw)  # fmt: skip
+    vm2 = train(PRECO, trains[1:], tests[1:], str(tmp_path / "vm2"), seeds=[5, 6],
+                checkpoint_every=2, eval_every=4, log=lambda s: None, **kw)  # fmt: skip
+    assert _same_bits(vm3.seed_params(1), vm2.seed_params(0))
+    assert _same_bits(vm3.seed_params(2), vm2.seed_params(1))
+    for x, y in zip(jax.tree.leaves(vm3.seed_params(1)), jax.tree.leaves(alone.seed_params(0)),
+                    strict=True):  # fmt: skip
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-5, atol=1e-6)
+    # The workdir names each seed's data; another seed list is another run.
+    with pytest.raises(TrainingError, match="holds a different run .*seeds"):
+        train(PRECO, trains[1:], tests[1:], str(tmp_path / "vm3"), seeds=[5, 6], num_steps=8)
+    params, step = train_lib.load_params(PRECO, str(tmp_path / "vm3"), seed=6)
+    assert step == 8 and _same_bits(params, vm3.seed_params(2))
+    with pytest.raises(TrainingError, match=r"trains seeds \[4, 5, 6\]; name one"):
+        train_lib.load_params(PRECO, str(tmp_path / "vm3"))
+
+
+def test_one_step_per_call_equals_several(splits, uninterrupted, tmp_path):
+    """The steps of one call are the steps of one call each: same params, same metrics."""
+    ref_dir, ref, _ = uninterrupted
+    stepwise = _run(splits, tmp_path, 8, steps_per_call=1)
+    assert _same_bits(stepwise.params, ref.params)
+    strip = [{k: v for k, v in r.items() if k != "steps_per_sec"} for r in _metrics(tmp_path)]
+    want = [{k: v for k, v in r.items() if k != "steps_per_sec"} for r in _metrics(ref_dir)]
+    assert strip == want
+    with pytest.raises(TrainingError, match="steps_per_call=3 must divide"):
+        _run(splits, tmp_path / "bad", 8, steps_per_call=3)
 
 
 def test_trained_workdir_loads_its_config_and_newest_params(uninterrupted, tmp_path):
@@ -227,7 +297,7 @@ def test_trained_workdir_loads_its_config_and_newest_params(uninterrupted, tmp_p
     assert train_lib.read_run_config(str(ref_dir)) == CFG
     params, step = train_lib.load_params(PRECO, str(ref_dir))
     assert step == 8
-    _assert_same_params(params, ref.params)
+    _assert_same_params(params, ref.seed_params(0))
     with pytest.raises(FileNotFoundError, match="run.json"):
         train_lib.read_run_config(str(tmp_path))
     with pytest.raises(FileNotFoundError, match="checkpoints"):

@@ -49,6 +49,7 @@ class MpcRunConfig:
     noise: bool = False
     shape_class: int = -1  # -1: every class
     seed: int = 0
+    model_seed: int | None = None  # which seed of a multi-seed train workdir plans
     render: bool = True
     compare_scripted: bool = True
     plot_sensors: tuple[str, ...] = DEFAULT_PLOT_SENSORS
@@ -79,7 +80,7 @@ def run(workdir: str, out: str, config: MpcRunConfig, log: Callable[[str], None]
     from envs import render
 
     model = make_preco(train_lib.read_run_config(workdir))
-    params, step = train_lib.load_params(model, workdir)
+    params, step = train_lib.load_params(model, workdir, seed=config.model_seed)
     env_kw = {} if config.shape_class < 0 else {"shape_classes": (config.shape_class,)}
     env = envs.make("mpl_hand", **env_kw)
     unknown = [s for s in list(config.plot_sensors) if s not in env.sensor_names]

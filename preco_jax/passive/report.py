@@ -102,9 +102,10 @@ def _per_timestep(seeds, sums) -> list[str]:
     return lines + [""]
 
 
-def write_outputs(workdir: str, size_name: str, size, seeds, records) -> dict:
+def write_outputs(workdir: str, size_name: str, size, seeds, records, joint=None) -> dict:
     """Writes ``metrics.json`` and ``report.md`` from the per-seed summaries; ``size`` is the
-    ``PassiveSize`` of the run (printed in the report)."""
+    ``PassiveSize`` of the run (printed in the report); ``records[s]`` and ``joint`` are the
+    stage records of each seed and of the stages run for all seeds as one program."""
     sums = {
         s: io.read_json(os.path.join(workdir, f"seed_{s}", "eval", "summary.json")) for s in seeds
     }
@@ -137,6 +138,10 @@ def write_outputs(workdir: str, size_name: str, size, seeds, records) -> dict:
         lines.append(
             f"| {s} | " + " | ".join(f"{records[s][k]['wall_s']:.1f}" for k in stages) + " |"
         )
+    if joint:
+        lines += ["", f"All seeds ({', '.join(map(str, seeds))}) as one program:", "",
+                  "| " + " | ".join(joint) + " |", "|" + "---|" * len(joint),
+                  "| " + " | ".join(f"{r['wall_s']:.1f}" for r in joint.values()) + " |"]  # fmt: skip
     lines += ["", "## Figures", ""]
     for s in seeds:
         lines += [f"![fig4 seed {s}](seed_{s}/fig4.png)", "",

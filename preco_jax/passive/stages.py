@@ -1,18 +1,20 @@
 """The passive awareness experiment's stages (paper Section 6.2, Fig. 4), one function each.
 
-Per seed, in ``<workdir>/seed_<s>/``:
+The seeds' models train as one program (``training/train.py``, ``diagnostics/probes.py``):
 
-  collect        scripted grasps on the C MuJoCo hand            -> data.npz
-  train_preco    the PreCo model, overshooting loss              -> preco/ (train.py's run dir)
-  eval_preco     its test NLL against persistence, by sensor kind -> preco/eval/
-  probe_<kind>   the diagnostic and the MLP, LSTM, RandLSTM baselines -> probes/<kind>/
-  evaluate       per-timestep losses on the test split, statistics -> eval/
-  figures        Fig. 4 and accuracy figures                     -> fig4.png, accuracy.png
+  seed_<s>/      collect      scripted grasps on the C MuJoCo hand           -> data.npz
+  (all seeds)    train_preco  the PreCo models, overshooting loss            -> preco/
+  seed_<s>/      eval_preco   test NLL against persistence, by sensor kind   -> preco_eval/
+  (all seeds)    probe_<kind> the diagnostic, MLP, LSTM, RandLSTM baselines  -> probes/<kind>/
+  seed_<s>/      evaluate     per-timestep losses on the test split, stats   -> eval/
+  seed_<s>/      figures      Fig. 4 and accuracy figures          -> fig4.png, accuracy.png
 
-then ``report.write_outputs`` writes ``<workdir>/metrics.json`` and ``report.md`` across
-seeds. A finished stage writes ``stages/<name>.json`` (its record and wall time); a rerun
-skips it. An unfinished stage resumes from its own checkpoints. ``deadline`` is checked
-between chunks, after their results are saved (``budget.BudgetExceeded``: rerun to go on).
+then ``report.write_outputs`` writes ``metrics.json`` and ``report.md`` across seeds.
+A finished stage writes ``stages/<name>.json`` (its record and wall time; under
+``seed_<s>/`` for a seed's stages, at the top for the joint ones); a rerun skips it. An
+unfinished stage resumes from its own checkpoints. ``deadline`` is checked between chunks,
+after their results are saved (``budget.BudgetExceeded``: rerun to go on). The workdir
+belongs to one size and one seed list (``experiment.json``).
 """
 
 from __future__ import annotations
@@ -152,31 +154,39 @@ def split(size: PassiveSize, seed: int, root: str) -> tuple[data.Dataset, data.D
 # ---------------------------------------------------------------------------- PreCo
 
 
-def train_preco(preco, train_ds, test_ds, root: str, size: PassiveSize, seed: int, log: Log,
-                deadline: budget.Deadline = budget.NO_DEADLINE):  # fmt: skip
-    """Trains (or resumes, or just loads when finished) the seed's PreCo in ``root/preco``."""
+def train_preco(preco, splits, workdir: str, size: PassiveSize, seeds, log: Log,
+                deadline: budget.Deadline = budget.NO_DEADLINE, seed_batching: str = "vmap"):  # fmt: skip
+    """Trains (or resumes, or just loads when finished) every seed's PreCo in
+    ``workdir/preco`` as one program; ``splits``: per seed ``(train, test)``."""
     from preco_jax.training.train import train
 
-    return train(preco, train_ds, test_ds, os.path.join(root, "preco"), size.preco_steps,
-                 seed=seed, checkpoint_every=size.preco_chunk, eval_every=size.preco_chunk,
-                 log_every=max(1, size.preco_chunk // 3), log=log, deadline=deadline)  # fmt: skip
+    log_every = max(1, size.preco_chunk // 4)
+    return train(preco, [tr for tr, _ in splits], [te for _, te in splits],
+                 os.path.join(workdir, "preco"), size.preco_steps, seeds=seeds,
+                 checkpoint_every=size.preco_chunk, eval_every=size.preco_chunk,
+                 log_every=log_every if size.preco_chunk % log_every == 0 else size.preco_chunk,
+                 seed_batching=seed_batching, log=log, deadline=deadline)  # fmt: skip
 
 
 def preco_record(result) -> dict:
-    return {"steps": result.step, "test_loss": result.test_metrics.get("loss")}
+    return {"steps": result.step, "seeds": list(result.seeds),
+            "test_loss": [m.get("loss") for m in result.test_metrics]}  # fmt: skip
 
 
-def repoint_preco_run(root: str, train_ds, test_ds, note: dict) -> None:
-    """Names re-collected data (checked to be the same targets and distribution) as the
-    PreCo run's data, which ``train`` would otherwise refuse to resume on."""
+def repoint_preco_run(workdir: str, seeds, i: int, train_ds, test_ds, note: dict) -> None:
+    """Names re-collected data of ``seeds[i]`` (checked to be the same targets and
+    distribution) as that seed's data in the PreCo run, which ``train`` would otherwise
+    refuse to resume on."""
     from preco_jax.training.workdir import data_ids
 
-    run_path = os.path.join(root, "preco", "run.json")
+    run_path = os.path.join(workdir, "preco", "run.json")
     if os.path.exists(run_path):
         info = io.read_json(run_path)
-        note["run_data_before"] = {k: info.get(k) for k in ("train_data", "test_data")}
-        io.write_json(run_path, {**info, **data_ids(train_ds, test_ds)})
-        notes_path = os.path.join(root, "stages", "recollections.json")
+        note["run_data_before"] = {k: info[k][i] for k in ("train_data", "test_data")}
+        for k, v in data_ids(train_ds, test_ds).items():
+            info[k][i] = v
+        io.write_json(run_path, info)
+        notes_path = os.path.join(workdir, f"seed_{seeds[i]}", "stages", "recollections.json")
         io.write_json(notes_path, [*io.read_json(notes_path)[:-1], note])
 
 
@@ -184,7 +194,7 @@ def evaluate_preco(preco, params, train_ds, test_ds, root: str) -> dict:
     """Test NLL per horizon against persistence; one-step NLL by sensor kind."""
     from preco_jax.training import model_eval
 
-    r = model_eval.report(preco, params, train_ds, test_ds, os.path.join(root, "preco", "eval"))
+    r = model_eval.report(preco, params, train_ds, test_ds, os.path.join(root, "preco_eval"))
     return {"nll_h1": r["model_nll_per_horizon"][0],
             "persistence_h1": r["persistence_nll_per_horizon"][0],
             "one_step_by_group": r["one_step_by_group"]}  # fmt: skip
@@ -231,36 +241,54 @@ def make_probe(kind: str, inputs: ProbeInputs, size: PassiveSize, seed: int, sca
     return probe, probe.init(jax.random.PRNGKey(1000 * seed + k), **kw)
 
 
-def train_probe(kind: str, inputs: ProbeInputs, train_ds, root: str, size: PassiveSize, seed: int,
-                log: Log, deadline: budget.Deadline = budget.NO_DEADLINE, scan_unroll: int = 1) -> dict:  # fmt: skip
-    """Trains (or resumes) probe ``kind`` in ``root/probes/<kind>``."""
-    probe, params = make_probe(kind, inputs, size, seed, scan_unroll)
+def train_probes(kind: str, inputs: dict, splits, workdir: str, size: PassiveSize, seeds,
+                 log: Log, deadline: budget.Deadline = budget.NO_DEADLINE, scan_unroll: int = 1) -> dict:  # fmt: skip
+    """Trains (or resumes) probe ``kind`` of every seed as one program in
+    ``workdir/probes/<kind>``; ``inputs[s]`` are seed s's ``ProbeInputs``."""
+    from preco_jax.training import seeds as seeds_lib
+
+    made = [make_probe(kind, inputs[s], size, s, scan_unroll) for s in seeds]
     k = probes_lib.KINDS.index(kind)
     _, losses = probes_lib.train_probe(
-        probe, params, train_ds, size.probe_steps, seed + 17 * k,
-        checkpoint_dir=os.path.join(root, "probes", kind), chunk_steps=size.probe_chunk,
+        made[0][0], seeds_lib.stack([p for _, p in made]), [tr for tr, _ in splits],
+        size.probe_steps, [s + 17 * k for s in seeds],
+        checkpoint_dir=os.path.join(workdir, "probes", kind), chunk_steps=size.probe_chunk,
         log=log, deadline=deadline,
     )  # fmt: skip
     return {"steps": size.probe_steps, "train_loss_per_chunk": losses}
 
 
-def evaluate_probes(inputs: ProbeInputs, test_ds, root: str, size: PassiveSize, seed: int,
-                    scan_unroll: int = 1) -> dict:  # fmt: skip
-    """Every probe's per-timestep test losses (``eval/<kind>.npz``) and their statistics
+def load_probes(inputs: dict, workdir: str, size: PassiveSize, seeds, scan_unroll: int = 1):
+    """``{kind: (probe, params stacked over seeds)}`` from ``workdir/probes/``."""
+    from preco_jax.training import seeds as seeds_lib
+
+    out = {}
+    for kind in probes_lib.KINDS:
+        made = [make_probe(kind, inputs[s], size, s, scan_unroll) for s in seeds]
+        template = seeds_lib.stack([p for _, p in made])
+        out[kind] = made[0][0], probes_lib.load_params(
+            made[0][0], os.path.join(workdir, "probes", kind), template
+        )
+    return out
+
+
+def evaluate_probes(probes: dict, i: int, test_ds, root: str, size: PassiveSize, seed: int) -> dict:
+    """Seed ``seed`` (index ``i`` of the stacked ``probes``, from ``load_probes``): every
+    probe's per-timestep test losses (``eval/<kind>.npz``) and their statistics
     (``eval/summary.json``)."""
     from preco_jax.diagnostics import evaluation
+    from preco_jax.training import seeds as seeds_lib
 
     eval_dir = os.path.join(root, "eval")
     os.makedirs(eval_dir, exist_ok=True)
     results = {}
-    for kind in probes_lib.KINDS:
-        probe, template = make_probe(kind, inputs, size, seed, scan_unroll)
-        params = probes_lib.load_params(probe, os.path.join(root, "probes", kind), template)
-        results[kind] = probes_lib.make_eval_fn(probe)(params, test_ds)
+    for kind, (probe, params) in probes.items():
+        results[kind] = probes_lib.make_eval_fn(probe)(seeds_lib.unstack(params, i), test_ds)
         for name, v in results[kind].items():
             if not np.all(np.isfinite(v)):
                 raise FloatingPointError(
-                    f"probe {kind}: non-finite test {name} on {test_ds.num_episodes} episodes"
+                    f"probe {kind}, seed {seed}: non-finite test {name} on "
+                    f"{test_ds.num_episodes} episodes"
                 )
         np.savez(os.path.join(eval_dir, f"{kind}.npz"), **results[kind])
     summary = evaluation.summarize(results, test_ds.labels["shape_class"], test_ds.labels["phase"],
@@ -282,50 +310,74 @@ def draw_figures(root: str, size_name: str, seed: int) -> dict:
 
 # ---------------------------------------------------------------------------- one seed, all seeds
 
-LATER_STAGES = ("train_preco", "eval_preco", *(f"probe_{k}" for k in probes_lib.KINDS),
-                "evaluate", "figures")  # fmt: skip
+JOINT_STAGES = ("train_preco", *(f"probe_{k}" for k in probes_lib.KINDS))
+SEED_STAGES = ("eval_preco", "evaluate", "figures")  # after collect
 
 
-def run_seed(size_name: str, root: str, seed: int, log: Log = print,
-             deadline: budget.Deadline = budget.NO_DEADLINE, scan_unroll: int = 1) -> dict:  # fmt: skip
-    """Runs (or resumes) every stage of one seed in ``root``; returns the stage records."""
+def _seed_root(workdir: str, seed: int) -> str:
+    return os.path.join(workdir, f"seed_{seed}")
+
+
+def run_stages(size_name: str, workdir: str, seeds: list[int], log: Log = print,
+               deadline: budget.Deadline = budget.NO_DEADLINE, scan_unroll: int = 1,
+               seed_batching: str = "vmap") -> tuple[dict, dict]:  # fmt: skip
+    """Runs (or resumes) every stage; returns ``(per-seed records, joint records)``."""
     from preco_jax.model.preco import make_preco
     from preco_jax.training.train import load_params
 
     size = get_size(size_name)
-    st = Stages(root, log)
-    data_path = os.path.join(root, "data.npz")
-    rec = {"collect": st.run("collect", lambda: collect_data(size, seed, data_path, log, deadline))}
-    if all(st.done(name) for name in LATER_STAGES):  # nothing left that needs the data
-        return {**rec, **{name: st.run(name, dict) for name in LATER_STAGES}}
-    note = (
-        None
-        if os.path.exists(data_path)
-        else recollect_missing(size, seed, root, rec["collect"], log)
-    )
-    train_ds, test_ds = split(size, seed, root)
-    if note is not None:
-        repoint_preco_run(root, train_ds, test_ds, note)
+    joint = Stages(workdir, log)
+    per = {s: Stages(_seed_root(workdir, s), log) for s in seeds}
+    records: dict[int, dict] = {s: {} for s in seeds}
+    for s in seeds:
+        path = os.path.join(_seed_root(workdir, s), "data.npz")
+        log(f"=== seed {s}: data ===")
+        records[s]["collect"] = per[s].run(
+            "collect", lambda s=s, path=path: collect_data(size, s, path, log, deadline)
+        )
+    if all(joint.done(n) for n in JOINT_STAGES) and all(
+        per[s].done(n) for s in seeds for n in SEED_STAGES
+    ):  # nothing left that needs the data
+        for s in seeds:
+            records[s].update({n: per[s].run(n, dict) for n in SEED_STAGES})
+        return records, {n: joint.run(n, dict) for n in JOINT_STAGES}
+    splits = []
+    for i, s in enumerate(seeds):
+        root = _seed_root(workdir, s)
+        missing = not os.path.exists(os.path.join(root, "data.npz"))
+        note = recollect_missing(size, s, root, records[s]["collect"], log) if missing else None
+        splits.append(split(size, s, root))
+        if note is not None:
+            repoint_preco_run(workdir, seeds, i, *splits[-1], note)
     preco = make_preco(size.preco_config(scan_unroll))
 
-    rec["train_preco"] = st.run("train_preco", lambda: preco_record(
-        train_preco(preco, train_ds, test_ds, root, size, seed, log, deadline)))  # fmt: skip
-    params, _ = load_params(preco, os.path.join(root, "preco"))
-    rec["eval_preco"] = st.run(
-        "eval_preco", lambda: evaluate_preco(preco, params, train_ds, test_ds, root)
-    )
-    inputs = probe_inputs(preco, params, train_ds)
+    log(f"=== PreCo, seeds {', '.join(map(str, seeds))} as one program ===")
+    jrec = {"train_preco": joint.run("train_preco", lambda: preco_record(
+        train_preco(preco, splits, workdir, size, seeds, log, deadline, seed_batching)))}  # fmt: skip
+    params = {s: load_params(preco, os.path.join(workdir, "preco"), seed=s)[0] for s in seeds}
+    inputs = {}
+    for s, (train_ds, test_ds) in zip(seeds, splits, strict=True):
+        root = _seed_root(workdir, s)
+        records[s]["eval_preco"] = per[s].run(
+            "eval_preco", lambda: evaluate_preco(preco, params[s], train_ds, test_ds, root)
+        )
+        inputs[s] = probe_inputs(preco, params[s], train_ds)
     for kind in probes_lib.KINDS:
-        fresh = not st.done(f"probe_{kind}")
-        rec[f"probe_{kind}"] = st.run(f"probe_{kind}", lambda kind=kind: train_probe(
-            kind, inputs, train_ds, root, size, seed, log, deadline, scan_unroll))  # fmt: skip
+        fresh = not joint.done(f"probe_{kind}")
+        jrec[f"probe_{kind}"] = joint.run(f"probe_{kind}", lambda kind=kind: train_probes(
+            kind, inputs, splits, workdir, size, seeds, log, deadline, scan_unroll))  # fmt: skip
         if fresh:  # a skipped stage spent nothing: checking there would stop every rerun
             deadline.check()
-    rec["evaluate"] = st.run(
-        "evaluate", lambda: evaluate_probes(inputs, test_ds, root, size, seed, scan_unroll)
-    )
-    rec["figures"] = st.run("figures", lambda: draw_figures(root, size_name, seed))
-    return rec
+    probes = None
+    for i, (s, (_, test_ds)) in enumerate(zip(seeds, splits, strict=True)):
+        root = _seed_root(workdir, s)
+        if not per[s].done("evaluate") and probes is None:
+            probes = load_probes(inputs, workdir, size, seeds, scan_unroll)
+        records[s]["evaluate"] = per[s].run(
+            "evaluate", lambda: evaluate_probes(probes, i, test_ds, root, size, s)
+        )
+        records[s]["figures"] = per[s].run("figures", lambda: draw_figures(root, size_name, s))
+    return records, jrec
 
 
 def parse_seeds(text: str) -> list[int]:
@@ -340,30 +392,33 @@ def parse_seeds(text: str) -> list[int]:
 
 
 def run(size_name: str, workdir: str, seeds: list[int], log: Log = print,
-        deadline: budget.Deadline = budget.NO_DEADLINE, scan_unroll: int = 1) -> dict:  # fmt: skip
+        deadline: budget.Deadline = budget.NO_DEADLINE, scan_unroll: int = 1,
+        seed_batching: str = "vmap") -> dict:  # fmt: skip
     """The whole experiment; returns the metrics written to ``workdir/metrics.json``.
 
-    ``scan_unroll`` changes the speed, not the results, so a run may resume under another.
+    ``scan_unroll`` and ``seed_batching`` change the speed, not the results (beyond the
+    last bits), so a run may resume under other values.
     """
     from preco_jax.passive import report
 
     size = get_size(size_name)
     os.makedirs(workdir, exist_ok=True)
     spec_path = os.path.join(workdir, "experiment.json")
-    spec = {"size": size_name, **json.loads(json.dumps(dataclasses.asdict(size)))}
-    if os.path.exists(spec_path) and io.read_json(spec_path) != spec:
-        raise ValueError(
-            f"{workdir} holds a run of another size or configuration; use a new --workdir"
-        )
+    spec = {"size": size_name, "seeds": list(seeds),
+            **json.loads(json.dumps(dataclasses.asdict(size)))}  # fmt: skip
+    if os.path.exists(spec_path):
+        old = io.read_json(spec_path)
+        if old.get("seeds") != spec["seeds"] and {**old, "seeds": None} == {**spec, "seeds": None}:
+            raise ValueError(f"{workdir} holds a run of seeds {old.get('seeds')}, not "
+                             f"{spec['seeds']}; use a new --workdir")  # fmt: skip
+        if old != spec:
+            raise ValueError(
+                f"{workdir} holds a run of another size or configuration; use a new --workdir"
+            )
     io.write_json(spec_path, spec)
     t0 = time.time()
-    records = {}
-    for s in seeds:
-        log(f"=== seed {s} ===")
-        records[s] = run_seed(
-            size_name, os.path.join(workdir, f"seed_{s}"), s, log, deadline, scan_unroll
-        )
-    metrics = report.write_outputs(workdir, size_name, size, seeds, records)
+    records, joint = run_stages(size_name, workdir, seeds, log, deadline, scan_unroll, seed_batching)
+    metrics = report.write_outputs(workdir, size_name, size, seeds, records, joint)
     log(f"total {time.time() - t0:.1f} s; report: {os.path.join(workdir, 'report.md')}")
     return metrics
 

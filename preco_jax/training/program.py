@@ -116,6 +116,15 @@ def make_train_step(preco: PreCo) -> Callable[[TrainState, jax.Array, jax.Array]
 
 
 @functools.lru_cache(maxsize=8)
+def make_sharded_train_step(preco: PreCo, mesh: Mesh) -> Callable:
+    """``make_train_step(preco)`` with the batch split over ``mesh`` and the state
+    replicated (the scaling benchmark's unit of work)."""
+    rep, batch = sharding.replicated(mesh), sharding.batch_sharding(mesh)
+    return jax.jit(step_fn(preco), in_shardings=(rep, batch, batch), out_shardings=(rep, rep),
+                   donate_argnums=donate_state())  # fmt: skip
+
+
+@functools.lru_cache(maxsize=8)
 def jitted_init(preco: PreCo) -> Callable[..., Params]:
     """``jax.jit(preco.init)``, compiled once per model object."""
     return jax.jit(preco.init)

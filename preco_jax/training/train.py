@@ -57,6 +57,7 @@ from preco_jax.training.program import (  # noqa: F401  (the package's training 
     jitted_init,
     make_chunk,
     make_optimizer,
+    make_sharded_train_step,
     make_train_step,
     next_batch,
     state_template,
@@ -314,7 +315,7 @@ def train(
             if bad:
                 raise NonFiniteError(f"{bad}; stopped. Last good checkpoint: {last_good or 'none'}")
             step += n
-            acc["loss"] += out["loss"].sum(0)
+            acc["loss"] += out["loss"].astype(np.float64).sum(0)
             acc["n"] += n
             acc["timed_n"] += n
             acc["timed_s"] += secs
