@@ -1,4 +1,7 @@
-"""Diagnostic and baseline probes: frozen parameters stay bitwise frozen; training learns."""
+"""Diagnostic and baseline probes: frozen parameters stay bitwise frozen; training learns;
+S seeds train as one program, each seed bitwise as it would alone."""
+
+import re
 
 import jax
 import jax.numpy as jnp
@@ -10,6 +13,7 @@ from preco_jax import data as data_lib
 from preco_jax.config import get_preset
 from preco_jax.diagnostics import probes as diagnostics
 from preco_jax.model.preco import make_preco
+from preco_jax.training import seeds as seeds_lib
 
 N, T, D, A = 12, 8, 5, 2
 
@@ -39,15 +43,26 @@ def _bits(tree):
 CFG = diagnostics.ProbeConfig(hidden_size=8, batch_size=4, learning_rate=1e-2)
 
 
-def _init(kind, preco=None, preco_params=None):
+def _init(kind, preco=None, preco_params=None, key=1):
+    """Probe ``kind`` and its unstacked initial params."""
     probe = diagnostics.make_probe(kind, CFG, preco)
     if kind == "diagnostic":
         fm, fs = diagnostics.state_statistics(preco, preco_params, _dataset())
         assert fm.shape == fs.shape == (preco.config.state_size,) and np.all(fs > 0)
         return probe, probe.init(
-            jax.random.PRNGKey(1), preco_params=preco_params, feat_mean=fm, feat_std=fs
+            jax.random.PRNGKey(key), preco_params=preco_params, feat_mean=fm, feat_std=fs
         )
-    return probe, probe.init(jax.random.PRNGKey(1), obs_mean=np.zeros(D), obs_std=np.ones(D))
+    return probe, probe.init(jax.random.PRNGKey(key), obs_mean=np.zeros(D), obs_std=np.ones(D))
+
+
+def _stacked(kind, num_seeds):
+    """Probe ``kind`` and initial params of ``num_seeds`` seeds (init keys 10, 11, ...)."""
+    inits = [_init(kind, key=10 + i)[1] for i in range(num_seeds)]
+    return diagnostics.make_probe(kind, CFG), seeds_lib.stack(inits)
+
+
+def _quiet(_):
+    pass
 
 
 def test_diagnostic_leaves_dynamics_params_bitwise_unchanged_and_learns_head(tmp_path):
@@ -56,10 +71,12 @@ def test_diagnostic_leaves_dynamics_params_bitwise_unchanged_and_learns_head(tmp
     before = _bits(preco_params)
     probe, params = _init("diagnostic", preco, preco_params)
     head_before = _bits(params["trainable"])
-    trained, losses = diagnostics.train_probe(
-        probe, params, _dataset(), 6, seed=0, checkpoint_dir=str(tmp_path / "d"),
-        chunk_steps=3, log=lambda s: None,
+    stacked, losses = diagnostics.train_probe(
+        probe, seeds_lib.stack([params]), _dataset(), 6, seeds=[0],
+        checkpoint_dir=str(tmp_path / "d"), chunk_steps=3, log=_quiet,
     )  # fmt: skip
+    assert np.shape(losses) == (2, 1)  # chunks x seeds
+    trained = seeds_lib.unstack(stacked, 0)
     assert _bits(trained["frozen"]["preco"]) == before
     assert _bits(preco_params) == before
     assert _bits(trained["trainable"]) != head_before
@@ -76,42 +93,47 @@ def test_randlstm_keeps_lstm_weights_and_lstm_trains_them():
     probe, params = _init("randlstm")
     assert "lstm" in params["frozen"] and "lstm" not in params["trainable"]
     lstm_before = _bits(params["frozen"]["lstm"])
-    trained, _ = diagnostics.train_probe(probe, params, ds, 5, seed=0, log=lambda s: None)
+    trained, _ = diagnostics.train_probe(probe, seeds_lib.stack([params]), ds, 5, [0], log=_quiet)
+    trained = seeds_lib.unstack(trained, 0)
     assert _bits(trained["frozen"]["lstm"]) == lstm_before
     assert _bits(trained["trainable"]["head"]) != _bits(params["trainable"]["head"])
     probe2, params2 = _init("lstm")
-    trained2, _ = diagnostics.train_probe(probe2, params2, ds, 5, seed=0, log=lambda s: None)
+    trained2, _ = diagnostics.train_probe(
+        probe2, seeds_lib.stack([params2]), ds, 5, [0], log=_quiet
+    )
+    trained2 = seeds_lib.unstack(trained2, 0)
     assert _bits(trained2["trainable"]["lstm"]) != _bits(params2["trainable"]["lstm"])
 
 
 def test_resume_matches_uninterrupted(tmp_path):
-    ds = _dataset()
-    probe, params = _init("mlp")
-    straight, _ = diagnostics.train_probe(
-        probe, params, ds, 6, seed=3, chunk_steps=3, log=lambda s: None
-    )
+    """Two seeds on their own datasets of unequal length, killed after a chunk."""
+    data = [_dataset(0, n=12), _dataset(1, n=7)]
+    probe, params = _stacked("mlp", 2)
+    straight, _ = diagnostics.train_probe(probe, params, data, 6, [3, 4], chunk_steps=3, log=_quiet)
     path = str(tmp_path / "m")
     with pytest.raises(budget.BudgetExceeded):  # stops after its first saved chunk
-        diagnostics.train_probe(probe, params, ds, 6, seed=3, checkpoint_dir=path,
-                                chunk_steps=3, log=lambda s: None, deadline=budget.Deadline(0.0))  # fmt: skip
+        diagnostics.train_probe(probe, params, data, 6, [3, 4], checkpoint_dir=path,
+                                chunk_steps=3, log=_quiet, deadline=budget.Deadline(0.0))  # fmt: skip
     assert diagnostics.saved_step(path) == 3
+    assert diagnostics.saved_seeds(path) == [3, 4]
     logs = []
     resumed, losses = diagnostics.train_probe(
-        probe, params, ds, 6, seed=3, checkpoint_dir=path, chunk_steps=3, log=logs.append
+        probe, params, data, 6, [3, 4], checkpoint_dir=path, chunk_steps=3, log=logs.append
     )
     assert any("resuming at step 3/6" in m for m in logs)
-    assert len(losses) == 2
+    assert any(re.search(r"step 6/6 loss \d+\.\d{4}/\d+\.\d{4}", m) for m in logs), logs
+    assert np.shape(losses) == (2, 2) and np.all(np.isfinite(losses))
     assert _bits(resumed) == _bits(straight)
     assert _bits(diagnostics.load_params(probe, path, params)) == _bits(straight)
 
 
 def test_a_corrupt_probe_checkpoint_falls_back_to_the_previous_one(tmp_path):
-    ds = _dataset()
-    probe, params = _init("mlp")
+    data = [_dataset(0, n=12), _dataset(1, n=7)]  # as in the resume test: its compiled chunk
+    probe, params = _stacked("mlp", 2)
     path = tmp_path / "m"
-    diagnostics.train_probe(probe, params, ds, 6, seed=3, checkpoint_dir=str(path),
-                            chunk_steps=3, log=lambda s: None)  # fmt: skip
-    at_3, _ = diagnostics.train_probe(probe, params, ds, 3, seed=3, log=lambda s: None)
+    diagnostics.train_probe(probe, params, data, 6, [3, 4], checkpoint_dir=str(path),
+                            chunk_steps=3, log=_quiet)  # fmt: skip
+    at_3, _ = diagnostics.train_probe(probe, params, data, 3, [3, 4], chunk_steps=3, log=_quiet)
     for f in (path / "6").rglob("*"):  # damage every data file of the newest checkpoint
         if f.is_file() and f.stat().st_size > 64 and "meta" not in f.parts:
             f.write_bytes(b"\0" * f.stat().st_size)
@@ -129,9 +151,9 @@ def test_lstm_remembers_what_mlp_cannot():
         probe = diagnostics.make_probe(kind, cfg)
         params = probe.init(jax.random.PRNGKey(0), obs_mean=np.zeros(D), obs_std=np.ones(D))
         trained, _ = diagnostics.train_probe(
-            probe, params, ds, 300, seed=0, chunk_steps=300, log=lambda s: None
+            probe, seeds_lib.stack([params]), ds, 300, [0], chunk_steps=300, log=_quiet
         )
-        out = diagnostics.make_eval_fn(probe)(trained, test)
+        out = diagnostics.make_eval_fn(probe)(seeds_lib.unstack(trained, 0), test)
         assert out["ce"].shape == (30, T)
         accs[kind] = out["correct"][:, -1].mean()
     assert accs["lstm"] >= 0.75, accs  # chance is 1/3
@@ -143,3 +165,63 @@ def test_bad_kind_and_missing_preco():
         diagnostics.make_probe("gru", CFG)
     with pytest.raises(ValueError, match="needs a PreCo"):
         diagnostics.make_probe("diagnostic", CFG)
+
+
+@pytest.mark.parametrize(
+    "kind, per_seed", [("lstm", False), ("mlp", True)], ids=["shared_data", "per_seed_data"]
+)
+def test_a_seed_trained_beside_others_is_bitwise_the_seed_trained_alone(kind, per_seed):
+    """Seed 1 alone (S=1) and between seeds 0 and 2 (S=3): the same bits, with one shared
+    dataset and with per-seed datasets of 12, 7 and 3 episodes (3 < batch size 4)."""
+    data = [_dataset(0, n=12), _dataset(1, n=7), _dataset(2, n=3)] if per_seed else _dataset()
+    probe, params = _stacked(kind, 3)
+    together, losses3 = diagnostics.train_probe(
+        probe, params, data, 4, [0, 1, 2], chunk_steps=2, log=_quiet
+    )
+    alone, losses1 = diagnostics.train_probe(
+        probe, seeds_lib.stack([seeds_lib.unstack(params, 1)]),
+        [data[1]] if per_seed else data, 4, [1], chunk_steps=2, log=_quiet,
+    )  # fmt: skip
+    paths = [jax.tree_util.keystr(p) for p, _ in jax.tree_util.tree_flatten_with_path(alone)[0]]
+    pairs = zip(paths, _bits(seeds_lib.unstack(together, 1)), _bits(alone), strict=True)
+    differ = [p for p, a, b in pairs if a != b]
+    assert not differ, f"seed 1 differs beside others in {differ}"
+    assert [row[1] for row in losses3] == [row[0] for row in losses1]
+    # The seeds beside it did train, on their own keys and data.
+    assert _bits(seeds_lib.unstack(together, 0)) != _bits(seeds_lib.unstack(together, 2))
+
+
+def test_resuming_with_other_seeds_is_refused_and_keeps_the_checkpoint(tmp_path):
+    ds = _dataset()
+    probe, params = _stacked("mlp", 3)
+    path = str(tmp_path / "m")
+    diagnostics.train_probe(probe, params, ds, 3, [0, 1, 2], checkpoint_dir=path, log=_quiet)
+    with pytest.raises(ValueError, match=r"seeds \[0, 1, 2\].*seeds \[2, 1, 0\]"):
+        diagnostics.train_probe(probe, params, ds, 6, [2, 1, 0], checkpoint_dir=path, log=_quiet)
+    _, two = _stacked("mlp", 2)
+    with pytest.raises(ValueError, match=r"seeds \[0, 1, 2\] \(S=3\).*seeds \[0, 1\] \(S=2\)"):
+        diagnostics.train_probe(probe, two, ds, 6, [0, 1], checkpoint_dir=path, log=_quiet)
+    with pytest.raises(ValueError, match="S=2"):
+        diagnostics.load_params(probe, path, two)
+    with pytest.raises(ValueError, match="stacked for 3 seeds"):
+        diagnostics.train_probe(probe, params, ds, 6, [0, 1], log=_quiet)
+    with pytest.raises(TypeError, match="sequence of ints"):
+        diagnostics.train_probe(probe, params, ds, 6, 0, log=_quiet)
+    with pytest.raises(ValueError, match="2 datasets for 3 seeds"):
+        diagnostics.train_probe(probe, params, [ds, ds], 6, [0, 1, 2], log=_quiet)
+    # Refused before anything was read: the checkpoint is neither altered nor quarantined.
+    assert diagnostics.saved_step(path) == 3 and diagnostics.saved_seeds(path) == [0, 1, 2]
+    assert not (tmp_path / "m_corrupt").exists()
+
+
+def test_a_non_finite_loss_names_kind_seed_and_step_and_keeps_the_last_checkpoint(tmp_path):
+    probe, params = _stacked("mlp", 2)
+    path = str(tmp_path / "m")
+    good = [_dataset(0), _dataset(1)]
+    diagnostics.train_probe(probe, params, good, 3, [5, 6], checkpoint_dir=path, log=_quiet)
+    bad = _dataset(1)
+    bad.observations[:] = np.nan
+    with pytest.raises(FloatingPointError, match=r"\[mlp\] non-finite loss for seed 6 at step 4"):
+        diagnostics.train_probe(probe, params, [good[0], bad], 6, [5, 6], checkpoint_dir=path,
+                                log=_quiet)  # fmt: skip
+    assert diagnostics.saved_step(path) == 3
