@@ -172,3 +172,28 @@ def test_recollected_data_differing_only_in_bits_are_used_and_recorded(smoke_dir
     with open(tmp_path / "preco" / "run.json") as f:  # this machine's bits are the smoke run's
         now = json.load(f)
     assert [now[k] for k in ("train_data", "test_data")] == [ref["train_data"], ref["test_data"]]
+
+
+def test_seeds_train_as_one_program_each_with_its_outputs(smoke_dir, tmp_path):
+    """``--seeds=0,1``: one PreCo program and one program per probe for both seeds; seed 0
+    beside seed 1 ends where it ends alone (to the last bits of the vmapped PreCo)."""
+    import numpy as np
+
+    d, _ = smoke_dir
+    logs = []
+    stages.run("smoke", str(tmp_path), [0, 1], logs.append)
+    assert "=== PreCo, seeds 0, 1 as one program ===" in logs
+    assert any(m.startswith("training 2 seeds (0, 1) on ") for m in logs)
+    with open(tmp_path / "preco" / "run.json") as f:
+        run = json.load(f)
+    assert run["seeds"] == [0, 1] and len(set(run["train_data"])) == 2  # each seed's own data
+    for s in (0, 1):
+        assert os.path.getsize(tmp_path / f"seed_{s}" / "fig4.png") > 0
+    report = open(tmp_path / "report.md").read()
+    assert "All seeds (0, 1) as one program" in report and "seed_1/fig4.png" in report
+    for kind in ("diagnostic", "lstm"):
+        alone = np.load(os.path.join(d, "seed_0", "eval", f"{kind}.npz"))["total"]
+        beside = np.load(tmp_path / "seed_0" / "eval" / f"{kind}.npz")["total"]
+        np.testing.assert_allclose(beside, alone, rtol=1e-4, atol=1e-5)
+        other = np.load(tmp_path / "seed_1" / "eval" / f"{kind}.npz")["total"]
+        assert other.shape[1] == alone.shape[1] and not np.allclose(other.mean(), alone.mean())
