@@ -101,6 +101,9 @@ def _cases(tmp) -> dict[str, list[str]]:
     good = tmp / "good" / "grasp.npz"
     _grasp_dataset(good)
     cases["passive-help"] = ["passive", "--help"]
+    cases["train_preco-seeds"] = ["train_preco", f"--workdir={tmp / 'seeds'}", "--synthetic",
+                                  "--seeds=1,1"]  # fmt: skip
+    cases["passive-seeds"] = ["passive", f"--workdir={tmp / 'pseeds'}", "--seeds=0,x"]
     cases["grasp_quality-json"] = ["grasp_quality", f"--data={good}"]
     cases["open_phase_leak-json"] = ["open_phase_leak", f"--data={good}", "--steps=20"]
     return cases
@@ -151,6 +154,14 @@ def test_bad_input_gives_one_error_line_and_a_failure_status(results, case):
     else:
         assert _NAMED[binary] in lines[0], lines[0]
         assert "allow_pickle" not in lines[0], lines[0]  # no advice to run untrusted code
+
+
+@pytest.mark.parametrize("case", ["train_preco-seeds", "passive-seeds"])
+def test_a_bad_seed_list_is_a_usage_error(results, case):
+    r = results[case]
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode == 2 and len(lines) == 1, (r.returncode, r.stderr[-2000:])
+    assert lines[0].startswith("error: --seeds must be"), lines[0]
 
 
 def test_grasp_quality_prints_clean_json_keyed_by_shape_name(results):
