@@ -1,5 +1,5 @@
-"""Pieces the benchmark binaries share: progress on stderr, incremental JSON results and
-train-step timing.
+"""Pieces the benchmark binaries share: progress on stderr, incremental JSON results,
+compile and train-step timing, and device memory.
 
 A benchmark's JSON result goes to ``--out`` (rewritten after every row, so a run cut short
 keeps what it measured) or, without ``--out``, alone on stdout at the end
@@ -54,3 +54,59 @@ def time_train_steps(compiled, state, xs, us, warmup: int, repeats: int, steps: 
         jax.block_until_ready((state, out))
         best = min(best, time.perf_counter() - t0)
     return steps / best, state, out
+
+
+def compile_timed(fn, *args):
+    """``(fn.lower(*args).compile(), seconds)``: the compiled program and its trace +
+    compile time."""
+    t0 = time.perf_counter()
+    compiled = fn.lower(*args).compile()
+    return compiled, time.perf_counter() - t0
+
+
+def time_chunks(compiled, state, data, warmup: int, calls: int):
+    """``calls`` calls of ``compiled(state, data) -> (state, metrics)`` after ``warmup``
+    untimed ones, the state fed back each time and synchronised once at the end; returns
+    ``(seconds, state, last_metrics)``."""
+    import jax
+
+    out = None
+    for _ in range(warmup):
+        state, out = compiled(state, data)
+    jax.block_until_ready(state)
+    t0 = time.perf_counter()
+    for _ in range(calls):
+        state, out = compiled(state, data)
+    jax.block_until_ready((state, out))
+    return time.perf_counter() - t0, state, out
+
+
+_MIB = 2.0**20
+
+
+def device_memory_mib(device) -> dict[str, float | None]:
+    """``peak_mib``: the most device memory the process has held so far (cumulative: never
+    reset, so it only grows from row to row); ``in_use_mib``: held now. Both ``None`` where
+    the backend keeps no statistics (CPU)."""
+    try:
+        stats = device.memory_stats()
+    except Exception:  # backends without the statistics raise or return None
+        stats = None
+    stats = stats or {}
+    peak, in_use = stats.get("peak_bytes_in_use"), stats.get("bytes_in_use")
+    return {"peak_mib": None if peak is None else peak / _MIB,
+            "in_use_mib": None if in_use is None else in_use / _MIB}  # fmt: skip
+
+
+def program_mib(compiled) -> float | None:
+    """XLA's estimate of one compiled program's device memory: arguments + outputs +
+    temporaries - aliased (donated) buffers, in MiB; ``None`` if the backend gives none."""
+    try:
+        m = compiled.memory_analysis()
+    except Exception:
+        return None
+    if m is None:
+        return None
+    total = (m.argument_size_in_bytes + m.output_size_in_bytes + m.temp_size_in_bytes
+             - m.alias_size_in_bytes)  # fmt: skip
+    return total / _MIB

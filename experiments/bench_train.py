@@ -1,64 +1,127 @@
-"""Benchmark (not a test): PreCo train steps/s, vectorised overshooting vs a naive per-start loop.
+"""Benchmark (not a test): PreCo train steps/s: a naive per-start loop, one jitted step per
+host call, and S seeds x N steps per call with the data on the device.
 
     python -m experiments.bench_train --out=runs/bench_train.json
-    python -m experiments.bench_train --batch=2 --T=40 --steps=5   # quick CPU check; JSON on stdout
+    python -m experiments.bench_train --preset=tiny --T=40 --steps=5 --steps_per_call=5 --episodes=32
+        # every variant on CPU in a few minutes; JSON on stdout
 
 One train step = overshooting loss (paper Section 4, K = ``num_overshoot_steps``) -> grads ->
-global-norm clip -> Adam, on a batch of ``--batch`` episodes of ``--T`` steps, for the
-``--preset`` model (default ``passive``: 132 sensors, 13 actions, K = 30, 466,712 parameters).
-Both variants compute the same loss: mean NLL over every valid (start s, horizon k) pair plus
-the x_0 prior term.
+global-norm clip -> Adam, on a batch of B episodes of ``--T`` steps, for the ``--preset``
+model (default ``passive``: 132 sensors, 13 actions, K = 30, 466,712 parameters). Every
+variant computes the same loss: mean NLL over every valid (start s, horizon k) pair plus the
+x_0 prior term. Sweeps: each B of ``--batches``, each unroll of ``--scan_unroll`` (the PreCo
+scans' ``unroll``; default the preset's) and, for the chunked variants, each S of
+``--num_seeds``.
 
-  vectorised  ``preco_jax.training.train.make_train_step``: filter once, then all T starts at once
-              (``vmap`` over starts of one ``lax.scan`` over the K horizons), padded and
-              masked; each horizon step ``jax.checkpoint``ed if the preset's ``remat``.
-  naive       what one would write first: filter once, then a Python ``for`` loop over the
-              starts s = 0..T-2, each running its own ``preco.rollout`` (a ``lax.scan``) of
-              min(K, T-1-s) steps and scoring it with a ``vmap``ped ``log_prob``; no padding,
-              no remat. The whole step is one ``jax.jit``, so the loop is unrolled at trace
-              time into T-1 separate scans. (Per-start jitted calls would be the other naive
-              choice, but a gradient through the shared filter then needs a hand-written VJP
-              per start; nobody writes that first.) Compile time grows with T: ``--naive_T``
-              caps its episode length, and the vectorised variant is then timed at that T too,
-              so the speedup always compares equal work.
+  naive        S = 1, one step per host call, the batch passed from the host each call: what
+               one would write first: filter once, then a Python ``for`` loop over the starts
+               s = 0..T-2, each running its own ``preco.rollout`` (a ``lax.scan``) of
+               min(K, T-1-s) steps and scoring it with a ``vmap``ped ``log_prob``; no padding,
+               no remat. The whole step is one ``jax.jit``, so the loop is unrolled at trace
+               time into T-1 separate scans. (Per-start jitted calls would be the other naive
+               choice, but a gradient through the shared filter then needs a hand-written VJP
+               per start; nobody writes that first.) Compile time grows with T: ``--naive_T``
+               caps its episode length, and the vectorised variant is then timed at that T too,
+               so the speedup always compares equal work.
+  vectorised   S = 1, one step per host call, the batch passed from the host each call:
+               ``program.make_train_step``: filter once, then all T starts at once (``vmap``
+               over starts of one ``lax.scan`` over the K horizons), padded and masked; each
+               horizon step ``jax.checkpoint``ed if the preset's ``remat``.
+  chunked      ``program.make_chunk(seed_batching="vmap")``: the vectorised step ``vmap``ped
+               over S seeds and ``lax.scan``ned over ``--steps_per_call`` steps in one jitted
+               call; ``--episodes`` random episodes of length T resident on the device, one
+               dataset shared by all seeds, each seed drawing its batches there from its own
+               key (epochs of a seeded shuffle). On a mesh of one device (``jax.devices()[:1]``;
+               multi-device scaling is ``bench_scaling``'s).
+  chunked_map  the same with ``seed_batching="map"``: the S seeds one after another inside
+               the call (``lax.map``), for comparison with ``vmap``.
 
-Before timing, both losses and gradients are compared at matmul precision ``highest`` on the
-same parameters and batch (``--check``). Timing: ``.lower().compile()`` time is reported
-separately; then ``--warmup`` untimed steps and ``--repeats`` timed runs of ``--steps`` steps
-(each run synchronised once at its end); the best run gives steps/s, sequences/s = batch x
-steps/s. Random data (standard normal sensors, uniform actions; the normaliser fitted to it).
+Before timing, naive and vectorised losses and gradients are compared at matmul precision
+``highest`` on the same parameters and batch (``--check``; at the first batch and unroll).
+Timing: trace + ``.lower().compile()`` time is reported separately (compile s). naive and
+vectorised: ``--warmup`` untimed steps, then ``--repeats`` timed runs of ``--steps`` steps
+(each synchronised once at its end), the best run kept. chunked: ``--warmup`` untimed calls,
+then ``--repeats`` calls timed together (one synchronisation at the end). A fresh state per
+row; the returned state is fed back each call (it is donated on GPU).
+
+Table (stderr) and JSON ``rows``, one per measurement:
+  steps/s       train steps per second of each seed (of the S-seed program);
+                ms/step = 1000 / steps/s
+  seed-steps/s  steps/s x S: the throughput in single-seed steps; sequences/s (JSON only) =
+                B x seed-steps/s
+  peak MiB      ``memory_stats()["peak_bytes_in_use"]`` of the device after the row: the
+                process's peak so far, *cumulative* (never reset), so a row shows its own need
+                only where it raised the peak; the JSON also has ``in_use_mib`` (held at the
+                end of the row, its state and data still alive). ``n/a``/``null`` on CPU.
+  program MiB   XLA's estimate for the row's compiled program (``memory_analysis()``:
+                arguments + outputs + temporaries - donated), per row, also on CPU.
+Summary lines (JSON ``speedups``, ``seed_ratios``): vectorised / naive steps/s at equal T,
+and chunked seed-steps/s over vectorised (S = 1) seed-steps/s at the same B, unroll and T.
+Random data (standard normal sensors, uniform actions; the normaliser fitted to it).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import itertools
+import math
 import os
-import time
 
 from absl import flags
 
 from experiments import bench_common, cli
 
+VARIANTS = ("naive", "vectorised", "chunked", "chunked_map")
+_SEED_BATCHING = {"chunked": "vmap", "chunked_map": "map"}
+
 _PRESET = flags.DEFINE_string("preset", "passive", "Model preset (preco_jax.config).")
-_BATCH = flags.DEFINE_integer("batch", 16, "Episodes per train step.", lower_bound=1)
+_BATCHES = flags.DEFINE_list("batches", ["16"], "Episodes per train step B, one row each.")
+flags.DEFINE_alias("batch", "batches")
 _T = flags.DEFINE_integer("T", 150, "Episode length (150 = one 3 s grasp at 50 Hz).", lower_bound=2)
 _K = flags.DEFINE_integer("K", None, "Overshooting horizon; default: the preset's (30).")
 _NAIVE_T = flags.DEFINE_integer("naive_T", None, "Cap on T for the naive variant (compile time).")
-_REMAT = flags.DEFINE_bool("remat", None, "Vectorised variant's remat; default: the preset's.")
-_UNROLL = flags.DEFINE_integer("scan_unroll", None, "PreCo scans' unroll; default: the preset's.")
-_VARIANTS = flags.DEFINE_list("variants", ["vectorised", "naive"], "vectorised, naive.")
-_STEPS = flags.DEFINE_integer("steps", 20, "Train steps per timed run.", lower_bound=1)
-_REPEATS = flags.DEFINE_integer("repeats", 3, "Timed runs (best is reported).", lower_bound=1)
-_WARMUP = flags.DEFINE_integer("warmup", 2, "Untimed steps after compiling.", lower_bound=0)
-_CHECK = flags.DEFINE_bool("check", True, "Compare losses and gradients before timing.")
-_SEED = flags.DEFINE_integer("seed", 0, "Seed of weights and data.")
+_REMAT = flags.DEFINE_bool("remat", None, "Remat of all but naive; default: the preset's.")
+_UNROLL = flags.DEFINE_list("scan_unroll", None, "PreCo scans' unrolls; default: the preset's.")
+_NUM_SEEDS = flags.DEFINE_list("num_seeds", ["1", "3"], "Seeds S per chunked program.")
+_VARIANTS = flags.DEFINE_list("variants", ["vectorised", "naive", "chunked"], ", ".join(VARIANTS))
+_STEPS = flags.DEFINE_integer("steps", 20, "naive/vectorised: steps per timed run.", lower_bound=1)
+_STEPS_PER_CALL = flags.DEFINE_integer(
+    "steps_per_call", 50, "chunked: steps per call.", lower_bound=1
+)
+_EPISODES = flags.DEFINE_integer("episodes", 256, "chunked: episodes on the device.", lower_bound=1)
+_REPEATS = flags.DEFINE_integer(
+    "repeats", 3, "naive/vectorised: timed runs (best kept); chunked: timed calls.", lower_bound=1
+)
+_WARMUP = flags.DEFINE_integer(
+    "warmup",
+    2,
+    "Untimed steps (naive/vectorised) or calls (chunked) after compiling.",
+    lower_bound=0,
+)
+_CHECK = flags.DEFINE_bool(
+    "check", True, "Compare naive and vectorised losses and gradients first."
+)
+_SEED = flags.DEFINE_integer("seed", 0, "Seed of weights and data (seeds seed..seed+S-1).")
 _OUT = flags.DEFINE_string("out", None, "Write the results as JSON here.")
 
 
+def _ints(values, name: str) -> list[int]:
+    """A list flag's entries as ints >= 1; a ``UsageError`` naming ``--name`` otherwise."""
+    try:
+        out = [int(v) for v in values]
+    except ValueError:
+        raise cli.UsageError(f"--{name}={','.join(values)}: expected integers") from None
+    if not out or min(out) < 1:
+        raise cli.UsageError(f"--{name}={','.join(values)}: expected integers >= 1")
+    return out
+
+
 def _make_step(loss_fn, optimizer):
-    """The same step as ``preco_jax.training.train.make_train_step``, around another loss."""
+    """The same step as ``preco_jax.training.program.make_train_step``, around another loss."""
     import jax
     import optax
+
+    from preco_jax.training.program import donate_state
 
     def step_fn(state, xs, us):
         (loss, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params, xs, us)
@@ -67,12 +130,13 @@ def _make_step(loss_fn, optimizer):
         out = {"loss": loss, "grad_norm": optax.tree.norm(grads), **metrics}
         return state.replace(params=params, opt_state=opt_state, step=state.step + 1), out
 
-    donate = () if jax.default_backend() == "cpu" else (0,)
-    return jax.jit(step_fn, donate_argnums=donate)
+    return jax.jit(step_fn, donate_argnums=donate_state())
 
 
-def _check(config, params, xs, us, naive_loss, vec_loss):
+def _check(params, xs, us, naive_loss, vec_loss):
     """Loss, per-horizon NLL and gradient agreement at highest matmul precision."""
+    import time
+
     import jax
     import numpy as np
 
@@ -105,15 +169,130 @@ def _check(config, params, xs, us, naive_loss, vec_loss):
     return out
 
 
-def _time(step, state, xs, us):
+def _step_row(step, state, xs, us) -> dict:
+    """naive / vectorised: one step per host call, best of ``--repeats`` runs."""
+    import jax
 
-    t0 = time.perf_counter()
-    compiled = step.lower(state, xs, us).compile()
-    compile_s = time.perf_counter() - t0
-    sps, _, out = bench_common.time_train_steps(
+    compiled, compile_s = bench_common.compile_timed(step, state, xs, us)
+    sps, state, out = bench_common.time_train_steps(
         compiled, state, xs, us, _WARMUP.value, _REPEATS.value, _STEPS.value
     )
-    return compile_s, sps, float(out["loss"])
+    memory = bench_common.device_memory_mib(jax.devices()[0])  # with the state still alive
+    return {"seeds": 1, "steps_per_call": 1, "compile_s": compile_s, "steps_per_s": sps,
+            "final_loss": float(out["loss"]), "program_mib": bench_common.program_mib(compiled),
+            **memory}  # fmt: skip
+
+
+def _chunk_row(chunk, state, data) -> dict:
+    """chunked: ``--repeats`` calls of ``--steps_per_call`` steps of every seed."""
+    import jax
+    import numpy as np
+
+    compiled, compile_s = bench_common.compile_timed(chunk, state, data)
+    secs, state, out = bench_common.time_chunks(
+        compiled, state, data, _WARMUP.value, _REPEATS.value
+    )
+    memory = bench_common.device_memory_mib(jax.devices()[0])  # with the state still alive
+    return {"seeds": int(data.num_episodes.shape[0]), "steps_per_call": _STEPS_PER_CALL.value,
+            "compile_s": compile_s, "steps_per_s": _STEPS_PER_CALL.value * _REPEATS.value / secs,
+            "final_loss": float(np.mean(np.asarray(out["loss"])[-1])),
+            "program_mib": bench_common.program_mib(compiled), **memory}  # fmt: skip
+
+
+def _host_step_rows(preco, variants, xs, us, t_naive: int, normalizer, result):
+    """``(variant, T, row)`` of naive and vectorised (S = 1) on the batch ``xs [B, T, D]``,
+    ``us [B, T, A]``; runs ``--check`` first if no earlier batch did."""
+    from preco_jax.model.overshoot import make_overshoot, naive_overshoot_loss
+    from preco_jax.model.preco import make_preco
+    from preco_jax.training import program
+
+    config, t = preco.config, xs.shape[1]
+    xs_n, us_n = xs[:, :t_naive], us[:, :t_naive]
+    naive_preco = make_preco(dataclasses.replace(config, remat=False))
+    naive_loss = naive_overshoot_loss(naive_preco, config.num_overshoot_steps)
+    if _CHECK.value and "naive" in variants and "check" not in result:
+        params = program.init_state(preco, _SEED.value, normalizer).params
+        c = result["check"] = _check(params, xs_n, us_n, naive_loss, make_overshoot(preco).loss)
+        bench_common.log(f"check (B={config.batch_size}, unroll {config.scan_unroll}, T={t_naive}, highest "
+              f"precision): loss vectorised {c['loss_vectorised']:.6f} naive {c['loss_naive']:.6f} (rel "
+              f"diff {c['loss_rel_diff']:.1e}); per-horizon max |diff| {c['nll_per_horizon_max_abs_diff']:.1e}; "
+              f"grad rel diff {c['grad_rel_diff']:.1e}; {'PASSED' if c['passed'] else 'FAILED'} "
+              f"({c['seconds']:.1f} s incl. compiles)")  # fmt: skip
+        if not c["passed"]:
+            raise ValueError("naive and vectorised losses disagree; not timing")
+    jobs = []
+    if "vectorised" in variants:
+        jobs.append(("vectorised", program.make_train_step(preco), xs, us))
+        if t_naive < t and "naive" in variants:
+            jobs.append(("vectorised", program.make_train_step(preco), xs_n, us_n))
+    if "naive" in variants:
+        jobs.append(("naive", _make_step(naive_loss, program.make_optimizer(config)), xs_n, us_n))
+    for variant, step, xs_j, us_j in jobs:
+        state = program.init_state(preco, _SEED.value, normalizer)  # fresh: it is donated
+        yield variant, xs_j.shape[1], _step_row(step, state, xs_j, us_j)
+
+
+def _chunk_rows(preco, variants, num_seeds, data, normalizer, mesh):
+    """``(variant, T, row)`` of each chunked variant at each S, on ``data``: one shared
+    ``(observations [N, T, D], actions [N, T, A])`` dataset."""
+    import numpy as np
+
+    from preco_jax import sharding
+    from preco_jax.training import program
+    from preco_jax.training import seeds as seeds_lib
+
+    n, t = data[0].shape[:2]
+    for s in num_seeds:
+        train_data = sharding.replicate(program.TrainData(*data, np.full((s,), n, np.int32)), mesh)
+        for v in variants:
+            chunk = program.make_chunk(preco, _STEPS_PER_CALL.value, True, mesh,
+                                       seed_batching=_SEED_BATCHING[v])  # fmt: skip
+            states = [program.init_state(preco, _SEED.value + i, normalizer) for i in range(s)]
+            state = sharding.replicate(seeds_lib.stack(states), mesh)
+            yield v, t, _chunk_row(chunk, state, train_data)
+
+
+def _ratios(rows) -> tuple[list[dict], list[dict]]:
+    """vectorised / naive steps/s at equal (B, unroll, T); chunked seed-steps/s over
+    vectorised's at the same (B, unroll, T)."""
+    key = lambda r: (r["batch"], r["scan_unroll"], r["T"])  # noqa: E731
+    vec = {key(r): r for r in rows if r["variant"] == "vectorised"}
+    speedups, seed_ratios = [], []
+    for r in rows:
+        v = vec.get(key(r))
+        if v is None:
+            continue
+        where = {"batch": r["batch"], "scan_unroll": r["scan_unroll"], "T": r["T"]}
+        if r["variant"] == "naive":
+            speedups.append({**where, "vectorised_over_naive": v["steps_per_s"] / r["steps_per_s"]})
+        elif r["variant"] in _SEED_BATCHING:
+            seed_ratios.append({**where, "variant": r["variant"], "seeds": r["seeds"],
+                                "ratio": r["seed_steps_per_s"] / v["seed_steps_per_s"]})  # fmt: skip
+    return speedups, seed_ratios
+
+
+def _num(x) -> str:
+    if x is None:
+        return "n/a"
+    return f"{x:,.0f}" if x >= 100 else f"{x:.1f}" if x >= 10 else f"{x:.2f}"
+
+
+def _log_table(result) -> None:
+    bench_common.log(f"\n{result['device']}, preset {result['preset']}, K={result['K']}, "
+                     f"chunked: {result['steps_per_call']} steps/call, {result['episodes']} episodes")  # fmt: skip
+    bench_common.log("| variant | T | batch | seeds | scan_unroll | steps/s | seed-steps/s | "
+                     "compile s | ms/step | peak MiB (cumulative) | program MiB |")  # fmt: skip
+    bench_common.log("|---|---|---|---|---|---|---|---|---|---|---|")
+    for r in result["rows"]:
+        bench_common.log(f"| {r['variant']} | {r['T']} | {r['batch']} | {r['seeds']} | {r['scan_unroll']} | "
+                         f"{_num(r['steps_per_s'])} | {_num(r['seed_steps_per_s'])} | {r['compile_s']:.1f} | "
+                         f"{_num(r['ms_per_step'])} | {_num(r['peak_mib'])} | {_num(r['program_mib'])} |")  # fmt: skip
+    for s in result["speedups"]:
+        bench_common.log(f"speedup vectorised / naive at B={s['batch']}, unroll {s['scan_unroll']}, "
+                         f"T={s['T']}: {s['vectorised_over_naive']:.2f}x")  # fmt: skip
+    for s in result["seed_ratios"]:
+        bench_common.log(f"seed-steps/s {s['variant']} (S={s['seeds']}) / vectorised (S=1) at "
+                         f"B={s['batch']}, unroll {s['scan_unroll']}, T={s['T']}: {s['ratio']:.2f}x")  # fmt: skip
 
 
 def main(argv):
@@ -122,91 +301,70 @@ def main(argv):
     import jax.numpy as jnp
     import numpy as np
 
-    from preco_jax.model.overshoot import make_overshoot, naive_overshoot_loss
+    from preco_jax import sharding
     from preco_jax.model.preco import compute_normalizer, make_preco
-    from preco_jax.training.train import TrainState, make_optimizer, make_train_step
 
-    overrides = {"batch_size": _BATCH.value}
+    variants = list(dict.fromkeys(_VARIANTS.value))
+    unknown = sorted(set(variants) - set(VARIANTS))
+    if unknown or not variants:
+        raise cli.UsageError(f"--variants: unknown {unknown}; choose from {', '.join(VARIANTS)}")
+    batches, num_seeds = _ints(_BATCHES.value, "batches"), _ints(_NUM_SEEDS.value, "num_seeds")
+    overrides = {}
     if _K.value is not None:
         overrides["num_overshoot_steps"] = _K.value
     if _REMAT.value is not None:
         overrides["remat"] = _REMAT.value
-    if _UNROLL.value is not None:
-        overrides["scan_unroll"] = _UNROLL.value
-    config = bench_common.preset(_PRESET.value, **overrides)
-    k, b, t = config.num_overshoot_steps, config.batch_size, _T.value
+    base = bench_common.preset(_PRESET.value, **overrides)
+    unrolls = [base.scan_unroll] if _UNROLL.value is None else _ints(_UNROLL.value, "scan_unroll")
+    chunked = [v for v in variants if v in _SEED_BATCHING]
+    host = [v for v in variants if v not in _SEED_BATCHING]
+    if chunked and _EPISODES.value < max(batches):
+        raise cli.UsageError(f"--episodes={_EPISODES.value} is fewer than a batch of "
+                             f"{max(batches)}; the chunked variants draw batches from them")  # fmt: skip
+    k, t = base.num_overshoot_steps, _T.value
     t_naive = min(t, _NAIVE_T.value or t)
     dev = jax.devices()[0]
-    bench_common.log(
-        f"device: {dev.device_kind} ({jax.default_backend()}), jax {jax.__version__}, host cores {os.cpu_count()}"
-    )
-    bench_common.log(f"preset {_PRESET.value}: B={b} T={t} (naive T={t_naive}) K={k} D={config.observation_size} "
-          f"A={config.action_size} remat={config.remat} scan_unroll={config.scan_unroll}", flush=True)  # fmt: skip
+    mesh = sharding.data_mesh(jax.devices()[:1])
+    bench_common.log(f"device: {dev.device_kind} ({jax.default_backend()}), jax {jax.__version__}, "
+                     f"host cores {os.cpu_count()}")  # fmt: skip
+    bench_common.log(f"preset {_PRESET.value}: B={batches} T={t} (naive T={t_naive}) K={k} "
+                     f"D={base.observation_size} A={base.action_size} remat={base.remat} "
+                     f"scan_unroll={unrolls} seeds={num_seeds}")  # fmt: skip
 
     rng = np.random.default_rng(_SEED.value)
-    xs_all = rng.standard_normal((b, t, config.observation_size)).astype(np.float32)
-    us_all = rng.uniform(-1, 1, (b, t, config.action_size)).astype(np.float32)
-    preco = make_preco(config)
-    params = jax.jit(preco.init)(
-        jax.random.PRNGKey(_SEED.value), compute_normalizer(xs_all, us_all)
-    )
-    n_params = sum(int(np.size(x)) for x in jax.tree.leaves(params["net"]))
-    optimizer = make_optimizer(config)
-
-    def fresh_state():
-        p = jax.tree.map(jnp.array, params)  # a copy: donation must not eat the shared params
-        return TrainState(params=p, opt_state=optimizer.init(p), step=jnp.asarray(0, jnp.int32),
-                          rng=jax.random.PRNGKey(0), epoch=jnp.asarray(0, jnp.int32),
-                          position=jnp.asarray(0, jnp.int32))  # fmt: skip
-
-    naive_preco = make_preco(dataclasses.replace(config, remat=False))
-    naive_loss = naive_overshoot_loss(naive_preco, k)
+    n = max(_EPISODES.value, max(batches))
+    xs_all = rng.standard_normal((n, t, base.observation_size)).astype(np.float32)
+    us_all = rng.uniform(-1, 1, (n, t, base.action_size)).astype(np.float32)
+    normalizer = compute_normalizer(xs_all, us_all)
+    data = (xs_all[: _EPISODES.value], us_all[: _EPISODES.value])
     result = {"device": dev.device_kind, "backend": jax.default_backend(), "jax": jax.__version__,
-              "preset": _PRESET.value, "batch": b, "T": t, "naive_T": t_naive, "K": k,
-              "remat_vectorised": config.remat, "scan_unroll": config.scan_unroll, "num_params": n_params, "steps_per_run": _STEPS.value,
-              "repeats": _REPEATS.value, "rows": []}  # fmt: skip
-    if _CHECK.value and "naive" in _VARIANTS.value:
-        xs, us = jnp.asarray(xs_all[:, :t_naive]), jnp.asarray(us_all[:, :t_naive])
-        vec_loss = make_overshoot(preco).loss
-        result["check"] = _check(config, params, xs, us, naive_loss, vec_loss)
-        c = result["check"]
-        bench_common.log(f"check (T={t_naive}, highest precision): loss vectorised {c['loss_vectorised']:.6f} naive "
-              f"{c['loss_naive']:.6f} (rel diff {c['loss_rel_diff']:.1e}); per-horizon max |diff| "
-              f"{c['nll_per_horizon_max_abs_diff']:.1e}; grad rel diff {c['grad_rel_diff']:.1e}; "
-              f"{'PASSED' if c['passed'] else 'FAILED'} ({c['seconds']:.1f} s incl. compiles)", flush=True)  # fmt: skip
-        if not c["passed"]:
-            raise ValueError("naive and vectorised losses disagree; not timing")
+              "preset": _PRESET.value, "batches": batches, "T": t, "naive_T": t_naive, "K": k,
+              "remat": base.remat, "scan_unrolls": unrolls, "num_seeds": num_seeds,
+              "variants": variants, "steps_per_run": _STEPS.value, "steps_per_call": _STEPS_PER_CALL.value,
+              "episodes": _EPISODES.value, "repeats": _REPEATS.value, "warmup": _WARMUP.value,
+              "peak_mib_note": "process peak so far (cumulative over rows), not per row",
+              "rows": [], "speedups": [], "seed_ratios": []}  # fmt: skip
 
-    jobs = []
-    if "vectorised" in _VARIANTS.value:
-        jobs.append(("vectorised", t, make_train_step(preco)))
-        if t_naive < t and "naive" in _VARIANTS.value:
-            jobs.append(("vectorised", t_naive, make_train_step(preco)))
-    if "naive" in _VARIANTS.value:
-        jobs.append(("naive", t_naive, _make_step(naive_loss, optimizer)))
-    for variant, tt, step in jobs:
-        xs, us = jnp.asarray(xs_all[:, :tt]), jnp.asarray(us_all[:, :tt])
-        compile_s, sps, loss = _time(step, fresh_state(), xs, us)
-        row = {"variant": variant, "T": tt, "compile_s": compile_s, "steps_per_s": sps,
-               "sequences_per_s": b * sps, "ms_per_step": 1e3 / sps, "final_loss": loss}  # fmt: skip
-        result["rows"].append(row)
-        bench_common.log(row, flush=True)
-        bench_common.write_json(_OUT.value, result)
+    for b in batches:
+        for u in unrolls:
+            preco = make_preco(dataclasses.replace(base, batch_size=b, scan_unroll=u))
+            xs, us = jnp.asarray(xs_all[:b]), jnp.asarray(us_all[:b])
+            rows = _host_step_rows(preco, host, xs, us, t_naive, normalizer, result) if host else ()
+            chunks = _chunk_rows(preco, chunked, num_seeds, data, normalizer, mesh)
+            for variant, tt, row in itertools.chain(rows, chunks):  # measured as they come
+                row = {"variant": variant, "T": tt, "batch": b, "scan_unroll": u, **row}
+                row["seed_steps_per_s"] = row["steps_per_s"] * row["seeds"]
+                row["sequences_per_s"] = b * row["seed_steps_per_s"]
+                row["ms_per_step"] = 1e3 / row["steps_per_s"]
+                result["rows"].append(row)
+                result["speedups"], result["seed_ratios"] = _ratios(result["rows"])
+                bench_common.log(row)
+                bench_common.write_json(_OUT.value, result)
 
-    rows = {(r["variant"], r["T"]): r for r in result["rows"]}
-    if ("naive", t_naive) in rows and ("vectorised", t_naive) in rows:
-        result["speedup"] = (
-            rows[("vectorised", t_naive)]["steps_per_s"] / rows[("naive", t_naive)]["steps_per_s"]
-        )
-        result["speedup_at_T"] = t_naive
-    bench_common.log(f"\n{dev.device_kind}, preset {_PRESET.value}, B={b}, K={k}")
-    bench_common.log("| variant | T | compile s | ms/step | train steps/s | sequences/s |")
-    bench_common.log("|---|---|---|---|---|---|")
-    for r in result["rows"]:
-        bench_common.log(f"| {r['variant']} | {r['T']} | {r['compile_s']:.1f} | {r['ms_per_step']:.1f} | "
-              f"{r['steps_per_s']:.2f} | {r['sequences_per_s']:.1f} |")  # fmt: skip
-    if "speedup" in result:
-        bench_common.log(f"speedup vectorised / naive at T={t_naive}: {result['speedup']:.2f}x")
+    bad = [r for r in result["rows"] if not math.isfinite(r["final_loss"])]
+    if bad:
+        bench_common.log(f"warning: non-finite final loss in {len(bad)} rows")
+    _log_table(result)
     cli.emit_json(result, _OUT.value)
 
 
