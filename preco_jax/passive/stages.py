@@ -160,11 +160,13 @@ def train_preco(preco, splits, workdir: str, size: PassiveSize, seeds, log: Log,
     ``workdir/preco`` as one program; ``splits``: per seed ``(train, test)``."""
     from preco_jax.training.train import train
 
-    log_every = max(1, size.preco_chunk // 4)
+    # Progress about 3-4 times per checkpoint, at a divisor of it: each host visit ends a
+    # call of the compiled program, and one call length compiles once.
+    chunk = size.preco_chunk
+    log_every = max([d for d in range(1, chunk // 3 + 1) if chunk % d == 0], default=chunk)
     return train(preco, [tr for tr, _ in splits], [te for _, te in splits],
                  os.path.join(workdir, "preco"), size.preco_steps, seeds=seeds,
-                 checkpoint_every=size.preco_chunk, eval_every=size.preco_chunk,
-                 log_every=log_every if size.preco_chunk % log_every == 0 else size.preco_chunk,
+                 checkpoint_every=chunk, eval_every=chunk, log_every=log_every,
                  seed_batching=seed_batching, log=log, deadline=deadline)  # fmt: skip
 
 
