@@ -16,10 +16,9 @@ import pytest
 from preco_jax import budget, data, synthetic
 from preco_jax.config import get_preset
 from preco_jax.model.preco import make_preco
-from preco_jax.training import model_eval
+from preco_jax.training import model_eval, program
 from preco_jax.training import train as train_lib
 from preco_jax.training.checkpoint import CheckpointError
-from preco_jax.training import program
 from preco_jax.training.train import NonFiniteError, TrainingError, next_batch, train
 
 CFG = get_preset("tiny")

@@ -20,6 +20,7 @@ belongs to one size and one seed list (``experiment.json``).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import os
 import time
@@ -361,7 +362,7 @@ def run_stages(size_name: str, workdir: str, seeds: list[int], log: Log = print,
     for s, (train_ds, test_ds) in zip(seeds, splits, strict=True):
         root = _seed_root(workdir, s)
         records[s]["eval_preco"] = per[s].run(
-            "eval_preco", lambda: evaluate_preco(preco, params[s], train_ds, test_ds, root)
+            "eval_preco", functools.partial(evaluate_preco, preco, params[s], train_ds, test_ds, root)
         )
         inputs[s] = probe_inputs(preco, params[s], train_ds)
     for kind in probes_lib.KINDS:
@@ -376,9 +377,11 @@ def run_stages(size_name: str, workdir: str, seeds: list[int], log: Log = print,
         if not per[s].done("evaluate") and probes is None:
             probes = load_probes(inputs, workdir, size, seeds, scan_unroll)
         records[s]["evaluate"] = per[s].run(
-            "evaluate", lambda: evaluate_probes(probes, i, test_ds, root, size, s)
+            "evaluate", functools.partial(evaluate_probes, probes, i, test_ds, root, size, s)
         )
-        records[s]["figures"] = per[s].run("figures", lambda: draw_figures(root, size_name, s))
+        records[s]["figures"] = per[s].run(
+            "figures", functools.partial(draw_figures, root, size_name, s)
+        )
     return records, jrec
 
 
