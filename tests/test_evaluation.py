@@ -231,3 +231,72 @@ def test_verdict_from_summarize_of_a_run_that_keeps_the_shape():
     v = evaluation.headline_verdict(s["open_exact"], len(s["class_names"]))
     assert v["code"] == "supports", v["sentence"]
     assert s["open_exact"]["num_steps"] == 3 * n
+
+
+def test_window_masks_pick_exactly_the_release_and_rest_steps():
+    from preco_jax.collection.policies import PHASES
+    from preco_jax.diagnostics import windows
+
+    assert [PHASES[k] for k in (windows.OPEN, windows.CLOSING, windows.CLOSED,
+                                windows.OPENING)] == ["open", "closing", "closed", "opening"]  # fmt: skip
+    o, c, k, r = 0, 1, 2, 3  # open, closing, closed, opening
+    phase = np.array([
+        # settling from the initial pose (t=0) and the pre-grasp rest (1, 2) do not count;
+        # two cycles, each release then rest.
+        [r, o, o, c, k, k, r, r, o, o, c, k, r, o],
+        # never settles: release until the next closing, no rest step.
+        [o, c, k, r, r, c, k, r, r, r, r, r, r, r],
+        # no grasp at all: neither window.
+        [o, o, o, o, o, o, o, o, o, o, o, o, o, o],
+        # starts closing; a momentary settle (t=4) inside the release counts as rest.
+        [c, k, r, r, o, r, o, o, o, o, o, o, o, o],
+    ])  # fmt: skip
+    m = windows.window_masks(phase)
+    assert set(m) == set(windows.WINDOWS) == {"release", "rest"}
+    assert m["release"].dtype == bool and m["release"].shape == phase.shape
+    release = {0: [6, 7, 12], 1: [3, 4, 7, 8, 9, 10, 11, 12, 13], 2: [], 3: [2, 3, 5]}
+    rest = {0: [8, 9, 13], 1: [], 2: [], 3: [4, *range(6, 14)]}
+    for n in range(4):
+        assert np.flatnonzero(m["release"][n]).tolist() == release[n], n
+        assert np.flatnonzero(m["rest"][n]).tolist() == rest[n], n
+    assert not (m["release"] & m["rest"]).any()
+    np.testing.assert_array_equal(evaluation.open_after_grasp_mask(phase), m["rest"])
+    np.testing.assert_array_equal(windows.first_grasp(phase), [3, 1, 14, 0])
+    with pytest.raises(ValueError, match=r"\[N, T\]"):
+        windows.window_masks(phase[0])
+
+
+def test_summary_and_verdict_per_window():
+    # The memoryless MLP reads the shape from the joints while the hand opens (release), and
+    # loses it at rest; the diagnostic keeps it in both. So the release verdict says the MLP
+    # reads it better, the rest verdict supports the claim.
+    rng = np.random.default_rng(6)
+    n, t = 30, 10
+    phase = np.tile([0, 1, 2, 2, 3, 3, 3, 0, 0, 0], (n, 1))
+    release, rest = np.arange(t) // 4 == 1, np.arange(t) >= 7
+    release[6] = True
+    ce = {"diagnostic": np.full(t, 0.3), "lstm": np.full(t, 0.2),
+          "mlp": np.where(release, 0.05, np.where(rest, 1.1, 0.2)),
+          "randlstm": np.where(rest, 1.0, 0.6)}  # fmt: skip
+    results = {
+        k: {"ce": v * rng.uniform(0.9, 1.1, (n, t)), "correct": rng.random((n, t)) < 0.5,
+            "size_se": rng.random((n, t)), "yaw_se": rng.random((n, t))}
+        for k, v in ce.items()
+    }  # fmt: skip
+    s = evaluation.summarize(results, np.arange(n) % 3, phase, num_boot=100)
+    assert set(s["windows"]) == {"release", "rest"} and s["open_exact"] == s["windows"]["rest"]
+    assert (s["windows"]["release"]["num_steps"], s["windows"]["rest"]["num_steps"]) == (3 * n,) * 2
+    per_ep = (results["mlp"]["ce"][:, 4:7]).mean(1)
+    assert np.isclose(s["windows"]["release"]["median_ce"]["mlp"]["median"], np.median(per_ep))
+    assert s["windows"]["release"]["prob_better"]["mlp"]["p"] == 1.0
+    assert s["windows"]["rest"]["prob_better"]["mlp"]["p"] == 0.0
+    v_rel = evaluation.headline_verdict(s["windows"]["release"], 3, window="release")
+    v_rest = evaluation.headline_verdict(s["windows"]["rest"], 3, window="rest")
+    assert v_rel["code"] == "contradicts" and v_rel["comparisons"]["mlp"] == "baseline_better"
+    assert v_rest["code"] == "supports" and v_rest["window"] == "rest"
+    assert f"{3 * n} release steps" in v_rel["sentence"] and "opening after a grasp" in v_rel["criterion"]
+    assert f"{3 * n} open-hand steps" in v_rest["sentence"]
+    with pytest.raises(ValueError, match="window 'grasp'"):
+        evaluation.headline_verdict(s["windows"]["rest"], 3, window="grasp")
+    with pytest.raises(ValueError, match="window 'grasp'"):
+        evaluation.open_episode_summary(results, phase, 10, window="grasp")

@@ -21,8 +21,10 @@ the verdict and the figures' axis.
 
 Phases index ``preco_jax.collection.policies.PHASES``; ``phase_markers`` gives the centres of the
 runs of the modal phase that are fully ``open`` (solid lines) and fully ``closed`` (dashed).
-``headline_verdict`` says in words whether a run's open-after-grasp steps support the
-paper's claim. Every figure is written as PNG together with a JSON of all plotted numbers.
+The headline is computed per window after the first grasp (``diagnostics.windows``:
+``release``, the hand opening with the fingers still moving, and ``rest``, the hand settled
+open; ``window_summary``), and ``headline_verdict`` says in words whether a run's steps of
+a window support the paper's claim. Every figure is written as PNG together with a JSON of all plotted numbers.
 """
 
 from __future__ import annotations
@@ -34,6 +36,7 @@ from collections.abc import Callable, Mapping, Sequence
 import numpy as np
 
 from preco_jax.collection.policies import PHASES
+from preco_jax.diagnostics.windows import WINDOWS, window_masks
 from preco_jax.io import write_json
 
 COLORS = {"mlp": "#6ccc80", "randlstm": "#e9c040", "lstm": "#d02e33", "diagnostic": "#2115a0"}
@@ -166,8 +169,9 @@ def summarize(
       ``num_episodes``; ``class_names``; ``chance`` (``chance_levels``); ``phase`` (modal phase
       name per t) and ``markers``; ``models[kind]``: ``ce``, ``size_se``, ``yaw_se`` medians
       and ``accuracy`` means per t with 95% bands, ``by_shape[name]`` (keyed by shape name);
-      ``prob_better[baseline]``: P(baseline better) per t with band; ``open_exact``
-      (``open_episode_summary``); ``cdf[str(t)][kind]`` at the marked timesteps.
+      ``prob_better[baseline]``: P(baseline better) per t with band; ``windows[w]``
+      (``window_summary`` of the release and rest windows) and ``open_exact`` (the rest
+      window's, as before the windows); ``cdf[str(t)][kind]`` at the marked timesteps.
     """
     cls, ph = np.asarray(shape_class), np.asarray(phase)
     if cls.ndim != 1 or ph.ndim != 2 or cls.shape[0] != ph.shape[0] or cls.shape[0] == 0:
@@ -216,7 +220,8 @@ def summarize(
                     results[kind]["ce"], results["diagnostic"]["ce"], num_boot, seed
                 )
                 out["prob_better"][kind] = {"p": _py(p), "lo": _py(lo), "hi": _py(hi)}
-    out["open_exact"] = open_episode_summary(results, ph, num_boot, seed)
+    out["windows"] = windows_summary(results, ph, num_boot, seed)
+    out["open_exact"] = out["windows"]["rest"]  # the headline's key before the windows
     cdf_t = sorted(markers["open"][:3] + markers["closed"][:2])
     out["cdf"] = {
         str(t): {
@@ -263,38 +268,42 @@ def open_phase_summary(summary: dict) -> dict:
 
 
 def open_after_grasp_mask(phase: np.ndarray) -> np.ndarray:
-    """``[N, T]`` bool: steps where that episode's own phase is ``open`` after its first
-    non-open step (the exact, per-episode version of the modal-phase headline window)."""
-    p = np.asarray(phase)
-    open_k = PHASES.index("open")
-    not_open = p != open_k
-    first = np.where(not_open.any(1), np.argmax(not_open, 1), p.shape[1])
-    return (p == open_k) & (np.arange(p.shape[1])[None] >= first[:, None])
+    """``[N, T]`` bool: the rest window, steps where that episode's own phase is ``open``
+    after its first grasp (``windows.window_masks(phase)["rest"]``)."""
+    return window_masks(phase)["rest"]
 
 
-def open_episode_summary(
+def window_summary(
     results: Mapping[str, Mapping[str, np.ndarray]],
-    phase: np.ndarray,
+    mask: np.ndarray,
     num_boot: int = 1000,
     seed: int = 0,
 ) -> dict:
-    """Headline from each episode's own open-after-grasp steps (``open_after_grasp_mask``).
+    """Headline statistics over each episode's own steps of one window.
 
     Per model, each test episode's mean CE over its masked steps; reported as the median
     over episodes with a 95% bootstrap band (``median_ce[kind]``: ``median, lo, hi``), and
     for each baseline P(baseline better) over episodes, comparing episode means episode by
     episode, ties counting one half, with a band (``prob_better[kind]``: ``p, lo, hi``) and
-    the fraction of tied episodes (``tie``). Episodes without such a step are left out;
-    ``num_episodes`` counts the ones used, ``num_steps`` their masked steps."""
-    mask = open_after_grasp_mask(phase)
+    the fraction of tied episodes (``tie``). Episodes without a masked step are left out;
+    ``num_episodes`` counts the ones used, ``num_steps`` their masked steps.
+
+    Args:
+      results: ``results[kind]["ce"]``: ``[N, T]`` losses of probe ``kind``.
+      mask: ``[N, T]`` bool, the window's steps (``windows.window_masks``).
+    """
+    mask = np.asarray(mask, bool)
     has = mask.any(1)
     out = {"num_episodes": int(has.sum()), "num_steps": int(mask.sum()), "median_ce": {}}
     if not has.any():
         return out
     m = mask[has].astype(np.float64)
-    per_ep = {
-        k: (np.asarray(r["ce"], np.float64)[has] * m).sum(1) / m.sum(1) for k, r in results.items()
-    }
+    per_ep = {}
+    for k, r in results.items():
+        ce = np.asarray(r["ce"], np.float64)
+        if ce.shape != mask.shape:
+            raise ValueError(f"window_summary: {k} ce is {ce.shape}, mask {mask.shape}")
+        per_ep[k] = (ce[has] * m).sum(1) / m.sum(1)
     for k, v in per_ep.items():
         med, lo, hi = bootstrap_ci(v, np.median, num_boot, 0.95, seed)
         out["median_ce"][k] = {"median": float(med), "lo": float(lo), "hi": float(hi)}
@@ -308,6 +317,31 @@ def open_episode_summary(
                     "tie": float(np.mean(b == d)),
                 }  # fmt: skip
     return out
+
+
+def open_episode_summary(
+    results: Mapping[str, Mapping[str, np.ndarray]],
+    phase: np.ndarray,
+    num_boot: int = 1000,
+    seed: int = 0,
+    window: str = "rest",
+) -> dict:
+    """``window_summary`` over window ``window`` (``windows.WINDOWS``; default the rest
+    window, each episode's own ``open`` steps after its first grasp) of ``phase [N, T]``."""
+    masks = window_masks(phase)
+    if window not in masks:
+        raise ValueError(f"open_episode_summary: window {window!r} is not one of {WINDOWS}")
+    return window_summary(results, masks[window], num_boot, seed)
+
+
+def windows_summary(
+    results: Mapping[str, Mapping[str, np.ndarray]],
+    phase: np.ndarray,
+    num_boot: int = 1000,
+    seed: int = 0,
+) -> dict[str, dict]:
+    """``{window: window_summary}`` for every window of ``windows.window_masks(phase)``."""
+    return {w: window_summary(results, m, num_boot, seed) for w, m in window_masks(phase).items()}
 
 
 # The verdict compares the diagnostic with these; the LSTM is the upper bound, reported only.
@@ -331,8 +365,15 @@ def _fmt_ci(c: tuple[float, float, float]) -> str:
     return f"{c[0]:.3f} [{c[1]:.3f}, {c[2]:.3f}]"
 
 
-def headline_verdict(open_exact: Mapping, num_classes: int = 3) -> dict:
-    """Whether a run's open-after-grasp steps support the paper's Fig. 4 claim, in words.
+# How the verdict names each window's steps: (plural noun, "in the steps where ...").
+_WINDOW_WORDS = {
+    "rest": ("open-hand steps", "the hand is open again after a grasp"),
+    "release": ("release steps", "the hand is opening after a grasp (fingers still moving)"),
+}
+
+
+def headline_verdict(open_exact: Mapping, num_classes: int = 3, window: str = "rest") -> dict:
+    """Whether a run's steps of one window support the paper's Fig. 4 claim, in words.
 
     The claim: once the hand is open again after a grasp (no touch), the diagnostic reading
     the frozen PreCo states still knows the shape, where the memoryless MLP (lower bound)
@@ -343,8 +384,11 @@ def headline_verdict(open_exact: Mapping, num_classes: int = 3) -> dict:
     ``unclear``. The diagnostic is at chance when its CI reaches ``ln C``.
 
     Args:
-      open_exact: ``open_episode_summary``'s dict (``summary["open_exact"]``).
+      open_exact: ``window_summary``'s dict of that window (``summary["windows"][window]``;
+        ``summary["open_exact"]`` for the rest window).
       num_classes: C, the number of balanced shape classes.
+      window: ``rest`` (the claim's own window) or ``release``, where the joint positions
+        still carry some of the shape for a memoryless reader; names the steps in the text.
     Returns:
       ``chance`` (ln C, nats); ``code``: ``supports`` (diagnostic better than both and below
       chance), ``contradicts`` (a baseline better than the diagnostic), ``inconclusive``
@@ -352,22 +396,25 @@ def headline_verdict(open_exact: Mapping, num_classes: int = 3) -> dict:
       when present); ``criterion``: what result would support the paper; ``sentence``:
       whether this run does, with its numbers.
     """
+    if window not in _WINDOW_WORDS:
+        raise ValueError(f"headline_verdict: window {window!r} is not one of {WINDOWS}")
+    steps_noun, where = _WINDOW_WORDS[window]
     chance = chance_levels(num_classes)["ce"]
     c_txt = f"ln {num_classes} = {chance:.3f} nats"
     criterion = (
         f"Chance is {c_txt} (a uniform guess over {num_classes} balanced shapes). The paper's "
-        "claim is supported when, in the steps where the hand is open again after a grasp, "
+        f"claim is supported when, in the steps where {where}, "
         "the diagnostic's median cross-entropy is below chance and below both the MLP's "
         "(memoryless lower bound) and the RandLSTM's, with 95% CIs that do not overlap and "
         f"the 95% band of {P_BETTER} below 0.5; the end-to-end LSTM is the upper bound and may be lower still."
     )
-    out = {"chance": chance, "criterion": criterion, "comparisons": {}}
+    out = {"chance": chance, "criterion": criterion, "comparisons": {}, "window": window}
     n_ep = int(open_exact.get("num_episodes", 0))
     med = open_exact.get("median_ce", {})
     if n_ep == 0 or not med:
         return {**out, "code": "no_open_steps", "diagnostic_at_chance": None,
-                "sentence": "No test episode has an open-hand step after a grasp, so this run "
-                            "cannot test the claim."}  # fmt: skip
+                "sentence": f"No test episode has {steps_noun} after a grasp, so this run "
+                            "cannot test the claim there."}  # fmt: skip
     missing = [k for k in ("diagnostic", *VERDICT_BASELINES) if k not in med]
     if missing:
         raise ValueError(f"headline_verdict: no open-phase CE for {', '.join(missing)}")
@@ -416,7 +463,7 @@ def headline_verdict(open_exact: Mapping, num_classes: int = 3) -> dict:
                 "information in these steps")  # fmt: skip
     sentence = (
         f"This run {VERDICT_WORDS[code]}: {why}. "
-        f"Median over {n_ep} test episodes ({open_exact.get('num_steps', 0)} open-hand steps) "
+        f"Median over {n_ep} test episodes ({open_exact.get('num_steps', 0)} {steps_noun}) "
         f"of each episode's mean CE, nats [95% CI]: diagnostic {_fmt_ci(d)}; "
         + "; ".join(parts)
         + "."
