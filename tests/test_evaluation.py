@@ -294,7 +294,8 @@ def test_summary_and_verdict_per_window():
     v_rest = evaluation.headline_verdict(s["windows"]["rest"], 3, window="rest")
     assert v_rel["code"] == "contradicts" and v_rel["comparisons"]["mlp"] == "baseline_better"
     assert v_rest["code"] == "supports" and v_rest["window"] == "rest"
-    assert f"{3 * n} release steps" in v_rel["sentence"] and "opening after a grasp" in v_rel["criterion"]
+    assert f"{3 * n} release steps" in v_rel["sentence"]
+    assert "opening after a grasp" in v_rel["criterion"]
     assert f"{3 * n} open-hand steps" in v_rest["sentence"]
     with pytest.raises(ValueError, match="window 'grasp'"):
         evaluation.headline_verdict(s["windows"]["rest"], 3, window="grasp")

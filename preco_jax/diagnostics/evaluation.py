@@ -461,8 +461,9 @@ def headline_verdict(open_exact: Mapping, num_classes: int = 3, window: str = "r
     if at_chance:
         why += (f"; the diagnostic is at chance (its CI reaches {c_txt}): it carries no shape "
                 "information in these steps")  # fmt: skip
+    lead = "This run" if window == "rest" else f"In the {window} window, this run"
     sentence = (
-        f"This run {VERDICT_WORDS[code]}: {why}. "
+        f"{lead} {VERDICT_WORDS[code]}: {why}. "
         f"Median over {n_ep} test episodes ({open_exact.get('num_steps', 0)} {steps_noun}) "
         f"of each episode's mean CE, nats [95% CI]: diagnostic {_fmt_ci(d)}; "
         + "; ".join(parts)
