@@ -91,3 +91,86 @@ def test_open_phase_leak_needs_the_phase_label():
         linear.open_phase_leak(ds)
     with pytest.raises(data.DatasetError, match="need at least"):
         linear.open_phase_leak(_grasp_like(n=3))
+
+
+def _planted(n, seed, t=20, f=4, code=1e-2, noise=1e-3, swing=3.0):
+    """Features ``[n, t, f]`` swinging widely (sd ``swing``) except at masked steps 12..17,
+    where the first three carry a one-hot class code of size ``code`` in tiny noise."""
+    rng = np.random.default_rng(seed)
+    cls = np.arange(n) % 3
+    mask = np.zeros((n, t), bool)
+    mask[:, 12:18] = True
+    x = swing * rng.normal(size=(n, t, f))
+    rest = noise * rng.normal(size=(n, t, f))
+    rest[..., :3] += code * np.eye(3)[cls][:, None, :]
+    return np.where(mask[..., None], rest, x), cls, mask
+
+
+def test_masked_probe_recovers_a_tiny_code_that_all_step_standardising_loses():
+    r = linear.masked_probe(*_planted(60, 0), *_planted(30, 1), 3, steps=300)
+    assert (r["dims"], r["train_steps"], r["test_steps"]) == (4, 360, 180)
+    assert r["chance"] == {"ce": pytest.approx(np.log(3)), "accuracy": pytest.approx(1 / 3)}
+    assert r["ce"] < 0.1 and r["accuracy"] > 0.95  # far below chance
+    # Standardised by the all-step spread (sd ~ 3), the code is ~0.003 sd: the probe's
+    # weights cannot grow enough under the same steps and l2, so it stays near chance.
+    assert r["ce_all_std"] > 1.0 > 10 * r["ce"]
+
+
+def test_masked_probe_is_at_chance_on_noise():
+    rng = np.random.default_rng(2)
+    split = [(rng.normal(size=(60, 20, 4)), np.arange(60) % 3, rng.random((60, 20)) < 0.5)
+             for _ in range(2)]  # fmt: skip
+    r = linear.masked_probe(*split[0], *split[1], 3, steps=300)
+    assert r["ce"] == pytest.approx(np.log(3), abs=0.05) and abs(r["accuracy"] - 1 / 3) < 0.08
+
+
+def test_masked_steps_in_batches_match_the_whole_array():
+    x, cls, mask = _planted(10, 3)
+    whole = linear.masked_steps(x, cls, mask, batch=100)
+    parts = linear.masked_steps(lambda a, b: x[a:b], cls, mask, batch=3)
+    for u, v in zip(whole, parts, strict=True):
+        np.testing.assert_allclose(u, v, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(whole.all_mean, x.reshape(-1, 4).mean(0), atol=1e-12)
+    np.testing.assert_allclose(whole.all_std, x.reshape(-1, 4).std(0), rtol=1e-9)
+    np.testing.assert_array_equal(whole.labels, np.repeat(cls, 6))
+    with pytest.raises(ValueError, match="need both"):
+        linear.masked_probe(x, cls, mask, x, cls, np.zeros_like(mask), 3)
+    with pytest.raises(ValueError, match="pass both mean and scale"):
+        linear.fit_logistic(x[mask], np.repeat(cls, 6), 3, mean=np.zeros(4))
+
+
+def test_passive_linear_probe_reads_states_and_sensors_at_rest():
+    import jax
+
+    from preco_jax.config import get_preset
+    from preco_jax.model.preco import make_preco
+
+    cfg = get_preset("tiny")
+    preco = make_preco(cfg)
+    params = preco.init(jax.random.PRNGKey(0))
+    d, a, t = cfg.observation_size, cfg.action_size, 12
+
+    def ds(n, seed):
+        rng = np.random.default_rng(seed)
+        cls = np.arange(n) % 3
+        phase = np.tile([0, 0, 1, 2, 2, 3, 3, 0, 0, 0, 0, 0], (n, 1)).astype(np.int32)
+        obs = rng.normal(size=(n, t, d)).astype(np.float32)
+        obs[:, 7:, :3] += 4.0 * np.eye(3, dtype=np.float32)[cls][:, None]  # a leak at rest
+        return data.Dataset(observations=obs, actions=rng.normal(size=(n, t, a)).astype(np.float32),
+                            contact=np.zeros((n, t), bool),
+                            labels={"shape_class": cls.astype(np.int32), "phase": phase},
+                            sensor_names=tuple(f"s_{i}" for i in range(d)), meta={"format_version": 1})  # fmt: skip
+
+    out = linear.passive_linear_probe(preco, params, ds(24, 0), ds(12, 1), steps=200,
+                                      batch_episodes=5)  # fmt: skip
+    assert out["window"] == "rest" and out["num_classes"] == 3
+    assert (out["train_steps"], out["test_steps"]) == (24 * 5, 12 * 5)
+    f = out["features"]
+    assert set(f) == {"preco_state", "sensors"}
+    assert f["preco_state"]["dims"] == cfg.state_size and f["sensors"]["dims"] == d
+    assert f["sensors"]["ce"] < 0.5 and f["sensors"]["accuracy"] > 0.9
+    assert all(np.isfinite(v[k]) for v in f.values() for k in ("ce", "ce_all_std"))
+    rel = linear.passive_linear_probe(preco, params, ds(24, 0), ds(12, 1), "release", steps=10)
+    assert (rel["train_steps"], rel["test_steps"]) == (24 * 2, 12 * 2)
+    with pytest.raises(ValueError, match="window 'grasp'"):
+        linear.passive_linear_probe(preco, params, ds(6, 0), ds(6, 1), "grasp")

@@ -9,6 +9,13 @@ of ``diagnostics.probes`` answer how much a trained reader gets.
 ``open_phase_leak`` applies it to the passive experiment's premise: while the hand is
 fully open no touch sensor fires, so a memoryless reader of x_t should be near chance
 (ln 3 = 1.10 nats, accuracy 1/3 for three balanced shapes) at open steps after a grasp.
+
+``masked_probe`` fits and scores a probe on masked steps of frozen features ``[N, T, F]``
+only (e.g. the rest window of ``diagnostics.windows``), standardised with the statistics
+of the masked training steps, beside the same probe standardised over all steps; and
+``passive_linear_probe`` applies it to the passive run's PreCo states h^c_t and raw
+sensors x_t. Only ``passive_linear_probe`` needs JAX, and imports it when called, so the
+rest of the module stays numpy.
 """
 
 from __future__ import annotations
@@ -17,7 +24,8 @@ from typing import NamedTuple
 
 import numpy as np
 
-from preco_jax.data import Dataset, DatasetError
+from preco_jax.data import NUM_SHAPE_CLASSES, Dataset, DatasetError
+from preco_jax.diagnostics.windows import WINDOWS, window_masks
 
 
 class LinearProbe(NamedTuple):
@@ -45,12 +53,16 @@ def fit_logistic(
     steps: int = 500,
     l2: float = 1e-3,
     learning_rate: float = 0.5,
+    mean: np.ndarray | None = None,
+    scale: np.ndarray | None = None,
 ) -> LinearProbe:
     """Softmax regression of ``y`` [M] (ints in 0..num_classes-1) on ``x`` [M, D].
 
     ``steps`` full-batch gradient steps on the mean cross-entropy plus ``l2/2 |W|^2`` (the
-    bias is not decayed), from zero weights; deterministic. A constant feature (scale 0)
-    stays at zero after standardisation instead of dividing by zero.
+    bias is not decayed), from zero weights; deterministic. Features are standardised with
+    ``x``'s own mean and std, or with ``mean`` and ``scale`` [D] when given (e.g. the
+    statistics of a larger set than the one fitted). A constant feature (scale 0) stays at
+    zero after standardisation instead of dividing by zero.
     """
     x = np.asarray(x, np.float64)
     y = np.asarray(y)
@@ -60,7 +72,15 @@ def fit_logistic(
         raise ValueError("fit_logistic: no examples to fit")
     if not np.issubdtype(y.dtype, np.integer) or y.min() < 0 or y.max() >= num_classes:
         raise ValueError(f"fit_logistic: y must hold integers in 0..{num_classes - 1}")
-    mean, scale = x.mean(0), x.std(0) + 1e-6
+    if (mean is None) != (scale is None):
+        raise ValueError("fit_logistic: pass both mean and scale, or neither")
+    if mean is None:
+        mean, scale = x.mean(0), x.std(0) + 1e-6
+    else:
+        mean, scale = np.asarray(mean, np.float64), np.asarray(scale, np.float64) + 1e-6
+        if mean.shape != x.shape[1:] or scale.shape != x.shape[1:]:
+            raise ValueError(f"fit_logistic: mean {mean.shape} and scale {scale.shape} must be "
+                             f"[D] = {x.shape[1:]}")  # fmt: skip
     z = (x - mean) / scale
     w, b = np.zeros((x.shape[1], num_classes)), np.zeros(num_classes)
     onehot = np.eye(num_classes)[y]
@@ -134,4 +154,172 @@ def open_phase_leak(
         probe = fit_logistic(x[fit_mask], labels[fit_mask], num_classes, steps, l2)
         ce, acc = evaluate(probe, x[test_mask], labels[test_mask])
         out["groups"][name] = {"dims": len(idx), "test_ce": ce, "test_accuracy": acc}
+    return out
+
+
+# ---------------------------------------------------------------------------- masked steps
+
+
+class MaskedSteps(NamedTuple):
+    """The steps of one split that a probe fits or scores, and that split's all-step spread.
+
+    rows [M, F] the features at the masked steps; labels [M] their episode's class;
+    all_mean, all_std [F]: the features' mean and std over every step of the split.
+    """
+
+    rows: np.ndarray
+    labels: np.ndarray
+    all_mean: np.ndarray
+    all_std: np.ndarray
+
+
+def masked_steps(features, classes: np.ndarray, mask: np.ndarray, batch: int = 256) -> MaskedSteps:
+    """Gathers the masked steps of ``features``, a batch of episodes at a time.
+
+    Args:
+      features: ``[N, T, F]`` array, or a function ``(start, stop) -> [stop - start, T, F]``
+        of episode ranges (so that features computed on the fly, e.g. PreCo states, never
+        sit in memory for all N episodes at once).
+      classes: ``[N]`` class of each episode; mask: ``[N, T]`` bool, the steps to keep.
+    """
+    mask, classes = np.asarray(mask, bool), np.asarray(classes)
+    n = mask.shape[0]
+    if mask.ndim != 2 or classes.shape != (n,):
+        raise ValueError(f"masked_steps: mask {mask.shape} and classes {classes.shape} must be "
+                         "[N, T] and [N]")  # fmt: skip
+    get = features if callable(features) else (lambda a, b: features[a:b])
+    rows, labels, total, total_sq, count = [], [], 0.0, 0.0, 0
+    for a in range(0, n, batch):
+        b = min(a + batch, n)
+        f = np.asarray(get(a, b), np.float64)
+        if f.ndim != 3 or f.shape[:2] != mask[a:b].shape:
+            raise ValueError(f"masked_steps: features of episodes {a}..{b - 1} are {f.shape}, "
+                             f"mask {mask[a:b].shape}")  # fmt: skip
+        rows.append(f[mask[a:b]])
+        labels.append(np.broadcast_to(classes[a:b, None], mask[a:b].shape)[mask[a:b]])
+        flat = f.reshape(-1, f.shape[-1])
+        total, total_sq, count = total + flat.sum(0), total_sq + (flat**2).sum(0), count + len(flat)
+    mean = total / count
+    std = np.sqrt(np.maximum(total_sq / count - mean**2, 0.0))
+    return MaskedSteps(np.concatenate(rows), np.concatenate(labels), mean, std)
+
+
+def masked_probe_from_steps(
+    train: MaskedSteps,
+    test: MaskedSteps,
+    num_classes: int,
+    steps: int = 500,
+    l2: float = 1e-3,
+    max_rows: int = 50_000,
+    seed: int = 0,
+) -> dict:
+    """``masked_probe`` from gathered steps (``masked_steps``) of the two splits."""
+    if len(train.rows) == 0 or len(test.rows) == 0:
+        raise ValueError(f"masked probe: {len(train.rows)} training and {len(test.rows)} test "
+                         "steps in the mask; need both")  # fmt: skip
+    x, y = train.rows, np.asarray(train.labels, np.int64)
+    if len(x) > max_rows:  # full-batch descent costs M x F per step: fit a fixed subsample
+        keep = np.sort(np.random.default_rng(seed).choice(len(x), max_rows, replace=False))
+        x, y = x[keep], y[keep]
+    y_test = np.asarray(test.labels, np.int64)
+    ce, acc = evaluate(fit_logistic(x, y, num_classes, steps, l2), test.rows, y_test)
+    all_probe = fit_logistic(x, y, num_classes, steps, l2, mean=train.all_mean, scale=train.all_std)
+    ce_all, acc_all = evaluate(all_probe, test.rows, y_test)
+    return {"dims": int(x.shape[1]), "train_steps": int(len(train.rows)),
+            "fit_steps": int(len(x)), "test_steps": int(len(test.rows)),
+            "ce": ce, "accuracy": acc, "ce_all_std": ce_all, "accuracy_all_std": acc_all,
+            "chance": {"ce": float(np.log(num_classes)), "accuracy": 1.0 / num_classes}}  # fmt: skip
+
+
+def masked_probe(
+    train_features: np.ndarray,
+    train_classes: np.ndarray,
+    train_mask: np.ndarray,
+    test_features: np.ndarray,
+    test_classes: np.ndarray,
+    test_mask: np.ndarray,
+    num_classes: int,
+    steps: int = 500,
+    l2: float = 1e-3,
+    max_rows: int = 50_000,
+) -> dict:
+    """A linear probe of the episode class fitted and scored on masked steps only.
+
+    Multinomial logistic regression (``fit_logistic``) on the training split's masked
+    steps, its features standardised with the mean and std of those steps only, so that a
+    code with little variance there (a memory of the grasp at rest, while the features
+    swing widely elsewhere) is not lost to the spread of other steps. For contrast, the
+    same probe with the mean and std of all training steps (``*_all_std``). At most
+    ``max_rows`` training steps (a fixed random subset) are fitted.
+
+    Args:
+      train_features, test_features: ``[N, T, F]`` frozen features of each split.
+      train_classes, test_classes: ``[N]`` class of each episode, in 0..num_classes-1.
+      train_mask, test_mask: ``[N, T]`` bool, the steps to fit and to score (e.g. the rest
+        window of ``windows.window_masks``).
+    Returns:
+      ``ce`` (nats) and ``accuracy`` on the test split's masked steps; ``ce_all_std``,
+      ``accuracy_all_std`` of the all-step-standardised probe; ``chance`` (``ce`` ln C and
+      ``accuracy`` 1/C); ``dims`` F; ``train_steps``, ``fit_steps``, ``test_steps``.
+    """
+    train = masked_steps(train_features, train_classes, train_mask)
+    test = masked_steps(test_features, test_classes, test_mask)
+    return masked_probe_from_steps(train, test, num_classes, steps, l2, max_rows)
+
+
+def passive_linear_probe(
+    preco,
+    preco_params,
+    train_ds: Dataset,
+    test_ds: Dataset,
+    window: str = "rest",
+    steps: int = 500,
+    l2: float = 1e-3,
+    batch_episodes: int = 256,
+    max_rows: int = 50_000,
+) -> dict:
+    """``masked_probe`` of the shape class at the steps of ``window`` (``windows.WINDOWS``)
+    from the frozen PreCo corrector states h^c_t (``preco.filter``) and, as the memoryless
+    comparison, from the raw sensors x_t.
+
+    Args:
+      preco: the ``PreCo`` of the run; preco_params: its trained params.
+      train_ds, test_ds: the seed's splits, with ``shape_class`` [N] and ``phase`` [N, T].
+      batch_episodes: episodes filtered per call (memory, not results).
+    Returns:
+      JSON-able: ``window``; ``num_classes``; ``chance``; ``train_steps``, ``test_steps``;
+      ``features[name]`` for ``preco_state`` and ``sensors``: ``masked_probe``'s ``dims``,
+      ``ce``, ``accuracy``, ``ce_all_std``, ``accuracy_all_std``.
+    """
+    import jax
+    import jax.numpy as jnp
+
+    if window not in WINDOWS:
+        raise ValueError(f"passive_linear_probe: window {window!r} is not one of {WINDOWS}")
+    for ds in (train_ds, test_ds):
+        if "phase" not in ds.labels:
+            raise DatasetError("dataset has no 'phase' label: collect it with --policy=grasp")
+    num_classes = NUM_SHAPE_CLASSES
+    filt = jax.jit(jax.vmap(preco.filter, in_axes=(None, 0, 0)))
+
+    def states(ds):
+        def get(a, b):
+            h_c, _ = filt(preco_params, jnp.asarray(ds.observations[a:b]),
+                          jnp.asarray(ds.actions[a:b]))  # fmt: skip
+            return np.asarray(h_c)
+
+        return get
+
+    out = {"window": window, "num_classes": num_classes,
+           "chance": {"ce": float(np.log(num_classes)), "accuracy": 1.0 / num_classes},
+           "features": {}}  # fmt: skip
+    feats = {"preco_state": states, "sensors": lambda ds: ds.observations}
+    for name, feat in feats.items():
+        split = [masked_steps(feat(ds), ds.labels["shape_class"],
+                              window_masks(ds.labels["phase"])[window], batch_episodes)
+                 for ds in (train_ds, test_ds)]  # fmt: skip
+        r = masked_probe_from_steps(*split, num_classes, steps, l2, max_rows)
+        out["train_steps"], out["test_steps"] = r["train_steps"], r["test_steps"]
+        out["features"][name] = {k: r[k] for k in ("dims", "ce", "accuracy", "ce_all_std",
+                                                    "accuracy_all_std")}  # fmt: skip
     return out
