@@ -5,6 +5,7 @@ The seeds' models train as one program (``training/train.py``, ``diagnostics/pro
   seed_<s>/      collect      scripted grasps on the C MuJoCo hand           -> data.npz
   (all seeds)    train_preco  the PreCo models, overshooting loss            -> preco/
   seed_<s>/      eval_preco   test NLL against persistence, by sensor kind   -> preco_eval/
+  seed_<s>/      linear_probe logistic regression at rest, PreCo states vs sensors (record)
   (all seeds)    probe_<kind> the diagnostic, MLP, LSTM, RandLSTM baselines  -> probes/<kind>/
   seed_<s>/      evaluate     per-timestep losses on the test split, stats   -> eval/
   seed_<s>/      figures      Fig. 4 and accuracy figures          -> fig4.png, accuracy.png
@@ -30,6 +31,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from preco_jax import budget, data, io
+from preco_jax.diagnostics import linear
 from preco_jax.diagnostics import probes as probes_lib
 from preco_jax.passive.sizes import PassiveSize, get_size
 
@@ -314,7 +316,7 @@ def draw_figures(root: str, size_name: str, seed: int) -> dict:
 # ---------------------------------------------------------------------------- one seed, all seeds
 
 JOINT_STAGES = ("train_preco", *(f"probe_{k}" for k in probes_lib.KINDS))
-SEED_STAGES = ("eval_preco", "evaluate", "figures")  # after collect
+SEED_STAGES = ("eval_preco", "linear_probe", "evaluate", "figures")  # after collect
 
 
 def _seed_root(workdir: str, seed: int) -> str:
@@ -363,6 +365,10 @@ def run_stages(size_name: str, workdir: str, seeds: list[int], log: Log = print,
         root = _seed_root(workdir, s)
         records[s]["eval_preco"] = per[s].run(
             "eval_preco", functools.partial(evaluate_preco, preco, params[s], train_ds, test_ds, root)
+        )
+        records[s]["linear_probe"] = per[s].run(
+            "linear_probe", functools.partial(linear.passive_linear_probe, preco, params[s],
+                                              train_ds, test_ds)  # fmt: skip
         )
         inputs[s] = probe_inputs(preco, params[s], train_ds)
     for kind in probes_lib.KINDS:
