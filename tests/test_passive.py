@@ -47,7 +47,7 @@ def test_smoke_pipeline_writes_every_artefact(smoke_dir):
     assert "seed_0/fig4.png" in report and "Stage wall times" in report
     assert "ln 3 = 1.099" in report and "**Verdict**: seed 0:" in report
     assert m["per_seed"]["0"]["verdict"]["sentence"] in report
-    assert "Linear probe at rest" in report  # the linear_probe stage's record is rendered
+    assert "## Linear probe at rest\n\nNot fitted: seed 0: " in report  # smoke episodes never rest
 
 
 def test_the_binary_reruns_a_finished_run_skipping_every_stage(smoke_dir):

@@ -146,9 +146,11 @@ def _headline(seeds, sums) -> list[str]:
 
 def _linear_probe(seeds, records) -> list[str]:
     """The table of ``linear.passive_linear_probe`` records, when the run has them."""
-    have = [s for s in seeds if "linear_probe" in records.get(s, {})]
+    recs = {s: records.get(s, {}).get("linear_probe") for s in seeds}
+    have = [s for s in seeds if recs[s] and "features" in recs[s]]
+    skipped = [f"seed {s}: {recs[s]['skipped']}" for s in seeds if recs[s] and "skipped" in recs[s]]
     if not have:
-        return []
+        return ["## Linear probe at rest", "", "Not fitted: " + "; ".join(skipped), ""] if skipped else []
     first = records[have[0]]["linear_probe"]
     lines = ["## Linear probe at rest", "",
              "Multinomial logistic regression of the shape on single steps of the rest window "
@@ -166,6 +168,8 @@ def _linear_probe(seeds, records) -> list[str]:
             lines.append(f"| {s} | {name} | {f['dims']} | {r['train_steps']} | {r['test_steps']} | "
                          f"{fmt(f['ce'])} | {fmt(f['accuracy'])} | {fmt(f.get('ce_all_std'))} | "
                          f"{fmt(f.get('accuracy_all_std'))} |")  # fmt: skip
+    if skipped:
+        lines += ["", "Not fitted: " + "; ".join(skipped)]
     if len(have) > 1:
         lines += ["", "Across seeds, mean +- sd [min, max]:", ""]
         for name in first["features"]:

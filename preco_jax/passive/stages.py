@@ -205,6 +205,17 @@ def evaluate_preco(preco, params, train_ds, test_ds, root: str) -> dict:
             "one_step_by_group": r["one_step_by_group"]}  # fmt: skip
 
 
+def linear_probe(preco, params, train_ds, test_ds) -> dict:
+    """``linear.passive_linear_probe`` at rest, or why it was not fitted (episodes too short
+    to reach rest after a grasp, as at the smoke size)."""
+    from preco_jax.diagnostics.windows import window_masks
+
+    steps = [int(window_masks(np.asarray(d.labels["phase"]))["rest"].sum()) for d in (train_ds, test_ds)]
+    if min(steps) == 0:
+        return {"skipped": f"{steps[0]} training and {steps[1]} test steps at rest after a grasp"}
+    return linear.passive_linear_probe(preco, params, train_ds, test_ds)
+
+
 # ---------------------------------------------------------------------------- probes
 
 
@@ -367,8 +378,7 @@ def run_stages(size_name: str, workdir: str, seeds: list[int], log: Log = print,
             "eval_preco", functools.partial(evaluate_preco, preco, params[s], train_ds, test_ds, root)
         )
         records[s]["linear_probe"] = per[s].run(
-            "linear_probe", functools.partial(linear.passive_linear_probe, preco, params[s],
-                                              train_ds, test_ds)  # fmt: skip
+            "linear_probe", functools.partial(linear_probe, preco, params[s], train_ds, test_ds)
         )
         inputs[s] = probe_inputs(preco, params[s], train_ds)
     for kind in probes_lib.KINDS:
