@@ -15,9 +15,12 @@ os.environ.setdefault("JAX_PLATFORMS", "cpu")
 os.environ.setdefault("MUJOCO_GL", "egl")
 _xla_flags = os.environ.get("XLA_FLAGS", "")
 if "xla_force_host_platform_device_count" not in _xla_flags:
-    os.environ["XLA_FLAGS"] = (
-        f"{_xla_flags} --xla_force_host_platform_device_count={N_DEVICES}".strip()
-    )
+    _xla_flags = f"{_xla_flags} --xla_force_host_platform_device_count={N_DEVICES}".strip()
+# Compiling dominates the suite's time; XLA's backend optimisations halve it and matter for
+# no property tested here (the tests compare runs of one process, or with tolerances).
+if "xla_backend_optimization_level" not in _xla_flags:
+    _xla_flags += " --xla_backend_optimization_level=0"
+os.environ["XLA_FLAGS"] = _xla_flags
 
 import pytest  # noqa: E402
 

@@ -10,10 +10,8 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 def _run(*args: str) -> subprocess.CompletedProcess:
-    # XLA's CPU backend at optimisation level 0 compiles the three programs about twice as
-    # fast; the test checks the rows, not the speed.
-    xla_flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_backend_optimization_level=0".strip()
-    env = {**os.environ, "JAX_PLATFORMS": "cpu", "XLA_FLAGS": xla_flags,
+    # conftest.py's XLA_FLAGS (backend optimisation level 0) are inherited.
+    env = {**os.environ, "JAX_PLATFORMS": "cpu",
            "PYTHONPATH": os.pathsep.join(filter(None, (ROOT, os.environ.get("PYTHONPATH"))))}  # fmt: skip
     return subprocess.run([sys.executable, "-m", "experiments.bench_train", *args], cwd=ROOT,
                           env=env, text=True, capture_output=True, timeout=300)  # fmt: skip
