@@ -67,11 +67,6 @@ class TrainData(NamedTuple):
     actions: jax.Array
     num_episodes: jax.Array  # int32 [S]
 
-    @property
-    def shared(self) -> bool:
-        """One dataset for every seed (no seed axis)."""
-        return self.observations.ndim == 3
-
 
 def make_optimizer(config: PreCoConfig) -> optax.GradientTransformation:
     """Adam at ``adam_learning_rate``, after a global-norm clip if ``grad_clip_norm``."""

@@ -171,8 +171,8 @@ def _joined(values) -> str:
 
 
 def _first_nonfinite(out: dict[str, np.ndarray], first_step: int, seeds: Sequence[int]):
-    """``(message, None)`` for the first step and seed whose loss or gradient norm is not
-    finite in a call's metrics, or None."""
+    """What is wrong at the first step and seed of a call whose loss or gradient norm is
+    not finite, or None when all are finite."""
     loss, gnorm = out["loss"], out["grad_norm"]
     bad = ~(np.isfinite(loss) & np.isfinite(gnorm))
     if not bad.any():
