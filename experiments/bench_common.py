@@ -29,6 +29,19 @@ def preset(name: str, **overrides):
         raise cli.UsageError(str(e)) from None
 
 
+def positive_ints(values: list[str], name: str) -> list[int]:
+    """A list flag's entries as ints >= 1; a usage error naming ``--name`` otherwise."""
+    from experiments import cli
+
+    try:
+        out = [int(v) for v in values]
+    except ValueError:
+        raise cli.UsageError(f"--{name}={','.join(values)}: expected integers") from None
+    if not out or min(out) < 1:
+        raise cli.UsageError(f"--{name}={','.join(values)}: expected integers >= 1")
+    return out
+
+
 def write_json(path: str | None, obj) -> None:
     """Rewrites ``path`` (if given) atomically after every row."""
     if path:

@@ -36,20 +36,10 @@ _OUT = flags.DEFINE_string("out", None, "Write the table as JSON here.")
 _CLASSES = {"all": (0, 1, 2), "box": (0,), "cylinder": (1,), "ellipsoid": (2,)}
 
 
-def _sizes(values: list[str], name: str) -> list[int]:
-    try:
-        sizes = [int(v) for v in values]
-    except ValueError:
-        raise cli.UsageError(f"--{name} must be comma-separated integers, got {values}") from None
-    if not sizes or min(sizes) < 1:
-        raise cli.UsageError(f"--{name} must be positive integers, got {values}")
-    return sizes
-
-
 def main(argv):
     del argv
-    batches = _sizes(_BATCHES.value, "batches")
-    single_batches = _sizes(_SINGLE_SHAPE_BATCHES.value, "single_shape_batches")
+    batches = bench_common.positive_ints(_BATCHES.value, "batches")
+    single_batches = bench_common.positive_ints(_SINGLE_SHAPE_BATCHES.value, "single_shape_batches")
     unknown = [s for s in _SHAPE_SETS.value if s not in _CLASSES]
     if unknown:
         raise cli.UsageError(f"--shape_sets: unknown {unknown}; choose from {', '.join(_CLASSES)}")

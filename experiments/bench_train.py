@@ -105,17 +105,6 @@ _SEED = flags.DEFINE_integer("seed", 0, "Seed of weights and data (seeds seed..s
 _OUT = flags.DEFINE_string("out", None, "Write the results as JSON here.")
 
 
-def _ints(values, name: str) -> list[int]:
-    """A list flag's entries as ints >= 1; a ``UsageError`` naming ``--name`` otherwise."""
-    try:
-        out = [int(v) for v in values]
-    except ValueError:
-        raise cli.UsageError(f"--{name}={','.join(values)}: expected integers") from None
-    if not out or min(out) < 1:
-        raise cli.UsageError(f"--{name}={','.join(values)}: expected integers >= 1")
-    return out
-
-
 def _make_step(loss_fn, optimizer):
     """The same step as ``preco_jax.training.program.make_train_step``, around another loss."""
     import jax
@@ -308,14 +297,14 @@ def main(argv):
     unknown = sorted(set(variants) - set(VARIANTS))
     if unknown or not variants:
         raise cli.UsageError(f"--variants: unknown {unknown}; choose from {', '.join(VARIANTS)}")
-    batches, num_seeds = _ints(_BATCHES.value, "batches"), _ints(_NUM_SEEDS.value, "num_seeds")
+    batches, num_seeds = bench_common.positive_ints(_BATCHES.value, "batches"), bench_common.positive_ints(_NUM_SEEDS.value, "num_seeds")
     overrides = {}
     if _K.value is not None:
         overrides["num_overshoot_steps"] = _K.value
     if _REMAT.value is not None:
         overrides["remat"] = _REMAT.value
     base = bench_common.preset(_PRESET.value, **overrides)
-    unrolls = [base.scan_unroll] if _UNROLL.value is None else _ints(_UNROLL.value, "scan_unroll")
+    unrolls = [base.scan_unroll] if _UNROLL.value is None else bench_common.positive_ints(_UNROLL.value, "scan_unroll")
     chunked = [v for v in variants if v in _SEED_BATCHING]
     host = [v for v in variants if v not in _SEED_BATCHING]
     if chunked and _EPISODES.value < max(batches):
