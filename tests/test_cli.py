@@ -26,16 +26,18 @@ from preco_jax import data
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 BINARIES = ("collect", "grasp_quality", "open_phase_leak", "train_preco", "plan", "passive",
             "compare_backends", "bench_env", "bench_train", "bench_planner", "bench_scaling",
-            "collect_shadow", "import_logs", "shadow")  # fmt: skip
+            "collect_shadow", "import_logs", "shadow", "active", "bench_active")  # fmt: skip
 BAD_FILES = ("missing", "text", "npy")
 _PARALLEL = 6  # subprocesses at a time: start-up is CPU-bound, and each holds ~200 MB
 _TIMEOUT_S = 240
 
 
-FILE_BINARIES = ("collect", "grasp_quality", "open_phase_leak", "train_preco", "plan", "passive")
+FILE_BINARIES = ("collect", "grasp_quality", "open_phase_leak", "train_preco", "plan", "passive",
+                 "active")  # fmt: skip
 # What the error line must name: the bad file, or the workdir holding it.
 _NAMED = {"collect": "merged.proc0of2.npz", "grasp_quality": "bad.npz", "open_phase_leak": "bad.npz",
-          "train_preco": "bad.npz", "plan": "plan_workdir", "passive": "workdir"}  # fmt: skip
+          "train_preco": "bad.npz", "plan": "plan_workdir", "passive": "workdir",
+          "active": "workdir"}  # fmt: skip
 
 
 def _write_bad_files(tmp) -> None:
@@ -77,6 +79,12 @@ def _bad_file_args(binary: str, kind: str, tmp) -> list[str]:
             return [f"--workdir={d / 'a_file' / 'workdir'}"]
         _copy(bad_json, d / "passive_workdir" / "experiment.json")
         return [f"--workdir={d / 'passive_workdir'}"]
+    if binary == "active":  # a run's run.json, read before anything is collected
+        if kind == "missing":
+            (d / "b_file").write_text("")
+            return [f"--workdir={d / 'b_file' / 'workdir'}", "--size=smoke"]
+        _copy(bad_json, d / "active_workdir" / "indnoise" / "seed_0" / "run.json")
+        return [f"--workdir={d / 'active_workdir'}", "--size=smoke"]
     raise KeyError(binary)
 
 
@@ -105,6 +113,8 @@ def _cases(tmp) -> dict[str, list[str]]:
     cases["train_preco-seeds"] = ["train_preco", f"--workdir={tmp / 'seeds'}", "--synthetic",
                                   "--seeds=1,1"]  # fmt: skip
     cases["passive-seeds"] = ["passive", f"--workdir={tmp / 'pseeds'}", "--seeds=0,x"]
+    cases["active-seeds"] = ["active", f"--workdir={tmp / 'aseeds'}", "--seeds=0,x"]
+    cases["active-strategy"] = ["active", f"--workdir={tmp / 'astrat'}", "--strategy=axent,greedy"]
     cases["grasp_quality-json"] = ["grasp_quality", f"--data={good}"]
     cases["open_phase_leak-json"] = ["open_phase_leak", f"--data={good}", "--steps=20"]
     return cases
@@ -157,12 +167,19 @@ def test_bad_input_gives_one_error_line_and_a_failure_status(results, case):
         assert "allow_pickle" not in lines[0], lines[0]  # no advice to run untrusted code
 
 
-@pytest.mark.parametrize("case", ["train_preco-seeds", "passive-seeds"])
+@pytest.mark.parametrize("case", ["train_preco-seeds", "passive-seeds", "active-seeds"])
 def test_a_bad_seed_list_is_a_usage_error(results, case):
     r = results[case]
     lines = r.stderr.strip().splitlines()
     assert r.returncode == 2 and len(lines) == 1, (r.returncode, r.stderr[-2000:])
     assert lines[0].startswith("error: --seeds must be"), lines[0]
+
+
+def test_an_unknown_strategy_is_a_usage_error(results):
+    r = results["active-strategy"]
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode == 2 and len(lines) == 1, (r.returncode, r.stderr[-2000:])
+    assert "greedy" in lines[0] and "axent" in lines[0], lines[0]
 
 
 def test_grasp_quality_prints_clean_json_keyed_by_shape_name(results):

@@ -1,0 +1,61 @@
+"""Active collection and the comparison of collection strategies (paper Sections 5.2, 6.3).
+
+    python -m experiments.active --size=small --workdir=runs/active_small
+    python -m experiments.active --size=paper --strategy=axent --seeds=0,1,2 \
+        --workdir=runs/active_paper --time_budget_s=3600
+
+For each strategy and seed, actors collect episodes (IndNoise, CorNoise, or MPC on the
+current model for max entropy, AxEnt, or max fingertip pressure, AxTask) and a learner
+trains a PreCo from the shared buffer, in ``WORKDIR/<strategy>/seed_<s>/``
+(``preco_jax/active/run.py`` says what each holds). Every strategy of a size spends the
+same environment steps and learner steps. Then, unless ``--nocompare``, every finished
+run in WORKDIR is evaluated by MPC on fingertip pressure on the same held-out targets
+(``experiments/compare_strategies.py``). Rerunning the same command skips finished runs and
+resumes an interrupted one. Exit status 0 when finished, 75 when ``--time_budget_s`` was
+reached (rerun to continue), 2 for bad flags, 1 for other failures.
+"""
+
+from __future__ import annotations
+
+from absl import flags
+
+from experiments import cli
+
+STRATEGIES = ("indnoise", "cornoise", "axent", "axtask")
+SIZES = ("smoke", "small", "paper")
+
+_SIZE = flags.DEFINE_enum("size", "small", list(SIZES), "experiment size (preco_jax/active/sizes.py)")
+_WORKDIR = flags.DEFINE_string("workdir", None, "output directory (created; resumed if present)")
+_STRATEGY = flags.DEFINE_list("strategy", list(STRATEGIES), "strategies to run, in order")
+_SEEDS = flags.DEFINE_string("seeds", "0", "comma-separated seeds, e.g. 0,1,2")
+_COMPARE = flags.DEFINE_bool("compare", True, "evaluate every finished run in --workdir at the end")
+_BUDGET = flags.DEFINE_float(
+    "time_budget_s", 0.0, "stop after the iteration that crosses this many seconds (0: no "
+    "limit); exit status 75, rerun to continue", lower_bound=0.0,
+)  # fmt: skip
+
+
+def main(argv) -> None:
+    del argv
+    workdir = cli.require(_WORKDIR.value, "workdir")
+    bad = [s for s in _STRATEGY.value if s not in STRATEGIES]
+    if bad or not _STRATEGY.value:
+        raise cli.UsageError(f"--strategy: unknown {', '.join(bad) or '(none given)'}; "
+                             f"choose from {', '.join(STRATEGIES)}")  # fmt: skip
+    from preco_jax import budget
+    from preco_jax.active import experiment
+    from preco_jax.passive.stages import parse_seeds
+
+    try:
+        seeds = parse_seeds(_SEEDS.value)
+    except ValueError as e:
+        raise cli.UsageError(str(e)) from None
+    log = lambda m: print(m, flush=True)  # noqa: E731
+    deadline = budget.Deadline.after(_BUDGET.value)
+    experiment.run_all(_SIZE.value, workdir, tuple(_STRATEGY.value), seeds, log, deadline)
+    if _COMPARE.value:
+        experiment.compare(_SIZE.value, workdir, log)
+
+
+if __name__ == "__main__":
+    cli.run(main)

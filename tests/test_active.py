@@ -1,0 +1,277 @@
+"""Active collection (paper Section 5.2): the buffer, the actors' use of the learner's
+params, equal budgets, resume and NaN handling of a whole run, and the AxEnt objective.
+
+The run tests share one compiled ``axent`` iteration of the ``smoke`` size (one target
+class; the MJX closed loop compiles in about a minute on the 2-core CPU).
+"""
+
+import dataclasses
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from preco_jax import budget, sharding
+from preco_jax.active import buffer as buffer_lib
+from preco_jax.active import run as run_lib
+from preco_jax.active import sizes
+
+# --- buffer -----------------------------------------------------------------------------
+
+
+def _buf(b=2, e=1, t=6, capacity=6, batch=64, window=6):
+    cfg = buffer_lib.BufferConfig(num_actors=b, episodes_per_add=e, episode_length=t,
+                                  capacity=capacity, batch_size=batch, window=window,
+                                  observation_size=2, action_size=1)  # fmt: skip
+    return buffer_lib.make_buffer(cfg)
+
+
+def _episodes(first_id, b, e, t):
+    """Episode ids ``first_id..`` coded in every observation (channel 0: id, 1: time)."""
+    ids = first_id + np.arange(b * e).reshape(b, e)
+    obs = np.stack(np.broadcast_arrays(ids[..., None], np.arange(t)[None, None]), -1)
+    return buffer_lib.Episodes(jnp.asarray(obs, jnp.float32), jnp.asarray(ids[..., None, None] + 0.5 + np.zeros((b, e, t, 1)), jnp.float32))
+
+
+def _written_ids(buf, state, rng, draws):
+    """Sampled windows' episode ids; asserts each window is one episode, in time order."""
+    xs, us = jax.jit(buf.sample)(state, rng)
+    xs, us = np.asarray(xs), np.asarray(us)
+    ids = xs[:, 0, 0]
+    assert np.all(xs[..., 0] == ids[:, None]), "a window mixes episodes"
+    assert np.all(np.diff(xs[..., 1], axis=1) == 1), "a window is not consecutive steps"
+    assert np.all(us[..., 0] == ids[:, None] + 0.5), "actions do not belong to the episode"
+    return ids
+
+
+def test_buffer_returns_only_written_episodes_uniformly():
+    b, t = 2, 6
+    buf = _buf(b=b, t=t, capacity=8, batch=4000)
+    state = buf.init()
+    assert not bool(buf.can_sample(state))
+    state = buf.add(state, _episodes(1, b, 1, t))  # ids 1, 2
+    state = buf.add(state, _episodes(3, b, 1, t))  # ids 3, 4
+    assert int(buf.size(state)) == 4
+    ids = _written_ids(buf, state, jax.random.PRNGKey(0), 4000)
+    assert set(ids.tolist()) == {1, 2, 3, 4}, "a draw reached an unwritten slot (id 0)"
+    counts = np.bincount(ids.astype(int), minlength=5)[1:]
+    # Multinomial(4000, 1/4): sd of a count is sqrt(4000 * 1/4 * 3/4) = 27.4; 4.5 sd.
+    assert np.all(np.abs(counts - 1000) < 4.5 * 27.4), counts
+
+
+def test_buffer_ring_overwrites_the_oldest_and_stays_uniform():
+    b, t = 2, 6
+    buf = _buf(b=b, t=t, capacity=6, batch=6000)
+    state = buf.init()
+    for k in range(5):  # ids 1..10; capacity 6 keeps the last three adds: 5..10
+        state = buf.add(state, _episodes(1 + 2 * k, b, 1, t))
+    assert int(buf.size(state)) == 6
+    ids = _written_ids(buf, state, jax.random.PRNGKey(1), 6000)
+    assert set(ids.tolist()) == set(range(5, 11))
+    counts = np.bincount(ids.astype(int), minlength=11)[5:]
+    sd = np.sqrt(6000 * (1 / 6) * (5 / 6))
+    assert np.all(np.abs(counts - 1000) < 4.5 * sd), counts
+
+
+def test_buffer_windows_start_uniformly_inside_the_episode():
+    t, win = 8, 3
+    buf = _buf(b=1, t=t, capacity=2, batch=6000, window=win)
+    state = buf.add(buf.init(), _episodes(1, 1, 1, t))
+    xs, _ = jax.jit(buf.sample)(state, jax.random.PRNGKey(2))
+    starts = np.asarray(xs)[:, 0, 1].astype(int)
+    counts = np.bincount(starts, minlength=t)
+    assert counts[t - win + 1 :].sum() == 0, "a window runs past the episode's end"
+    n = t - win + 1
+    assert np.all(np.abs(counts[:n] - 6000 / n) < 4.5 * np.sqrt(6000 * (1 / n) * (1 - 1 / n)))
+
+
+def test_buffer_refuses_bad_settings():
+    with pytest.raises(ValueError, match="capacity"):
+        _buf(b=2, capacity=5)
+    with pytest.raises(ValueError, match="window"):
+        _buf(t=6, window=7)
+
+
+# --- budgets ----------------------------------------------------------------------------
+
+
+def test_every_strategy_of_a_size_spends_the_same_budget():
+    size = sizes.get_size("small")
+    infos = [run_lib.run_info(size.active_config(s), 0) for s in ("indnoise", "cornoise", "axent", "axtask")]
+    assert len({i["env_step_budget"] for i in infos}) == 1
+    assert all(run_lib.identity(i) == run_lib.identity(infos[0]) for i in infos)
+    c = size.active_config("axent")
+    assert c.env_step_budget == (1 + c.num_iterations) * c.actors.num_actors * c.actors.episode_length
+    longer = dataclasses.replace(size, num_iterations=size.num_iterations + 1).active_config("axent")
+    assert run_lib.identity(run_lib.run_info(longer, 0)) != run_lib.identity(infos[0])
+
+
+# --- whole runs (one compiled smoke iteration) ------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def smoke():
+    return sizes.get_size("smoke").active_config("axent")
+
+
+@pytest.fixture(scope="module")
+def full_run(smoke, one_device, tmp_path_factory):
+    wd = str(tmp_path_factory.mktemp("active") / "full")
+    rec = run_lib.train(smoke, 0, wd, devices=one_device, log=lambda m: None)
+    return wd, rec
+
+
+def _final_state(config, wd, one_device):
+    from preco_jax.active.loop import make_program
+    from preco_jax.training.checkpoint import make_checkpointer
+
+    prog = make_program(config.make_env(), config, sharding.data_mesh(one_device))
+    ckpt = make_checkpointer(os.path.join(wd, "checkpoints"))
+    try:
+        state, meta = ckpt.restore_latest(prog.template())
+    finally:
+        ckpt.close()
+    return state, meta
+
+
+def test_run_spends_its_budget_and_fills_the_buffer(smoke, full_run, one_device):
+    wd, rec = full_run
+    state, meta = _final_state(smoke, wd, one_device)
+    assert meta["step"] == smoke.num_iterations
+    assert rec["env_steps"] == smoke.env_step_budget == int(state.env_steps)
+    assert int(state.learner.step) == smoke.num_iterations * smoke.learner_steps
+    assert rec["buffer_episodes"] == min(smoke.buffer_capacity, (1 + smoke.num_iterations) * smoke.actors.num_actors)
+    lines = open(os.path.join(wd, "metrics.jsonl")).read().splitlines()
+    assert len(lines) == smoke.num_iterations
+
+
+def test_resume_after_a_stop_reproduces_the_run_bitwise(smoke, full_run, one_device, tmp_path):
+    wd_full, _ = full_run
+    wd = str(tmp_path / "resumed")
+    with pytest.raises(budget.BudgetExceeded):  # stops after the first iteration's save
+        run_lib.train(smoke, 0, wd, devices=one_device, log=lambda m: None, deadline=budget.Deadline(at=0.0))
+    first, meta = _final_state(smoke, wd, one_device)
+    assert meta["step"] == 1
+    run_lib.train(smoke, 0, wd, devices=one_device, log=lambda m: None)
+    a, _ = _final_state(smoke, wd_full, one_device)
+    b, _ = _final_state(smoke, wd, one_device)
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    strip = lambda line: {k: v for k, v in __import__("json").loads(line).items() if k not in ("seconds", "env_steps_per_s")}  # noqa: E731
+    full = [strip(x) for x in open(os.path.join(wd_full, "metrics.jsonl"))]
+    resumed = [strip(x) for x in open(os.path.join(wd, "metrics.jsonl"))]
+    assert full == resumed
+
+
+def test_actors_plan_with_the_newest_params(smoke, full_run, one_device):
+    """The episodes iteration 2 added were planned with the params its learner produced:
+    replanning them with those params reproduces their actions; with the params of the
+    iteration before, the actions differ."""
+    from preco_jax.active.actors import make_actors
+
+    wd, _ = full_run
+    env = smoke.make_env()
+    # Checkpoints 1 and 2 (max_to_keep keeps both): params before / after iteration 2's learner.
+    from preco_jax.active.loop import make_program
+    from preco_jax.training.checkpoint import make_checkpointer
+
+    prog = make_program(env, smoke, sharding.data_mesh(one_device))
+    ckpt = make_checkpointer(os.path.join(wd, "checkpoints"), max_to_keep=10)
+    assert 1 in ckpt.steps() and 2 in ckpt.steps()
+    mgr_restore = _restore_step(ckpt, prog.template(), 1)
+    ckpt.close()
+    s1 = mgr_restore
+    s2, _ = _final_state(smoke, wd, one_device)
+    _, _, k_act = jax.random.split(s1.rng, 3)
+    actors = make_actors(env, run_lib.model_of(run_lib.run_info(smoke, 0)), smoke.actors)
+    collect = jax.jit(actors.collect)
+    new_eps, _ = collect(s2.learner.params, k_act)
+    old_eps, _ = collect(s1.learner.params, k_act)
+    b = smoke.actors.num_actors
+    # Iteration 2's episodes are the last add: every row's newest slot.
+    t = smoke.actors.episode_length
+    idx = (int(s2.buffer.current_index) - t) % s2.buffer.experience["actions"].shape[1]
+    stored = np.asarray(s2.buffer.experience["actions"])[:, idx : idx + t]
+    np.testing.assert_allclose(np.asarray(new_eps.actions).reshape(b, t, -1), stored, atol=1e-5)
+    assert np.max(np.abs(np.asarray(old_eps.actions) - np.asarray(new_eps.actions))) > 1e-3
+
+
+def _restore_step(ckpt, template, step):
+    """State of checkpoint ``step`` (the checkpointer restores only the newest)."""
+    import orbax.checkpoint as ocp
+
+    mgr = ocp.CheckpointManager(ckpt.directory)
+    try:
+        abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, template)
+        out = mgr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract)))
+    finally:
+        mgr.close()
+    return jax.tree.unflatten(jax.tree.structure(template), jax.tree.leaves(out.state))
+
+
+def test_a_nan_stops_the_run_and_keeps_the_last_good_checkpoint(smoke, one_device, tmp_path):
+    from preco_jax.training.train import NonFiniteError
+
+    wd = str(tmp_path / "nan")
+
+    def corrupt(it, state):
+        if it == 1:  # before iteration 2: poison the params
+            p = jax.tree.map(lambda x: x * jnp.nan, state.learner.params)
+            return state.replace(learner=state.learner.replace(params=p))
+        return state
+
+    with pytest.raises(NonFiniteError, match=r"iteration 2.*Last good checkpoint: .*checkpoints/1"):
+        run_lib.train(smoke, 0, wd, devices=one_device, log=lambda m: None, corrupt=corrupt)
+    _, meta = _final_state(smoke, wd, one_device)
+    assert meta["step"] == 1
+    assert len(open(os.path.join(wd, "metrics.jsonl")).read().splitlines()) == 1
+
+
+def test_a_workdir_of_another_run_is_refused(smoke, full_run, one_device):
+    wd, _ = full_run
+    other = dataclasses.replace(smoke, actors=dataclasses.replace(smoke.actors, strategy="axtask"))
+    with pytest.raises(ValueError, match="different active run.*strategy"):
+        run_lib.train(other, 0, wd, devices=one_device, log=lambda m: None)
+
+
+def test_axent_plans_raise_the_predicted_entropy_over_cornoise(smoke, full_run, one_device):
+    """From the same filtered states of stored episodes, the AxEnt planner's controls give
+    the trained model a higher predicted Renyi entropy over the horizon than CorNoise
+    action sequences do (both feasible: projected from the last executed action)."""
+    from preco_jax.active.actors import planner_cost
+    from preco_jax.collection import policies
+    from preco_jax.control.planner import PlannerConfig, make_planner, project
+
+    wd, _ = full_run
+    state, _ = _final_state(smoke, wd, one_device)
+    params = state.learner.params
+    model = run_lib.model_of(run_lib.run_info(smoke, 0))
+    h_len, a = 8, smoke.model.action_size
+    planner = make_planner(PlannerConfig(horizon=h_len, action_size=a, iterations=20),
+                           model.predict, planner_cost("axent", model))  # fmt: skip
+    noise = policies.make_cornoise_policy(a)
+    xs = np.asarray(state.buffer.experience["observations"])[:, :smoke.actors.episode_length]
+    us = np.asarray(state.buffer.experience["actions"])[:, :smoke.actors.episode_length]
+
+    @jax.jit
+    def compare(x, u, t, key):
+        h_c, _ = model.filter(params, x, u)
+        h, u_prev = h_c[t], u[t - 1]
+        _, res = planner.plan(params, planner.init(u_prev), h)
+        planned = -planner.rollout(params, h, res.controls)[1].sum()
+
+        def noisy(k):
+            seq = project(policies.actions(noise, k, h_len), u_prev)
+            return -planner.rollout(params, h, seq)[1].sum()
+
+        return planned, jax.vmap(noisy)(jax.random.split(key, 16))
+
+    wins = []
+    for i in range(xs.shape[0]):
+        for t in (3, 6):
+            planned, noisy = compare(xs[i], us[i], t, jax.random.PRNGKey(10 * i + t))
+            assert float(planned) > float(np.mean(noisy)), (i, t, float(planned), np.asarray(noisy))
+            wins.append(float(planned) > float(np.max(noisy)))
+    assert np.mean(wins) >= 0.8, wins
