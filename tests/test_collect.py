@@ -87,6 +87,16 @@ def test_chunking_does_not_change_data(env, ref, tmp_path):
     _assert_same(one_chunk, ref[0], meta=False)
 
 
+def test_chunks_of_other_sizes_retrace_cleanly(env):
+    # The first draw of a (policy, length) traces make_policy, which caches its Policy: a
+    # second size must retrace without the first trace's constants (a leaked tracer).
+    t = 17  # a length no other test draws, so the first draw below is the first trace
+    head, tail = (collect.collect_chunk(env, "grasp", "mujoco", SEED, s, n, t)
+                  for s, n in ((0, 2), (2, 1)))  # fmt: skip
+    whole = collect.collect_chunk(env, "grasp", "mujoco", SEED, 0, 3, t)
+    _assert_same(data.concatenate([head, tail]), whole)
+
+
 def test_budget_stop_then_rerun_gives_the_same_dataset(env, ref, tmp_path):
     out = tmp_path / "run.npz"
     parts = _stopped_after_first_chunk(env, out)

@@ -68,8 +68,11 @@ _draw = jax.jit(_draw_unjitted, static_argnums=(0, 1, 4))
 @functools.partial(jax.jit, static_argnums=(0, 1, 4))
 def _draw_named(env: MplHand, policy_name: str, keys, shape_classes, episode_length: int):
     # A Policy holds fresh closures each time it is made, so as a static argument it would
-    # miss jit's cache on every chunk; the policy's name does not.
-    policy = policies.make_policy(policy_name, env, episode_length)
+    # miss jit's cache on every chunk; the policy's name does not. ``make_policy`` caches
+    # the Policy it makes here, so its constants must be concrete, not this trace's
+    # tracers: a retrace (a chunk of another size) would otherwise reuse leaked tracers.
+    with jax.ensure_compile_time_eval():
+        policy = policies.make_policy(policy_name, env, episode_length)
     return _draw_unjitted(env, policy, keys, shape_classes, episode_length)
 
 
