@@ -21,7 +21,7 @@ from absl import flags
 
 from experiments import cli
 
-STRATEGIES = ("indnoise", "cornoise", "axent", "axtask")
+STRATEGIES = ("indnoise", "cornoise", "axent", "axtask", "grasp")
 SIZES = ("smoke", "small", "paper")
 
 _SIZE = flags.DEFINE_enum("size", "small", list(SIZES), "experiment size (preco_jax/active/sizes.py)")
@@ -42,6 +42,9 @@ def main(argv) -> None:
     if bad or not _STRATEGY.value:
         raise cli.UsageError(f"--strategy: unknown {', '.join(bad) or '(none given)'}; "
                              f"choose from {', '.join(STRATEGIES)}")  # fmt: skip
+    import os
+
+    os.environ.setdefault("MUJOCO_GL", "egl")  # the behaviours' GIFs
     from preco_jax import budget
     from preco_jax.active import experiment
     from preco_jax.passive.stages import parse_seeds

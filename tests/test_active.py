@@ -166,36 +166,37 @@ def test_resume_after_a_stop_reproduces_the_run_bitwise(smoke, full_run, one_dev
 
 
 def test_actors_plan_with_the_newest_params(smoke, full_run, one_device):
-    """The episodes iteration 2 added were planned with the params its learner produced:
-    replanning them with those params reproduces their actions; with the params of the
-    iteration before, the actions differ."""
-    from preco_jax.active.actors import make_actors
-
-    wd, _ = full_run
-    env = smoke.make_env()
-    # Checkpoints 1 and 2 (max_to_keep keeps both): params before / after iteration 2's learner.
+    """From iteration 1's checkpoint, iteration 2 run twice with the same params and rng but
+    a perturbed buffer: its learner then produces other params, and if the actors plan with
+    them (the newest) the episodes they add differ; with the params from before the update
+    they would be identical (same rng, same env)."""
     from preco_jax.active.loop import make_program
     from preco_jax.training.checkpoint import make_checkpointer
 
-    prog = make_program(env, smoke, sharding.data_mesh(one_device))
-    ckpt = make_checkpointer(os.path.join(wd, "checkpoints"), max_to_keep=10)
-    assert 1 in ckpt.steps() and 2 in ckpt.steps()
-    mgr_restore = _restore_step(ckpt, prog.template(), 1)
+    wd, _ = full_run
+    prog = make_program(smoke.make_env(), smoke, sharding.data_mesh(one_device))
+    ckpt = make_checkpointer(os.path.join(wd, "checkpoints"))
+    assert 1 in ckpt.steps()
+    s1 = _restore_step(ckpt, prog.template(), 1)
     ckpt.close()
-    s1 = mgr_restore
-    s2, _ = _final_state(smoke, wd, one_device)
-    _, _, k_act = jax.random.split(s1.rng, 3)
-    actors = make_actors(env, run_lib.model_of(run_lib.run_info(smoke, 0)), smoke.actors)
-    collect = jax.jit(actors.collect)
-    new_eps, _ = collect(s2.learner.params, k_act)
-    old_eps, _ = collect(s1.learner.params, k_act)
-    b = smoke.actors.num_actors
-    # Iteration 2's episodes are the last add: every row's newest slot.
+    exp = s1.buffer.experience
+    other = s1.replace(buffer=s1.buffer.replace(experience={**exp, "observations": exp["observations"] * 1.05}))
+    mesh = sharding.data_mesh(one_device)
+    # Placed as ``run.train`` places it, so the compiled iteration is reused, not retraced.
+    copy = lambda s: sharding.replicate(jax.tree.map(np.array, s), mesh)  # noqa: E731
+    a, _ = prog.iteration(copy(s1))
+    b, _ = prog.iteration(copy(other))
     t = smoke.actors.episode_length
-    idx = (int(s2.buffer.current_index) - t) % s2.buffer.experience["actions"].shape[1]
-    stored = np.asarray(s2.buffer.experience["actions"])[:, idx : idx + t]
-    np.testing.assert_allclose(np.asarray(new_eps.actions).reshape(b, t, -1), stored, atol=1e-5)
-    assert np.max(np.abs(np.asarray(old_eps.actions) - np.asarray(new_eps.actions))) > 1e-3
+    new = lambda s: np.asarray(s.buffer.experience["actions"])[:, (int(s.buffer.current_index) - t) % s.buffer.experience["actions"].shape[1]:][:, :t]  # noqa: E731
+    assert np.max(np.abs(tree_diff(a.learner.params, b.learner.params))) > 0
+    assert np.max(np.abs(new(a) - new(b))) > 1e-3
+    # The passive part of the state is untouched by the params: same targets, same rng.
+    np.testing.assert_array_equal(np.asarray(a.rng), np.asarray(b.rng))
+
+
+def tree_diff(x, y):
+    return np.concatenate([np.ravel(np.asarray(p) - np.asarray(q)) for p, q in
+                           zip(jax.tree.leaves(x), jax.tree.leaves(y), strict=True)])  # fmt: skip
 
 
 def _restore_step(ckpt, template, step):
@@ -275,3 +276,28 @@ def test_axent_plans_raise_the_predicted_entropy_over_cornoise(smoke, full_run, 
             assert float(planned) > float(np.mean(noisy)), (i, t, float(planned), np.asarray(noisy))
             wins.append(float(planned) > float(np.max(noisy)))
     assert np.mean(wins) >= 0.8, wins
+
+
+def test_compare_evaluates_the_finished_runs_of_a_workdir(smoke, full_run, tmp_path):
+    """``experiment.compare`` loads each finished run's params and writes the Fig. 5 and
+    behaviours report; runs of another size are refused."""
+    import shutil
+
+    from preco_jax import io
+    from preco_jax.active import experiment
+
+    wd, rec = full_run
+    root = tmp_path / "active"
+    shutil.copytree(wd, experiment.run_dir(str(root), "axent", 0))
+    with pytest.raises(ValueError, match="no finished"):
+        experiment.compare("smoke", str(root), log=lambda m: None)
+    io.write_json(os.path.join(experiment.run_dir(str(root), "axent", 0), "done.json"), rec)
+    with pytest.raises(ValueError, match="not run at size 'small'"):
+        experiment.compare("small", str(root), log=lambda m: None)
+    result = experiment.compare("smoke", str(root), log=lambda m: None)
+    out = root / "comparison"
+    assert (out / "report.html").exists() and (out / "comparison.json").exists()
+    saved = io.read_json(out / "comparison.json")
+    n = sizes.get_size("smoke").eval_episodes
+    assert len(saved["strategies"]["AxEnt"]["per_seed"][0]["reward_per_episode"]) == n
+    assert set(result["behaviours"]["objectives"]) == {"max_entropy", "min_entropy", "max_fingertip"}

@@ -26,7 +26,8 @@ from preco_jax import data
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 BINARIES = ("collect", "grasp_quality", "open_phase_leak", "train_preco", "plan", "passive",
             "compare_backends", "bench_env", "bench_train", "bench_planner", "bench_scaling",
-            "collect_shadow", "import_logs", "shadow", "active", "bench_active")  # fmt: skip
+            "collect_shadow", "import_logs", "shadow", "active", "bench_active",
+            "compare_strategies")  # fmt: skip
 BAD_FILES = ("missing", "text", "npy")
 _PARALLEL = 6  # subprocesses at a time: start-up is CPU-bound, and each holds ~200 MB
 _TIMEOUT_S = 240

@@ -6,6 +6,9 @@ Strategies (paper Section 6.3):
   cornoise  Ornstein-Uhlenbeck actions, damping 0.2, sd 0.2        (passive: no model)
   axent     MPC maximising the Renyi-2 entropy of the predictions, + CorNoise
   axtask    MPC maximising the predicted fingertip pressure, + CorNoise
+  grasp     the scripted grasp of the passive experiment (Section 6.2), one cycle per 66
+            steps (3 in the passive datasets' 200): the passive model of Fig. 6, trained
+            with the same architecture and budget as the others
 
 The two planning strategies run ``closed_loop.make_controller`` (receding horizon, warm
 start, the noise added to each planned action and the result projected onto box 1 and
@@ -39,7 +42,7 @@ from preco_jax.control.planner import PlannerConfig, make_planner
 from preco_jax.model.preco import Params, PreCo
 
 Array = jax.Array
-STRATEGIES = ("indnoise", "cornoise", "axent", "axtask")
+STRATEGIES = ("indnoise", "cornoise", "axent", "axtask", "grasp")
 PLANNING = ("axent", "axtask")
 
 
@@ -105,11 +108,28 @@ def planner_cost(strategy: str, model: PreCo):
     raise ValueError(f"strategy {strategy!r} does not plan")
 
 
+def actor_classes(env: MplHand, num_actors: int) -> np.ndarray:
+    """``[B]`` int32: actor j's target class, ``env.shape_classes[j mod n]``."""
+    return np.asarray(env.shape_classes, np.int32)[np.arange(num_actors) % len(env.shape_classes)]
+
+
+def passive_policy(env: MplHand, config: ActorConfig) -> policies.Policy:
+    """The open-loop policy of a passive strategy."""
+    if config.strategy == "indnoise":
+        return policies.make_indnoise_policy(env.action_size, config.noise_sd)
+    if config.strategy == "cornoise":
+        return policies.make_cornoise_policy(env.action_size, config.noise_damping, config.noise_sd)
+    if config.strategy == "grasp":
+        cycles = max(1, config.episode_length // 66)
+        return policies.make_grasp_policy(policies.hand_grasp_config(env, config.episode_length, cycles))
+    raise ValueError(f"strategy {config.strategy!r} plans")
+
+
 def make_actors(env: MplHand, model: PreCo, config: ActorConfig) -> Actors:
     """The actors of ``config.strategy`` on ``env`` (the MPL hand) with ``model``."""
     b, e, t = config.num_actors, config.episodes_per_actor, config.episode_length
     d, a = env.observation_size, env.action_size
-    classes = jnp.asarray(np.asarray(env.shape_classes, np.int32)[np.arange(b) % len(env.shape_classes)])
+    classes = jnp.asarray(actor_classes(env, b))
     tips = jnp.asarray(fingertip_touch_indices(), jnp.int32)
 
     if config.strategy in PLANNING:
@@ -125,8 +145,7 @@ def make_actors(env: MplHand, model: PreCo, config: ActorConfig) -> Actors:
             return traj.observations, traj.actions, traj.contact, jnp.mean(traj.objective[:, -1])
 
     else:
-        policy = (policies.make_indnoise_policy(a, config.noise_sd) if config.strategy == "indnoise"
-                  else policies.make_cornoise_policy(a, config.noise_damping, config.noise_sd))  # fmt: skip
+        policy = passive_policy(env, config)
 
         def one_episode(params, target, rng):
             del params

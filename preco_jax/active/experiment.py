@@ -4,7 +4,8 @@ Layout of a workdir:
 
   <strategy>/seed_<s>/    one run (``run.py``): run.json, checkpoints/, metrics.jsonl,
                           done.json once finished
-  comparison/             the evaluation of every finished run (``compare``)
+  comparison/             the evaluation of every finished run (``compare``): Fig. 5,
+                          the behaviours (Figs. 7-9), Fig. 6 when AxEnt and Grasp ran
 """
 
 from __future__ import annotations
@@ -17,6 +18,9 @@ from preco_jax.active import run as run_lib
 from preco_jax.active import sizes
 
 Log = Callable[[str], None]
+STRATEGIES = ("indnoise", "cornoise", "axent", "axtask", "grasp")
+DISPLAY = {"indnoise": "IndNoise", "cornoise": "CorNoise", "axent": "AxEnt", "axtask": "AxTask",
+           "grasp": "Grasp"}  # fmt: skip
 
 
 def run_dir(workdir: str, strategy: str, seed: int) -> str:
@@ -51,3 +55,72 @@ def run_all(size_name: str, workdir: str, strategies: Sequence[str], seeds: Sequ
             out[strategy, seed] = rec
             deadline.check()
     return out
+
+
+def finished_runs(workdir: str) -> list[tuple[str, int, str]]:
+    """``(strategy, seed, run dir)`` of every finished run in ``workdir``, in strategy order."""
+    found = []
+    for strategy in STRATEGIES:
+        root = os.path.join(workdir, strategy)
+        if not os.path.isdir(root):
+            continue
+        for name in sorted(os.listdir(root)):
+            wd = os.path.join(root, name)
+            if name.startswith("seed_") and name[5:].isdigit() and os.path.exists(os.path.join(wd, "done.json")):
+                found.append((strategy, int(name[5:]), wd))
+    return found
+
+
+def compare(size_name: str, workdir: str, log: Log = print) -> dict:
+    """Evaluates every finished run in ``workdir`` by MPC on fingertip pressure on the same
+    held-out targets (Fig. 5), plans the three objectives with the first AxEnt model (Section
+    6.4), compares the shape diagnostic on the first AxEnt and Grasp models (Fig. 6), and
+    writes them to ``workdir/comparison/`` (report.md, report.html, JSON, figures).
+    Runs of another size, budget or learner are refused (``evaluate.check_identity``)."""
+    import envs
+    from preco_jax.active import awareness, behaviours, evaluate
+
+    size = sizes.get_size(size_name)
+    runs = finished_runs(workdir)
+    if not runs:
+        raise ValueError(f"{workdir}: no finished active run to compare")
+    entries = []
+    for strategy, seed, wd in runs:
+        params, info, _ = run_lib.load_params(wd)
+        expected = run_lib.identity(run_lib.run_info(size.active_config(strategy), seed))
+        if run_lib.identity(info) != expected:
+            raise ValueError(f"{wd} was not run at size {size_name!r} (its run.json differs); "
+                             "pass the size it was made at")  # fmt: skip
+        entries.append(evaluate.ModelEntry(DISPLAY[strategy], seed, run_lib.model_of(info), params,
+                                           run_lib.identity(info)))  # fmt: skip
+    env = size.active_config(runs[0][0]).make_env()
+    config = evaluate.EvalConfig(num_episodes=size.eval_episodes, num_steps=size.eval_steps,
+                                 horizon=size.eval_horizon, iterations=size.eval_iterations,
+                                 num_boot=size.num_boot)  # fmt: skip
+    out = os.path.join(workdir, "comparison")
+    os.makedirs(out, exist_ok=True)
+    log(f"comparing {len(entries)} runs by MPC on max fingertip pressure: {config.num_episodes} "
+        f"held-out targets x {config.num_steps} steps, horizon {config.horizon}, "
+        f"{config.iterations} iterations (compiles once per target shape first)")  # fmt: skip
+    result = evaluate.evaluate(entries, config, env, log)
+    sections = ()
+    axent = [e for e in entries if e.strategy == "AxEnt"]
+    if axent:
+        log(f"behaviours of AxEnt seed {axent[0].seed}: max entropy, min entropy, max fingertip")
+        b = behaviours.behaviours(axent[0].preco, axent[0].params, env, config, out, log)
+        result["behaviours"] = b
+        sections = (behaviours.behaviours_section(b),)
+    grasp = [e for e in entries if e.strategy == "Grasp"]
+    if axent and grasp:
+        # Every class: the diagnostic reads the shape, so its test targets must vary in it.
+        log(f"awareness (Fig. 6): the shape diagnostic on AxEnt seed {axent[0].seed} and Grasp "
+            f"seed {grasp[0].seed}, on the same scripted-grasp episodes")  # fmt: skip
+        aw = awareness.compare_awareness((axent[0].preco, axent[0].params),
+                                         (grasp[0].preco, grasp[0].params),
+                                         awareness.AWARENESS_SIZES[size_name], envs.make("mpl_hand"),
+                                         out, log)  # fmt: skip
+        result["awareness"] = aw
+        sections = (*sections, awareness.awareness_section(aw))
+    _, html = evaluate.write_report(out, result, sections)
+    log(f"report: {html}")
+    return result

@@ -41,7 +41,7 @@ from preco_jax import sharding
 from preco_jax.active import actors as actors_lib
 from preco_jax.active.buffer import BufferConfig, Episodes, make_buffer
 from preco_jax.active.learner import LearnerState, make_learner
-from preco_jax.collection import collect
+from preco_jax.collection import policies
 from preco_jax.config import PreCoConfig
 from preco_jax.model.preco import compute_normalizer, make_preco
 from preco_jax.training import program
@@ -101,7 +101,9 @@ class ActiveConfig:
 
     @property
     def warmup_strategy(self) -> str:
-        return "indnoise" if self.actors.strategy == "indnoise" else "cornoise"
+        """The passive strategies warm up with their own policy, the planners with CorNoise."""
+        s = self.actors.strategy
+        return s if s in ("indnoise", "cornoise", "grasp") else "cornoise"
 
     def buffer_config(self) -> BufferConfig:
         a, m = self.actors, self.model
@@ -189,20 +191,36 @@ def make_program(env: MplHand, config: ActiveConfig, mesh: Mesh) -> Program:
 
 
 def warmup_episodes(env: MplHand, config: ActiveConfig, seed: int) -> Episodes:
-    """The warm-up round, ``[B, E, T, ...]`` numpy: the strategy's noise policy rolled out
-    on C MuJoCo (``collect.collect_chunk``, the passive collections' fast path: no MJX
-    program to compile for it). Episodes whose simulation went unstable are replaced by
-    the next ones drawn."""
-    a = config.actors
-    n, t = a.num_actors * a.episodes_per_actor, a.episode_length
-    parts, start = [], 0
-    while sum(p.num_episodes for p in parts) < n:
-        if start > 4 * n:
-            raise RuntimeError(f"warm-up: too many unstable episodes ({start} drawn for {n})")
-        parts.append(collect.collect_chunk(env, config.warmup_strategy, "mujoco", seed, start,
-                                           n - sum(p.num_episodes for p in parts), t))  # fmt: skip
-        start += parts[-1].meta.get("num_unstable_dropped", 0) + parts[-1].num_episodes
-    obs = np.concatenate([p.observations for p in parts])[:n]
-    act = np.concatenate([p.actions for p in parts])[:n]
-    shape = (a.num_actors, a.episodes_per_actor, t)
-    return Episodes(obs.reshape(*shape, -1), act.reshape(*shape, -1))
+    """The warm-up round, ``[B, E, T, ...]`` numpy: the warm-up strategy's open-loop policy
+    (``actors.passive_policy``) rolled out on C MuJoCo (the passive collections' fast path:
+    no MJX program to compile for it). Actor j faces a class ``j mod n`` target, as in the
+    iterations. An episode whose simulation went unstable is drawn again."""
+    from envs.mujoco_backend import MujocoBackend
+
+    a = dataclasses.replace(config.actors, strategy=config.warmup_strategy)
+    b, e, t = a.num_actors, a.episodes_per_actor, a.episode_length
+    policy = actors_lib.passive_policy(env, a)
+    classes = jnp.asarray(actors_lib.actor_classes(env, b))
+
+    @jax.jit
+    def draw(key):
+        k_t, k_a = jax.random.split(key)
+        targets = jax.vmap(env.sample_target)(jax.random.split(k_t, b), classes)
+        return targets, jax.vmap(lambda k: policies.actions(policy, k, t))(jax.random.split(k_a, b))
+
+    backend, base = MujocoBackend(env), jax.random.fold_in(jax.random.PRNGKey(seed), 1)
+    obs, act = np.zeros((b, e, t, env.observation_size), np.float32), np.zeros((b, e, t, env.action_size), np.float32)
+    todo, attempt = np.ones((b, e), bool), 0
+    while todo.any():
+        if attempt > 10:
+            raise RuntimeError(f"warm-up: {int(todo.sum())} episodes unstable after {attempt} draws")
+        for j in range(e):
+            if not todo[:, j].any():
+                continue
+            targets, us = jax.device_get(draw(jax.random.fold_in(base, attempt * e + j)))
+            xs, _ = backend.rollout(targets, np.asarray(us))
+            ok = todo[:, j] & np.all(np.isfinite(xs), axis=(1, 2))
+            obs[ok, j], act[ok, j] = xs[ok], us[ok]
+            todo[ok, j] = False
+        attempt += 1
+    return Episodes(obs, act)

@@ -207,8 +207,10 @@ def config_from_info(info: dict) -> ActiveConfig:
 
     try:
         c = info["config"]
-        return ActiveConfig(model=PreCoConfig.from_dict(c["model"]), actors=ActorConfig(**c["actors"]),
-                            **{k: v for k, v in c.items() if k not in ("model", "actors")})  # fmt: skip
+        rest = {k: tuple(v) if isinstance(v, list) else v for k, v in c.items()
+                if k not in ("model", "actors")}  # JSON lists back to the config's tuples
+        return ActiveConfig(model=PreCoConfig.from_dict(c["model"]),
+                            actors=ActorConfig(**c["actors"]), **rest)  # fmt: skip
     except (KeyError, TypeError) as e:
         raise ValueError(f"unreadable active run description ({e})") from None
 

@@ -6,7 +6,7 @@ steps, the planner's horizon and Adam iterations), the learner (M steps per iter
 the buffer, the run's length, and the evaluation by MPC on fingertip pressure.
 
   smoke   seconds: the tests' pipeline check
-  small   minutes on a 2-core CPU: a 32-unit PreCo, horizon 10; a pipeline check, its
+  small   minutes on a 2-core CPU: a 32-unit PreCo, horizon 8; a pipeline check, its
           numbers say nothing about the paper's finding
   paper   the paper's planner (horizon 100, 20 Adam iterations) and ``active`` preset
           (128 units, K = 30); a GPU run. The paper does not give its actor count, buffer
@@ -76,10 +76,10 @@ SIZES: dict[str, ActiveSize] = {
                         buffer_capacity=9, window=10, checkpoint_every=1, eval_episodes=3,
                         eval_steps=10, eval_horizon=3, eval_iterations=1, num_boot=200,
                         shape_classes=(0,)),
-    "small": ActiveSize(preco=_SMALL, num_actors=6, episodes_per_actor=1, episode_length=60,
-                        horizon=10, planner_iterations=5, learner_steps=30, num_iterations=20,
-                        buffer_capacity=126, window=60, checkpoint_every=5, eval_episodes=12,
-                        eval_steps=60, eval_horizon=10, eval_iterations=5),
+    "small": ActiveSize(preco=_SMALL, num_actors=6, episodes_per_actor=1, episode_length=50,
+                        horizon=8, planner_iterations=4, learner_steps=25, num_iterations=12,
+                        buffer_capacity=78, window=50, checkpoint_every=4, eval_episodes=12,
+                        eval_steps=50, eval_horizon=8, eval_iterations=4),
     "paper": ActiveSize(preco={}, num_actors=256, episodes_per_actor=1, episode_length=150,
                         horizon=100, planner_iterations=20, learner_steps=50, num_iterations=200,
                         buffer_capacity=256 * 40, window=150, checkpoint_every=10,
