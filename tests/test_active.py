@@ -233,7 +233,7 @@ def test_a_nan_stops_the_run_and_keeps_the_last_good_checkpoint(smoke, one_devic
 def test_a_workdir_of_another_run_is_refused(smoke, full_run, one_device):
     wd, _ = full_run
     other = dataclasses.replace(smoke, actors=dataclasses.replace(smoke.actors, strategy="axtask"))
-    with pytest.raises(ValueError, match="different active run.*strategy"):
+    with pytest.raises(ValueError, match="different run.*strategy"):
         run_lib.train(other, 0, wd, devices=one_device, log=lambda m: None)
 
 

@@ -10,8 +10,11 @@ Layout of a workdir:
 
 from __future__ import annotations
 
+import json
 import os
 from collections.abc import Callable, Sequence
+
+import numpy as np
 
 from preco_jax import budget, io
 from preco_jax.active import run as run_lib
@@ -103,7 +106,7 @@ def compare(size_name: str, workdir: str, log: Log = print) -> dict:
         f"held-out targets x {config.num_steps} steps, horizon {config.horizon}, "
         f"{config.iterations} iterations (compiles once per target shape first)")  # fmt: skip
     result = evaluate.evaluate(entries, config, env, log)
-    sections = ()
+    sections = (runs_section(size_name, runs),)
     axent = [e for e in entries if e.strategy == "AxEnt"]
     if axent:
         log(f"behaviours of AxEnt seed {axent[0].seed}: max entropy, min entropy, max fingertip")
@@ -124,3 +127,29 @@ def compare(size_name: str, workdir: str, log: Log = print) -> dict:
     _, html = evaluate.write_report(out, result, sections)
     log(f"report: {html}")
     return result
+
+
+SIZE_NOTES = {
+    "smoke": "Size `smoke`: the tests' pipeline check; its numbers mean nothing.",
+    "small": "Size `small`: a pipeline check on a 2-core CPU (a 32-unit PreCo, horizon 8, "
+             "3,900 env steps per run); its numbers say nothing about the paper's finding.",
+    "paper": "Size `paper`: the paper's planner (horizon 100, 20 iterations) and `active` "
+             "preset; actor count, buffer and run length are this project's choices.",
+}  # fmt: skip
+
+
+def runs_section(size_name: str, runs: list[tuple[str, int, str]]):
+    """The collection runs behind the comparison: budget and the learner's last state."""
+    from preco_jax import report_doc as doc
+
+    rows = []
+    for strategy, seed, wd in runs:
+        with open(os.path.join(wd, "metrics.jsonl")) as f:
+            recs = [json.loads(line) for line in f if line.strip()]
+        last = recs[-1]
+        rows.append([DISPLAY[strategy], seed, last["env_steps"], last["learner_step"],
+                     f"{last['learner_nll']:.3f}", f"{np.mean([r['contact'] for r in recs]):.1%}",
+                     sum(r.get("unstable_episodes", 0) for r in recs)])  # fmt: skip
+    header = ["strategy", "seed", "env steps", "learner steps", "last learner NLL (nats/sensor)",
+              "collection steps in contact", "unstable episodes"]  # fmt: skip
+    return doc.section("Collection runs", doc.Paragraph(SIZE_NOTES[size_name]), doc.table(header, rows))

@@ -30,6 +30,7 @@ from preco_jax.active.loop import ActiveConfig, make_program
 from preco_jax.model.preco import Params, make_preco
 from preco_jax.training.checkpoint import make_checkpointer
 from preco_jax.training.train import NonFiniteError
+from preco_jax.training.workdir import check_run_file
 
 
 def run_info(config: ActiveConfig, seed: int) -> dict:
@@ -47,30 +48,6 @@ def identity(info: dict) -> dict:
     cfg = dict(info["config"])
     cfg["actors"] = {k: v for k, v in cfg["actors"].items() if k != "strategy"}
     return {"config": cfg, "env_step_budget": info["env_step_budget"]}
-
-
-def check_run_file(workdir: str, info: dict) -> None:
-    """Writes ``run.json`` for a new run; else raises ValueError unless it matches."""
-    path = os.path.join(workdir, "run.json")
-    if not os.path.exists(path):
-        io.write_json(path, info)
-        return
-    try:
-        old = io.read_json(path)
-    except (OSError, ValueError) as e:
-        raise ValueError(f"{path}: unreadable run description ({e})") from None
-    if old != info:
-        keys = sorted(set(_flat(old)) | set(_flat(info)))
-        k = next(k for k in keys if _flat(old).get(k) != _flat(info).get(k))
-        raise ValueError(f"{workdir} holds a different active run ({k}: {_flat(old).get(k)!r} "
-                         f"there, {_flat(info).get(k)!r} now); use a new --workdir")  # fmt: skip
-
-
-def _flat(d: dict, prefix: str = "") -> dict:
-    out = {}
-    for k, v in d.items():
-        out.update(_flat(v, f"{prefix}{k}.") if isinstance(v, dict) else {f"{prefix}{k}": v})
-    return out
 
 
 def _truncate(path: str, iteration: int) -> None:
