@@ -30,7 +30,7 @@ from preco_jax.active.loop import ActiveConfig, make_program
 from preco_jax.model.preco import Params, make_preco
 from preco_jax.training.checkpoint import make_checkpointer
 from preco_jax.training.train import NonFiniteError
-from preco_jax.training.workdir import check_run_file
+from preco_jax.training.workdir import check_run_file, truncate_jsonl
 
 
 def run_info(config: ActiveConfig, seed: int) -> dict:
@@ -48,21 +48,6 @@ def identity(info: dict) -> dict:
     cfg = dict(info["config"])
     cfg["actors"] = {k: v for k, v in cfg["actors"].items() if k != "strategy"}
     return {"config": cfg, "env_step_budget": info["env_step_budget"]}
-
-
-def _truncate(path: str, iteration: int) -> None:
-    if not os.path.exists(path):
-        return
-    keep = []
-    with open(path) as f:
-        for line in f:
-            try:
-                rec = json.loads(line)
-            except json.JSONDecodeError:
-                continue  # a line cut by a kill
-            if rec.get("iteration", 0) <= iteration:
-                keep.append(line if line.endswith("\n") else line + "\n")
-    io.write_text(path, "".join(keep))
 
 
 def _nonfinite(out: dict, it: int) -> str | None:
@@ -109,7 +94,7 @@ def train(
             last_good = os.path.join(ckpt.directory, str(meta["step"]))
             log(f"resuming {a.strategy} from {last_good} (iteration {meta['step']}/{n_iter})")
         it = int(np.asarray(state.iteration))
-        _truncate(metrics_path, it)
+        truncate_jsonl(metrics_path, lambda r: r.get("iteration", 0) <= it)
         record: dict = {}
         state = sharding.replicate(state, mesh)
         t_run, n_run = 0.0, 0

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import os
+from collections.abc import Callable
 from typing import Any
 
 from preco_jax import data as data_lib
@@ -87,25 +88,29 @@ def read_run_config(workdir: str) -> PreCoConfig:
         raise TrainingError(f"{path}: unreadable run description ({e})") from None
 
 
-def truncate_metrics(path: str, step: int, seeds) -> tuple[list[dict], list[dict]]:
-    """Drops the lines past ``step``; returns the last kept train and test records of each
-    of ``seeds`` (``{}`` where none)."""
-    last = {(split, s): {} for split in ("train", "test") for s in seeds}
-
-    def result():
-        return [last["train", s] for s in seeds], [last["test", s] for s in seeds]
-
+def truncate_jsonl(path: str, keep: Callable[[dict[str, Any]], bool]) -> list[dict[str, Any]]:
+    """Rewrites the JSON-lines file ``path`` with the records ``keep`` accepts (a line cut by
+    a crash is dropped); returns them. A missing file stays missing."""
     if not os.path.exists(path):
-        return result()
-    keep = []
+        return []
+    lines, records = [], []
     with open(path) as f:
         for line in f:
             try:
                 record = json.loads(line)
             except json.JSONDecodeError:
                 continue  # a line cut by a crash
-            if record.get("step", 0) <= step:
-                keep.append(line if line.endswith("\n") else line + "\n")
-                last[record.get("split", "train"), record.get("seed")] = record
-    io.write_text(path, "".join(keep))
-    return result()
+            if keep(record):
+                lines.append(line if line.endswith("\n") else line + "\n")
+                records.append(record)
+    io.write_text(path, "".join(lines))
+    return records
+
+
+def truncate_metrics(path: str, step: int, seeds) -> tuple[list[dict], list[dict]]:
+    """Drops the lines past ``step``; returns the last kept train and test records of each
+    of ``seeds`` (``{}`` where none)."""
+    last = {(split, s): {} for split in ("train", "test") for s in seeds}
+    for record in truncate_jsonl(path, lambda r: r.get("step", 0) <= step):
+        last[record.get("split", "train"), record.get("seed")] = record
+    return [last["train", s] for s in seeds], [last["test", s] for s in seeds]
