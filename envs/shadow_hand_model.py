@@ -163,8 +163,9 @@ def _joint(name: str, axis: str) -> str:
     return f'<joint name="{name}" axis="{axis}" range="{lo} {hi}"/>'
 
 
-def _chain(segs: list[_Seg], along: np.ndarray, palmar: np.ndarray) -> str:
-    """Nested bodies of a digit; ``palmar`` is the side its touch sites cover."""
+def _chain(segs: list[_Seg], along: np.ndarray, palmar: np.ndarray, cls: str) -> str:
+    """Nested bodies of a digit; ``palmar`` is the side its touch sites cover; ``cls`` is
+    the geoms' default class (``finger`` or ``thumb``: which collide, see ``hand_xml``)."""
     palmar = palmar / np.linalg.norm(palmar)
     xml = ""
     for seg in reversed(segs):
@@ -179,7 +180,7 @@ def _chain(segs: list[_Seg], along: np.ndarray, palmar: np.ndarray) -> str:
         joints = "".join(_joint(j, ax) for j, ax in seg.joints)
         xml = f"""
       <body name="{seg.name}">{joints}
-      <geom name="{seg.name}" type="capsule" fromto="0 0 0 {_fmt(end)}" size="{seg.radius}" mass="{seg.mass}" class="hand"/>
+      <geom name="{seg.name}" type="capsule" fromto="0 0 0 {_fmt(end)}" size="{seg.radius}" mass="{seg.mass}" class="{cls}"/>
       <site name="{site}_{kind}" type="ellipsoid" pos="{_fmt(end / 2 + palmar * 0.35 * seg.radius)}" size="{_fmt(size)}" rgba="0.9 0.3 0.3 0.25"/>
       {child}</body>"""
     return xml
@@ -194,7 +195,7 @@ def _finger_segs(f: str) -> list[_Seg]:
 
 
 def _finger(f: str) -> str:
-    chain = _chain(_finger_segs(f), np.array([1.0, 0, 0]), np.array([0, 0, -1.0]))
+    chain = _chain(_finger_segs(f), np.array([1.0, 0, 0]), np.array([0, 0, -1.0]), "finger")
     abd = _joint(f"{f}J4", "0 0 1")
     inertial = '<inertial pos="0 0 0" mass="0.004" diaginertia="1e-7 1e-7 1e-7"/>'
     knuckle = f'<body name="{f}_knuckle" pos="{{}}">{abd}{inertial}{chain}</body>'
@@ -203,7 +204,7 @@ def _finger(f: str) -> str:
     # LFJ5 turns the little finger's metacarpal about the palm's long axis, cupping it.
     return f"""
     <body name="LF_metacarpal" pos="{_fmt(_LF_METACARPAL)}">{_joint("LFJ5", "1 0 0")}
-      <geom name="LF_metacarpal" type="capsule" fromto="0 -0.011 0 0.045 -0.011 0" size="0.011" mass="0.02" class="hand"/>
+      <geom name="LF_metacarpal" type="capsule" fromto="0 -0.011 0 0.045 -0.011 0" size="0.011" mass="0.02" class="finger"/>
       {knuckle.format(_fmt(_LF_KNUCKLE))}
     </body>"""
 
@@ -221,7 +222,7 @@ def _thumb() -> str:
         _Seg("TH_middle", (("THJ3", side), ("THJ2", _fmt(flex))), _THUMB_LEN[1], _THUMB_RADIUS[1], _SEG_MASS[1]),
         _Seg("TH_distal", (("THJ1", _fmt(flex)),), _THUMB_LEN[2], _THUMB_RADIUS[2], _SEG_MASS[2]),
     ]  # fmt: skip
-    chain = _chain(segs, along, palmar)
+    chain = _chain(segs, along, palmar, "thumb")
     # THJ5 = 0 leaves the thumb turned 60 degrees below the palm plane (a turn of
     # 1.047 rad about -x); its range reaches from the palm plane to 120 degrees.
     c, s = np.cos(1.047 / 2), np.sin(1.047 / 2)
@@ -315,7 +316,13 @@ def hand_xml(geom: ShadowGeometry = ShadowGeometry()) -> str:
     <joint armature="0.005" damping="0.1" limited="true"/>
     <geom condim="3" friction="1.0 0.005 0.0001" rgba="0.2 0.2 0.22 1"/>
     <site type="sphere" group="3"/>
-    <default class="hand"><geom contype="2" conaffinity="0"/></default>
+    <!-- Every hand geom touches the wedge (contype 2 & its conaffinity 2). Of the hand's own
+         pairs only thumb-finger collide (thumb contype 4 & finger conaffinity 4): the joint
+         ranges keep the fingers apart, but the opposing thumb reaches through them. -->
+    <default class="hand"><geom contype="2" conaffinity="0"/>
+      <default class="finger"><geom conaffinity="4"/></default>
+      <default class="thumb"><geom contype="6"/></default>
+    </default>
   </default>
   <asset>
     <mesh name="wedge" vertex="{wedge_verts}"/>

@@ -24,7 +24,8 @@ Observations x_t, 69 values in four groups (``sensor_slices``), as the paper's l
   efforts   [20]  signed actuator forces (N m; N m per rad of J1 + J2 for the J0 tendons)
   pressures [5]   normal force on the fingertip pads, thumb first (N)
 ``state.contact`` is true when any touch sensor of the hand (pads and the hidden ones on
-every other segment and the palm) reads a positive force, i.e. the hand touches the wedge.
+every other segment and the palm) reads a positive force: the hand touches the wedge, or
+the thumb touches a finger (the only hand-hand contacts, see ``shadow_hand_model``).
 """
 
 from __future__ import annotations

@@ -38,24 +38,27 @@ def _label(env, k: int) -> st.Turntable:
     return st.Turntable(np.int32(k), st.orientation_angle(np, k), limit)
 
 
-def _simulate(env, target, actions):
+def _simulate(env, target, actions, probe=None):
     """A plain mj_step loop: obs [T, 69], contact [T], table yaw [T] (the truth the labels
-    do not carry)."""
+    do not carry); with ``probe``, also ``probe(m, d)`` of every frame [T, ...]."""
     m = env.mj_model_for(target)
     d = mujoco.MjData(m)
     d.qpos[:] = env.initial_qpos(np, target)
     d.ctrl[:] = env.action_to_ctrl(np, env.initial_action)
     mujoco.mj_forward(m, d)
-    obs, con, yaw = [], [], []
+    obs, con, yaw, probed = [], [], [], []
     for t in range(len(actions)):
         o, c = env.observe(np, d.ctrl, d.sensordata)
+        if probe is not None:
+            probed.append(probe(m, d))
         obs.append(o)
         con.append(c)
         yaw.append(env.table_angle(d.xmat[env.table_body]))
         d.ctrl[:] = env.action_to_ctrl(np, actions[t])
         for _ in range(env.config.substeps):
             mujoco.mj_step(m, d)
-    return np.stack(obs), np.array(con), np.array(yaw)
+    out = np.stack(obs), np.array(con), np.array(yaw)
+    return out + (np.array(probed),) if probe is not None else out
 
 
 def _wrap(a):
@@ -130,6 +133,27 @@ def test_fingers_cannot_meet(rig):
                 for g2 in gb:
                     closest = min(closest, mujoco.mj_geomDistance(m, d, g1, g2, 0.05, fromto))
     assert closest > 0, closest
+
+
+def test_thumb_does_not_pass_through_fingers(rig, grasps):
+    """The thumb opposes the fingers, so no joint range keeps it apart from them: it must
+    collide with them (without the thumb-finger contacts the scripted grasps pushed it up
+    to 16 mm deep into a finger, silently). Soft contacts allow a few mm."""
+    m = rig.mj_model
+    thumb = [m.geom(f"TH_{s}").id for s in ("proximal", "middle", "distal")]
+    fingers = [m.geom(f"{f}_{s}").id for f in hm.FINGERS for s in ("proximal", "middle", "distal")]
+    fromto = np.zeros(6)
+
+    def gap(m, d):
+        return min(mujoco.mj_geomDistance(m, d, a, b, 0.05, fromto) for a in thumb for b in fingers)
+
+    targets, acts = grasps
+    gaps = np.stack([
+        _simulate(rig, jax.tree.map(lambda x, i=i: np.asarray(x)[i], targets), acts[i], gap)[3]
+        for i in range(len(acts))
+    ])  # fmt: skip
+    assert gaps.min() > -0.004, gaps.min()
+    assert (gaps < 0.002).any()  # the thumb does reach the fingers in these grasps
 
 
 def test_all_orientations_reachable_and_table_at_angle(rig):
