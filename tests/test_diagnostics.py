@@ -11,6 +11,7 @@ import pytest
 from preco_jax import budget
 from preco_jax import data as data_lib
 from preco_jax.config import get_preset
+from preco_jax.diagnostics import probe_training
 from preco_jax.diagnostics import probes as diagnostics
 from preco_jax.model.preco import make_preco
 from preco_jax.training import seeds as seeds_lib
@@ -71,7 +72,7 @@ def test_diagnostic_leaves_dynamics_params_bitwise_unchanged_and_learns_head(tmp
     before = _bits(preco_params)
     probe, params = _init("diagnostic", preco, preco_params)
     head_before = _bits(params["trainable"])
-    stacked, losses = diagnostics.train_probe(
+    stacked, losses = probe_training.train_probe(
         probe, seeds_lib.stack([params]), _dataset(), 6, seeds=[0],
         checkpoint_dir=str(tmp_path / "d"), chunk_steps=3, log=_quiet,
     )  # fmt: skip
@@ -93,12 +94,12 @@ def test_randlstm_keeps_lstm_weights_and_lstm_trains_them():
     probe, params = _init("randlstm")
     assert "lstm" in params["frozen"] and "lstm" not in params["trainable"]
     lstm_before = _bits(params["frozen"]["lstm"])
-    trained, _ = diagnostics.train_probe(probe, seeds_lib.stack([params]), ds, 5, [0], log=_quiet)
+    trained, _ = probe_training.train_probe(probe, seeds_lib.stack([params]), ds, 5, [0], log=_quiet)
     trained = seeds_lib.unstack(trained, 0)
     assert _bits(trained["frozen"]["lstm"]) == lstm_before
     assert _bits(trained["trainable"]["head"]) != _bits(params["trainable"]["head"])
     probe2, params2 = _init("lstm")
-    trained2, _ = diagnostics.train_probe(
+    trained2, _ = probe_training.train_probe(
         probe2, seeds_lib.stack([params2]), ds, 5, [0], log=_quiet
     )
     trained2 = seeds_lib.unstack(trained2, 0)
@@ -109,35 +110,35 @@ def test_resume_matches_uninterrupted(tmp_path):
     """Two seeds on their own datasets of unequal length, killed after a chunk."""
     data = [_dataset(0, n=12), _dataset(1, n=7)]
     probe, params = _stacked("mlp", 2)
-    straight, _ = diagnostics.train_probe(probe, params, data, 6, [3, 4], chunk_steps=3, log=_quiet)
+    straight, _ = probe_training.train_probe(probe, params, data, 6, [3, 4], chunk_steps=3, log=_quiet)
     path = str(tmp_path / "m")
     with pytest.raises(budget.BudgetExceeded):  # stops after its first saved chunk
-        diagnostics.train_probe(probe, params, data, 6, [3, 4], checkpoint_dir=path,
+        probe_training.train_probe(probe, params, data, 6, [3, 4], checkpoint_dir=path,
                                 chunk_steps=3, log=_quiet, deadline=budget.Deadline(0.0))  # fmt: skip
-    assert diagnostics.saved_step(path) == 3
-    assert diagnostics.saved_seeds(path) == [3, 4]
+    assert probe_training.saved_step(path) == 3
+    assert probe_training.saved_seeds(path) == [3, 4]
     logs = []
-    resumed, losses = diagnostics.train_probe(
+    resumed, losses = probe_training.train_probe(
         probe, params, data, 6, [3, 4], checkpoint_dir=path, chunk_steps=3, log=logs.append
     )
     assert any("resuming at step 3/6" in m for m in logs)
     assert any(re.search(r"step 6/6 loss \d+\.\d{4}/\d+\.\d{4}", m) for m in logs), logs
     assert np.shape(losses) == (2, 2) and np.all(np.isfinite(losses))
     assert _bits(resumed) == _bits(straight)
-    assert _bits(diagnostics.load_params(probe, path, params)) == _bits(straight)
+    assert _bits(probe_training.load_params(probe, path, params)) == _bits(straight)
 
 
 def test_a_corrupt_probe_checkpoint_falls_back_to_the_previous_one(tmp_path):
     data = [_dataset(0, n=12), _dataset(1, n=7)]  # as in the resume test: its compiled chunk
     probe, params = _stacked("mlp", 2)
     path = tmp_path / "m"
-    diagnostics.train_probe(probe, params, data, 6, [3, 4], checkpoint_dir=str(path),
+    probe_training.train_probe(probe, params, data, 6, [3, 4], checkpoint_dir=str(path),
                             chunk_steps=3, log=_quiet)  # fmt: skip
-    at_3, _ = diagnostics.train_probe(probe, params, data, 3, [3, 4], chunk_steps=3, log=_quiet)
+    at_3, _ = probe_training.train_probe(probe, params, data, 3, [3, 4], chunk_steps=3, log=_quiet)
     for f in (path / "6").rglob("*"):  # damage every data file of the newest checkpoint
         if f.is_file() and f.stat().st_size > 64 and "meta" not in f.parts:
             f.write_bytes(b"\0" * f.stat().st_size)
-    loaded = diagnostics.load_params(probe, str(path), params)
+    loaded = probe_training.load_params(probe, str(path), params)
     assert _bits(loaded) == _bits(at_3)
 
 
@@ -150,7 +151,7 @@ def test_lstm_remembers_what_mlp_cannot():
     for kind in ("mlp", "lstm"):
         probe = diagnostics.make_probe(kind, cfg)
         params = probe.init(jax.random.PRNGKey(0), obs_mean=np.zeros(D), obs_std=np.ones(D))
-        trained, _ = diagnostics.train_probe(
+        trained, _ = probe_training.train_probe(
             probe, seeds_lib.stack([params]), ds, 300, [0], chunk_steps=300, log=_quiet
         )
         out = diagnostics.make_eval_fn(probe)(seeds_lib.unstack(trained, 0), test)
@@ -175,10 +176,10 @@ def test_a_seed_trained_beside_others_is_bitwise_the_seed_trained_alone(kind, pe
     dataset and with per-seed datasets of 12, 7 and 3 episodes (3 < batch size 4)."""
     data = [_dataset(0, n=12), _dataset(1, n=7), _dataset(2, n=3)] if per_seed else _dataset()
     probe, params = _stacked(kind, 3)
-    together, losses3 = diagnostics.train_probe(
+    together, losses3 = probe_training.train_probe(
         probe, params, data, 4, [0, 1, 2], chunk_steps=2, log=_quiet
     )
-    alone, losses1 = diagnostics.train_probe(
+    alone, losses1 = probe_training.train_probe(
         probe, seeds_lib.stack([seeds_lib.unstack(params, 1)]),
         [data[1]] if per_seed else data, 4, [1], chunk_steps=2, log=_quiet,
     )  # fmt: skip
@@ -195,22 +196,22 @@ def test_resuming_with_other_seeds_is_refused_and_keeps_the_checkpoint(tmp_path)
     ds = _dataset()
     probe, params = _stacked("mlp", 3)
     path = str(tmp_path / "m")
-    diagnostics.train_probe(probe, params, ds, 3, [0, 1, 2], checkpoint_dir=path, log=_quiet)
+    probe_training.train_probe(probe, params, ds, 3, [0, 1, 2], checkpoint_dir=path, log=_quiet)
     with pytest.raises(ValueError, match=r"seeds \[0, 1, 2\].*seeds \[2, 1, 0\]"):
-        diagnostics.train_probe(probe, params, ds, 6, [2, 1, 0], checkpoint_dir=path, log=_quiet)
+        probe_training.train_probe(probe, params, ds, 6, [2, 1, 0], checkpoint_dir=path, log=_quiet)
     _, two = _stacked("mlp", 2)
     with pytest.raises(ValueError, match=r"seeds \[0, 1, 2\] \(S=3\).*seeds \[0, 1\] \(S=2\)"):
-        diagnostics.train_probe(probe, two, ds, 6, [0, 1], checkpoint_dir=path, log=_quiet)
+        probe_training.train_probe(probe, two, ds, 6, [0, 1], checkpoint_dir=path, log=_quiet)
     with pytest.raises(ValueError, match="S=2"):
-        diagnostics.load_params(probe, path, two)
+        probe_training.load_params(probe, path, two)
     with pytest.raises(ValueError, match="stacked for 3 seeds"):
-        diagnostics.train_probe(probe, params, ds, 6, [0, 1], log=_quiet)
+        probe_training.train_probe(probe, params, ds, 6, [0, 1], log=_quiet)
     with pytest.raises(TypeError, match="sequence of ints"):
-        diagnostics.train_probe(probe, params, ds, 6, 0, log=_quiet)
+        probe_training.train_probe(probe, params, ds, 6, 0, log=_quiet)
     with pytest.raises(ValueError, match="2 datasets for 3 seeds"):
-        diagnostics.train_probe(probe, params, [ds, ds], 6, [0, 1, 2], log=_quiet)
+        probe_training.train_probe(probe, params, [ds, ds], 6, [0, 1, 2], log=_quiet)
     # Refused before anything was read: the checkpoint is neither altered nor quarantined.
-    assert diagnostics.saved_step(path) == 3 and diagnostics.saved_seeds(path) == [0, 1, 2]
+    assert probe_training.saved_step(path) == 3 and probe_training.saved_seeds(path) == [0, 1, 2]
     assert not (tmp_path / "m_corrupt").exists()
 
 
@@ -218,10 +219,10 @@ def test_a_non_finite_loss_names_kind_seed_and_step_and_keeps_the_last_checkpoin
     probe, params = _stacked("mlp", 2)
     path = str(tmp_path / "m")
     good = [_dataset(0), _dataset(1)]
-    diagnostics.train_probe(probe, params, good, 3, [5, 6], checkpoint_dir=path, log=_quiet)
+    probe_training.train_probe(probe, params, good, 3, [5, 6], checkpoint_dir=path, log=_quiet)
     bad = _dataset(1)
     bad.observations[:] = np.nan
     with pytest.raises(FloatingPointError, match=r"\[mlp\] non-finite loss for seed 6 at step 4"):
-        diagnostics.train_probe(probe, params, [good[0], bad], 6, [5, 6], checkpoint_dir=path,
+        probe_training.train_probe(probe, params, [good[0], bad], 6, [5, 6], checkpoint_dir=path,
                                 log=_quiet)  # fmt: skip
-    assert diagnostics.saved_step(path) == 3
+    assert probe_training.saved_step(path) == 3

@@ -10,7 +10,7 @@ import pytest
 from preco_jax import data as data_lib
 from preco_jax import io
 from preco_jax.diagnostics import orientation as ori
-from preco_jax.diagnostics import probes
+from preco_jax.diagnostics import probe_training, probes
 from preco_jax.shadow import stages
 
 TWO_PI = 2 * np.pi
@@ -87,7 +87,7 @@ def test_mlp_probe_learns_the_angle():
     probe = ori.make_orientation_probe("mlp", cfg)
     init = probe.init(jax.random.PRNGKey(0), obs_mean=np.zeros(2), obs_std=np.ones(2))
     stacked = jax.tree.map(lambda a: np.asarray(a)[None], init)
-    params, losses = probes.train_probe(probe, stacked, train, 300, [0], chunk_steps=300,
+    params, losses = probe_training.train_probe(probe, stacked, train, 300, [0], chunk_steps=300,
                                         log=lambda m: None, targets=ori.angle_targets)  # fmt: skip
     pred = ori.predict(probe, jax.tree.map(lambda a: a[0], params), test)
     err = ori.angular_error(ori.predicted_angle(pred), test.labels["angle"][:, None])

@@ -259,7 +259,7 @@ def test_binaries_can_start_jax_distributed_after_their_imports():
     # constant anywhere in the import graph would break every multi-host launch.
     code = (
         "import socket, envs, preco_jax, experiments.passive, experiments.distributed_flags\n"
-        "import preco_jax.collection.collect, preco_jax.diagnostics.probes, preco_jax.control.closed_loop\n"
+        "import preco_jax.collection.collect, preco_jax.diagnostics.probe_training, preco_jax.control.closed_loop\n"
         "s = socket.socket(); s.bind(('localhost', 0)); port = s.getsockname()[1]; s.close()\n"
         "from preco_jax import sharding\n"
         "assert sharding.initialize_distributed(f'localhost:{port}', 1, 0)\n"

@@ -49,7 +49,7 @@ from preco_jax.active import stats
 from preco_jax.active.planning import save_figure
 from preco_jax.collection import collect
 from preco_jax.collection.policies import PHASES
-from preco_jax.diagnostics import evaluation, windows
+from preco_jax.diagnostics import evaluation, probe_training, windows
 from preco_jax.diagnostics import probes as probes_lib
 from preco_jax.passive.stages import probe_inputs
 from preco_jax.training import seeds as seeds_lib
@@ -148,7 +148,7 @@ def diagnostic_losses(preco, params, train: data.Dataset, test: data.Dataset,
     init = probe.init(jax.random.PRNGKey(config.probe_seed), preco_params=params,
                       size_mean=inputs.size_mean, size_std=inputs.size_std,
                       feat_mean=inputs.state_mean, feat_std=inputs.state_std)  # fmt: skip
-    trained, losses = probes_lib.train_probe(
+    trained, losses = probe_training.train_probe(
         probe, seeds_lib.stack([init]), train, config.probe_steps, [config.probe_seed],
         chunk_steps=config.probe_chunk, log=log,
     )  # fmt: skip

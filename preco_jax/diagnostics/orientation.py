@@ -3,7 +3,7 @@
 Notation: an episode is ``xs [T, D]``, ``us [T, A]``; its hidden angle ``theta`` (radians,
 fixed per episode) is regressed as ``y = (sin theta, cos theta)``, continuous across the
 0 / 2 pi wrap. Each probe maps features ``f_t`` through a per-timestep MLP head to
-``yhat_t [2]``, trained on ``|yhat_t - y|^2 / 2`` summed over time (probes.py's Adam
+``yhat_t [2]``, trained on ``|yhat_t - y|^2 / 2`` summed over time (probe_training.py's Adam
 machinery, ``train_probe``); the predicted angle is ``atan2(yhat_sin, yhat_cos)``:
 
     diagnostic  f_t = stop_gradient(h^c_t)   frozen PreCo corrector states

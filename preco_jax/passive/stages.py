@@ -1,6 +1,6 @@
 """The passive awareness experiment's stages (paper Section 6.2, Fig. 4), one function each.
 
-The seeds' models train as one program (``training/train.py``, ``diagnostics/probes.py``):
+The seeds' models train as one program (``training/train.py``, ``diagnostics/probe_training.py``):
 
   seed_<s>/      collect      scripted grasps on the C MuJoCo hand           -> data.npz
   (all seeds)    train_preco  the PreCo models, overshooting loss            -> preco/
@@ -36,7 +36,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from preco_jax import budget, data, io
-from preco_jax.diagnostics import linear, oracle
+from preco_jax.diagnostics import linear, oracle, probe_training
 from preco_jax.diagnostics import probes as probes_lib
 from preco_jax.passive.sizes import PassiveSize, get_size
 
@@ -290,7 +290,7 @@ def train_probes(kind: str, inputs: dict, splits, workdir: str, size: PassiveSiz
 
     made = [make_probe(kind, inputs[s], size, s, scan_unroll) for s in seeds]
     k = probes_lib.KINDS.index(kind)
-    _, losses = probes_lib.train_probe(
+    _, losses = probe_training.train_probe(
         made[0][0], seeds_lib.stack([p for _, p in made]), [tr for tr, _ in splits],
         size.probe_steps, [s + 17 * k for s in seeds],
         checkpoint_dir=os.path.join(workdir, "probes", kind), chunk_steps=size.probe_chunk,
@@ -307,7 +307,7 @@ def load_probes(inputs: dict, workdir: str, size: PassiveSize, seeds, scan_unrol
     for kind in probes_lib.KINDS:
         made = [make_probe(kind, inputs[s], size, s, scan_unroll) for s in seeds]
         template = seeds_lib.stack([p for _, p in made])
-        out[kind] = made[0][0], probes_lib.load_params(
+        out[kind] = made[0][0], probe_training.load_params(
             made[0][0], os.path.join(workdir, "probes", kind), template
         )
     return out

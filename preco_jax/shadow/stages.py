@@ -105,11 +105,11 @@ def make_probes(kind: str, preco, params: dict, train_ds, size: ShadowSize, seed
 
 def train_probes(kind: str, preco, params: dict, train_ds, workdir: str, size: ShadowSize,
                  seeds, log: Log, deadline: budget.Deadline) -> dict:  # fmt: skip
-    from preco_jax.diagnostics import probes
+    from preco_jax.diagnostics import probe_training
 
     probe, init = make_probes(kind, preco, params, train_ds, size, seeds)
     k = orientation.KINDS.index(kind)
-    _, losses = probes.train_probe(
+    _, losses = probe_training.train_probe(
         probe, init, _probe_data(kind, train_ds), size.probe_steps, [s + 17 * k for s in seeds],
         checkpoint_dir=os.path.join(workdir, "probes", kind), chunk_steps=size.probe_chunk,
         log=log, deadline=deadline, targets=orientation.angle_targets,
@@ -142,14 +142,14 @@ def evaluate(kind_params: dict, i: int, test_ds, root: str, size: ShadowSize, se
 
 def load_probes(preco, params: dict, train_ds, workdir: str, size: ShadowSize, seeds) -> dict:
     """``{kind: (probe, params stacked over seeds)}`` from ``workdir/probes/``."""
-    from preco_jax.diagnostics import probes
+    from preco_jax.diagnostics import probe_training
 
     out = {}
     for kind in orientation.KINDS:
         probe, template = make_probes(kind, preco, params, train_ds, size, seeds)
         out[kind] = (
             probe,
-            probes.load_params(probe, os.path.join(workdir, "probes", kind), template),
+            probe_training.load_params(probe, os.path.join(workdir, "probes", kind), template),
         )
     return out
 

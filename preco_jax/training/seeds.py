@@ -1,6 +1,6 @@
 """S seeds as one program: pytrees stacked on a leading seed axis, and per-seed data.
 
-Training S seeds at once (PreCo in ``train.py``, the probes in ``diagnostics/probes.py``)
+Training S seeds at once (PreCo in ``train.py``, the probes in ``diagnostics/probe_training.py``)
 vmaps one step over a leading seed axis of the params, optimizer state and rng. Each seed
 keeps its own data; datasets of unequal length are padded to the longest, and every
 random choice of a seed depends only on its key and its own episode count, never on the
