@@ -50,7 +50,7 @@ def main(argv) -> None:
     del argv
     distributed_flags.initialize()
     from preco_jax import budget
-    from preco_jax.passive import report, stages
+    from preco_jax.passive import pipeline, report, stages
 
     workdir = cli.require(_WORKDIR.value, "workdir")
     try:
@@ -58,7 +58,7 @@ def main(argv) -> None:
     except ValueError as e:
         raise cli.UsageError(str(e)) from None
     log = lambda m: print(m, flush=True)  # noqa: E731
-    metrics = stages.run(_SIZE.value, workdir, seeds, log, budget.Deadline.after(_BUDGET.value),
+    metrics = pipeline.run(_SIZE.value, workdir, seeds, log, budget.Deadline.after(_BUDGET.value),
                          _UNROLL.value, _SEED_BATCHING.value, _RENDER.value)  # fmt: skip
     for s in seeds:
         o = metrics["per_seed"][str(s)]

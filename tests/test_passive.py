@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from preco_jax import budget
-from preco_jax.passive import sizes, stages
+from preco_jax.passive import pipeline, sizes, stages
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -26,7 +26,7 @@ def smoke_dir(tmp_path_factory):
     # In-process, so that the budgeted and re-collecting runs below reuse its compiles.
     d = str(tmp_path_factory.mktemp("passive"))
     logs = []
-    stages.run("smoke", d, [0], logs.append)
+    pipeline.run("smoke", d, [0], logs.append)
     return d, "\n".join(logs)
 
 
@@ -92,10 +92,10 @@ def test_report_html_opens_in_a_browser_with_every_figure_and_the_episode(
     shutil.copytree(smoke_dir[0], d)
     gl, _ = render.gl_available()
     if gl:
-        metrics = stages.run("smoke", str(d), [0], lambda s: None, render=True)
+        metrics = pipeline.run("smoke", str(d), [0], lambda s: None, render=True)
     else:  # the report is still written, without the episode, before the error
         with pytest.raises(ValueError, match="rendering needs OpenGL"):
-            stages.run("smoke", str(d), [0], lambda s: None, render=True)
+            pipeline.run("smoke", str(d), [0], lambda s: None, render=True)
         metrics = json.loads((d / "metrics.json").read_text())
     page = (d / "report.html").read_text()
     assert str(markupsafe.escape(metrics["per_seed"]["0"]["verdict"]["sentence"])) in page
@@ -138,9 +138,9 @@ def test_seeds_flag_parsing():
 def test_workdir_of_another_size_is_refused(smoke_dir):
     d, _ = smoke_dir
     with pytest.raises(ValueError, match="another size"):
-        stages.run("small", d, [0], log=lambda s: None)
+        pipeline.run("small", d, [0], log=lambda s: None)
     with pytest.raises(ValueError, match=r"holds a run of seeds \[0\], not \[0, 1\]"):
-        stages.run("smoke", d, [0, 1], log=lambda s: None)
+        pipeline.run("smoke", d, [0, 1], log=lambda s: None)
 
 
 def test_a_workdir_from_before_the_calibration_fields_resumes(smoke_dir, tmp_path):
@@ -148,10 +148,10 @@ def test_a_workdir_from_before_the_calibration_fields_resumes(smoke_dir, tmp_pat
     d, _ = smoke_dir
     shutil.copytree(d, tmp_path, dirs_exist_ok=True)
     spec = json.load(open(tmp_path / "experiment.json"))
-    for k in stages.LATER_FIELDS:
+    for k in pipeline.LATER_FIELDS:
         del spec[k]
     json.dump(spec, open(tmp_path / "experiment.json", "w"))
-    stages.run("smoke", str(tmp_path), [0], log=lambda s: None)  # every stage done: the report
+    pipeline.run("smoke", str(tmp_path), [0], log=lambda s: None)  # every stage done: the report
     assert json.load(open(tmp_path / "experiment.json"))["calibration_horizon"] == 10
 
 
@@ -168,7 +168,7 @@ def test_time_budget_stops_between_chunks_and_reruns_reproduce(smoke_dir, tmp_pa
         if calls in (2, 4):  # in train_preco and in the probes
             data_path.unlink()
         try:
-            metrics = stages.run("smoke", str(tmp_path), [0], lambda s: None, budget.Deadline(0.0))
+            metrics = pipeline.run("smoke", str(tmp_path), [0], lambda s: None, budget.Deadline(0.0))
             break
         except budget.BudgetExceeded:
             assert calls < 40
@@ -224,7 +224,7 @@ def _old_record(rec):  # a workdir from before targets fingerprints were recorde
 def test_recollected_data_that_differ_are_refused(smoke_dir, tmp_path, edit, why):
     seed_dir = _without_data(smoke_dir, tmp_path, edit)
     with pytest.raises(ValueError, match=f"re-collected data differ.*{why}"):
-        stages.run("smoke", str(tmp_path), [0], log=lambda s: None)
+        pipeline.run("smoke", str(tmp_path), [0], log=lambda s: None)
     assert (seed_dir / "data.npz.mismatch").exists() and not (seed_dir / "data.npz").exists()
 
 
@@ -240,7 +240,7 @@ def test_recollected_data_differing_only_in_bits_are_used_and_recorded(smoke_dir
         json.dump(run, f)
     logs = []
     with pytest.raises(budget.BudgetExceeded):  # stops in the first probe, after resuming
-        stages.run("smoke", str(tmp_path), [0], logs.append, budget.Deadline(0.0))
+        pipeline.run("smoke", str(tmp_path), [0], logs.append, budget.Deadline(0.0))
     assert any("continuing on them" in m for m in logs)
     assert (tmp_path / "stages" / "train_preco.json").exists()
     assert (seed_dir / "data.npz").exists() and not (seed_dir / "data.npz.mismatch").exists()
@@ -260,7 +260,7 @@ def test_seeds_train_as_one_program_each_with_its_outputs(smoke_dir, tmp_path):
     beside seed 1 ends where it ends alone (to the last bits of the vmapped PreCo)."""
     d, _ = smoke_dir
     logs = []
-    stages.run("smoke", str(tmp_path), [0, 1], logs.append)
+    pipeline.run("smoke", str(tmp_path), [0, 1], logs.append)
     assert "=== PreCo, seeds 0, 1 as one program ===" in logs
     assert any(m.startswith("training 2 seeds (0, 1) on ") for m in logs)
     with open(tmp_path / "preco" / "run.json") as f:

@@ -13,9 +13,9 @@ The seeds' models train as one program (``training/train.py``, ``diagnostics/pro
   seed_<s>/      evaluate     per-timestep losses on the test split, stats   -> eval/
   seed_<s>/      figures      Fig. 4 and accuracy figures          -> fig4.png, accuracy.png
 
-then (with ``render``, ``render_first_test_episode`` draws ``episode0.gif`` first)
-``report.write_outputs`` writes ``metrics.json``, ``report.md`` and ``report.html`` across
-seeds.
+``pipeline.py`` runs them in that order for every seed, then (with ``render``,
+``render_first_test_episode`` draws ``episode0.gif`` first) ``report.write_outputs``
+writes ``metrics.json``, ``report.md`` and ``report.html`` across seeds.
 A finished stage writes ``stages/<name>.json`` (its record and wall time; under
 ``seed_<s>/`` for a seed's stages, at the top for the joint ones); a rerun skips it. An
 unfinished stage resumes from its own checkpoints. ``deadline`` is checked between chunks,
@@ -25,9 +25,6 @@ belongs to one size and one seed list (``experiment.json``).
 
 from __future__ import annotations
 
-import dataclasses
-import functools
-import json
 import os
 import time
 from collections.abc import Callable
@@ -38,7 +35,7 @@ import numpy as np
 from preco_jax import budget, data, io
 from preco_jax.diagnostics import linear, oracle, probe_training
 from preco_jax.diagnostics import probes as probes_lib
-from preco_jax.passive.sizes import PassiveSize, get_size
+from preco_jax.passive.sizes import PassiveSize
 
 Log = Callable[[str], None]
 
@@ -349,100 +346,6 @@ def draw_figures(root: str, size_name: str, seed: int) -> dict:
     return {}
 
 
-# ---------------------------------------------------------------------------- one seed, all seeds
-
-JOINT_STAGES = ("train_preco", "train_oracle", *(f"probe_{k}" for k in probes_lib.KINDS))
-# after collect
-SEED_STAGES = ("eval_preco", "calibrate_preco", "oracle_check", "linear_probe", "evaluate", "figures")
-# Size fields added after workdirs were first written: an experiment.json without one takes
-# the size's value (they only shape stages that such a workdir has not run).
-LATER_FIELDS = ("calibration_horizon", "calibration_stride")
-
-
-def _seed_root(workdir: str, seed: int) -> str:
-    return os.path.join(workdir, f"seed_{seed}")
-
-
-def run_stages(size_name: str, workdir: str, seeds: list[int], log: Log = print,
-               deadline: budget.Deadline = budget.NO_DEADLINE, scan_unroll: int = 1,
-               seed_batching: str = "vmap") -> tuple[dict, dict]:  # fmt: skip
-    """Runs (or resumes) every stage; returns ``(per-seed records, joint records)``."""
-    from preco_jax.model.preco import make_preco
-    from preco_jax.training.train import load_params
-
-    size = get_size(size_name)
-    joint = Stages(workdir, log)
-    per = {s: Stages(_seed_root(workdir, s), log) for s in seeds}
-    records: dict[int, dict] = {s: {} for s in seeds}
-    for s in seeds:
-        path = os.path.join(_seed_root(workdir, s), "data.npz")
-        log(f"=== seed {s}: data ===")
-        records[s]["collect"] = per[s].run(
-            "collect", lambda s=s, path=path: collect_data(size, s, path, log, deadline)
-        )
-    if all(joint.done(n) for n in JOINT_STAGES) and all(
-        per[s].done(n) for s in seeds for n in SEED_STAGES
-    ):  # nothing left that needs the data
-        for s in seeds:
-            records[s].update({n: per[s].run(n, dict) for n in SEED_STAGES})
-        return records, {n: joint.run(n, dict) for n in JOINT_STAGES}
-    splits, labelled = [], []
-    for i, s in enumerate(seeds):
-        root = _seed_root(workdir, s)
-        missing = not os.path.exists(os.path.join(root, "data.npz"))
-        note = recollect_missing(size, s, root, records[s]["collect"], log) if missing else None
-        splits.append(split(size, s, root))
-        labelled.append(tuple(oracle.with_label(d) for d in splits[-1]))
-        if note is not None:
-            repoint_preco_run(workdir, seeds, i, *splits[-1], note)
-            repoint_preco_run(workdir, seeds, i, *labelled[-1], note, name="oracle")
-    preco = make_preco(size.preco_config(scan_unroll))
-    oracle_preco = make_preco(oracle.oracle_config(preco.config))
-
-    names = ", ".join(map(str, seeds))
-    log(f"=== PreCo, seeds {names} as one program ===")
-    jrec = {"train_preco": joint.run("train_preco", lambda: preco_record(
-        train_preco(preco, splits, workdir, size, seeds, log, deadline, seed_batching)))}  # fmt: skip
-    log(f"=== the oracle PreCo (told the shape), seeds {names} as one program ===")
-    jrec["train_oracle"] = joint.run("train_oracle", lambda: preco_record(train_preco(
-        oracle_preco, labelled, workdir, size, seeds, log, deadline, seed_batching, "oracle")))  # fmt: skip
-    params = {s: load_params(preco, os.path.join(workdir, "preco"), seed=s)[0] for s in seeds}
-    oracle_params = {s: load_params(oracle_preco, os.path.join(workdir, "oracle"), seed=s)[0]
-                     for s in seeds}  # fmt: skip
-    inputs = {}
-    for s, (train_ds, test_ds) in zip(seeds, splits, strict=True):
-        root = _seed_root(workdir, s)
-        records[s]["eval_preco"] = per[s].run(
-            "eval_preco", functools.partial(evaluate_preco, preco, params[s], train_ds, test_ds, root)
-        )
-        records[s]["calibrate_preco"] = per[s].run("calibrate_preco", functools.partial(
-            calibrate_preco, preco, params[s], train_ds, test_ds, root, size))  # fmt: skip
-        records[s]["oracle_check"] = per[s].run("oracle_check", functools.partial(
-            oracle_check, (preco, params[s]), (oracle_preco, oracle_params[s]), test_ds, root, size, s))  # fmt: skip
-        records[s]["linear_probe"] = per[s].run(
-            "linear_probe", functools.partial(linear_probe, preco, params[s], train_ds, test_ds)
-        )
-        inputs[s] = probe_inputs(preco, params[s], train_ds)
-    for kind in probes_lib.KINDS:
-        fresh = not joint.done(f"probe_{kind}")
-        jrec[f"probe_{kind}"] = joint.run(f"probe_{kind}", lambda kind=kind: train_probes(
-            kind, inputs, splits, workdir, size, seeds, log, deadline, scan_unroll))  # fmt: skip
-        if fresh:  # a skipped stage spent nothing: checking there would stop every rerun
-            deadline.check()
-    probes = None
-    for i, (s, (_, test_ds)) in enumerate(zip(seeds, splits, strict=True)):
-        root = _seed_root(workdir, s)
-        if not per[s].done("evaluate") and probes is None:
-            probes = load_probes(inputs, workdir, size, seeds, scan_unroll)
-        records[s]["evaluate"] = per[s].run(
-            "evaluate", functools.partial(evaluate_probes, probes, i, test_ds, root, size, s)
-        )
-        records[s]["figures"] = per[s].run(
-            "figures", functools.partial(draw_figures, root, size_name, s)
-        )
-    return records, jrec
-
-
 def parse_seeds(text: str) -> list[int]:
     """``"0,1,2"`` -> ``[0, 1, 2]``: distinct non-negative integers."""
     try:
@@ -452,71 +355,3 @@ def parse_seeds(text: str) -> list[int]:
     if not seeds or len(set(seeds)) != len(seeds) or min(seeds) < 0:
         raise ValueError(f"--seeds must be distinct non-negative integers, got {text!r}")
     return seeds
-
-
-def run(size_name: str, workdir: str, seeds: list[int], log: Log = print,
-        deadline: budget.Deadline = budget.NO_DEADLINE, scan_unroll: int = 1,
-        seed_batching: str = "vmap", render: bool = False) -> dict:  # fmt: skip
-    """The whole experiment; returns the metrics written to ``workdir/metrics.json``.
-
-    ``scan_unroll`` and ``seed_batching`` change the speed, not the results (beyond the
-    last bits), so a run may resume under other values. ``render``: the first test episode
-    of the first seed is rendered before the report, which then shows it; without OpenGL
-    the report is written without it and the ValueError is raised after.
-    """
-    from preco_jax.passive import report
-
-    size = get_size(size_name)
-    os.makedirs(workdir, exist_ok=True)
-    spec_path = os.path.join(workdir, "experiment.json")
-    spec = {"size": size_name, "seeds": list(seeds),
-            **json.loads(json.dumps(dataclasses.asdict(size)))}  # fmt: skip
-    if os.path.exists(spec_path):
-        old = {**{k: spec[k] for k in LATER_FIELDS}, **io.read_json(spec_path)}
-        if old.get("seeds") != spec["seeds"] and {**old, "seeds": None} == {**spec, "seeds": None}:
-            raise ValueError(f"{workdir} holds a run of seeds {old.get('seeds')}, not "
-                             f"{spec['seeds']}; use a new --workdir")  # fmt: skip
-        if old != spec:
-            raise ValueError(
-                f"{workdir} holds a run of another size or configuration; use a new --workdir"
-            )
-    io.write_json(spec_path, spec)
-    t0 = time.time()
-    records, joint = run_stages(size_name, workdir, seeds, log, deadline, scan_unroll, seed_batching)
-    render_error = None
-    if render:
-        try:
-            render_first_test_episode(size_name, workdir, seeds[0], log)
-        except ValueError as e:
-            render_error = e
-    metrics = report.write_outputs(workdir, size_name, size, seeds, records, joint)
-    log(f"total {time.time() - t0:.1f} s; report: {os.path.join(workdir, 'report.html')} "
-        "(and report.md)")  # fmt: skip
-    if render_error is not None:
-        raise render_error
-    return metrics
-
-
-def render_first_test_episode(size_name: str, workdir: str, seed: int, log: Log = print) -> str:
-    """Re-simulates seed ``seed``'s first test episode and renders it to
-    ``workdir/episode0.gif`` (+ ``episode0_sheet.png``, and ``episode0.json``: seed,
-    episode, shape, wall time); returns the GIF's path. Needs OpenGL (``MUJOCO_GL=egl``
-    headless): raises ValueError naming what is missing."""
-    import envs
-    from envs.mpl_hand_model import SHAPE_NAMES
-    from preco_jax.collection.render import render_episode
-
-    size = get_size(size_name)
-    _, test_ds = split(size, seed, os.path.join(workdir, f"seed_{seed}"))
-    i = int(test_ds.labels["episode_index"][0])
-    path = os.path.join(workdir, "episode0.gif")
-    t0 = time.time()
-    try:
-        sheet = render_episode(envs.make("mpl_hand"), "grasp", seed, i, size.episode_length, path)
-    except RuntimeError as e:  # no OpenGL: the results are complete without the animation
-        raise ValueError(f"rendering needs OpenGL: {e}") from None
-    shape = SHAPE_NAMES[int(test_ds.labels["shape_class"][0])]
-    io.write_json(os.path.join(workdir, "episode0.json"),
-                  {"seed": seed, "episode_index": i, "shape": shape, "wall_s": time.time() - t0})  # fmt: skip
-    log(f"rendered test episode {i} (a {shape}) to {path} and {sheet}")
-    return path
