@@ -6,7 +6,7 @@ import os
 import numpy as np
 import pytest
 
-from preco_jax.diagnostics import evaluation
+from preco_jax.diagnostics import evaluation, fig4, verdict
 
 
 def test_bootstrap_ci_covers_known_mean_at_about_nominal_rate():
@@ -91,8 +91,8 @@ def test_summary_and_figures_write_png_and_json(tmp_path):
     assert s["class_names"] == ["box", "cylinder", "ellipsoid"]
     assert np.isclose(s["chance"]["ce"], np.log(3)) and np.isclose(s["chance"]["accuracy"], 1 / 3)
     title = "passive, size small, seed 0"
-    evaluation.plot_fig4(s, str(tmp_path / "fig4.png"), title)
-    evaluation.plot_accuracy(s, str(tmp_path / "acc.png"), title)
+    fig4.plot_fig4(s, str(tmp_path / "fig4.png"), title)
+    fig4.plot_accuracy(s, str(tmp_path / "acc.png"), title)
     for name in ("fig4", "acc"):
         assert os.path.getsize(tmp_path / f"{name}.png") > 1000
         with open(tmp_path / f"{name}.json") as f:
@@ -152,7 +152,7 @@ def _open(diag, mlp, rand, lstm=(0.2, 0.15, 0.25), pb=None, n=40):
 def test_verdict_supports_when_diagnostic_clearly_below_mlp_and_randlstm():
     o = _open((0.4, 0.35, 0.45), (0.9, 0.8, 1.0), (0.8, 0.7, 0.9),
               pb={"mlp": (0.1, 0.05, 0.15), "randlstm": (0.2, 0.1, 0.3), "lstm": (0.7, 0.6, 0.8)})  # fmt: skip
-    v = evaluation.headline_verdict(o)
+    v = verdict.headline_verdict(o)
     assert v["code"] == "supports" and not v["diagnostic_at_chance"]
     assert np.isclose(v["chance"], 1.0986, atol=1e-4) and "1.099" in v["criterion"]
     assert v["comparisons"] == {"mlp": "diagnostic_better", "randlstm": "diagnostic_better",
@@ -164,20 +164,20 @@ def test_verdict_supports_when_diagnostic_clearly_below_mlp_and_randlstm():
 def test_verdict_contradicts_when_a_baseline_is_clearly_better():
     o = _open((0.9, 0.8, 1.0), (0.4, 0.35, 0.45), (0.95, 0.85, 1.05),
               pb={"mlp": (0.8, 0.7, 0.9), "randlstm": (0.5, 0.4, 0.6)})  # fmt: skip
-    v = evaluation.headline_verdict(o)
+    v = verdict.headline_verdict(o)
     assert v["code"] == "contradicts" and v["comparisons"]["mlp"] == "baseline_better"
     assert "MLP" in v["sentence"] and "contradicts" in v["sentence"]
 
 
 def test_verdict_inconclusive_when_cis_overlap_or_p_band_reaches_half():
-    v = evaluation.headline_verdict(_open((0.5, 0.4, 0.75), (0.8, 0.7, 0.9), (0.9, 0.8, 1.0)))
+    v = verdict.headline_verdict(_open((0.5, 0.4, 0.75), (0.8, 0.7, 0.9), (0.9, 0.8, 1.0)))
     assert v["code"] == "inconclusive" and v["comparisons"]["mlp"] == "unclear"
     assert v["comparisons"]["randlstm"] == "diagnostic_better"
     assert "not clearly below the MLP" in v["sentence"]
     # Medians separated, but the paired P(baseline better) band reaches 0.5.
     o = _open((0.4, 0.35, 0.45), (0.9, 0.8, 1.0), (0.8, 0.7, 0.9),
               pb={"mlp": (0.4, 0.3, 0.55), "randlstm": (0.2, 0.1, 0.3)})  # fmt: skip
-    assert evaluation.headline_verdict(o)["code"] == "inconclusive"
+    assert verdict.headline_verdict(o)["code"] == "inconclusive"
 
 
 def test_verdict_says_when_everything_is_at_chance():
@@ -189,28 +189,28 @@ def test_verdict_says_when_everything_is_at_chance():
         {k: {"ce": u} for k in ("diagnostic", "mlp", "lstm", "randlstm")}, phase, 50
     )
     assert exact["prob_better"]["mlp"] == {"p": 0.5, "lo": 0.5, "hi": 0.5, "tie": 1.0}
-    v = evaluation.headline_verdict(exact)
+    v = verdict.headline_verdict(exact)
     assert v["code"] == "inconclusive" and v["diagnostic_at_chance"]
     assert "at chance" in v["sentence"] and "ln 3 = 1.099 nats" in v["sentence"]
     # Below both baselines, but only because they are worse than chance: still not support.
-    v = evaluation.headline_verdict(_open((1.09, 1.05, 1.12), (1.5, 1.4, 1.6), (1.4, 1.3, 1.5)))
+    v = verdict.headline_verdict(_open((1.09, 1.05, 1.12), (1.5, 1.4, 1.6), (1.4, 1.3, 1.5)))
     assert v["code"] == "inconclusive" and v["diagnostic_at_chance"]
     assert v["comparisons"]["mlp"] == "diagnostic_better"
 
 
 def test_verdict_no_open_steps_and_bad_input():
-    v = evaluation.headline_verdict({"num_episodes": 0, "num_steps": 0, "median_ce": {}})
+    v = verdict.headline_verdict({"num_episodes": 0, "num_steps": 0, "median_ce": {}})
     assert v["code"] == "no_open_steps" and "1.099" in v["criterion"]
     o = _open((0.4, 0.35, 0.45), (0.9, 0.8, 1.0), (0.8, 0.7, 0.9))
     del o["median_ce"]["randlstm"]
     with pytest.raises(ValueError, match="no open-phase CE for randlstm"):
-        evaluation.headline_verdict(o)
+        verdict.headline_verdict(o)
     o = _open((None, 0.35, 0.45), (0.9, 0.8, 1.0), (0.8, 0.7, 0.9))  # NaN written as null
     with pytest.raises(ValueError, match="diagnostic median CE is not finite"):
-        evaluation.headline_verdict(o)
+        verdict.headline_verdict(o)
     with pytest.raises(ValueError, match="num_classes must be at least 2"):
-        evaluation.headline_verdict(o, num_classes=1)
-    assert np.isclose(evaluation.headline_verdict(
+        verdict.headline_verdict(o, num_classes=1)
+    assert np.isclose(verdict.headline_verdict(
         {"num_episodes": 0, "median_ce": {}}, num_classes=4)["chance"], np.log(4))  # fmt: skip
 
 
@@ -228,7 +228,7 @@ def test_verdict_from_summarize_of_a_run_that_keeps_the_shape():
         for k, v in ce.items()
     }  # fmt: skip
     s = evaluation.summarize(results, np.arange(n) % 3, phase, num_boot=100)
-    v = evaluation.headline_verdict(s["open_exact"], len(s["class_names"]))
+    v = verdict.headline_verdict(s["open_exact"], len(s["class_names"]))
     assert v["code"] == "supports", v["sentence"]
     assert s["open_exact"]["num_steps"] == 3 * n
 
@@ -290,14 +290,14 @@ def test_summary_and_verdict_per_window():
     assert np.isclose(s["windows"]["release"]["median_ce"]["mlp"]["median"], np.median(per_ep))
     assert s["windows"]["release"]["prob_better"]["mlp"]["p"] == 1.0
     assert s["windows"]["rest"]["prob_better"]["mlp"]["p"] == 0.0
-    v_rel = evaluation.headline_verdict(s["windows"]["release"], 3, window="release")
-    v_rest = evaluation.headline_verdict(s["windows"]["rest"], 3, window="rest")
+    v_rel = verdict.headline_verdict(s["windows"]["release"], 3, window="release")
+    v_rest = verdict.headline_verdict(s["windows"]["rest"], 3, window="rest")
     assert v_rel["code"] == "contradicts" and v_rel["comparisons"]["mlp"] == "baseline_better"
     assert v_rest["code"] == "supports" and v_rest["window"] == "rest"
     assert f"{3 * n} release steps" in v_rel["sentence"]
     assert "opening after a grasp" in v_rel["criterion"]
     assert f"{3 * n} open-hand steps" in v_rest["sentence"]
     with pytest.raises(ValueError, match="window 'grasp'"):
-        evaluation.headline_verdict(s["windows"]["rest"], 3, window="grasp")
+        verdict.headline_verdict(s["windows"]["rest"], 3, window="grasp")
     with pytest.raises(ValueError, match="window 'grasp'"):
         evaluation.open_episode_summary(results, phase, 10, window="grasp")

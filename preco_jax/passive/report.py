@@ -26,7 +26,7 @@ import numpy as np
 
 from preco_jax import io, provenance
 from preco_jax import report_doc as doc
-from preco_jax.diagnostics import evaluation
+from preco_jax.diagnostics import evaluation, verdict
 from preco_jax.diagnostics.probes import KINDS
 from preco_jax.diagnostics.windows import WINDOW_DESCRIPTIONS, WINDOWS
 from preco_jax.passive.model_report import calibration_section, oracle_section, preco_section
@@ -388,7 +388,7 @@ def write_outputs(workdir: str, size_name: str, size, seeds, records, joint=None
         summary["open_phase"] = evaluation.open_phase_summary(summary)
         c = len(summary.get("class_names", evaluation.SHAPE_NAMES))
         summary["verdicts"] = {
-            w: evaluation.headline_verdict(o, c, window=w) for w, o in _windows(summary).items()
+            w: verdict.headline_verdict(o, c, window=w) for w, o in _windows(summary).items()
         }
         summary["verdict"] = summary["verdicts"]["rest"]
     metrics = io.to_jsonable(_metrics(size_name, seeds, sums, records))

@@ -337,12 +337,12 @@ def evaluate_probes(probes: dict, i: int, test_ds, root: str, size: PassiveSize,
 
 def draw_figures(root: str, size_name: str, seed: int) -> dict:
     """``fig4.png`` and ``accuracy.png`` (and their numbers as JSON) from ``eval/summary.json``."""
-    from preco_jax.diagnostics import evaluation
+    from preco_jax.diagnostics import fig4
 
     summary = io.read_json(os.path.join(root, "eval", "summary.json"))
     title = f"passive, size {size_name}, seed {seed} (n={summary['num_episodes']} test episodes)"
-    evaluation.plot_fig4(summary, os.path.join(root, "fig4.png"), title)
-    evaluation.plot_accuracy(summary, os.path.join(root, "accuracy.png"), title)
+    fig4.plot_fig4(summary, os.path.join(root, "fig4.png"), title)
+    fig4.plot_accuracy(summary, os.path.join(root, "accuracy.png"), title)
     return {}
 
 

@@ -1,0 +1,140 @@
+"""The Fig. 4 headline in words: does a run's window after the first grasp support the
+paper's claim that the PreCo state remembers the shape (``headline_verdict``)?
+
+Reads the window summaries of ``evaluation.py``; P(baseline better) has its one
+definition there.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+
+from preco_jax.diagnostics.evaluation import P_BETTER, SHORT_NAMES, chance_levels
+from preco_jax.diagnostics.windows import WINDOWS
+
+VERDICT_BASELINES = ("mlp", "randlstm")
+VERDICT_WORDS = {
+    "supports": "supports the paper's claim",
+    "contradicts": "contradicts the paper's claim",
+    "inconclusive": "is inconclusive about the paper's claim",
+}
+_CHANCE_TOL = 1e-6  # float32 CE of an exactly uniform output rounds to ln C within this
+
+
+def _ci(v: Mapping, key: str, what: str) -> tuple[float, float, float]:
+    vals = tuple(v.get(q) for q in (key, "lo", "hi"))
+    if any(x is None or not math.isfinite(x) for x in vals):
+        raise ValueError(f"headline_verdict: {what} is not finite ({vals}); evaluate again")
+    return vals
+
+
+def _fmt_ci(c: tuple[float, float, float]) -> str:
+    return f"{c[0]:.3f} [{c[1]:.3f}, {c[2]:.3f}]"
+
+
+# How the verdict names each window's steps: (plural noun, "in the steps where ...").
+_WINDOW_WORDS = {
+    "rest": ("open-hand steps", "the hand is open again after a grasp"),
+    "release": ("release steps", "the hand is opening after a grasp (fingers still moving)"),
+}
+
+
+def headline_verdict(open_exact: Mapping, num_classes: int = 3, window: str = "rest") -> dict:
+    """Whether a run's steps of one window support the paper's Fig. 4 claim, in words.
+
+    The claim: once the hand is open again after a grasp (no touch), the diagnostic reading
+    the frozen PreCo states still knows the shape, where the memoryless MLP (lower bound)
+    and the RandLSTM cannot; the end-to-end LSTM is the upper bound. Per baseline in
+    ``VERDICT_BASELINES`` the comparison is ``diagnostic_better`` when the diagnostic's 95%
+    CI of the median episode CE lies entirely below the baseline's and the band of
+    P(baseline better) entirely below 1/2, ``baseline_better`` for the mirror image, else
+    ``unclear``. The diagnostic is at chance when its CI reaches ``ln C``.
+
+    Args:
+      open_exact: ``window_summary``'s dict of that window (``summary["windows"][window]``;
+        ``summary["open_exact"]`` for the rest window).
+      num_classes: C, the number of balanced shape classes.
+      window: ``rest`` (the claim's own window) or ``release``, where the joint positions
+        still carry some of the shape for a memoryless reader; names the steps in the text.
+    Returns:
+      ``chance`` (ln C, nats); ``code``: ``supports`` (diagnostic better than both and below
+      chance), ``contradicts`` (a baseline better than the diagnostic), ``inconclusive``
+      or ``no_open_steps``; ``diagnostic_at_chance``; ``comparisons[kind]`` (``lstm`` too
+      when present); ``criterion``: what result would support the paper; ``sentence``:
+      whether this run does, with its numbers.
+    """
+    if window not in _WINDOW_WORDS:
+        raise ValueError(f"headline_verdict: window {window!r} is not one of {WINDOWS}")
+    steps_noun, where = _WINDOW_WORDS[window]
+    chance = chance_levels(num_classes)["ce"]
+    c_txt = f"ln {num_classes} = {chance:.3f} nats"
+    criterion = (
+        f"Chance is {c_txt} (a uniform guess over {num_classes} balanced shapes). The paper's "
+        f"claim is supported when, in the steps where {where}, "
+        "the diagnostic's median cross-entropy is below chance and below both the MLP's "
+        "(memoryless lower bound) and the RandLSTM's, with 95% CIs that do not overlap and "
+        f"the 95% band of {P_BETTER} below 0.5; the end-to-end LSTM is the upper bound and may be lower still."
+    )
+    out = {"chance": chance, "criterion": criterion, "comparisons": {}, "window": window}
+    n_ep = int(open_exact.get("num_episodes", 0))
+    med = open_exact.get("median_ce", {})
+    if n_ep == 0 or not med:
+        return {**out, "code": "no_open_steps", "diagnostic_at_chance": None,
+                "sentence": f"No test episode has {steps_noun} after a grasp, so this run "
+                            "cannot test the claim there."}  # fmt: skip
+    missing = [k for k in ("diagnostic", *VERDICT_BASELINES) if k not in med]
+    if missing:
+        raise ValueError(f"headline_verdict: no open-phase CE for {', '.join(missing)}")
+    pbs = open_exact.get("prob_better", {})
+    d = _ci(med["diagnostic"], "median", "diagnostic median CE")
+    at_chance = d[2] >= chance - _CHANCE_TOL
+    parts = []
+    for k in (*VERDICT_BASELINES, "lstm"):
+        if k not in med:
+            continue
+        b = _ci(med[k], "median", f"{k} median CE")
+        p = _ci(pbs[k], "p", f"{P_BETTER} of {k}") if k in pbs else None
+        if d[2] < b[1] and (p is None or p[2] < 0.5):
+            out["comparisons"][k] = "diagnostic_better"
+        elif b[2] < d[1] and (p is None or p[1] > 0.5):
+            out["comparisons"][k] = "baseline_better"
+        else:
+            out["comparisons"][k] = "unclear"
+        role = " (upper bound)" if k == "lstm" else ""
+        parts.append(f"{SHORT_NAMES.get(k, k)}{role} {_fmt_ci(b)}"
+                     + (f", {P_BETTER} {_fmt_ci(p)}" if p is not None else ""))  # fmt: skip
+    comp = [out["comparisons"][k] for k in VERDICT_BASELINES]
+    if any(c == "baseline_better" for c in comp):
+        code = "contradicts"
+    elif all(c == "diagnostic_better" for c in comp) and not at_chance:
+        code = "supports"
+    else:
+        code = "inconclusive"
+
+    def names(kinds):
+        return " and the ".join(SHORT_NAMES[k] for k in kinds)
+
+    if code == "supports":
+        why = f"the diagnostic is below chance and clearly below the {names(VERDICT_BASELINES)}"
+    elif code == "contradicts":
+        better = [k for k in VERDICT_BASELINES if out["comparisons"][k] == "baseline_better"]
+        verb = "reads" if len(better) == 1 else "read"
+        why = f"the {names(better)}, without the PreCo states, {verb} the shape better"
+    else:
+        unclear = [k for k in VERDICT_BASELINES if out["comparisons"][k] != "diagnostic_better"]
+        why = (f"the diagnostic is not clearly below the {names(unclear)} (the CIs overlap or "
+               f"the band of {P_BETTER} reaches 0.5)" if unclear else
+               f"the diagnostic is below the {names(VERDICT_BASELINES)} but not below chance")  # fmt: skip
+    if at_chance:
+        why += (f"; the diagnostic is at chance (its CI reaches {c_txt}): it carries no shape "
+                "information in these steps")  # fmt: skip
+    lead = "This run" if window == "rest" else f"In the {window} window, this run"
+    sentence = (
+        f"{lead} {VERDICT_WORDS[code]}: {why}. "
+        f"Median over {n_ep} test episodes ({open_exact.get('num_steps', 0)} {steps_noun}) "
+        f"of each episode's mean CE, nats [95% CI]: diagnostic {_fmt_ci(d)}; "
+        + "; ".join(parts)
+        + "."
+    )
+    return {**out, "code": code, "diagnostic_at_chance": bool(at_chance), "sentence": sentence}
