@@ -301,3 +301,30 @@ def test_compare_evaluates_the_finished_runs_of_a_workdir(smoke, full_run, tmp_p
     n = sizes.get_size("smoke").eval_episodes
     assert len(saved["strategies"]["AxEnt"]["per_seed"][0]["reward_per_episode"]) == n
     assert set(result["behaviours"]["objectives"]) == {"max_entropy", "min_entropy", "max_fingertip"}
+
+
+@pytest.mark.skipif(
+    os.environ.get("PRECO_TEST_ACTIVE_SHARDING") != "1",
+    reason="two more smoke-loop compiles, one over 2 devices (~10 min on a 2-core CPU); "
+    "set PRECO_TEST_ACTIVE_SHARDING=1",
+)
+def test_loop_over_two_devices_matches_one_and_compiles_once(smoke, tmp_path):
+    """The actors' and the learner's batches split over 2 devices give the one-device run
+    (measured: params within 2.3e-7) and the iteration compiles once: a state leaving in
+    other layouts than it came in would compile it again at the second call."""
+    from preco_jax.active.loop import make_program
+
+    cfg = dataclasses.replace(smoke, actors=dataclasses.replace(smoke.actors, num_actors=4),
+                              buffer_capacity=16, num_iterations=3)  # fmt: skip
+    runs = {}
+    for n in (1, 2):
+        wd = str(tmp_path / f"dev{n}")
+        rec = run_lib.train(cfg, 0, wd, devices=jax.devices()[:n], log=lambda m: None)
+        runs[n] = rec, run_lib.load_params(wd)[0]
+        mesh = sharding.data_mesh(jax.devices()[:n])
+        assert make_program(cfg.make_env(), cfg, mesh).iteration._cache_size() == 1, n
+    (rec1, p1), (rec2, p2) = runs[1], runs[2]
+    for k in ("env_steps", "buffer_episodes", "learner_step", "contact", "unstable_episodes"):
+        assert rec1[k] == rec2[k], k
+    np.testing.assert_allclose(rec1["learner_nll"], rec2["learner_nll"], rtol=1e-5)
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, atol=1e-5), p1, p2)

@@ -173,6 +173,10 @@ def make_program(env: MplHand, config: ActiveConfig, mesh: Mesh) -> Program:
         buf = buffer.add(state.buffer, episodes)
         new = ActiveState(learner=lstate, buffer=buf, rng=rng, iteration=state.iteration + 1,
                           env_steps=state.env_steps + per_iter)  # fmt: skip
+        # The state comes in replicated (``sharding.replicate``) and must leave so: with the
+        # output layouts the partitioner chooses on several devices, the next call saw new
+        # input shardings and compiled the iteration a second time.
+        new = jax.lax.with_sharding_constraint(new, rep)
         metrics = {**lmetrics, "contact": stats.contact, "fingertip": stats.fingertip,
                    "objective": stats.objective, "unstable": stats.unstable,
                    "buffer_size": buffer.size(buf)}  # fmt: skip
