@@ -5,6 +5,7 @@ import os
 import shutil
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
@@ -133,6 +134,47 @@ def test_seeds_flag_parsing():
     for bad in ("0,x", "", "1,1", "-1"):
         with pytest.raises(ValueError, match="--seeds must be"):
             stages.parse_seeds(bad)
+
+
+_SLOW_STAGE = """
+import sys, time
+from preco_jax.passive import stages
+stages.Stages(sys.argv[1], print, clock_every_s=0.1).run("slow", lambda: time.sleep(60))
+"""
+
+
+def test_a_stage_killed_mid_chunk_counts_its_time_when_resumed(tmp_path):
+    # SIGKILL runs no handler: only the running clock's file can carry the killed call's time.
+    env = {**os.environ, "PYTHONPATH": ROOT}
+    p = subprocess.Popen([sys.executable, "-c", _SLOW_STAGE, str(tmp_path)], env=env)
+    partial = tmp_path / "stages" / "slow.partial.json"
+    try:
+        t0 = time.time()
+        while not (partial.exists() and json.load(open(partial))["wall_s"] >= 1.0):
+            assert time.time() - t0 < 60 and p.poll() is None
+            time.sleep(0.05)
+    finally:
+        p.kill()
+        p.wait()
+    killed_s = json.load(open(partial))["wall_s"]
+    rec = stages.Stages(str(tmp_path), lambda s: None).run("slow", lambda: {"x": 1})
+    assert rec["resumed"] and rec["x"] == 1
+    assert killed_s >= 1.0 and rec["wall_s"] >= killed_s
+    assert not partial.exists()
+
+
+def test_a_failing_stage_keeps_its_time_for_the_rerun(tmp_path):
+    st = stages.Stages(str(tmp_path), lambda s: None)
+
+    def fail():
+        time.sleep(0.2)
+        raise RuntimeError("boom")
+
+    with pytest.raises(RuntimeError, match="boom"):
+        st.run("s", fail)
+    assert json.load(open(tmp_path / "stages" / "s.partial.json"))["wall_s"] >= 0.2
+    rec = st.run("s", dict)
+    assert rec["resumed"] and rec["wall_s"] >= 0.2
 
 
 def test_workdir_of_another_size_is_refused(smoke_dir):
