@@ -3,6 +3,8 @@
     python -m experiments.passive --size=small --workdir=runs/passive_small
     python -m experiments.passive --size=small --workdir=runs/p3 --seeds=0,1,2
     python -m experiments.passive --size=paper --workdir=runs/paper --time_budget_s=3600
+    python -m experiments.passive --size=paper --workdir=runs/paper_k45 --seeds=0,1,2 \
+        --deviation=num_overshoot_steps=45      # an ablation, labelled as such in the report
 
 Per seed: collect grasp data; then every seed's PreCo trains as one program, and so does
 each probe (the diagnostic and its baselines); per seed: evaluate on the test split ->
@@ -40,6 +42,11 @@ _SEED_BATCHING = flags.DEFINE_enum(
     "seed_batching", "vmap", ["vmap", "map"], "PreCo seeds batched in one program (vmap) or "
     "one after another inside it (map, bitwise the single-seed runs); speed only",
 )  # fmt: skip
+_DEVIATION = flags.DEFINE_multi_string(
+    "deviation", [], "FIELD=VALUE: change one field of the size (preco_steps, num_episodes, "
+    "probe_steps, ...) or of its PreCo model (num_overshoot_steps, preco_hidden_size, ...) "
+    "for an ablation; repeatable; the report names it as a deviation from the paper",
+)  # fmt: skip
 _RENDER = flags.DEFINE_bool(
     "render", False, "render the first test episode to WORKDIR/episode0.gif, shown in "
     "report.html (needs OpenGL, e.g. MUJOCO_GL=egl)",
@@ -50,16 +57,18 @@ def main(argv) -> None:
     del argv
     distributed_flags.initialize()
     from preco_jax import budget
-    from preco_jax.passive import pipeline, report, stages
+    from preco_jax.passive import pipeline, report, sizes, stages
 
     workdir = cli.require(_WORKDIR.value, "workdir")
     try:
         seeds = stages.parse_seeds(_SEEDS.value)
+        deviations = sizes.parse_deviations(_DEVIATION.value)
+        sizes.with_deviations(sizes.get_size(_SIZE.value), deviations)  # before any work
     except ValueError as e:
         raise cli.UsageError(str(e)) from None
     log = lambda m: print(m, flush=True)  # noqa: E731
     metrics = pipeline.run(_SIZE.value, workdir, seeds, log, budget.Deadline.after(_BUDGET.value),
-                         _UNROLL.value, _SEED_BATCHING.value, _RENDER.value)  # fmt: skip
+                         _UNROLL.value, _SEED_BATCHING.value, _RENDER.value, deviations)  # fmt: skip
     for s in seeds:
         o = metrics["per_seed"][str(s)]
         ce = (o["open_exact"] or {}).get("median_ce", {})

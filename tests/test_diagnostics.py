@@ -226,3 +226,29 @@ def test_a_non_finite_loss_names_kind_seed_and_step_and_keeps_the_last_checkpoin
         probe_training.train_probe(probe, params, [good[0], bad], 6, [5, 6], checkpoint_dir=path,
                                 log=_quiet)  # fmt: skip
     assert probe_training.saved_step(path) == 3
+
+
+def test_the_diagnostic_reads_the_chosen_part_of_the_preco_state():
+    preco = make_preco(get_preset("tiny"))
+    params = preco.init(jax.random.PRNGKey(0))
+    ds = _dataset()
+    xs, us = jnp.asarray(ds.observations[0]), jnp.asarray(ds.actions[0])
+    h_c, h_p = preco.filter(params, xs, us)
+    hid = preco.config.preco_hidden_size
+    assert np.all(np.abs(h_c[:, hid:]) < 1)  # [c, o]: the output o = gate * tanh(c) is in (-1, 1)
+    want = {"corrected": h_c, "predicted": h_p, "corrected_cell": h_c[:, :hid],
+            "corrected_output": h_c[:, hid:], "predicted_cell": h_p[:, :hid],
+            "predicted_output": h_p[:, hid:]}  # fmt: skip
+    assert set(want) == set(diagnostics.PROBED_STATES)
+    for state, h in want.items():
+        cfg = diagnostics.ProbeConfig(hidden_size=8, batch_size=4, state=state)
+        probe = diagnostics.make_probe("diagnostic", cfg, preco)
+        fm, fs = diagnostics.state_statistics(preco, params, ds, state=state)
+        assert fm.shape == fs.shape == (h.shape[-1],), state
+        p = probe.init(jax.random.PRNGKey(1), preco_params=params, feat_mean=fm, feat_std=fs)
+        features = diagnostics.probe_features("diagnostic", preco, diagnostics.Lstm(8, 1), state)
+        f = features(p["frozen"], p["trainable"], xs, us)
+        np.testing.assert_allclose(f * fs + fm, h, atol=1e-5, err_msg=state)
+        assert probe.apply(p, xs, us)["logits"].shape == (T, 3)
+    with pytest.raises(ValueError, match="probe state 'cell' is not one of"):
+        diagnostics.ProbeConfig(state="cell")

@@ -193,5 +193,8 @@ def test_passive_linear_probe_reads_states_and_sensors_at_rest():
     assert all(np.isfinite(v[k]) for v in f.values() for k in ("ce", "ce_all_std"))
     rel = linear.passive_linear_probe(preco, params, ds(24, 0), ds(12, 1), "release", steps=10)
     assert (rel["train_steps"], rel["test_steps"]) == (24 * 2, 12 * 2)
+    cell = linear.passive_linear_probe(preco, params, ds(24, 0), ds(12, 1), steps=10,
+                                       state="predicted_cell")  # fmt: skip
+    assert cell["features"]["preco_state"]["dims"] == cfg.preco_hidden_size
     with pytest.raises(ValueError, match="window 'grasp'"):
         linear.passive_linear_probe(preco, params, ds(6, 0), ds(6, 1), "grasp")

@@ -136,6 +136,54 @@ def test_seeds_flag_parsing():
             stages.parse_seeds(bad)
 
 
+def test_deviations_parse_to_typed_fields_and_bad_ones_name_the_problem():
+    got = sizes.parse_deviations(["num_overshoot_steps=30", "preco_steps = 6000", "probe_lr=3e-4"])
+    assert got == {"num_overshoot_steps": 30, "preco_steps": 6000, "probe_lr": 3e-4}
+    size = sizes.with_deviations(sizes.SIZES["medium"], got)
+    assert size.preco_steps == 6000 and size.preco_config().num_overshoot_steps == 30
+    assert size.preco_config().preco_hidden_size == 64  # the size's other overrides stay
+    assert sizes.SIZES["medium"].preco["num_overshoot_steps"] == 10  # the table is untouched
+    for items, why in [
+        (["num_overshoot_step=3"], "did you mean num_overshoot_steps"),
+        (["scan_unroll=4"], "cannot be changed"),
+        (["observation_size=10"], "cannot be changed"),
+        (["preco_steps=1", "preco_steps=2"], "given twice"),
+        (["preco_hidden_size=1.5"], "not a valid int"),
+        (["probe_lr=nan"], "not a valid float"),
+        (["preco_steps"], "expected field=value"),
+    ]:
+        with pytest.raises(ValueError, match=why):
+            sizes.parse_deviations(items)
+    for dev, why in [({"preco_steps": 0}, "preco_steps: must be >= 1"),
+                     ({"test_fraction": 1.0}, "test_fraction"),
+                     ({"num_overshoot_steps": 0}, "num_overshoot_steps must be >= 1")]:  # fmt: skip
+        with pytest.raises(ValueError, match=why):
+            sizes.with_deviations(sizes.SIZES["small"], dev)
+
+
+def test_a_bad_deviation_flag_is_a_one_line_usage_error(tmp_path):
+    r = _cli("--size=smoke", f"--workdir={tmp_path / 'run'}", "--deviation=num_overshoot_step=3")
+    assert r.returncode == 2
+    assert r.stderr.strip().splitlines()[-1].startswith("error: deviation")
+    assert not os.path.exists(tmp_path / "run")  # refused before anything was written
+
+
+def test_a_deviation_changes_the_model_and_is_named_in_the_report(smoke_dir, tmp_path):
+    d, _ = smoke_dir
+    pipeline.run("smoke", str(tmp_path), [0], lambda s: None, deviations={"num_overshoot_steps": 2})
+    run = json.load(open(tmp_path / "preco" / "run.json"))
+    assert run["config"]["num_overshoot_steps"] == 2
+    assert json.load(open(os.path.join(d, "preco", "run.json")))["config"]["num_overshoot_steps"] == 3
+    assert json.load(open(tmp_path / "experiment.json"))["deviations"] == {"num_overshoot_steps": 2}
+    assert json.load(open(tmp_path / "metrics.json"))["deviations"] == {"num_overshoot_steps": 2}
+    report = open(tmp_path / "report.md").read()
+    assert "**Deviation from the paper** (an ablation): this run changes num_overshoot_steps = 2 " \
+        "(size `smoke`: 3)" in report
+    assert "Deviation from the paper" not in open(os.path.join(d, "report.md")).read()
+    with pytest.raises(ValueError, match="another size or configuration"):
+        pipeline.run("smoke", str(tmp_path), [0], lambda s: None)  # without the deviation
+
+
 _SLOW_STAGE = """
 import sys, time
 from preco_jax.passive import stages
@@ -183,6 +231,8 @@ def test_workdir_of_another_size_is_refused(smoke_dir):
         pipeline.run("small", d, [0], log=lambda s: None)
     with pytest.raises(ValueError, match=r"holds a run of seeds \[0\], not \[0, 1\]"):
         pipeline.run("smoke", d, [0, 1], log=lambda s: None)
+    with pytest.raises(ValueError, match="another size"):
+        pipeline.run("smoke", d, [0], log=lambda s: None, deviations={"probe_steps": 5})
 
 
 def test_a_workdir_from_before_the_calibration_fields_resumes(smoke_dir, tmp_path):
@@ -190,7 +240,7 @@ def test_a_workdir_from_before_the_calibration_fields_resumes(smoke_dir, tmp_pat
     d, _ = smoke_dir
     shutil.copytree(d, tmp_path, dirs_exist_ok=True)
     spec = json.load(open(tmp_path / "experiment.json"))
-    for k in pipeline.LATER_FIELDS:
+    for k in (*pipeline.LATER_FIELDS, "deviations"):
         del spec[k]
     json.dump(spec, open(tmp_path / "experiment.json", "w"))
     pipeline.run("smoke", str(tmp_path), [0], log=lambda s: None)  # every stage done: the report

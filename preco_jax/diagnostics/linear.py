@@ -329,10 +329,12 @@ def passive_linear_probe(
     l2: float | tuple[float, ...] = L2_GRID,
     batch_episodes: int = 256,
     max_rows: int = 50_000,
+    state: str = "corrected",
 ) -> dict:
     """``masked_probe`` of the shape class at the steps of ``window`` (``windows.WINDOWS``)
-    from the frozen PreCo corrector states h^c_t (``preco.filter``) and, as the memoryless
-    comparison, from the raw sensors x_t.
+    from the frozen PreCo corrector states h^c_t (``preco.filter``; ``state`` may pick
+    another part, ``probes.PROBED_STATES``) and, as the memoryless comparison, from the raw
+    sensors x_t.
 
     Args:
       preco: the ``PreCo`` of the run; preco_params: its trained params.
@@ -348,6 +350,8 @@ def passive_linear_probe(
     import jax
     import jax.numpy as jnp
 
+    from preco_jax.diagnostics.probes import select_state
+
     if window not in WINDOWS:
         raise ValueError(f"passive_linear_probe: window {window!r} is not one of {WINDOWS}")
     for ds in (train_ds, test_ds):
@@ -358,9 +362,9 @@ def passive_linear_probe(
 
     def states(ds):
         def get(a, b):
-            h_c, _ = filt(preco_params, jnp.asarray(ds.observations[a:b]),
-                          jnp.asarray(ds.actions[a:b]))  # fmt: skip
-            return np.asarray(h_c)
+            h_c, h_p = filt(preco_params, jnp.asarray(ds.observations[a:b]),
+                            jnp.asarray(ds.actions[a:b]))  # fmt: skip
+            return np.asarray(select_state(h_c, h_p, state))
 
         return get
 

@@ -10,6 +10,8 @@ Every probe maps an episode to per-timestep predictions ``logits [T, C]``, ``siz
 ``yaw [T, 2]`` from features ``f_t`` and a per-timestep MLP head:
 
     diagnostic  f_t = stop_gradient(h^c_t)   frozen PreCo corrector states (filter)
+                                              (``ProbeConfig.state`` may pick another part
+                                              of the state, for the ablations)
     mlp         f_t = x_t                     no memory: the lower bound
     lstm        f_t = LSTM(x_{0:t})           trained end to end: the upper bound
     randlstm    f_t = LSTM(x_{0:t})           input/recurrent weights frozen at init
@@ -40,6 +42,29 @@ from preco_jax import data as data_lib
 from preco_jax.model.preco import PreCo
 
 KINDS = ("diagnostic", "mlp", "lstm", "randlstm")
+# Which PreCo state the diagnostic reads: the corrected h^c_t (the paper's) or the predicted
+# h^p_t (before x_t is seen), whole ``[c, o]`` or only the LSTM cell c or output o.
+PROBED_STATES = ("corrected", "predicted", "corrected_cell", "corrected_output",
+                 "predicted_cell", "predicted_output")  # fmt: skip
+
+
+def state_dim(state_size: int, state: str) -> int:
+    """Width of the probed ``state`` of a PreCo whose flat state is ``state_size``."""
+    return state_size if state in ("corrected", "predicted") else state_size // 2
+
+
+def select_state(h_c: jax.Array, h_p: jax.Array, state: str) -> jax.Array:
+    """The probed ``state`` (``PROBED_STATES``) from ``preco.filter``'s ``(h_c, h_p)``, each
+    ``[..., S]`` with ``S = 2 * hidden`` laid out ``[c, o]``; returns ``[..., state_dim]``."""
+    if state not in PROBED_STATES:
+        raise ValueError(f"probed state {state!r} is not one of {', '.join(PROBED_STATES)}")
+    h = h_c if state.startswith("corrected") else h_p
+    half = h.shape[-1] // 2
+    if state.endswith("_cell"):
+        return h[..., :half]
+    if state.endswith("_output"):
+        return h[..., half:]
+    return h
 
 
 @dataclasses.dataclass(frozen=True)
@@ -55,6 +80,11 @@ class ProbeConfig:
     yaw_weight: float = 1.0
     no_yaw_class: int = 1  # the cylinder: yaw is a symmetry
     scan_unroll: int = 1  # LSTM time steps per scan iteration: speed only (see PreCoConfig)
+    state: str = "corrected"  # the diagnostic's PreCo state (PROBED_STATES)
+
+    def __post_init__(self):
+        if self.state not in PROBED_STATES:
+            raise ValueError(f"probe state {self.state!r} is not one of {', '.join(PROBED_STATES)}")
 
 
 class Probe(NamedTuple):
@@ -105,17 +135,17 @@ class Lstm(nn.Module):
 
 
 @functools.cache
-def probe_features(kind: str, preco, lstm: Lstm):
+def probe_features(kind: str, preco, lstm: Lstm, state: str = "corrected"):
     """``features(frozen, trainable, xs [T,D], us [T,A]) -> [T, F]`` of a probe ``kind``:
-    the standardised PreCo corrector states (diagnostic), the standardised sensors (mlp), or
-    an LSTM over them, trained (lstm) or frozen at its init (randlstm). Nothing in
-    ``frozen`` receives a gradient."""
+    the standardised PreCo ``state`` (diagnostic; ``PROBED_STATES``), the standardised
+    sensors (mlp), or an LSTM over them, trained (lstm) or frozen at its init (randlstm).
+    Nothing in ``frozen`` receives a gradient."""
 
     def features(frozen, trainable, xs, us):
         frozen = jax.tree.map(jax.lax.stop_gradient, frozen)
         if kind == "diagnostic":
-            h_c, _ = preco.filter(frozen["preco"], xs, us)
-            return (jax.lax.stop_gradient(h_c) - frozen["feat_mean"]) / frozen["feat_std"]
+            h = select_state(*preco.filter(frozen["preco"], xs, us), state)
+            return (jax.lax.stop_gradient(h) - frozen["feat_mean"]) / frozen["feat_std"]
         z = (xs - frozen["obs_mean"]) / frozen["obs_std"]
         if kind == "mlp":
             return z
@@ -137,7 +167,7 @@ def make_probe(kind: str, config: ProbeConfig, preco: PreCo | None = None) -> Pr
     head = _Head(config.hidden_size, config.head_depth, config.num_classes)
     lstm = Lstm(config.hidden_size, config.scan_unroll)
 
-    features = probe_features(kind, preco, lstm)
+    features = probe_features(kind, preco, lstm, config.state)
 
     def init(
         rng,
@@ -152,7 +182,7 @@ def make_probe(kind: str, config: ProbeConfig, preco: PreCo | None = None) -> Pr
         """Params for sensor statistics ``[D]`` (baselines) or ``preco_params`` (diagnostic).
 
         ``size_mean``, ``size_std`` ``[3]`` standardise the size target (default 0, 1);
-        ``feat_mean``, ``feat_std`` ``[S]`` standardise the diagnostic's PreCo states, as the
+        ``feat_mean``, ``feat_std`` ``[F]`` standardise the diagnostic's PreCo states, as the
         baselines' sensors are standardised (default 0, 1; see ``state_statistics``).
         """
         k_lstm, k_head = jax.random.split(rng)
@@ -163,7 +193,7 @@ def make_probe(kind: str, config: ProbeConfig, preco: PreCo | None = None) -> Pr
         trainable: dict[str, Any] = {}
         if kind == "diagnostic":
             frozen["preco"] = preco_params
-            feat = preco.config.state_size
+            feat = state_dim(preco.config.state_size, config.state)
             frozen["feat_mean"] = jnp.zeros(feat) if feat_mean is None else jnp.asarray(feat_mean)
             frozen["feat_std"] = jnp.ones(feat) if feat_std is None else jnp.asarray(feat_std)
         else:
@@ -205,14 +235,16 @@ def make_probe(kind: str, config: ProbeConfig, preco: PreCo | None = None) -> Pr
     return Probe(init, apply, loss, kind, config)
 
 
-def state_statistics(preco: PreCo, preco_params, ds: data_lib.Dataset, max_episodes: int = 256):
-    """Per-dimension mean and std ``[S]`` of the corrector states h^c_t over ``ds``'s first
-    ``max_episodes`` episodes (std below 1e-6 becomes 1)."""
+def state_statistics(preco: PreCo, preco_params, ds: data_lib.Dataset, max_episodes: int = 256,
+                     state: str = "corrected"):  # fmt: skip
+    """Per-dimension mean and std ``[F]`` of the probed ``state`` (the corrector states h^c_t
+    by default) over ``ds``'s first ``max_episodes`` episodes (std below 1e-6 becomes 1)."""
     n = min(ds.num_episodes, max_episodes)
-    h_c, _ = jax.jit(jax.vmap(preco.filter, in_axes=(None, 0, 0)))(
+    h_c, h_p = jax.jit(jax.vmap(preco.filter, in_axes=(None, 0, 0)))(
         preco_params, jnp.asarray(ds.observations[:n]), jnp.asarray(ds.actions[:n])
     )
-    h = np.asarray(h_c, np.float64).reshape(-1, h_c.shape[-1])
+    h = np.asarray(select_state(h_c, h_p, state), np.float64)
+    h = h.reshape(-1, h.shape[-1])
     sd = h.std(0)
     return h.mean(0).astype(np.float32), np.where(sd < 1e-6, 1.0, sd).astype(np.float32)
 

@@ -1,9 +1,11 @@
 """The passive awareness experiment end to end: every stage (``stages.py``) for every seed,
 in order, resumable, then the report.
 
-``run`` checks that the workdir belongs to this size and seed list (``experiment.json``),
-``run_stages`` runs or skips each stage (the joint ones once for all seeds), and the
-report is written across seeds.
+``run`` checks that the workdir belongs to this size, its deviations and seed list
+(``experiment.json``), ``run_stages`` runs or skips each stage (the joint ones once for all
+seeds), and the report is written across seeds. A deviation (``sizes.parse_deviations``)
+changes one field of the size or of its PreCo model, for the controlled ablations; the
+report names each one.
 """
 
 from __future__ import annotations
@@ -17,7 +19,7 @@ import time
 from preco_jax import budget, io
 from preco_jax.diagnostics import oracle
 from preco_jax.diagnostics import probes as probes_lib
-from preco_jax.passive.sizes import get_size
+from preco_jax.passive.sizes import PassiveSize, get_size, with_deviations
 from preco_jax.passive.stages import (
     Log,
     Stages,
@@ -43,21 +45,21 @@ JOINT_STAGES = ("train_preco", "train_oracle", *(f"probe_{k}" for k in probes_li
 SEED_STAGES = ("eval_preco", "calibrate_preco", "oracle_check", "linear_probe", "evaluate", "figures")
 # Size fields added after workdirs were first written: an experiment.json without one takes
 # the size's value (they only shape stages that such a workdir has not run).
-LATER_FIELDS = ("calibration_horizon", "calibration_stride")
+LATER_FIELDS = ("calibration_horizon", "calibration_stride", "probe_state")
 
 
 def _seed_root(workdir: str, seed: int) -> str:
     return os.path.join(workdir, f"seed_{seed}")
 
 
-def run_stages(size_name: str, workdir: str, seeds: list[int], log: Log = print,
+def run_stages(size: PassiveSize, label: str, workdir: str, seeds: list[int], log: Log = print,
                deadline: budget.Deadline = budget.NO_DEADLINE, scan_unroll: int = 1,
                seed_batching: str = "vmap") -> tuple[dict, dict]:  # fmt: skip
-    """Runs (or resumes) every stage; returns ``(per-seed records, joint records)``."""
+    """Runs (or resumes) every stage of ``size`` (``label`` names it in the figures);
+    returns ``(per-seed records, joint records)``."""
     from preco_jax.model.preco import make_preco
     from preco_jax.training.train import load_params
 
-    size = get_size(size_name)
     joint = Stages(workdir, log)
     per = {s: Stages(_seed_root(workdir, s), log) for s in seeds}
     records: dict[int, dict] = {s: {} for s in seeds}
@@ -107,9 +109,9 @@ def run_stages(size_name: str, workdir: str, seeds: list[int], log: Log = print,
         records[s]["oracle_check"] = per[s].run("oracle_check", functools.partial(
             oracle_check, (preco, params[s]), (oracle_preco, oracle_params[s]), test_ds, root, size, s))  # fmt: skip
         records[s]["linear_probe"] = per[s].run(
-            "linear_probe", functools.partial(linear_probe, preco, params[s], train_ds, test_ds)
-        )
-        inputs[s] = probe_inputs(preco, params[s], train_ds)
+            "linear_probe", functools.partial(linear_probe, preco, params[s], train_ds, test_ds,
+                                              size.probe_state))  # fmt: skip
+        inputs[s] = probe_inputs(preco, params[s], train_ds, size.probe_state)
     for kind in probes_lib.KINDS:
         fresh = not joint.done(f"probe_{kind}")
         jrec[f"probe_{kind}"] = joint.run(f"probe_{kind}", lambda kind=kind: train_probes(
@@ -125,15 +127,19 @@ def run_stages(size_name: str, workdir: str, seeds: list[int], log: Log = print,
             "evaluate", functools.partial(evaluate_probes, probes, i, test_ds, root, size, s)
         )
         records[s]["figures"] = per[s].run(
-            "figures", functools.partial(draw_figures, root, size_name, s)
+            "figures", functools.partial(draw_figures, root, label, s)
         )
     return records, jrec
 
 
 def run(size_name: str, workdir: str, seeds: list[int], log: Log = print,
         deadline: budget.Deadline = budget.NO_DEADLINE, scan_unroll: int = 1,
-        seed_batching: str = "vmap", render: bool = False) -> dict:  # fmt: skip
+        seed_batching: str = "vmap", render: bool = False,
+        deviations: dict | None = None) -> dict:  # fmt: skip
     """The whole experiment; returns the metrics written to ``workdir/metrics.json``.
+
+    ``deviations``: ``{field: value}`` (``sizes.parse_deviations``) replacing fields of the
+    size or its PreCo model; they are part of the workdir's identity.
 
     ``scan_unroll`` and ``seed_batching`` change the speed, not the results (beyond the
     last bits), so a run may resume under other values. ``render``: the first test episode
@@ -142,13 +148,16 @@ def run(size_name: str, workdir: str, seeds: list[int], log: Log = print,
     """
     from preco_jax.passive import report
 
-    size = get_size(size_name)
+    deviations = dict(deviations or {})
+    size = with_deviations(get_size(size_name), deviations)
+    label = size_name + "".join(f", {k}={v}" for k, v in sorted(deviations.items()))
     os.makedirs(workdir, exist_ok=True)
     spec_path = os.path.join(workdir, "experiment.json")
-    spec = {"size": size_name, "seeds": list(seeds),
-            **json.loads(json.dumps(dataclasses.asdict(size)))}  # fmt: skip
+    spec = json.loads(json.dumps({"size": size_name, "seeds": list(seeds),
+                                  "deviations": deviations, **dataclasses.asdict(size)}))  # fmt: skip
     if os.path.exists(spec_path):
-        old = {**{k: spec[k] for k in LATER_FIELDS}, **io.read_json(spec_path)}
+        # a workdir written before deviations existed has none
+        old = {**{k: spec[k] for k in LATER_FIELDS}, "deviations": {}, **io.read_json(spec_path)}
         if old.get("seeds") != spec["seeds"] and {**old, "seeds": None} == {**spec, "seeds": None}:
             raise ValueError(f"{workdir} holds a run of seeds {old.get('seeds')}, not "
                              f"{spec['seeds']}; use a new --workdir")  # fmt: skip
@@ -158,14 +167,14 @@ def run(size_name: str, workdir: str, seeds: list[int], log: Log = print,
             )
     io.write_json(spec_path, spec)
     t0 = time.time()
-    records, joint = run_stages(size_name, workdir, seeds, log, deadline, scan_unroll, seed_batching)
+    records, joint = run_stages(size, label, workdir, seeds, log, deadline, scan_unroll, seed_batching)
     render_error = None
     if render:
         try:
-            render_first_test_episode(size_name, workdir, seeds[0], log)
+            render_first_test_episode(size, workdir, seeds[0], log)
         except ValueError as e:
             render_error = e
-    metrics = report.write_outputs(workdir, size_name, size, seeds, records, joint)
+    metrics = report.write_outputs(workdir, size_name, size, seeds, records, joint, deviations)
     log(f"total {time.time() - t0:.1f} s; report: {os.path.join(workdir, 'report.html')} "
         "(and report.md)")  # fmt: skip
     if render_error is not None:
@@ -173,7 +182,7 @@ def run(size_name: str, workdir: str, seeds: list[int], log: Log = print,
     return metrics
 
 
-def render_first_test_episode(size_name: str, workdir: str, seed: int, log: Log = print) -> str:
+def render_first_test_episode(size: PassiveSize, workdir: str, seed: int, log: Log = print) -> str:
     """Re-simulates seed ``seed``'s first test episode and renders it to
     ``workdir/episode0.gif`` (+ ``episode0_sheet.png``, and ``episode0.json``: seed,
     episode, shape, wall time); returns the GIF's path. Needs OpenGL (``MUJOCO_GL=egl``
@@ -182,7 +191,6 @@ def render_first_test_episode(size_name: str, workdir: str, seed: int, log: Log 
     from envs.mpl_hand_model import SHAPE_NAMES
     from preco_jax.collection.render import render_episode
 
-    size = get_size(size_name)
     _, test_ds = split(size, seed, os.path.join(workdir, f"seed_{seed}"))
     i = int(test_ds.labels["episode_index"][0])
     path = os.path.join(workdir, "episode0.gif")

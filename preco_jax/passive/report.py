@@ -31,6 +31,7 @@ from preco_jax.diagnostics.probes import KINDS
 from preco_jax.diagnostics.windows import WINDOW_DESCRIPTIONS, WINDOWS
 from preco_jax.passive.model_report import calibration_section, oracle_section, preco_section
 from preco_jax.passive.report_common import Inputs, ci_cell, fmt, spread, spread_cell
+from preco_jax.passive.sizes import describe_deviations
 
 __all__ = ["Inputs", "SECTIONS", "build_document", "fmt", "write_outputs"]
 
@@ -355,6 +356,11 @@ SECTIONS = (
 
 def build_document(r: Inputs) -> doc.Document:
     intro = []
+    if r.deviations:
+        changes = "; ".join(describe_deviations(r.size_name, r.deviations))
+        intro.append(doc.Paragraph(
+            f"**Deviation from the paper** (an ablation): this run changes {changes}. "
+            "Everything else is the size's setting."))  # fmt: skip
     if r.size_name != "paper":
         intro.append(
             doc.Paragraph(
@@ -376,11 +382,12 @@ def build_document(r: Inputs) -> doc.Document:
     )
 
 
-def write_outputs(workdir: str, size_name: str, size, seeds, records, joint=None) -> dict:
+def write_outputs(workdir: str, size_name: str, size, seeds, records, joint=None,
+                  deviations: dict | None = None) -> dict:  # fmt: skip
     """Writes ``metrics.json``, ``report.md`` and ``report.html`` from the per-seed summaries;
-    ``size`` is the ``PassiveSize`` of the run (printed in the report); ``records[s]`` and
-    ``joint`` are the stage records of each seed and of the stages run for all seeds as one
-    program."""
+    ``size`` is the ``PassiveSize`` of the run (printed in the report), ``size_name`` with
+    ``deviations`` replaced; ``records[s]`` and ``joint`` are the stage records of each
+    seed and of the stages run for all seeds as one program."""
     sums = {
         s: io.read_json(os.path.join(workdir, f"seed_{s}", "eval", "summary.json")) for s in seeds
     }
@@ -391,10 +398,12 @@ def write_outputs(workdir: str, size_name: str, size, seeds, records, joint=None
             w: verdict.headline_verdict(o, c, window=w) for w, o in _windows(summary).items()
         }
         summary["verdict"] = summary["verdicts"]["rest"]
-    metrics = io.to_jsonable(_metrics(size_name, seeds, sums, records))
+    metrics = io.to_jsonable({**_metrics(size_name, seeds, sums, records),
+                              "deviations": dict(deviations or {})})  # fmt: skip
     io.write_json(os.path.join(workdir, "metrics.json"), metrics)
     inputs = Inputs(
-        workdir, size_name, size, list(seeds), sums, records, joint, provenance.run_info()
+        workdir, size_name, size, list(seeds), sums, records, joint, provenance.run_info(),
+        dict(deviations or {}),
     )
     doc.write(build_document(inputs), workdir)
     return metrics

@@ -14,9 +14,11 @@ the probes' training and the bootstrap. The model preset names (``passive``, ``a
 from __future__ import annotations
 
 import dataclasses
+import difflib
+from collections.abc import Iterable
 from typing import Any
 
-from preco_jax.config import ConfigError, PreCoConfig, get_preset
+from preco_jax.config import ConfigError, PreCoConfig, get_preset, parse_overrides
 
 
 @dataclasses.dataclass(frozen=True)
@@ -40,6 +42,9 @@ class PassiveSize:
     # episode), from every ``calibration_stride``-th start.
     calibration_horizon: int = 100
     calibration_stride: int = 10
+    # The PreCo state the diagnostic and the linear probe read (``probes.PROBED_STATES``):
+    # the paper's corrected state h^c_t; the others are ablations.
+    probe_state: str = "corrected"
 
     def preco_config(self, scan_unroll: int = 1) -> PreCoConfig:
         """The PreCo model and training config; ``scan_unroll`` changes speed only."""
@@ -50,7 +55,8 @@ class PassiveSize:
         from preco_jax.diagnostics.probes import ProbeConfig  # jax and flax: on first use
 
         return ProbeConfig(hidden_size=self.probe_hidden, batch_size=self.probe_batch,
-                           learning_rate=self.probe_lr, scan_unroll=scan_unroll)  # fmt: skip
+                           learning_rate=self.probe_lr, scan_unroll=scan_unroll,
+                           state=self.probe_state)  # fmt: skip
 
 
 _SMALL_WIDTHS = dict(
@@ -100,3 +106,63 @@ def get_size(name: str) -> PassiveSize:
     if name not in SIZES:
         raise ConfigError(f"unknown passive size {name!r}; choose one of {', '.join(SIZES)}")
     return SIZES[name]
+
+
+# PreCo fields a deviation may not change: the environment's shapes, and speed-only
+# settings that have their own flag.
+_FIXED_PRECO = ("observation_size", "action_size", "scan_unroll")
+
+
+def parse_deviations(items: Iterable[str]) -> dict[str, Any]:
+    """``["num_overshoot_steps=30", "preco_steps=6000"]`` -> ``{field: typed value}``.
+
+    A field is one of ``PassiveSize``'s (data, training lengths, probes) or of the PreCo
+    model's (``PreCoConfig``: widths, K, learning rate, ...). ConfigError (one line) for an
+    unknown or fixed field, a repeated one, or a value that does not convert."""
+    size_fields = [f.name for f in dataclasses.fields(PassiveSize) if f.name != "preco"]
+    preco_fields = [f.name for f in dataclasses.fields(PreCoConfig) if f.name not in _FIXED_PRECO]
+    out: dict[str, Any] = {}
+    for item in items:
+        name = item.partition("=")[0].strip()
+        if name in size_fields:
+            value = parse_overrides([item], PassiveSize)
+        elif name in preco_fields:
+            value = parse_overrides([item], PreCoConfig)
+        elif name in _FIXED_PRECO or name == "preco":
+            raise ConfigError(f"deviation {name}: this field cannot be changed by a deviation")
+        else:
+            close = difflib.get_close_matches(name, size_fields + preco_fields, n=3)
+            hint = f"; did you mean {' or '.join(close)}?" if close else ""
+            raise ConfigError(f"deviation {item!r}: not a passive size or PreCo field{hint}")
+        if name in out:
+            raise ConfigError(f"deviation {name} given twice")
+        out.update(value)
+    return out
+
+
+def with_deviations(size: PassiveSize, deviations: dict[str, Any]) -> PassiveSize:
+    """``size`` with the fields of ``deviations`` (``parse_deviations``'s output) replaced.
+    ConfigError for a value the size or the PreCo config rejects."""
+    own = {f.name for f in dataclasses.fields(PassiveSize)}
+    preco = {k: v for k, v in deviations.items() if k not in own}
+    out = dataclasses.replace(size, **{k: v for k, v in deviations.items() if k in own},
+                              preco={**size.preco, **preco})  # fmt: skip
+    for f in dataclasses.fields(PassiveSize):
+        v = getattr(out, f.name)
+        if isinstance(v, int) and not isinstance(v, bool) and v < 1:
+            raise ConfigError(f"deviation {f.name}: must be >= 1, got {v}")
+    if not 0 < out.test_fraction < 1:
+        raise ConfigError(f"deviation test_fraction: must lie in (0, 1), got {out.test_fraction}")
+    if not out.probe_lr > 0:
+        raise ConfigError(f"deviation probe_lr: must be > 0, got {out.probe_lr}")
+    out.preco_config()  # the model config's own checks
+    out.probe_config()
+    return out
+
+
+def describe_deviations(size_name: str, deviations: dict[str, Any]) -> list[str]:
+    """One phrase per deviation: ``"num_overshoot_steps = 30 (size `medium`: 10)"``."""
+    size = get_size(size_name)
+    config = dataclasses.asdict(size.preco_config())
+    base = {**config, **dataclasses.asdict(size)}
+    return [f"{k} = {v} (size `{size_name}`: {base[k]})" for k, v in sorted(deviations.items())]

@@ -254,7 +254,7 @@ def calibrate_preco(preco, params, train_ds, test_ds, root: str, size: PassiveSi
                               size.calibration_horizon, size.calibration_stride)  # fmt: skip
 
 
-def linear_probe(preco, params, train_ds, test_ds) -> dict:
+def linear_probe(preco, params, train_ds, test_ds, state: str = "corrected") -> dict:
     """``linear.passive_linear_probe`` at rest, or why it was not fitted (episodes too short
     to reach rest after a grasp, as at the smoke size)."""
     from preco_jax.diagnostics.windows import window_masks
@@ -262,7 +262,7 @@ def linear_probe(preco, params, train_ds, test_ds) -> dict:
     steps = [int(window_masks(np.asarray(d.labels["phase"]))["rest"].sum()) for d in (train_ds, test_ds)]
     if min(steps) == 0:
         return {"skipped": f"{steps[0]} training and {steps[1]} test steps at rest after a grasp"}
-    return linear.passive_linear_probe(preco, params, train_ds, test_ds)
+    return linear.passive_linear_probe(preco, params, train_ds, test_ds, state=state)
 
 
 # ---------------------------------------------------------------------------- probes
@@ -277,16 +277,16 @@ class ProbeInputs(NamedTuple):
     obs_std: np.ndarray
     size_mean: np.ndarray  # [3] training-split target half-extents (the size target)
     size_std: np.ndarray
-    state_mean: np.ndarray  # [S] training-split PreCo state statistics (the diagnostic's)
+    state_mean: np.ndarray  # [F] training-split probed-state statistics (the diagnostic's)
     state_std: np.ndarray
 
 
-def probe_inputs(preco, preco_params, train_ds: data.Dataset) -> ProbeInputs:
+def probe_inputs(preco, preco_params, train_ds: data.Dataset, state: str = "corrected") -> ProbeInputs:
     from preco_jax.model.preco import compute_normalizer
 
     nz = compute_normalizer(train_ds.observations, train_ds.actions)
     target_size = np.asarray(train_ds.labels["size"], np.float64)
-    state_mean, state_std = probes_lib.state_statistics(preco, preco_params, train_ds)
+    state_mean, state_std = probes_lib.state_statistics(preco, preco_params, train_ds, state=state)
     return ProbeInputs(preco, preco_params, nz["obs_mean"], nz["obs_std"], target_size.mean(0),
                        np.maximum(target_size.std(0), 1e-6), state_mean, state_std)  # fmt: skip
 
@@ -362,12 +362,12 @@ def evaluate_probes(probes: dict, i: int, test_ds, root: str, size: PassiveSize,
     return {"num_test_episodes": test_ds.num_episodes}
 
 
-def draw_figures(root: str, size_name: str, seed: int) -> dict:
+def draw_figures(root: str, label: str, seed: int) -> dict:
     """``fig4.png`` and ``accuracy.png`` (and their numbers as JSON) from ``eval/summary.json``."""
     from preco_jax.diagnostics import fig4
 
     summary = io.read_json(os.path.join(root, "eval", "summary.json"))
-    title = f"passive, size {size_name}, seed {seed} (n={summary['num_episodes']} test episodes)"
+    title = f"passive, size {label}, seed {seed} (n={summary['num_episodes']} test episodes)"
     fig4.plot_fig4(summary, os.path.join(root, "fig4.png"), title)
     fig4.plot_accuracy(summary, os.path.join(root, "accuracy.png"), title)
     return {}
