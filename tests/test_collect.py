@@ -97,6 +97,22 @@ def test_chunks_of_other_sizes_retrace_cleanly(env):
     _assert_same(data.concatenate([head, tail]), whole)
 
 
+def test_grasp_cycles_set_how_many_grasps_an_episode_holds(env, ref, tmp_path):
+    def closed_runs(ds):  # grasps per episode: runs of the commanded 'closed' phase
+        closed = np.asarray(ds.labels["phase"]) == 2
+        return (np.diff(closed.astype(int), axis=1) == 1).sum(1) + closed[:, 0]
+
+    t = 90
+    for cycles in (2, 3, 4):
+        ds = collect.collect(env, "grasp", 2, t, "mujoco", SEED, str(tmp_path / f"c{cycles}.npz"),
+                             chunk_size=2, log=lambda s: None, num_cycles=cycles)  # fmt: skip
+        assert closed_runs(ds).tolist() == [cycles, cycles]
+        assert data.load(tmp_path / f"c{cycles}.npz").meta.get("grasp_cycles", 3) == cycles
+    assert "grasp_cycles" not in data.load(ref[2]).meta  # the default leaves older meta as it was
+    with pytest.raises(ValueError, match="num_cycles must be >= 1"):
+        collect.collect(env, "grasp", 2, t, "mujoco", SEED, str(tmp_path / "c0.npz"), num_cycles=0)
+
+
 def test_budget_stop_then_rerun_gives_the_same_dataset(env, ref, tmp_path):
     out = tmp_path / "run.npz"
     parts = _stopped_after_first_chunk(env, out)
@@ -156,6 +172,8 @@ def test_chunks_of_another_collection_are_refused(env, tmp_path):
     with pytest.raises(ValueError, match="chunks of another collection .*differs in seed") as e:
         _run(env, out, seed=SEED + 1)
     assert "\n" not in str(e.value) and str(out) in str(e.value)
+    with pytest.raises(ValueError, match="chunks of another collection .*grasp_cycles"):
+        _run(env, out, num_cycles=2)
     assert open(os.path.join(parts, "chunk_00000.npz"), "rb").read() == before
 
 

@@ -10,7 +10,7 @@ import time
 import numpy as np
 import pytest
 
-from preco_jax import budget
+from preco_jax import budget, data
 from preco_jax.passive import pipeline, sizes, stages
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -170,15 +170,17 @@ def test_a_bad_deviation_flag_is_a_one_line_usage_error(tmp_path):
 
 def test_a_deviation_changes_the_model_and_is_named_in_the_report(smoke_dir, tmp_path):
     d, _ = smoke_dir
-    pipeline.run("smoke", str(tmp_path), [0], lambda s: None, deviations={"num_overshoot_steps": 2})
+    dev = {"num_overshoot_steps": 2, "grasp_cycles": 2}
+    pipeline.run("smoke", str(tmp_path), [0], lambda s: None, deviations=dev)
     run = json.load(open(tmp_path / "preco" / "run.json"))
     assert run["config"]["num_overshoot_steps"] == 2
     assert json.load(open(os.path.join(d, "preco", "run.json")))["config"]["num_overshoot_steps"] == 3
-    assert json.load(open(tmp_path / "experiment.json"))["deviations"] == {"num_overshoot_steps": 2}
-    assert json.load(open(tmp_path / "metrics.json"))["deviations"] == {"num_overshoot_steps": 2}
+    assert data.load(tmp_path / "seed_0" / "data.npz").meta["grasp_cycles"] == 2
+    assert json.load(open(tmp_path / "experiment.json"))["deviations"] == dev
+    assert json.load(open(tmp_path / "metrics.json"))["deviations"] == dev
     report = open(tmp_path / "report.md").read()
-    assert "**Deviation from the paper** (an ablation): this run changes num_overshoot_steps = 2 " \
-        "(size `smoke`: 3)" in report
+    assert "**Deviation from the paper** (an ablation): this run changes grasp_cycles = 2 (size " \
+        "`smoke`: 3); num_overshoot_steps = 2 (size `smoke`: 3)" in report
     assert "Deviation from the paper" not in open(os.path.join(d, "report.md")).read()
     with pytest.raises(ValueError, match="another size or configuration"):
         pipeline.run("smoke", str(tmp_path), [0], lambda s: None)  # without the deviation

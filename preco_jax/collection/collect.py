@@ -65,14 +65,15 @@ def _draw_unjitted(env, policy: policies.Policy, keys, shape_classes, episode_le
 _draw = jax.jit(_draw_unjitted, static_argnums=(0, 1, 4))
 
 
-@functools.partial(jax.jit, static_argnums=(0, 1, 4))
-def _draw_named(env: MplHand, policy_name: str, keys, shape_classes, episode_length: int):
+@functools.partial(jax.jit, static_argnums=(0, 1, 4, 5))
+def _draw_named(env: MplHand, policy_name: str, keys, shape_classes, episode_length: int,
+                num_cycles: int = 3):  # fmt: skip
     # A Policy holds fresh closures each time it is made, so as a static argument it would
     # miss jit's cache on every chunk; the policy's name does not. ``make_policy`` caches
     # the Policy it makes here, so its constants must be concrete, not this trace's
     # tracers: a retrace (a chunk of another size) would otherwise reuse leaked tracers.
     with jax.ensure_compile_time_eval():
-        policy = policies.make_policy(policy_name, env, episode_length)
+        policy = policies.make_policy(policy_name, env, episode_length, num_cycles)
     return _draw_unjitted(env, policy, keys, shape_classes, episode_length)
 
 
@@ -90,19 +91,20 @@ OPEN_VEL_TOL = 0.05
 
 
 def grasp_phases(
-    env: MplHand, policy_keys, episode_length: int, observations: np.ndarray
+    env: MplHand, policy_keys, episode_length: int, observations: np.ndarray, num_cycles: int = 3
 ) -> np.ndarray:
     """Phase index (into ``policies.PHASES``) [N, T] of the hand under the scripted grasp.
 
     Args:
       policy_keys: ``[N, 2]`` policy keys of the episodes (``episode_keys(...)[1]``).
       observations: ``[N, T, D]`` the episodes' sensors.
+      num_cycles: the grasp's cycles per episode (``policies.make_policy``).
 
     The command gives open / closing / closed / opening; a commanded-open step whose digit
     joints are not yet settled (``OPEN_POS_TOL``, ``OPEN_VEL_TOL``) around the episode's
     reference open pose (its last step before the first closing) is ``opening``.
     """
-    cfg = policies.hand_grasp_config(env, episode_length)
+    cfg = policies.hand_grasp_config(env, episode_length, num_cycles)
     phase = np.asarray(_commanded_phases(cfg, policy_keys), np.int8)
     obs = np.asarray(observations)
     if obs.shape[:2] != phase.shape:
@@ -130,12 +132,12 @@ def draw_episodes(
 
 
 def collect_chunk(
-    env, policy_name, backend, seed, start, count, episode_length
+    env, policy_name, backend, seed, start, count, episode_length, num_cycles: int = 3
 ) -> data_lib.Dataset:
     """Episodes start..start+count-1 as a Dataset (unstable episodes dropped, counted in meta)."""
     classes = episode_shape_classes(env, start, count)
     keys = episode_keys(seed, start, count)
-    targets, acts = _draw_named(env, policy_name, keys, classes, episode_length)
+    targets, acts = _draw_named(env, policy_name, keys, classes, episode_length, num_cycles)
     if backend == "mujoco":
         obs, con = MujocoBackend(env).rollout(targets, np.asarray(acts))
     elif backend == "mjx":
@@ -147,7 +149,7 @@ def collect_chunk(
         "episode_index": np.arange(start, start + count, dtype=np.int64),
     }
     if policy_name == "grasp" and env.name == "mpl_hand":  # the MPL grasp's measured phases
-        labels["phase"] = grasp_phases(env, keys[1], episode_length, obs)
+        labels["phase"] = grasp_phases(env, keys[1], episode_length, obs, num_cycles)
     ok = np.all(np.isfinite(obs), axis=(1, 2))
     ds = data_lib.Dataset(
         observations=np.asarray(obs, np.float32), actions=np.asarray(acts, np.float32),
@@ -170,8 +172,12 @@ def collect(
     episodes: slice | None = None,
     *,
     deadline: budget.Deadline = budget.NO_DEADLINE,
+    num_cycles: int = 3,
 ) -> data_lib.Dataset:
     """Collects ``num_episodes`` episodes into ``out`` (resuming finished chunks).
+
+    ``num_cycles``: grasp-release cycles per episode of the MPL hand's scripted grasp
+    (``policies.make_policy``); recorded in the meta when not the default 3.
 
     ``episodes`` (e.g. ``sharding.process_shard(num_episodes, i, P)``) restricts the run to
     that contiguous range of episode indices, recorded as ``meta["episode_range"]``.
@@ -189,7 +195,9 @@ def collect(
         )
     if backend not in BACKENDS:
         raise ValueError(f"collect: unknown backend {backend!r}; expected one of {BACKENDS}")
-    policies.make_policy(policy, env, episode_length)  # an unknown name fails before any write
+    if num_cycles < 1:
+        raise ValueError(f"collect: num_cycles must be >= 1, got {num_cycles}")
+    policies.make_policy(policy, env, episode_length, num_cycles)  # an unknown name fails first
     first, stop, stride = (episodes or slice(None)).indices(num_episodes)
     if stride != 1 or stop <= first:
         raise ValueError(
@@ -202,6 +210,8 @@ def collect(
     }  # fmt: skip
     if (first, stop) != (0, num_episodes):
         meta["episode_range"] = [first, stop]
+    if num_cycles != 3:  # absent at the default, so older collections' parts still resume
+        meta["grasp_cycles"] = num_cycles
     parts_dir = out + ".parts"
     _open_parts(out, parts_dir, meta)
     starts = range(first, stop, chunk_size)
@@ -233,7 +243,8 @@ def collect(
     # the compilation, and an ETA from it would overstate the rest many times.
     t0, fresh = time.time(), 0
     for j, i in enumerate(todo):
-        ds = collect_chunk(env, policy, backend, seed, starts[i], count(i), episode_length)
+        ds = collect_chunk(env, policy, backend, seed, starts[i], count(i), episode_length,
+                           num_cycles)  # fmt: skip
         data_lib.save(_chunk_path(parts_dir, i), ds)
         chunks[i] = ds
         done, now = done + count(i), time.time()

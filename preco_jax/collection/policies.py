@@ -188,15 +188,16 @@ def hand_grasp_config(
 
 
 @functools.lru_cache(maxsize=32)
-def make_policy(name: str, env, episode_length: int) -> Policy:
-    """``grasp`` | ``indnoise`` | ``cornoise`` for ``env``.
+def make_policy(name: str, env, episode_length: int, num_cycles: int = 3) -> Policy:
+    """``grasp`` | ``indnoise`` | ``cornoise`` for ``env``; ``num_cycles``: grasp-release
+    cycles per episode of the MPL hand's grasp (fewer cycles: longer gaps between grasps).
 
     Cached: the same arguments give the same ``Policy`` object, so the jitted functions that
     take it as a static argument (``collect.draw_episodes``) compile once, not per chunk."""
     if name == "grasp" and env.name == "shadow_turntable":
         return make_shadow_grasp_policy(shadow_grasp_config(env))
     if name == "grasp":
-        return make_grasp_policy(hand_grasp_config(env, episode_length))
+        return make_grasp_policy(hand_grasp_config(env, episode_length, num_cycles))
     if name == "indnoise":
         return make_indnoise_policy(env.action_size)
     if name == "cornoise":

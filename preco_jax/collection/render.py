@@ -17,7 +17,7 @@ _SHEET_TILES = 24
 
 
 def render_episode(env: MplHand, policy_name: str, seed: int, episode_index: int,
-                   episode_length: int, path: str) -> str:  # fmt: skip
+                   episode_length: int, path: str, num_cycles: int = 3) -> str:  # fmt: skip
     """Renders collected episode ``episode_index`` to ``path`` (.gif) plus a ``_sheet.png``
     contact sheet whose tiles carry their timestep, grasp phase and the target's shape;
     returns the sheet's path. Needs OpenGL (``MUJOCO_GL=egl`` headless); raises
@@ -28,7 +28,7 @@ def render_episode(env: MplHand, policy_name: str, seed: int, episode_index: int
     ok, reason = render.gl_available()
     if not ok:
         raise RuntimeError(reason)
-    policy = policies.make_policy(policy_name, env, episode_length)
+    policy = policies.make_policy(policy_name, env, episode_length, num_cycles)
     targets, actions = draw_episodes(env, policy, seed, episode_index, 1, episode_length)
     target = jax.tree.map(lambda x: x[0], targets)
     frames = render.episode_frames(env, target, np.asarray(actions[0]), every=_EVERY)
@@ -37,7 +37,7 @@ def render_episode(env: MplHand, policy_name: str, seed: int, episode_index: int
     if policy_name == "grasp":  # the measured phase, as the dataset labels it
         obs, _ = MujocoBackend(env).rollout(targets, np.asarray(actions))
         keys = episode_keys(seed, episode_index, 1)[1]
-        phases = [policies.PHASES[k] for k in grasp_phases(env, keys, episode_length, obs)[0]]
+        phases = [policies.PHASES[k] for k in grasp_phases(env, keys, episode_length, obs, num_cycles)[0]]
     steps = render.frame_timesteps(episode_length, _EVERY)
     labels = render.frame_labels(steps, phases, SHAPE_NAMES[int(target.shape_class)])
     pick = slice(None, None, max(1, len(frames) // _SHEET_TILES))

@@ -45,7 +45,7 @@ JOINT_STAGES = ("train_preco", "train_oracle", *(f"probe_{k}" for k in probes_li
 SEED_STAGES = ("eval_preco", "calibrate_preco", "oracle_check", "linear_probe", "evaluate", "figures")
 # Size fields added after workdirs were first written: an experiment.json without one takes
 # the size's value (they only shape stages that such a workdir has not run).
-LATER_FIELDS = ("calibration_horizon", "calibration_stride", "probe_state")
+LATER_FIELDS = ("calibration_horizon", "calibration_stride", "probe_state", "grasp_cycles")
 
 
 def _seed_root(workdir: str, seed: int) -> str:
@@ -196,7 +196,8 @@ def render_first_test_episode(size: PassiveSize, workdir: str, seed: int, log: L
     path = os.path.join(workdir, "episode0.gif")
     t0 = time.time()
     try:
-        sheet = render_episode(envs.make("mpl_hand"), "grasp", seed, i, size.episode_length, path)
+        sheet = render_episode(envs.make("mpl_hand"), "grasp", seed, i, size.episode_length, path,
+                               size.grasp_cycles)  # fmt: skip
     except RuntimeError as e:  # no OpenGL: the results are complete without the animation
         raise ValueError(f"rendering needs OpenGL: {e}") from None
     shape = SHAPE_NAMES[int(test_ds.labels["shape_class"][0])]

@@ -45,6 +45,9 @@ class PassiveSize:
     # The PreCo state the diagnostic and the linear probe read (``probes.PROBED_STATES``):
     # the paper's corrected state h^c_t; the others are ablations.
     probe_state: str = "corrected"
+    # Grasp-release cycles per episode of the scripted grasp: 3 (a ~42-step no-contact gap
+    # between grasps at 200 steps); fewer cycles lengthen the gap, more shorten it.
+    grasp_cycles: int = 3
 
     def preco_config(self, scan_unroll: int = 1) -> PreCoConfig:
         """The PreCo model and training config; ``scan_unroll`` changes speed only."""

@@ -118,7 +118,8 @@ def collect_data(size: PassiveSize, seed: int, path: str, log: Log,
     from preco_jax.collection import collect
 
     ds = collect.collect(envs.make("mpl_hand"), "grasp", size.num_episodes, size.episode_length,
-                         "mujoco", seed, path, chunk_size=size.collect_chunk, log=log, deadline=deadline)  # fmt: skip
+                         "mujoco", seed, path, chunk_size=size.collect_chunk, log=log, deadline=deadline,
+                         num_cycles=size.grasp_cycles)  # fmt: skip
     return {"num_episodes": ds.num_episodes, "contact_fraction": float(ds.contact.mean()),
             "fingerprint": data.fingerprint(ds), "targets_fingerprint": data.targets_fingerprint(ds),
             "sensor_stats": data.sensor_statistics(ds)}  # fmt: skip
