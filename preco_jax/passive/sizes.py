@@ -145,7 +145,8 @@ def parse_deviations(items: Iterable[str]) -> dict[str, Any]:
 
 def with_deviations(size: PassiveSize, deviations: dict[str, Any]) -> PassiveSize:
     """``size`` with the fields of ``deviations`` (``parse_deviations``'s output) replaced.
-    ConfigError for a value the size or the PreCo config rejects."""
+    ConfigError (a ValueError) for a value the size or the PreCo config rejects, ValueError
+    for a ``probe_state`` the probes do not know."""
     own = {f.name for f in dataclasses.fields(PassiveSize)}
     preco = {k: v for k, v in deviations.items() if k not in own}
     out = dataclasses.replace(size, **{k: v for k, v in deviations.items() if k in own},
