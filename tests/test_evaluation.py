@@ -301,3 +301,38 @@ def test_summary_and_verdict_per_window():
         verdict.headline_verdict(s["windows"]["rest"], 3, window="grasp")
     with pytest.raises(ValueError, match="window 'grasp'"):
         evaluation.open_episode_summary(results, phase, 10, window="grasp")
+
+
+def test_verdict_discounts_an_ordering_already_there_before_any_contact():
+    # Every probe is at its prior everywhere but the grasp; the MLP's prior is worse for most
+    # episodes, so at rest the diagnostic looks "better", exactly as it does before contact.
+    from preco_jax.diagnostics import windows
+
+    rng = np.random.default_rng(7)
+    n, t = 60, 12
+    phase = np.tile([0, 0, 0, 1, 2, 2, 3, 0, 0, 0, 0, 0], (n, 1))
+    before = windows.before_grasp_mask(phase)
+    assert np.flatnonzero(before[0]).tolist() == [0, 1, 2]
+    assert not (before & windows.window_masks(phase)["rest"]).any()
+    grasp = (phase == 1) | (phase == 2)
+    prior = {"diagnostic": rng.uniform(1.05, 1.10, (n, 1)), "mlp": rng.uniform(1.06, 1.13, (n, 1)),
+             "randlstm": rng.uniform(1.07, 1.14, (n, 1)), "lstm": np.full((n, 1), 1.1)}  # fmt: skip
+    results = {
+        k: {"ce": np.where(grasp, 0.1, v) + 1e-4 * rng.random((n, t)),
+            "correct": rng.random((n, t)) < 0.5, "size_se": rng.random((n, t)),
+            "yaw_se": rng.random((n, t))}
+        for k, v in prior.items()
+    }  # fmt: skip
+    s = evaluation.summarize(results, np.arange(n) % 3, phase, num_boot=200)
+    rest = s["windows"]["rest"]
+    assert verdict.headline_verdict(rest, 3)["code"] == "supports"  # fooled without the control
+    v = verdict.headline_verdict(rest, 3, control=s["control"])
+    assert v["code"] == "inconclusive", v["sentence"]
+    assert v["comparisons"]["mlp"] == v["comparisons"]["randlstm"] == "prior"
+    assert "before any contact" in v["sentence"] and "priors" in v["sentence"]
+    # A real memory moves the ordering away from the prior: then the control lets it count.
+    for k in ("mlp", "randlstm"):
+        results[k]["ce"] = np.where(windows.window_masks(phase)["rest"], 1.5, results[k]["ce"])
+    s = evaluation.summarize(results, np.arange(n) % 3, phase, num_boot=200)
+    v = verdict.headline_verdict(s["windows"]["rest"], 3, control=s["control"])
+    assert v["code"] == "supports", v["sentence"]

@@ -35,7 +35,7 @@ from collections.abc import Callable, Mapping, Sequence
 import numpy as np
 
 from preco_jax.collection.policies import PHASES
-from preco_jax.diagnostics.windows import WINDOWS, window_masks
+from preco_jax.diagnostics.windows import WINDOWS, before_grasp_mask, window_masks
 
 COLORS = {"mlp": "#6ccc80", "randlstm": "#e9c040", "lstm": "#d02e33", "diagnostic": "#2115a0"}
 LABELS = {
@@ -169,7 +169,9 @@ def summarize(
       and ``accuracy`` means per t with 95% bands, ``by_shape[name]`` (keyed by shape name);
       ``prob_better[baseline]``: P(baseline better) per t with band; ``windows[w]``
       (``window_summary`` of the release and rest windows) and ``open_exact`` (the rest
-      window's, as before the windows); ``cdf[str(t)][kind]`` at the marked timesteps.
+      window's, as before the windows); ``control``: ``window_summary`` of the open steps
+      before the first grasp (the verdict's prior check); ``cdf[str(t)][kind]`` at the
+      marked timesteps.
     """
     cls, ph = np.asarray(shape_class), np.asarray(phase)
     if cls.ndim != 1 or ph.ndim != 2 or cls.shape[0] != ph.shape[0] or cls.shape[0] == 0:
@@ -220,6 +222,7 @@ def summarize(
                 out["prob_better"][kind] = {"p": _py(p), "lo": _py(lo), "hi": _py(hi)}
     out["windows"] = windows_summary(results, ph, num_boot, seed)
     out["open_exact"] = out["windows"]["rest"]  # the headline's key before the windows
+    out["control"] = window_summary(results, before_grasp_mask(ph), num_boot, seed)
     cdf_t = sorted(markers["open"][:3] + markers["closed"][:2])
     out["cdf"] = {
         str(t): {

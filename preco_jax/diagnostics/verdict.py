@@ -29,6 +29,14 @@ def _ci(v: Mapping, key: str, what: str) -> tuple[float, float, float]:
     return vals
 
 
+def _control_p(control: Mapping | None, kind: str) -> float | None:
+    """The control window's P(baseline better) of ``kind``, when it has episodes."""
+    if not control or not control.get("num_episodes"):
+        return None
+    p = (control.get("prob_better") or {}).get(kind, {}).get("p")
+    return p if p is not None and math.isfinite(p) else None
+
+
 def _fmt_ci(c: tuple[float, float, float]) -> str:
     return f"{c[0]:.3f} [{c[1]:.3f}, {c[2]:.3f}]"
 
@@ -40,7 +48,9 @@ _WINDOW_WORDS = {
 }
 
 
-def headline_verdict(open_exact: Mapping, num_classes: int = 3, window: str = "rest") -> dict:
+def headline_verdict(
+    open_exact: Mapping, num_classes: int = 3, window: str = "rest", control: Mapping | None = None
+) -> dict:
     """Whether a run's steps of one window support the paper's Fig. 4 claim, in words.
 
     The claim: once the hand is open again after a grasp (no touch), the diagnostic reading
@@ -51,12 +61,20 @@ def headline_verdict(open_exact: Mapping, num_classes: int = 3, window: str = "r
     P(baseline better) entirely below 1/2, ``baseline_better`` for the mirror image, else
     ``unclear``. The diagnostic is at chance when its CI reaches ``ln C``.
 
+    Near chance every probe's output barely depends on the episode, so which probe has the
+    lower CE is often set by the probes' class priors alone. ``control``, the same summary
+    over the open steps before any contact (``windows.before_grasp_mask``), where no probe
+    can know the shape, gives that prior ordering: a comparison counts only when the band
+    of P(baseline better) also excludes the control's P on the same side (the ordering has
+    moved since before contact); otherwise it is ``prior`` and decides nothing.
+
     Args:
       open_exact: ``window_summary``'s dict of that window (``summary["windows"][window]``;
         ``summary["open_exact"]`` for the rest window).
       num_classes: C, the number of balanced shape classes.
       window: ``rest`` (the claim's own window) or ``release``, where the joint positions
         still carry some of the shape for a memoryless reader; names the steps in the text.
+      control: ``summary["control"]``, or None (old summaries) for no prior check.
     Returns:
       ``chance`` (ln C, nats); ``code``: ``supports`` (diagnostic better than both and below
       chance), ``contradicts`` (a baseline better than the diagnostic), ``inconclusive``
@@ -74,7 +92,9 @@ def headline_verdict(open_exact: Mapping, num_classes: int = 3, window: str = "r
         f"claim is supported when, in the steps where {where}, "
         "the diagnostic's median cross-entropy is below chance and below both the MLP's "
         "(memoryless lower bound) and the RandLSTM's, with 95% CIs that do not overlap and "
-        f"the 95% band of {P_BETTER} below 0.5; the end-to-end LSTM is the upper bound and may be lower still."
+        f"the 95% band of {P_BETTER} below 0.5; the end-to-end LSTM is the upper bound and may be lower still. "
+        f"A comparison counts only when that band also excludes {P_BETTER} over the open steps "
+        "before any contact, where no probe can know the shape and only the probes' priors order them."
     )
     out = {"chance": chance, "criterion": criterion, "comparisons": {}, "window": window}
     n_ep = int(open_exact.get("num_episodes", 0))
@@ -89,7 +109,7 @@ def headline_verdict(open_exact: Mapping, num_classes: int = 3, window: str = "r
     pbs = open_exact.get("prob_better", {})
     d = _ci(med["diagnostic"], "median", "diagnostic median CE")
     at_chance = d[2] >= chance - _CHANCE_TOL
-    parts = []
+    parts, priors = [], []
     for k in (*VERDICT_BASELINES, "lstm"):
         if k not in med:
             continue
@@ -101,6 +121,13 @@ def headline_verdict(open_exact: Mapping, num_classes: int = 3, window: str = "r
             out["comparisons"][k] = "baseline_better"
         else:
             out["comparisons"][k] = "unclear"
+        cp = _control_p(control, k)
+        if p is not None and cp is not None and (
+            (out["comparisons"][k] == "diagnostic_better" and not p[2] < cp)
+            or (out["comparisons"][k] == "baseline_better" and not p[1] > cp)
+        ):
+            out["comparisons"][k] = "prior"
+            priors.append(f"{SHORT_NAMES.get(k, k)} {cp:.3f}")
         role = " (upper bound)" if k == "lstm" else ""
         parts.append(f"{SHORT_NAMES.get(k, k)}{role} {_fmt_ci(b)}"
                      + (f", {P_BETTER} {_fmt_ci(p)}" if p is not None else ""))  # fmt: skip
@@ -122,10 +149,18 @@ def headline_verdict(open_exact: Mapping, num_classes: int = 3, window: str = "r
         verb = "reads" if len(better) == 1 else "read"
         why = f"the {names(better)}, without the PreCo states, {verb} the shape better"
     else:
-        unclear = [k for k in VERDICT_BASELINES if out["comparisons"][k] != "diagnostic_better"]
-        why = (f"the diagnostic is not clearly below the {names(unclear)} (the CIs overlap or "
-               f"the band of {P_BETTER} reaches 0.5)" if unclear else
-               f"the diagnostic is below the {names(VERDICT_BASELINES)} but not below chance")  # fmt: skip
+        unclear = [k for k in VERDICT_BASELINES if out["comparisons"][k] == "unclear"]
+        prior = [k for k in VERDICT_BASELINES if out["comparisons"][k] == "prior"]
+        why = "; ".join(
+            [f"the diagnostic is not clearly below the {names(unclear)} (the CIs overlap or "
+             f"the band of {P_BETTER} reaches 0.5)"] * bool(unclear)
+            + [f"its difference from the {names(prior)} is no larger than before any contact"]
+            * bool(prior)
+        ) or f"the diagnostic is below the {names(VERDICT_BASELINES)} but not below chance"  # fmt: skip
+    if priors:
+        why += (f" (before any contact, where no probe can know the shape, {P_BETTER} is "
+                f"already {', '.join(priors)}: the probes' priors give that ordering, not a "
+                "memory)")  # fmt: skip
     if at_chance:
         why += (f"; the diagnostic is at chance (its CI reaches {c_txt}): it carries no shape "
                 "information in these steps")  # fmt: skip

@@ -20,7 +20,9 @@ step before g is the hand settling from its initial pose, not a release:
   rest      phase == open and t >= g: the hand back at its open pose, no touch; only a
             memory of the grasp can read the shape (the paper's Fig. 4 claim).
 
-The two windows are disjoint; an episode without a grasp has neither.
+The two windows are disjoint; an episode without a grasp has neither. The ``open`` steps
+before g (``before_grasp_mask``) are the verdict's control: no probe can know the shape
+there, so whatever ordering the probes show is their class priors.
 """
 
 from __future__ import annotations
@@ -60,3 +62,11 @@ def window_masks(phase: np.ndarray) -> dict[str, np.ndarray]:
         raise ValueError(f"window_masks: phase must be [N, T], got {p.shape}")
     after = np.arange(p.shape[1])[None] >= first_grasp(p)[:, None]
     return {"release": (p == OPENING) & after, "rest": (p == OPEN) & after}
+
+
+def before_grasp_mask(phase: np.ndarray) -> np.ndarray:
+    """``[N, T]`` bool: the ``open`` steps of each episode before its first grasp."""
+    p = np.asarray(phase)
+    if p.ndim != 2:
+        raise ValueError(f"before_grasp_mask: phase must be [N, T], got {p.shape}")
+    return (p == OPEN) & (np.arange(p.shape[1])[None] < first_grasp(p)[:, None])

@@ -395,7 +395,8 @@ def write_outputs(workdir: str, size_name: str, size, seeds, records, joint=None
         summary["open_phase"] = evaluation.open_phase_summary(summary)
         c = len(summary.get("class_names", evaluation.SHAPE_NAMES))
         summary["verdicts"] = {
-            w: verdict.headline_verdict(o, c, window=w) for w, o in _windows(summary).items()
+            w: verdict.headline_verdict(o, c, window=w, control=summary.get("control"))
+            for w, o in _windows(summary).items()
         }
         summary["verdict"] = summary["verdicts"]["rest"]
     metrics = io.to_jsonable({**_metrics(size_name, seeds, sums, records),
