@@ -78,8 +78,9 @@ def headline_verdict(
     Returns:
       ``chance`` (ln C, nats); ``code``: ``supports`` (diagnostic better than both and below
       chance), ``contradicts`` (a baseline better than the diagnostic), ``inconclusive``
-      or ``no_open_steps``; ``diagnostic_at_chance``; ``comparisons[kind]`` (``lstm`` too
-      when present); ``criterion``: what result would support the paper; ``sentence``:
+      or ``no_open_steps``; ``diagnostic_at_chance``; ``comparisons[kind]``: ``diagnostic_better``,
+      ``baseline_better``, ``unclear`` or ``prior`` (``lstm`` too when present, never
+      ``prior``); ``criterion``: what result would support the paper; ``sentence``:
       whether this run does, with its numbers.
     """
     if window not in _WINDOW_WORDS:
@@ -121,7 +122,7 @@ def headline_verdict(
             out["comparisons"][k] = "baseline_better"
         else:
             out["comparisons"][k] = "unclear"
-        cp = _control_p(control, k)
+        cp = _control_p(control, k) if k in VERDICT_BASELINES else None  # LSTM: reported only
         if p is not None and cp is not None and (
             (out["comparisons"][k] == "diagnostic_better" and not p[2] < cp)
             or (out["comparisons"][k] == "baseline_better" and not p[1] > cp)
