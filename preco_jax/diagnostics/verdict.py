@@ -152,12 +152,15 @@ def headline_verdict(
     else:
         unclear = [k for k in VERDICT_BASELINES if out["comparisons"][k] == "unclear"]
         prior = [k for k in VERDICT_BASELINES if out["comparisons"][k] == "prior"]
-        why = "; ".join(
-            [f"the diagnostic is not clearly below the {names(unclear)} (the CIs overlap or "
-             f"the band of {P_BETTER} reaches 0.5)"] * bool(unclear)
-            + [f"its difference from the {names(prior)} is no larger than before any contact"]
-            * bool(prior)
-        ) or f"the diagnostic is below the {names(VERDICT_BASELINES)} but not below chance"  # fmt: skip
+        reasons = []
+        if unclear:
+            reasons.append(f"the diagnostic is not clearly below the {names(unclear)} (the CIs "
+                           f"overlap or the band of {P_BETTER} reaches 0.5)")  # fmt: skip
+        if prior:
+            reasons.append(f"its difference from the {names(prior)} is no larger than before "
+                           "any contact")  # fmt: skip
+        why = "; ".join(reasons) or (
+            f"the diagnostic is below the {names(VERDICT_BASELINES)} but not below chance")  # fmt: skip
     if priors:
         why += (f" (before any contact, where no probe can know the shape, {P_BETTER} is "
                 f"already {', '.join(priors)}: the probes' priors give that ordering, not a "

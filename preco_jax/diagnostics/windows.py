@@ -57,16 +57,19 @@ def window_masks(phase: np.ndarray) -> dict[str, np.ndarray]:
     Returns:
       ``{"release": bool [N, T], "rest": bool [N, T]}``, disjoint.
     """
-    p = np.asarray(phase)
-    if p.ndim != 2:
-        raise ValueError(f"window_masks: phase must be [N, T], got {p.shape}")
-    after = np.arange(p.shape[1])[None] >= first_grasp(p)[:, None]
+    p, after = _after_first_grasp(phase, "window_masks")
     return {"release": (p == OPENING) & after, "rest": (p == OPEN) & after}
 
 
 def before_grasp_mask(phase: np.ndarray) -> np.ndarray:
     """``[N, T]`` bool: the ``open`` steps of each episode before its first grasp."""
+    p, after = _after_first_grasp(phase, "before_grasp_mask")
+    return (p == OPEN) & ~after
+
+
+def _after_first_grasp(phase: np.ndarray, caller: str) -> tuple[np.ndarray, np.ndarray]:
+    """``phase`` as ``[N, T]`` and the bool ``[N, T]`` of steps at or after the first grasp."""
     p = np.asarray(phase)
     if p.ndim != 2:
-        raise ValueError(f"before_grasp_mask: phase must be [N, T], got {p.shape}")
-    return (p == OPEN) & (np.arange(p.shape[1])[None] < first_grasp(p)[:, None])
+        raise ValueError(f"{caller}: phase must be [N, T], got {p.shape}")
+    return p, np.arange(p.shape[1])[None] >= first_grasp(p)[:, None]
