@@ -9,7 +9,8 @@ One train step = overshooting loss (paper Section 4, K = ``num_overshoot_steps``
 global-norm clip -> Adam, on a batch of B episodes of ``--T`` steps, for the ``--preset``
 model (default ``passive``: 132 sensors, 13 actions, K = 30, 466,712 parameters). Every
 variant computes the same loss: mean NLL over every valid (start s, horizon k) pair plus the
-x_0 prior term. Sweeps: each B of ``--batches``, each unroll of ``--scan_unroll`` (the PreCo
+x_0 prior term; with ``--overshoot_starts=M`` all but naive roll out from M drawn starts per
+episode instead, an unbiased estimate of it (``config.overshoot_starts``, a deviation). Sweeps: each B of ``--batches``, each unroll of ``--scan_unroll`` (the PreCo
 scans' ``unroll``; default the preset's) and, for the chunked variants, each S of
 ``--num_seeds``.
 
@@ -81,6 +82,13 @@ _T = flags.DEFINE_integer("T", 150, "Episode length (150 = one 3 s grasp at 50 H
 _K = flags.DEFINE_integer("K", None, "Overshooting horizon; default: the preset's (30).")
 _NAIVE_T = flags.DEFINE_integer("naive_T", None, "Cap on T for the naive variant (compile time).")
 _REMAT = flags.DEFINE_bool("remat", None, "Remat of all but naive; default: the preset's.")
+_OVERSHOOT_STARTS = flags.DEFINE_integer(
+    "overshoot_starts",
+    None,
+    "Overshooting starts drawn per episode (config.overshoot_starts; the loss of naive and "
+    "--check stays the full one); default: every start.",
+    lower_bound=1,
+)
 _UNROLL = flags.DEFINE_list("scan_unroll", None, "PreCo scans' unrolls; default: the preset's.")
 _NUM_SEEDS = flags.DEFINE_list("num_seeds", ["1", "3"], "Seeds S per chunked program.")
 _VARIANTS = flags.DEFINE_list("variants", ["vectorised", "naive", "chunked"], ", ".join(VARIANTS))
@@ -303,6 +311,8 @@ def main(argv):
         overrides["num_overshoot_steps"] = _K.value
     if _REMAT.value is not None:
         overrides["remat"] = _REMAT.value
+    if _OVERSHOOT_STARTS.value is not None:
+        overrides["overshoot_starts"] = _OVERSHOOT_STARTS.value
     base = bench_common.preset(_PRESET.value, **overrides)
     unrolls = [base.scan_unroll] if _UNROLL.value is None else bench_common.positive_ints(_UNROLL.value, "scan_unroll")
     chunked = [v for v in variants if v in _SEED_BATCHING]
@@ -318,7 +328,8 @@ def main(argv):
                      f"host cores {os.cpu_count()}")  # fmt: skip
     bench_common.log(f"preset {_PRESET.value}: B={batches} T={t} (naive T={t_naive}) K={k} "
                      f"D={base.observation_size} A={base.action_size} remat={base.remat} "
-                     f"scan_unroll={unrolls} seeds={num_seeds}")  # fmt: skip
+                     f"scan_unroll={unrolls} seeds={num_seeds} "
+                     f"overshoot_starts={base.overshoot_starts}")  # fmt: skip
 
     rng = np.random.default_rng(_SEED.value)
     n = max(_EPISODES.value, max(batches))
@@ -329,6 +340,7 @@ def main(argv):
     result = {"device": dev.device_kind, "backend": jax.default_backend(), "jax": jax.__version__,
               "preset": _PRESET.value, "batches": batches, "T": t, "naive_T": t_naive, "K": k,
               "remat": base.remat, "scan_unrolls": unrolls, "num_seeds": num_seeds,
+              "overshoot_starts": base.overshoot_starts,
               "variants": variants, "steps_per_run": _STEPS.value, "steps_per_call": _STEPS_PER_CALL.value,
               "episodes": _EPISODES.value, "repeats": _REPEATS.value, "warmup": _WARMUP.value,
               "peak_mib_note": "process peak so far (cumulative over rows), not per row",

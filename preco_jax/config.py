@@ -79,6 +79,11 @@ class PreCoConfig:
     # GPU each scan iteration pays a fixed launch and loop cost that unrolling amortises.
     scan_unroll: int = 1
     eval_batch_size: int = 64
+    # Overshooting starts drawn per episode for the loss; None = every start (the paper's
+    # loss). A deviation for small CPU budgets: the loss stays an unbiased estimate of the
+    # paper's (model/overshoot.py), but it changes what a step computes, so it is part of a
+    # run's identity.
+    overshoot_starts: int | None = None
 
     def __post_init__(self):
         for f in dataclasses.fields(self):
@@ -93,6 +98,9 @@ class PreCoConfig:
             raise ConfigError(f"scan_unroll must be an int >= 1, got {self.scan_unroll!r}")
         if self.num_overshoot_steps < 1:
             raise ConfigError("num_overshoot_steps must be >= 1")
+        m = self.overshoot_starts
+        if m is not None and (isinstance(m, bool) or not isinstance(m, int) or m < 1):
+            raise ConfigError(f"overshoot_starts must be None or an int >= 1, got {m!r}")
         if not self.adam_learning_rate > 0:
             raise ConfigError(f"adam_learning_rate must be > 0, got {self.adam_learning_rate}")
         if not self.min_stddev > 0:

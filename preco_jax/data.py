@@ -355,14 +355,21 @@ def concatenate(parts: list[Dataset], common_labels: bool = False) -> Dataset:
 
 
 def split(ds: Dataset, test_fraction: float, seed: int) -> tuple[Dataset, Dataset]:
-    """Train/test split by whole episodes, deterministic in ``seed``."""
+    """Train/test split by whole episodes, deterministic in ``seed``, stratified by
+    ``shape_class``: each class gives ``round(n_class * test_fraction)`` test episodes
+    (at least one in all), so a probe's chance level on the test split is the training
+    prior's, not a quirk of the draw."""
     if not 0.0 < test_fraction < 1.0:
         raise DatasetError(f"split: test_fraction must be in (0, 1), got {test_fraction}")
     n = ds.num_episodes
-    n_test = max(1, int(round(n * test_fraction)))
-    if n_test >= n:
+    perm = np.random.default_rng(seed).permutation(n)
+    cls = np.asarray(ds.labels.get("shape_class", np.zeros(n, np.int64)))[perm]
+    test = np.concatenate([perm[cls == c][: int(round((cls == c).sum() * test_fraction))]
+                           for c in np.unique(cls)])  # fmt: skip
+    if test.size == 0:
+        test = perm[:1]
+    if test.size >= n:
         raise DatasetError(
             f"split: {n} episodes are too few for a test fraction of {test_fraction}"
         )
-    perm = np.random.default_rng(seed).permutation(n)
-    return ds.select(np.sort(perm[n_test:])), ds.select(np.sort(perm[:n_test]))
+    return ds.select(np.setdiff1d(perm, test)), ds.select(np.sort(test))

@@ -310,6 +310,22 @@ def test_split_is_by_episode_and_deterministic():
         data.split(ds, 1.5, seed=0)
 
 
+def test_split_is_stratified_by_shape():
+    """Classes of 30 / 12 / 18 episodes give 5 / 2 / 3 test episodes at a sixth, whatever
+    the seed: the test split's class frequencies are the data's."""
+    n = 60
+    cls = np.repeat([0, 1, 2], [30, 12, 18]).astype(np.int32)
+    ds = _dataset(n=n)
+    ds = dataclasses.replace(ds, labels={**ds.labels, "shape_class": cls,
+                                         "episode_index": np.arange(n)})  # fmt: skip
+    for seed in range(5):
+        train, test = data.split(ds, 1 / 6, seed)
+        assert np.bincount(test.labels["shape_class"], minlength=3).tolist() == [5, 2, 3]
+        idx = np.concatenate([train.labels["episode_index"], test.labels["episode_index"]])
+        assert sorted(idx.tolist()) == list(range(n))
+        assert np.all(np.diff(train.labels["episode_index"]) > 0)
+
+
 def test_concatenate():
     a, b = _dataset(n=2, seed=0), _dataset(n=3, seed=1)
     c = data.concatenate([a, b])

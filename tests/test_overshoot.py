@@ -6,8 +6,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from jax.flatten_util import ravel_pytree
 
-from preco_jax.config import get_preset
+from preco_jax.config import ConfigError, get_preset, parse_overrides
 from preco_jax.model.overshoot import make_overshoot
 from preco_jax.model.preco import make_preco
 
@@ -157,3 +158,124 @@ def test_scan_unroll_changes_nothing_but_speed(setup):
     np.testing.assert_allclose(l1, l2, rtol=1e-6)
     jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-7), g1, g2)
     np.testing.assert_allclose(r1, r2, rtol=1e-5, atol=1e-6)
+
+
+# Subsampled starts (config.overshoot_starts): T_S = 20 steps, so 19 starts with a future.
+T_S = 20
+
+
+@pytest.fixture(scope="module")
+def long_setup():
+    """The tiny model (K = 4) on 2 episodes of ``T_S`` steps whose scale drifts over time,
+    so starts score differently and a wrongly weighted estimate would be biased."""
+    cfg = get_preset("tiny", observation_size=D, action_size=A, num_overshoot_steps=4)
+    preco = make_preco(cfg)
+    rng = np.random.default_rng(4)
+    drift = np.linspace(0.3, 3.0, T_S)[None, :, None]
+    xs = jnp.asarray(rng.normal(0.0, 1.0, (2, T_S, D)) * drift, jnp.float32)
+    us = jnp.asarray(rng.uniform(-1, 1, (2, T_S, A)), jnp.float32)
+    params = jax.jit(preco.init)(jax.random.PRNGKey(1))
+    return preco, params, xs, us
+
+
+def _with_starts(preco, m):
+    return make_overshoot(make_preco(dataclasses.replace(preco.config, overshoot_starts=m)))
+
+
+def test_subsampled_loss_with_every_start_equals_full_loss(long_setup):
+    """M = T-1 draws every start with a future (strata of one, weight 1) through the
+    subsampling path; M >= T takes the full path; no key gives the full loss for any M."""
+    preco, params, xs, us = long_setup
+    full_loss, full = jax.jit(make_overshoot(preco).loss)(params, xs, us)
+    key = jax.random.PRNGKey(7)
+    for m, rtol in ((T_S - 1, 1e-6), (T_S + 3, 0.0)):
+        loss, metrics = jax.jit(_with_starts(preco, m).loss)(params, xs, us, key)
+        np.testing.assert_allclose(loss, full_loss, rtol=rtol)
+        np.testing.assert_allclose(metrics["nll_sum"], full["nll_sum"], rtol=max(rtol, 1e-6))
+        np.testing.assert_array_equal(metrics["count"], full["count"])
+        np.testing.assert_array_equal(metrics["prior_count"], full["prior_count"])
+    loss, _ = jax.jit(_with_starts(preco, 3).loss)(params, xs, us)  # evaluation: no key
+    np.testing.assert_array_equal(loss, full_loss)
+
+
+def test_subsampled_loss_and_gradient_are_unbiased(long_setup):
+    """3 of 19 starts per episode: over 1000 keys the mean loss, per-horizon sums and
+    gradient (4 random projections of it) equal the full ones within 4 standard errors.
+
+    Power: the mean sum over starts has a standard error of ~0.4% here, so weights too
+    large by T/(T-1) (strata over all T starts) would miss by ~14 standard errors. Without
+    remat, which changes nothing (tested above) but compile time.
+    """
+    preco, params, xs, us = long_setup
+    preco = make_preco(dataclasses.replace(preco.config, remat=False))
+    n = 1000
+    sub = _with_starts(preco, 3)
+    full_grad_fn = jax.value_and_grad(make_overshoot(preco).loss, has_aux=True)
+    (full_loss, full), full_grad = jax.jit(full_grad_fn)(params, xs, us)
+    flat_full = ravel_pytree(full_grad)[0]
+    proj = jnp.asarray(np.random.default_rng(5).normal(size=(flat_full.size, 4)), jnp.float32)
+
+    @jax.jit
+    def draws(keys):
+        def one(key):
+            (loss, metrics), grad = jax.value_and_grad(sub.loss, has_aux=True)(params, xs, us, key)
+            return loss, metrics["nll_sum"], ravel_pytree(grad)[0] @ proj
+
+        return jax.vmap(one)(keys)
+
+    losses, nll_sums, grads = draws(jax.random.split(jax.random.PRNGKey(0), n))
+
+    def check(samples, want, name):
+        samples, want = np.asarray(samples, np.float64), np.asarray(want, np.float64)
+        se = samples.std(0, ddof=1) / np.sqrt(n)
+        assert np.all(se > 0), name  # the draws vary: the comparison means something
+        z = np.abs(samples.mean(0) - want) / se
+        assert np.all(z < 4), (name, z)
+
+    check(losses, full_loss, "loss")
+    check(nll_sums, full["nll_sum"], "nll_sum")
+    check(grads, flat_full @ proj, "grad projections")
+
+
+def test_subsampled_loss_depends_on_the_key_deterministically(long_setup):
+    preco, params, xs, us = long_setup
+    loss_fn = jax.jit(_with_starts(preco, 3).loss)
+    k1, k2 = jax.random.PRNGKey(1), jax.random.PRNGKey(2)
+    l1, l1_again, l2 = (loss_fn(params, xs, us, k)[0] for k in (k1, k1, k2))
+    np.testing.assert_array_equal(l1, l1_again)
+    assert float(l1) != float(l2)
+
+
+def test_train_step_draws_per_seed_and_step(setup):
+    """``step_fn`` keys the draw on (state.rng, state.step): equal states give equal steps,
+    other step indices other draws (the key reaches the loss)."""
+    from preco_jax.training import program
+
+    preco, params, xs, us = setup
+    preco = make_preco(dataclasses.replace(preco.config, overshoot_starts=2))
+    zero = jnp.int32(0)
+    state = program.TrainState(
+        params=params,
+        opt_state=program.make_optimizer(preco.config).init(params),
+        step=zero,
+        rng=jax.random.PRNGKey(3),
+        epoch=zero,
+        position=zero,
+    )
+    step = jax.jit(program.step_fn(preco))
+    # 2 of the 4 starts with a future, one from each half: 4 possible draws, so look at several.
+    losses = [
+        float(step(state.replace(step=jnp.int32(i)), xs, us)[1]["loss"]) for i in (0, 0, 1, 2, 3)
+    ]
+    assert losses[0] == losses[1] and len(set(losses[1:])) > 1
+
+
+def test_overshoot_starts_is_validated():
+    assert get_preset("tiny", overshoot_starts=None).overshoot_starts is None
+    assert get_preset("tiny", overshoot_starts=3).overshoot_starts == 3
+    for bad in (0, -2, 1.5, True):
+        with pytest.raises(ConfigError, match="overshoot_starts"):
+            get_preset("tiny", overshoot_starts=bad)
+    assert parse_overrides(["overshoot_starts=none", "overshoot_starts=5"]) == {
+        "overshoot_starts": 5
+    }

@@ -45,19 +45,21 @@ def test_smoke_pipeline_writes_every_artefact(smoke_dir):
                  *(f"preco_eval/{f}" for f in ("calibration.json", "calibration.npz", "bands.png",
                                               "reliability.png", "pit.png", "coverage.png"))):  # fmt: skip
         assert os.path.getsize(os.path.join(s0, name)) > 0, name
-    for name in ("probes/randlstm/4", "preco/run.json", "stages/train_preco.json",
-                 "oracle/run.json", "stages/train_oracle.json"):  # fmt: skip
+    for name in ("probes/randlstm/4", "preco/run.json", "stages/train_preco.json"):
         assert os.path.exists(os.path.join(d, name)), name
+    assert not os.path.exists(os.path.join(d, "oracle"))
     assert os.path.getsize(os.path.join(d, "report.html")) > 0  # opened in a browser below
     report = open(os.path.join(d, "report.md")).read()
     assert "seed_0/fig4.png" in report and "Stage wall times" in report
     assert "ln 3 = 1.099" in report and "**Verdict**: seed 0:" in report
     assert m["per_seed"]["0"]["verdict"]["sentence"] in report
     assert "## Linear probe at rest\n\nNot fitted: seed 0: " in report  # smoke episodes never rest
-    # The oracle is the same model with the label's one-hot in its actions, scored on the
-    # test split's pairs (the 'all' window is every pair the loss scores).
-    with open(os.path.join(d, "oracle", "run.json")) as f:
-        assert json.load(f)["config"]["action_size"] == 13 + 3
+    # The oracle is the same model with the label's one-hot in its actions, a lane of the
+    # PreCo program, scored on the test split's pairs (the 'all' window is every pair the
+    # loss scores).
+    with open(os.path.join(d, "preco", "run.json")) as f:
+        run = json.load(f)
+    assert run["config"]["action_size"] == 13 + 3 and run["lanes"] == ["plain/0", "oracle/0"]
     check = m["per_seed"]["0"]["oracle_check"]
     assert check["windows"]["all"]["share"] == 1.0 and check["windows"]["all"]["pairs"] > 0
     assert "## Does the loss ask for memory? The oracle check" in report
@@ -237,6 +239,18 @@ def test_workdir_of_another_size_is_refused(smoke_dir):
         pipeline.run("smoke", d, [0], log=lambda s: None, deviations={"probe_steps": 5})
 
 
+def test_a_workdir_with_plain_and_oracle_trained_apart_is_refused(smoke_dir, tmp_path):
+    d, _ = smoke_dir
+    shutil.copy(os.path.join(d, "experiment.json"), tmp_path)
+    os.makedirs(tmp_path / "preco")
+    with open(os.path.join(d, "preco", "run.json")) as f:
+        run = json.load(f)
+    del run["lanes"]
+    json.dump(run, open(tmp_path / "preco" / "run.json", "w"))
+    with pytest.raises(ValueError, match="trained as two programs .*use a new --workdir"):
+        pipeline.run("smoke", str(tmp_path), [0], log=lambda s: None)
+
+
 def test_a_workdir_from_before_the_calibration_fields_resumes(smoke_dir, tmp_path):
     # Its experiment.json lacks calibration_horizon/stride; they take the size's values.
     d, _ = smoke_dir
@@ -329,7 +343,7 @@ def test_recollected_data_differing_only_in_bits_are_used_and_recorded(smoke_dir
     shutil.copytree(os.path.join(smoke_dir[0], "preco"), tmp_path / "preco")
     with open(tmp_path / "preco" / "run.json") as f:
         run = json.load(f)
-    run["train_data"], run["test_data"] = ["other host 1"], ["other host 2"]
+    run["train_data"], run["test_data"] = ["other host 1", "other 3"], ["other host 2", "other 4"]
     with open(tmp_path / "preco" / "run.json", "w") as f:
         json.dump(run, f)
     logs = []
@@ -342,6 +356,7 @@ def test_recollected_data_differing_only_in_bits_are_used_and_recorded(smoke_dir
         (entry,) = json.load(f)
     assert entry["original"] == "0" * 16 and entry["fingerprint"] != entry["original"]
     assert entry["run_data_before"] == {"train_data": "other host 1", "test_data": "other host 2"}
+    assert entry["oracle_run_data_before"] == {"train_data": "other 3", "test_data": "other 4"}
     with open(os.path.join(smoke_dir[0], "preco", "run.json")) as f:
         ref = json.load(f)
     with open(tmp_path / "preco" / "run.json") as f:  # this machine's bits are the smoke run's
@@ -355,11 +370,11 @@ def test_seeds_train_as_one_program_each_with_its_outputs(smoke_dir, tmp_path):
     d, _ = smoke_dir
     logs = []
     pipeline.run("smoke", str(tmp_path), [0, 1], logs.append)
-    assert "=== PreCo, seeds 0, 1 as one program ===" in logs
-    assert any(m.startswith("training 2 seeds (0, 1) on ") for m in logs)
+    assert "=== PreCo and the oracle PreCo (told the shape), seeds 0, 1: 4 lanes of one program ===" in logs
+    assert any(m.startswith("training 4 lanes (plain/0, plain/1, oracle/0, oracle/1) on ") for m in logs)
     with open(tmp_path / "preco" / "run.json") as f:
         run = json.load(f)
-    assert run["seeds"] == [0, 1] and len(set(run["train_data"])) == 2  # each seed's own data
+    assert run["seeds"] == [0, 1, 0, 1] and len(set(run["train_data"])) == 4  # each lane's own data
     for s in (0, 1):
         assert os.path.getsize(tmp_path / f"seed_{s}" / "fig4.png") > 0
     report = open(tmp_path / "report.md").read()

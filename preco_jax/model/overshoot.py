@@ -16,6 +16,20 @@ All starts run in parallel: one ``lax.scan`` over the K horizons, ``vmap``ped ov
 starts. With ``config.remat`` each scan step is ``jax.checkpoint``ed, so the backward pass
 stores only the carried states (``T * K * S`` floats per episode) and recomputes the
 decoder, whose ``[T, K, D, components]`` activations dominate memory otherwise.
+
+Subsampled starts (a deviation from the paper, off by default). The paper's loss scores
+every start; on a small CPU the K-step rollouts from all T starts are most of a train
+step's cost. With ``config.overshoot_starts = M`` and a key passed to ``loss``, each
+episode rolls out from only M of its T - 1 starts s = 0..T-2 (start T-1 has no recorded
+future), drawn by ``draw_starts``: one start uniformly from each of M contiguous strata of
+n_i starts, its sums weighted by n_i (= (T-1)/M when M divides T-1). Every start of a
+stratum is drawn with probability 1/n_i, so the weighted sum has expectation the full sum
+over starts (Horvitz-Thompson); the normaliser stays the full, deterministic count of
+valid predictions and prior terms, so E[loss] and E[grad] are exactly the full loss and
+its gradient, with less variance than M starts drawn without strata when neighbouring
+starts score alike. The filter still runs over all T steps; the rollout part costs M/T of
+the full one. Without a key (evaluation) or with ``overshoot_starts=None`` the loss is the
+paper's.
 """
 
 from __future__ import annotations
@@ -26,12 +40,14 @@ from typing import NamedTuple
 import chex
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from preco_jax.model.preco import Params, PreCo
 
 
 class SequenceNLL(NamedTuple):
-    """Per-episode terms. ``nll, valid: [T, K]``; ``prior_nll: []``."""
+    """Per-episode terms. ``nll, valid: [T, K]`` (``[M, K]`` for M given starts);
+    ``prior_nll: []``."""
 
     nll: jax.Array
     valid: jax.Array
@@ -39,11 +55,12 @@ class SequenceNLL(NamedTuple):
 
 
 class Overshoot(NamedTuple):
-    """``sequence_nll(params, xs [T,D], us [T,A]) -> SequenceNLL`` (unbatched) and
-    ``loss(params, xs [B,T,D], us [B,T,A]) -> (loss [], metrics)`` (batched)."""
+    """``sequence_nll(params, xs [T,D], us [T,A], starts [M] | None) -> SequenceNLL``
+    (unbatched) and ``loss(params, xs [B,T,D], us [B,T,A], rng | None) -> (loss [],
+    metrics)`` (batched; ``rng`` subsamples starts if ``config.overshoot_starts``)."""
 
-    sequence_nll: Callable[[Params, jax.Array, jax.Array], SequenceNLL]
-    loss: Callable[[Params, jax.Array, jax.Array], tuple[jax.Array, dict[str, jax.Array]]]
+    sequence_nll: Callable[..., SequenceNLL]
+    loss: Callable[..., tuple[jax.Array, dict[str, jax.Array]]]
 
 
 def summarize(terms: SequenceNLL) -> dict[str, jax.Array]:
@@ -76,21 +93,48 @@ def finalize(sums: dict[str, jax.Array]) -> dict[str, jax.Array]:
     }
 
 
-def future_windows(xs: jax.Array, us: jax.Array, k: int):
+def future_windows(xs: jax.Array, us: jax.Array, k: int, starts: jax.Array | None = None):
     """What each start's K-step rollout consumes and scores, in one gather.
 
     Args:
-      xs: ``[T, D]``; us: ``[T, A]``.
+      xs: ``[T, D]``; us: ``[T, A]``; starts: ``[M]`` int start indices in 0..T-1, or None
+        for every start (M = T, in order).
     Returns:
-      ``(us_k [T, K, A], xs_k [T, K, D], valid [T, K])``: from start s, horizon k (index
+      ``(us_k [M, K, A], xs_k [M, K, D], valid [M, K])``: from start s, horizon k (index
       k-1) applies ``us[s+k-1]`` and predicts ``xs[s+k]``; past the episode's end the
       entries are zeros and ``valid`` is False.
     """
     t = xs.shape[0]
     xs_pad = jnp.concatenate([xs, jnp.zeros((k + 1, xs.shape[1]), xs.dtype)])
     us_pad = jnp.concatenate([us, jnp.zeros((k, us.shape[1]), us.dtype)])
-    idx = jnp.arange(t)[:, None] + jnp.arange(k)[None, :]  # [T, K]: index of u_{s+k-1}
+    s = jnp.arange(t) if starts is None else starts
+    idx = s[:, None] + jnp.arange(k)[None, :]  # [M, K]: index of u_{s+k-1}
     return us_pad[idx], xs_pad[idx + 1], idx + 1 <= t - 1
+
+
+def draw_starts(key: jax.Array, num_starts: int, m: int) -> tuple[jax.Array, np.ndarray]:
+    """M of the starts 0..num_starts-1, one uniformly from each of M contiguous strata.
+
+    Stratum i holds the starts ``[floor(i n / M), floor((i+1) n / M))``, n_i >= 1 of them
+    (n = ``num_starts``, needs 1 <= M <= n). Each start of stratum i is drawn with
+    probability 1/n_i, so with its weight n_i the estimate ``sum_i n_i f(starts[i])`` has
+    expectation ``sum_s f(s)`` for any f: exactly unbiased.
+
+    Returns:
+      ``(starts [M] int32, weights [M] float32 = n_i)``; the weights are static.
+    """
+    if not 1 <= m <= num_starts:
+        raise ValueError(f"draw_starts: need 1 <= M <= {num_starts} starts, got M = {m}")
+    bounds = np.arange(m + 1) * num_starts // m
+    lo, hi = bounds[:-1], bounds[1:]
+    starts = jax.random.randint(key, (m,), lo, hi, dtype=jnp.int32)
+    return starts, (hi - lo).astype(np.float32)
+
+
+def full_counts(t: int, k: int) -> np.ndarray:
+    """``[K]`` float32: valid predictions per horizon of one episode of T steps, all starts
+    (horizon k is valid from starts s <= T-1-k)."""
+    return np.maximum(t - 1 - np.arange(k), 0).astype(np.float32)
 
 
 def make_overshoot(preco: PreCo, num_overshoot_steps: int | None = None) -> Overshoot:
@@ -112,25 +156,61 @@ def make_overshoot(preco: PreCo, num_overshoot_steps: int | None = None) -> Over
         )
         return nll
 
-    def sequence_nll(params: Params, xs: jax.Array, us: jax.Array) -> SequenceNLL:
-        """Overshoot terms of one episode; ``xs [T, D]``, ``us [T, A]`` raw."""
+    def sequence_nll(
+        params: Params, xs: jax.Array, us: jax.Array, starts: jax.Array | None = None
+    ) -> SequenceNLL:
+        """Overshoot terms of one episode; ``xs [T, D]``, ``us [T, A]`` raw.
+
+        ``starts [M]``: roll out from these starts only (rows of ``nll``, ``valid``), the
+        filter still over all T steps; None: every start (rows 0..T-1).
+        """
         chex.assert_shape(xs, (None, d))
         t = xs.shape[0]
         chex.assert_shape(us, (t, a))
         h_c, h_p = preco.filter(params, xs, us)
-        us_k, xs_k, valid = future_windows(xs, us, k)
-        nll = jax.vmap(_one_start, in_axes=(None, 0, 0, 0))(params, h_c, us_k, xs_k)
+        us_k, xs_k, valid = future_windows(xs, us, k, starts)
+        h_start = h_c if starts is None else h_c[starts]
+        nll = jax.vmap(_one_start, in_axes=(None, 0, 0, 0))(params, h_start, us_k, xs_k)
         prior = -jnp.mean(preco.log_prob(params, h_p[0], xs[0]))
         return SequenceNLL(nll=nll, valid=valid, prior_nll=prior)
 
-    def loss(params: Params, xs: jax.Array, us: jax.Array):
+    def _subsampled_sums(params, xs, us, rng, m):
+        """``summarize``'s sums, the rollout part estimated from M drawn starts per episode
+        (``xs [B,T,D]``, ``us [B,T,A]``): ``nll_sum`` unbiased, counts the full ones."""
+        b, t = xs.shape[:2]
+
+        def episode(xs, us, key):
+            starts, weights = draw_starts(key, t - 1, m)
+            terms = sequence_nll(params, xs, us, starts)
+            # Elementwise, not a matmul: f32 dots may run at reduced precision on GPUs.
+            nll_sum = (weights[:, None] * jnp.where(terms.valid, terms.nll, 0.0)).sum(0)
+            return nll_sum, terms.prior_nll
+
+        # fold_in of the batch index: an episode's draw does not depend on the batch size.
+        keys = jax.vmap(lambda i: jax.random.fold_in(rng, i))(jnp.arange(b))
+        nll_sum, prior = jax.vmap(episode)(xs, us, keys)
+        return {
+            "nll_sum": nll_sum.sum(0),
+            "count": jnp.asarray(b * full_counts(t, k)),
+            "prior_sum": prior.sum(),
+            "prior_count": jnp.asarray(b, jnp.float32),
+        }
+
+    def loss(params: Params, xs: jax.Array, us: jax.Array, rng: jax.Array | None = None):
         """Mean NLL over the batch's valid predictions; ``xs [B,T,D]``, ``us [B,T,A]``.
 
-        Returns ``(loss, metrics)`` with metrics from ``finalize`` plus the raw sums.
+        ``rng``: with ``config.overshoot_starts = M < T``, each episode's rollouts run from
+        M drawn starts only (module docstring) and the loss is an unbiased estimate of the
+        full one; None (or ``overshoot_starts=None``, or M >= T): the full loss.
+        Returns ``(loss, metrics)`` with metrics from ``finalize`` plus the raw sums
+        (``nll_sum [K]`` then an unbiased estimate, ``count [K]`` the full counts).
         """
         chex.assert_rank([xs, us], 3)
-        terms = jax.vmap(sequence_nll, in_axes=(None, 0, 0))(params, xs, us)
-        sums = summarize(terms)
+        m, t = config.overshoot_starts, xs.shape[1]
+        if rng is None or m is None or m >= t:
+            sums = summarize(jax.vmap(sequence_nll, in_axes=(None, 0, 0))(params, xs, us))
+        else:
+            sums = _subsampled_sums(params, xs, us, rng, m)
         metrics = finalize(sums)
         return metrics["loss"], {**metrics, **sums}
 

@@ -24,6 +24,7 @@ from preco_jax.passive.stages import (
     Log,
     Stages,
     calibrate_preco,
+    check_preco_layout,
     collect_data,
     draw_figures,
     evaluate_preco,
@@ -40,7 +41,7 @@ from preco_jax.passive.stages import (
     train_probes,
 )
 
-JOINT_STAGES = ("train_preco", "train_oracle", *(f"probe_{k}" for k in probes_lib.KINDS))
+JOINT_STAGES = ("train_preco", *(f"probe_{k}" for k in probes_lib.KINDS))
 # after collect
 SEED_STAGES = ("eval_preco", "calibrate_preco", "oracle_check", "linear_probe", "evaluate", "figures")
 # Size fields added after workdirs were first written: an experiment.json without one takes
@@ -58,8 +59,9 @@ def run_stages(size: PassiveSize, label: str, workdir: str, seeds: list[int], lo
     """Runs (or resumes) every stage of ``size`` (``label`` names it in the figures);
     returns ``(per-seed records, joint records)``."""
     from preco_jax.model.preco import make_preco
-    from preco_jax.training.train import load_params
+    from preco_jax.training.lanes import load_lane
 
+    check_preco_layout(workdir)
     joint = Stages(workdir, log)
     per = {s: Stages(_seed_root(workdir, s), log) for s in seeds}
     records: dict[int, dict] = {s: {} for s in seeds}
@@ -75,29 +77,25 @@ def run_stages(size: PassiveSize, label: str, workdir: str, seeds: list[int], lo
         for s in seeds:
             records[s].update({n: per[s].run(n, dict) for n in SEED_STAGES})
         return records, {n: joint.run(n, dict) for n in JOINT_STAGES}
-    splits, labelled = [], []
+    splits = []
     for i, s in enumerate(seeds):
         root = _seed_root(workdir, s)
         missing = not os.path.exists(os.path.join(root, "data.npz"))
         note = recollect_missing(size, s, root, records[s]["collect"], log) if missing else None
         splits.append(split(size, s, root))
-        labelled.append(tuple(oracle.with_label(d) for d in splits[-1]))
         if note is not None:
             repoint_preco_run(workdir, seeds, i, *splits[-1], note)
-            repoint_preco_run(workdir, seeds, i, *labelled[-1], note, name="oracle")
     preco = make_preco(size.preco_config(scan_unroll))
     oracle_preco = make_preco(oracle.oracle_config(preco.config))
 
     names = ", ".join(map(str, seeds))
-    log(f"=== PreCo, seeds {names} as one program ===")
+    log(f"=== PreCo and the oracle PreCo (told the shape), seeds {names}: "
+        f"{2 * len(seeds)} lanes of one program ===")  # fmt: skip
     jrec = {"train_preco": joint.run("train_preco", lambda: preco_record(
         train_preco(preco, splits, workdir, size, seeds, log, deadline, seed_batching)))}  # fmt: skip
-    log(f"=== the oracle PreCo (told the shape), seeds {names} as one program ===")
-    jrec["train_oracle"] = joint.run("train_oracle", lambda: preco_record(train_preco(
-        oracle_preco, labelled, workdir, size, seeds, log, deadline, seed_batching, "oracle")))  # fmt: skip
-    params = {s: load_params(preco, os.path.join(workdir, "preco"), seed=s)[0] for s in seeds}
-    oracle_params = {s: load_params(oracle_preco, os.path.join(workdir, "oracle"), seed=s)[0]
-                     for s in seeds}  # fmt: skip
+    lanes_dir = os.path.join(workdir, "preco")
+    params = {s: load_lane(preco, lanes_dir, "plain", s)[0] for s in seeds}
+    oracle_params = {s: load_lane(preco, lanes_dir, "oracle", s)[0] for s in seeds}
     inputs = {}
     for s, (train_ds, test_ds) in zip(seeds, splits, strict=True):
         root = _seed_root(workdir, s)

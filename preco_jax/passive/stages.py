@@ -3,8 +3,9 @@
 The seeds' models train as one program (``training/train.py``, ``diagnostics/probe_training.py``):
 
   seed_<s>/      collect      scripted grasps on the C MuJoCo hand           -> data.npz
-  (all seeds)    train_preco  the PreCo models, overshooting loss            -> preco/
-  (all seeds)    train_oracle the same PreCo told the shape (diagnostics/oracle.py) -> oracle/
+  (all seeds)    train_preco  the PreCo models and the same PreCo told the shape (the
+                              oracle, diagnostics/oracle.py), as lanes of one program
+                              (training/lanes.py), overshooting loss      -> preco/
   seed_<s>/      eval_preco   test NLL against persistence, by sensor kind   -> preco_eval/
   seed_<s>/      calibrate_preco open-loop NLL, coverage, PIT to horizon H -> preco_eval/
   seed_<s>/      oracle_check test NLL, plain vs oracle, where memory pays   -> oracle.json
@@ -187,42 +188,60 @@ def split(size: PassiveSize, seed: int, root: str) -> tuple[data.Dataset, data.D
 # ---------------------------------------------------------------------------- PreCo
 
 
-def train_preco(preco, splits, workdir: str, size: PassiveSize, seeds, log: Log,
-                deadline: budget.Deadline = budget.NO_DEADLINE, seed_batching: str = "vmap",
-                name: str = "preco"):  # fmt: skip
-    """Trains (or resumes, or just loads when finished) every seed's PreCo in
-    ``workdir/<name>`` as one program; ``splits``: per seed ``(train, test)``."""
-    from preco_jax.training.train import train
-
-    # Progress about 3-4 times per checkpoint, at a divisor of it: each host visit ends a
-    # call of the compiled program, and one call length compiles once.
+def preco_log_every(size: PassiveSize) -> int:
+    """Progress about 3-4 times per checkpoint, at a divisor of it: each host visit ends a
+    call of the compiled program, and one call length compiles once."""
     chunk = size.preco_chunk
-    log_every = max([d for d in range(1, chunk // 3 + 1) if chunk % d == 0], default=chunk)
-    return train(preco, [tr for tr, _ in splits], [te for _, te in splits],
-                 os.path.join(workdir, name), size.preco_steps, seeds=seeds,
-                 checkpoint_every=chunk, eval_every=chunk, log_every=log_every,
-                 seed_batching=seed_batching, log=log, deadline=deadline)  # fmt: skip
+    return max([d for d in range(1, chunk // 3 + 1) if chunk % d == 0], default=chunk)
+
+
+def train_preco(preco, splits, workdir: str, size: PassiveSize, seeds, log: Log,
+                deadline: budget.Deadline = budget.NO_DEADLINE, seed_batching: str = "vmap"):  # fmt: skip
+    """Trains (or resumes, or just loads when finished) every seed's plain and oracle PreCo
+    in ``workdir/preco`` as lanes of one program (``lanes.py``); ``splits``: per seed
+    ``(train, test)`` of the plain data."""
+    from preco_jax.training import lanes
+
+    return lanes.train_plain_and_oracle(
+        preco, seeds, splits, os.path.join(workdir, "preco"), size.preco_steps,
+        checkpoint_every=size.preco_chunk, eval_every=size.preco_chunk,
+        log_every=preco_log_every(size), seed_batching=seed_batching, log=log, deadline=deadline,
+    )  # fmt: skip
 
 
 def preco_record(result) -> dict:
-    return {"steps": result.step, "seeds": list(result.seeds),
+    """The joint PreCo stage's record: steps, seeds, lanes and each lane's test loss."""
+    named = {} if result.lanes is None else {"lanes": list(result.lanes)}
+    return {"steps": result.step, "seeds": list(result.seeds), **named,
             "test_loss": [m.get("loss") for m in result.test_metrics]}  # fmt: skip
 
 
-def repoint_preco_run(workdir: str, seeds, i: int, train_ds, test_ds, note: dict,
-                      name: str = "preco") -> None:  # fmt: skip
+def check_preco_layout(workdir: str) -> None:
+    """ValueError (one line) for a workdir whose plain and oracle PreCo were trained as two
+    programs (``preco/`` and ``oracle/``): its runs are not the lanes this pipeline resumes."""
+    old = os.path.exists(os.path.join(workdir, "oracle", "run.json"))
+    run = os.path.join(workdir, "preco", "run.json")
+    if old or (os.path.exists(run) and "lanes" not in io.read_json(run)):
+        raise ValueError(f"{workdir} holds a plain and an oracle PreCo trained as two programs "
+                         "(an older layout, now one program of lanes); use a new --workdir")  # fmt: skip
+
+
+def repoint_preco_run(workdir: str, seeds, i: int, train_ds, test_ds, note: dict) -> None:
     """Names re-collected data of ``seeds[i]`` (checked to be the same targets and
-    distribution) as that seed's data in the PreCo run ``workdir/<name>``, which ``train``
-    would otherwise refuse to resume on."""
+    distribution) as that seed's data in the lanes run ``workdir/preco`` (its plain and its
+    oracle lane), which ``train`` would otherwise refuse to resume on."""
+    from preco_jax.training import lanes
     from preco_jax.training.workdir import data_ids
 
-    run_path = os.path.join(workdir, name, "run.json")
+    run_path = os.path.join(workdir, "preco", "run.json")
     if os.path.exists(run_path):
         info = io.read_json(run_path)
-        key = "run_data_before" if name == "preco" else f"{name}_run_data_before"
-        note[key] = {k: info[k][i] for k in ("train_data", "test_data")}
-        for k, v in data_ids(train_ds, test_ds).items():
-            info[k][i] = v
+        plain, told = lanes.lane_data([(train_ds, test_ds)])
+        for key, lane, pair in (("run_data_before", i, plain),
+                                ("oracle_run_data_before", len(seeds) + i, told)):  # fmt: skip
+            note[key] = {k: info[k][lane] for k in ("train_data", "test_data")}
+            for k, v in data_ids(*pair).items():
+                info[k][lane] = v
         io.write_json(run_path, info)
         notes_path = os.path.join(workdir, f"seed_{seeds[i]}", "stages", "recollections.json")
         io.write_json(notes_path, [*io.read_json(notes_path)[:-1], note])

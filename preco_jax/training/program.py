@@ -76,15 +76,35 @@ def make_optimizer(config: PreCoConfig) -> optax.GradientTransformation:
     return optax.chain(optax.clip_by_global_norm(config.grad_clip_norm), adam)
 
 
+# fold_in constant of the overshoot-subsampling stream of a seed's ``state.rng``; the data
+# order folds in the epoch (small integers), so the two streams never share a key.
+OVERSHOOT_STREAM = 2**31 - 1
+
+
 def step_fn(preco: PreCo) -> Callable:
     """The unjitted one-seed step ``(state, xs [B,T,D], us [B,T,A]) -> (state, metrics)``;
-    metrics: ``loss []``, ``grad_norm []``, ``nll_per_horizon [K]``."""
+    metrics: ``loss []``, ``grad_norm []``, ``nll_per_horizon [K]``.
+
+    With ``config.overshoot_starts`` the loss subsamples starts with the key
+    ``fold_in(fold_in(state.rng, OVERSHOOT_STREAM), state.step)``: a fresh draw each step,
+    the same draws for every run of one seed. Otherwise no key is made and the step is the
+    paper's.
+    """
     overshoot = make_overshoot(preco)
     optimizer = make_optimizer(preco.config)
+    subsample = preco.config.overshoot_starts is not None
 
     def step(state: TrainState, xs, us):
+        rng = None
+        if subsample:
+            if not hasattr(state, "rng"):  # e.g. the active learner's LearnerState
+                raise ValueError(
+                    f"overshoot_starts needs a state with an rng key; {type(state).__name__} has none"
+                )
+            stream = jax.random.fold_in(state.rng, OVERSHOOT_STREAM)
+            rng = jax.random.fold_in(stream, state.step)
         (loss, metrics), grads = jax.value_and_grad(overshoot.loss, has_aux=True)(
-            state.params, xs, us
+            state.params, xs, us, rng
         )
         updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
@@ -125,12 +145,22 @@ def jitted_init(preco: PreCo) -> Callable[..., Params]:
     return jax.jit(preco.init)
 
 
-def init_state(preco: PreCo, seed: int, normalizer: dict[str, Any]) -> TrainState:
+def init_keys(seed: int) -> tuple[jax.Array, jax.Array]:
+    """``(init key, data-order key)`` of a seed: every lane of seed s starts from these."""
+    k_init, k_data = jax.random.split(jax.random.PRNGKey(seed))
+    return k_init, k_data
+
+
+def init_state(preco: PreCo, seed: int, normalizer: dict[str, Any],
+               params: Params | None = None) -> TrainState:  # fmt: skip
     """One seed's state of step 0: params from ``PRNGKey(seed)`` with ``normalizer`` (as
     from ``compute_normalizer`` on that seed's training split), fresh Adam moments, the data
-    key and cursor at the start. ``seeds.stack`` a list of these for ``make_chunk``."""
-    k_init, k_data = jax.random.split(jax.random.PRNGKey(seed))
-    params = jitted_init(preco)(k_init, normalizer)
+    key and cursor at the start. ``seeds.stack`` a list of these for ``make_chunk``.
+    ``params`` replaces the initial params (a lane built from another model's init,
+    ``lanes.py``); the data key is still the seed's."""
+    k_init, k_data = init_keys(seed)
+    if params is None:
+        params = jitted_init(preco)(k_init, normalizer)
     zero = jnp.asarray(0, jnp.int32)
     opt_state = make_optimizer(preco.config).init(params)
     return TrainState(params=params, opt_state=opt_state, step=zero, rng=k_data, epoch=zero,

@@ -70,13 +70,15 @@ class NonFiniteError(RuntimeError):
 
 
 class TrainResult(NamedTuple):
-    """Params stacked ``[S, ...]`` over ``seeds``; the last train and test metrics per seed."""
+    """Params stacked ``[S, ...]`` over ``seeds`` (one entry per lane); the last train and
+    test metrics per lane; ``lanes``: the lanes' names, when the run names them."""
 
     params: Any
     step: int
     seeds: tuple[int, ...]
     train_metrics: list[dict[str, Any]]
     test_metrics: list[dict[str, Any]]
+    lanes: tuple[str, ...] | None = None
 
     def seed_params(self, i: int = 0) -> Params:
         """The params of ``seeds[i]``."""
@@ -110,21 +112,29 @@ def _per_seed(data, num_seeds: int, what: str) -> list[data_lib.Dataset]:
 
 
 def read_run_seeds(workdir: str) -> list[int]:
-    """The seeds a ``train`` workdir trains (its ``run.json``)."""
+    """The seeds a ``train`` workdir trains (its ``run.json``), one per lane."""
     info = io.read_json(os.path.join(workdir, "run.json"))
     if "seeds" not in info:
         raise TrainingError(f"{workdir}/run.json names no seeds (a run of an older layout); retrain")
     return [int(s) for s in info["seeds"]]
 
 
-def load_params(preco: PreCo, workdir: str, seed: int | None = None) -> tuple[Params, int]:
+def read_run_lanes(workdir: str) -> list[str] | None:
+    """The lane names of a ``train`` workdir (its ``run.json``), or None if it names none."""
+    lanes = io.read_json(os.path.join(workdir, "run.json")).get("lanes")
+    return None if lanes is None else [str(x) for x in lanes]
+
+
+def load_params(preco: PreCo, workdir: str, seed: int | None = None,
+                lane: str | None = None) -> tuple[Params, int]:  # fmt: skip
     """Params and step of the newest good checkpoint of a ``train`` workdir of ``preco``.
 
-    ``seed`` picks one of the run's seeds (optional when it trained one).
+    ``seed`` picks one of the run's seeds (optional when it trained one); in a run of named
+    lanes ``lane`` picks one instead.
 
     Raises:
       FileNotFoundError: no ``checkpoints/`` folder or no checkpoint in it.
-      TrainingError: ``seed`` is not one of the run's, or is needed and not given.
+      TrainingError: ``seed`` or ``lane`` is not one of the run's, or is needed and not given.
       checkpoint.CheckpointError: no checkpoint reads and verifies.
       NonFiniteError: the checkpoint's params hold NaN or inf.
     """
@@ -132,11 +142,19 @@ def load_params(preco: PreCo, workdir: str, seed: int | None = None) -> tuple[Pa
     if not os.path.isdir(ckpt_dir):
         raise FileNotFoundError(f"{workdir}: no checkpoints/ folder")
     run_seeds = read_run_seeds(workdir)
-    if seed is None and len(run_seeds) > 1:
-        raise TrainingError(f"{workdir} trains seeds {run_seeds}; name one")
-    if seed is not None and seed not in run_seeds:
-        raise TrainingError(f"{workdir} trains seeds {run_seeds}, not seed {seed}")
-    i = 0 if seed is None else run_seeds.index(seed)
+    run_lanes = read_run_lanes(workdir)
+    if run_lanes is not None or lane is not None:
+        if run_lanes is None:
+            raise TrainingError(f"{workdir} names no lanes; pick a seed, not lane {lane!r}")
+        if lane not in run_lanes:
+            raise TrainingError(f"{workdir} trains lanes {run_lanes}; name one, not {lane!r}")
+        i = run_lanes.index(lane)
+    else:
+        if seed is None and len(run_seeds) > 1:
+            raise TrainingError(f"{workdir} trains seeds {run_seeds}; name one")
+        if seed is not None and seed not in run_seeds:
+            raise TrainingError(f"{workdir} trains seeds {run_seeds}, not seed {seed}")
+        i = 0 if seed is None else run_seeds.index(seed)
     ckpt = make_checkpointer(ckpt_dir)
     try:
         restored = ckpt.restore_latest(state_template(preco, len(run_seeds)))
@@ -170,7 +188,7 @@ def _joined(values) -> str:
     return "/".join(_fmt(v) for v in values)
 
 
-def _first_nonfinite(out: dict[str, np.ndarray], first_step: int, seeds: Sequence[int]):
+def _first_nonfinite(out: dict[str, np.ndarray], first_step: int, names: Sequence[str]):
     """What is wrong at the first step and seed of a call whose loss or gradient norm is
     not finite, or None when all are finite."""
     loss, gnorm = out["loss"], out["grad_norm"]
@@ -181,7 +199,7 @@ def _first_nonfinite(out: dict[str, np.ndarray], first_step: int, seeds: Sequenc
     what = f"non-finite loss {loss[k, i]}"
     if np.isfinite(loss[k, i]):
         what = f"non-finite gradient (norm {gnorm[k, i]}; the loss {loss[k, i]:.4f} is finite)"
-    return f"{what} at step {first_step + k} (seed {seeds[i]})"
+    return f"{what} at step {first_step + k} ({names[i]})"
 
 
 def _train_data(datasets: list[data_lib.Dataset], shared: bool) -> TrainData:
@@ -212,6 +230,8 @@ def train(
     log: Callable[[str], None] = print,
     devices: Sequence[jax.Device] | None = None,
     deadline: budget.Deadline = budget.NO_DEADLINE,
+    lanes: Sequence[str] | None = None,
+    init_params: Sequence[Params] | None = None,
 ) -> TrainResult:
     """Trains (or resumes) ``preco`` for ``seeds`` in ``workdir`` until ``num_steps``.
 
@@ -221,13 +241,27 @@ def train(
     ``program.make_chunk``) alters batches (fault injection in tests). ``seed_batching``
 (``program.SEED_BATCHING``) is speed only: a run may resume under the other. ``devices``
     (default ``jax.devices()``) share each batch. ``deadline`` is checked after each
-    checkpoint save. Raises TrainingError, NonFiniteError, CheckpointError,
-    budget.BudgetExceeded.
+    checkpoint save.
+
+    Lanes: by default each entry of ``seeds`` is one lane of the program, named by its
+    seed. ``lanes`` names the lanes instead (distinct names, one per entry of ``seeds``,
+    which may then repeat: two models of one seed), and ``init_params`` gives each lane's
+    initial params (normaliser included) in place of ``preco.init`` from its seed; the data
+    order is still the seed's. ``lanes.py`` trains a plain and an oracle PreCo this way.
+    Raises TrainingError, NonFiniteError, CheckpointError, budget.BudgetExceeded.
     """
     config = preco.config
     seeds = tuple(int(s) for s in seeds)
-    if not seeds or len(set(seeds)) != len(seeds) or min(seeds) < 0:
+    if not seeds or min(seeds) < 0 or (lanes is None and len(set(seeds)) != len(seeds)):
         raise TrainingError(f"seeds must be distinct non-negative integers, got {list(seeds)}")
+    if lanes is not None:
+        lanes = tuple(str(x) for x in lanes)
+        if len(lanes) != len(seeds) or len(set(lanes)) != len(lanes) or not all(lanes):
+            raise TrainingError(f"lanes must be {len(seeds)} distinct names, one per seed entry; "
+                                f"got {list(lanes)}")  # fmt: skip
+    if init_params is not None and len(init_params) != len(seeds):
+        raise TrainingError(f"{len(init_params)} initial params for {len(seeds)} lanes")
+    names = lanes or tuple(f"seed {s}" for s in seeds)
     intervals = {"num_steps": num_steps, "checkpoint_every": checkpoint_every,
                  "eval_every": eval_every, "log_every": log_every}  # fmt: skip
     for name, v in intervals.items():
@@ -261,12 +295,13 @@ def train(
             f"use a multiple of {n_dev}"
         )
     os.makedirs(workdir, exist_ok=True)
-    workdir_lib.check_run_file(workdir, workdir_lib.run_info(config, seeds, train_sets, test_sets))
+    workdir_lib.check_run_file(workdir, workdir_lib.run_info(config, seeds, train_sets, test_sets, lanes))
     metrics_path = os.path.join(workdir, "metrics.jsonl")
+    ids, id_key = (lanes, "lane") if lanes is not None else (seeds, "seed")
 
     state = seeds_lib.stack([
-        init_state(preco, s, compute_normalizer(tr.observations, tr.actions))
-        for s, tr in zip(seeds, train_sets, strict=True)
+        init_state(preco, s, None if p is not None else compute_normalizer(tr.observations, tr.actions), p)
+        for s, tr, p in zip(seeds, train_sets, init_params or [None] * len(seeds), strict=True)
     ])  # fmt: skip
     ckpt = make_checkpointer(os.path.join(workdir, "checkpoints"), max_to_keep=max_to_keep)
     last_good = None
@@ -277,19 +312,21 @@ def train(
             last_good = os.path.join(ckpt.directory, str(meta["step"]))
             log(f"resuming from {last_good} (step {meta['step']}/{num_steps})")
             train_metrics, test_metrics = workdir_lib.truncate_metrics(
-                metrics_path, int(meta["step"]), seeds
+                metrics_path, int(meta["step"]), ids, id_key
             )
         else:
             log(f"new run in {workdir}")
-            train_metrics, test_metrics = workdir_lib.truncate_metrics(metrics_path, 0, seeds)
+            train_metrics, test_metrics = workdir_lib.truncate_metrics(metrics_path, 0, ids, id_key)
         step = int(np.asarray(state.step)[0])
         if step >= num_steps:
             log(f"already trained to step {step}; nothing to do for num_steps={num_steps}")
-            return TrainResult(jax.device_get(state.params), step, seeds, train_metrics, test_metrics)
+            return TrainResult(jax.device_get(state.params), step, seeds, train_metrics,
+                               test_metrics, lanes)  # fmt: skip
 
         kind = mesh.devices.flat[0].device_kind
-        log(f"training {len(seeds)} {'seed' if len(seeds) == 1 else 'seeds'} "
-            f"({', '.join(map(str, seeds))}) on {n_dev} {'device' if n_dev == 1 else 'devices'} "
+        what = (f"{len(lanes)} lanes ({', '.join(lanes)})" if lanes is not None else
+                f"{len(seeds)} {'seed' if len(seeds) == 1 else 'seeds'} ({', '.join(map(str, seeds))})")  # fmt: skip
+        log(f"training {what} on {n_dev} {'device' if n_dev == 1 else 'devices'} "
             f"({kind}), {per_call} steps per call")  # fmt: skip
         state = sharding.replicate(state, mesh)
         data = sharding.replicate(_train_data(train_sets, shared), mesh)
@@ -301,7 +338,7 @@ def train(
         while step < num_steps:
             n = min(per_call, num_steps - step)
             if n not in compiled:
-                log(f"compiling the train program ({n} steps x {len(seeds)} seeds per call; "
+                log(f"compiling the train program ({n} steps x {len(seeds)} lanes per call; "
                     "can take a minute on CPU)")  # fmt: skip
                 t0 = time.perf_counter()
                 fn = make_chunk(preco, n, shared, mesh, batch_transform, seed_batching)
@@ -311,7 +348,7 @@ def train(
             state, out = compiled[n](state, data)
             out = jax.device_get(out)  # the call's one host synchronisation
             secs = time.perf_counter() - t0
-            bad = _first_nonfinite(out, step + 1, seeds)
+            bad = _first_nonfinite(out, step + 1, names)
             if bad:
                 raise NonFiniteError(f"{bad}; stopped. Last good checkpoint: {last_good or 'none'}")
             step += n
@@ -328,13 +365,15 @@ def train(
                 for i, s in enumerate(seeds):
                     rec = io.to_jsonable({
                         "step": step, "split": "train", "seed": s,
+                        **({"lane": lanes[i]} if lanes is not None else {}),
                         "loss": acc["loss"][i] / acc["n"], "grad_norm": out["grad_norm"][-1, i],
                         "nll_per_horizon": nll_h[i], "steps_per_sec": sps, "epoch": epochs[i],
                     })  # fmt: skip
                     io.append_jsonl(metrics_path, rec)
                     train_metrics.append(rec)
                 eta = (num_steps - step) * run_s / run_steps
-                seed_steps = f" ({sps * len(seeds):.1f} seed-steps/s)" if len(seeds) > 1 else ""
+                unit = "lane" if lanes is not None else "seed"
+                seed_steps = f" ({sps * len(seeds):.1f} {unit}-steps/s)" if len(seeds) > 1 else ""
                 log(
                     f"step {step}/{num_steps} | train nll {_joined(acc['loss'] / acc['n'])} "
                     f"(h1 {_joined(nll_h[:, 0])}, h{nll_h.shape[1]} {_joined(nll_h[:, -1])}) | "
@@ -352,11 +391,12 @@ def train(
                     ev = evaluator(seeds_lib.unstack(params, i), te)
                     if not np.isfinite(ev["loss"]):
                         raise NonFiniteError(
-                            f"non-finite test NLL ({float(ev['loss'])}) at step {step} (seed {s}): "
+                            f"non-finite test NLL ({float(ev['loss'])}) at step {step} ({names[i]}): "
                             "the test data hold values the model cannot score (e.g. beyond "
                             f"float32 range after normalisation). Last good checkpoint: {last_good or 'none'}"
                         )  # fmt: skip
-                    rec = io.to_jsonable({"step": step, "split": "test", "seed": s, **ev})
+                    lane = {"lane": lanes[i]} if lanes is not None else {}
+                    rec = io.to_jsonable({"step": step, "split": "test", "seed": s, **lane, **ev})
                     io.append_jsonl(metrics_path, rec)
                     test_metrics.append(rec)
                 per_h = np.asarray([r["nll_per_horizon"] for r in test_metrics], float)
@@ -366,12 +406,13 @@ def train(
                 )
             if step % checkpoint_every == 0 or step == num_steps:
                 epochs, positions = jax.device_get((state.epoch, state.position))
-                last_good = ckpt.save(step, state, {"seeds": list(seeds),
+                last_good = ckpt.save(step, state, {"seeds": list(seeds), **({"lanes": list(lanes)} if lanes else {}),
                                                     "epoch": np.asarray(epochs).tolist(),
                                                     "position": np.asarray(positions).tolist()})  # fmt: skip
                 if step < num_steps and deadline.expired():
                     log(f"time budget reached at step {step}/{num_steps}; saved {last_good}")
                     raise budget.BudgetExceeded
-        return TrainResult(jax.device_get(state.params), step, seeds, train_metrics, test_metrics)
+        return TrainResult(jax.device_get(state.params), step, seeds, train_metrics, test_metrics,
+                           lanes)  # fmt: skip
     finally:
         ckpt.close()

@@ -34,11 +34,13 @@ def data_ids(train_ds: data_lib.Dataset, test_ds: data_lib.Dataset) -> dict[str,
     }
 
 
-def run_info(config: PreCoConfig, seeds, train_sets, test_sets) -> dict[str, Any]:
-    """What ``run.json`` records of a run of ``seeds`` (one train and test set per seed)."""
+def run_info(config: PreCoConfig, seeds, train_sets, test_sets, lanes=None) -> dict[str, Any]:
+    """What ``run.json`` records of a run of ``seeds`` (one train and test set per seed),
+    with the lanes' names when the run names them."""
     model = {k: v for k, v in json.loads(config.to_json()).items() if k not in EXECUTION_FIELDS}
     ids = [data_ids(tr, te) for tr, te in zip(train_sets, test_sets, strict=True)]
-    return {"config": model, "seeds": list(seeds),
+    named = {} if lanes is None else {"lanes": list(lanes)}
+    return {"config": model, "seeds": list(seeds), **named,
             "train_data": [i["train_data"] for i in ids],
             "test_data": [i["test_data"] for i in ids]}  # fmt: skip
 
@@ -107,10 +109,10 @@ def truncate_jsonl(path: str, keep: Callable[[dict[str, Any]], bool]) -> list[di
     return records
 
 
-def truncate_metrics(path: str, step: int, seeds) -> tuple[list[dict], list[dict]]:
+def truncate_metrics(path: str, step: int, ids, key: str = "seed") -> tuple[list[dict], list[dict]]:
     """Drops the lines past ``step``; returns the last kept train and test records of each
-    of ``seeds`` (``{}`` where none)."""
-    last = {(split, s): {} for split in ("train", "test") for s in seeds}
+    of ``ids`` (``{}`` where none): seeds, or lane names with ``key="lane"``."""
+    last = {(split, s): {} for split in ("train", "test") for s in ids}
     for record in truncate_jsonl(path, lambda r: r.get("step", 0) <= step):
-        last[record.get("split", "train"), record.get("seed")] = record
-    return [last["train", s] for s in seeds], [last["test", s] for s in seeds]
+        last[record.get("split", "train"), record.get(key)] = record
+    return [last["train", s] for s in ids], [last["test", s] for s in ids]
