@@ -7,7 +7,7 @@ import pytest
 
 from envs.mpl_hand import sensor_names
 from preco_jax import data
-from preco_jax.diagnostics import linear
+from preco_jax.diagnostics import linear, sensitivity
 
 
 def _blobs(n, seed, offset=3.0, d=4, c=3):
@@ -109,7 +109,8 @@ def _planted(n, seed, t=20, f=4, code=1e-2, noise=1e-3, swing=3.0):
 def test_masked_probe_recovers_a_tiny_code_that_all_step_standardising_loses():
     r = linear.masked_probe(*_planted(60, 0), *_planted(30, 1), 3, steps=300)
     assert (r["dims"], r["train_steps"], r["test_steps"]) == (4, 360, 180)
-    assert r["chance"] == {"ce": pytest.approx(np.log(3)), "accuracy": pytest.approx(1 / 3)}
+    assert r["chance"] == {"ce": pytest.approx(np.log(3)), "accuracy": pytest.approx(1 / 3),
+                           "test_split_ce": pytest.approx(np.log(3))}
     assert r["ce"] < 0.1 and r["accuracy"] > 0.95  # far below chance
     # Standardised by the all-step spread (sd ~ 3), the code is ~0.003 sd: the probe's
     # weights cannot grow enough under the same steps and l2, so it stays near chance.
@@ -191,6 +192,13 @@ def test_passive_linear_probe_reads_states_and_sensors_at_rest():
     assert f["preco_state"]["dims"] == cfg.state_size and f["sensors"]["dims"] == d
     assert f["sensors"]["ce"] < 0.5 and f["sensors"]["accuracy"] > 0.9
     assert all(np.isfinite(v[k]) for v in f.values() for k in ("ce", "ce_all_std"))
+    # The positive control: the leak's own features already beat chance; random PreCo
+    # states carry no code, so theirs is what a null result there could have seen.
+    sens = f["sensors"]["sensitivity"]
+    assert sens["base_ce"] < sens["chance"] and sens["base_p_detect"] == 1.0
+    assert out["chance"]["test_split_ce"] == pytest.approx(np.log(3))
+    state_sens = f["preco_state"]["sensitivity"]
+    assert state_sens["detected"][-1] and state_sens["strengths"] == list(sensitivity.STRENGTHS)
     rel = linear.passive_linear_probe(preco, params, ds(24, 0), ds(12, 1), "release", steps=10)
     assert (rel["train_steps"], rel["test_steps"]) == (24 * 2, 12 * 2)
     cell = linear.passive_linear_probe(preco, params, ds(24, 0), ds(12, 1), steps=10,

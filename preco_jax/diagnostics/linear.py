@@ -258,9 +258,14 @@ def masked_probe_from_steps(
     l2: float | tuple[float, ...] = 1e-3,
     max_rows: int = 50_000,
     seed: int = 0,
+    sensitivity_rows: int | None = None,
 ) -> dict:
     """``masked_probe`` from gathered steps (``masked_steps``) of the two splits; a tuple
-    ``l2`` is chosen from by ``choose_l2`` on the training steps, for each standardisation."""
+    ``l2`` is chosen from by ``choose_l2`` on the training steps, for each standardisation.
+
+    ``sensitivity_rows``: also the probe's positive control (``sensitivity.measure``, the
+    chosen l2, standardised on the masked steps), fitted on at most that many training
+    rows, as ``sensitivity``; None: not measured."""
     if len(train.rows) == 0 or len(test.rows) == 0:
         raise ValueError(f"masked probe: {len(train.rows)} training and {len(test.rows)} test "
                          "steps in the mask; need both")  # fmt: skip
@@ -270,9 +275,13 @@ def masked_probe_from_steps(
         x, y, ep = x[keep], y[keep], ep[keep]
     y_test = np.asarray(test.labels, np.int64)
     grid = l2 if isinstance(l2, tuple) else (l2,)
+    from preco_jax.diagnostics import sensitivity
+
+    _, first_row = np.unique(test.episodes, return_index=True)
     out = {"dims": int(x.shape[1]), "train_steps": int(len(train.rows)), "fit_steps": int(len(x)),
            "test_steps": int(len(test.rows)),
-           "chance": {"ce": float(np.log(num_classes)), "accuracy": 1.0 / num_classes}}  # fmt: skip
+           "chance": {"ce": float(np.log(num_classes)), "accuracy": 1.0 / num_classes,
+                      "test_split_ce": sensitivity.chance_ce(y_test[first_row], num_classes)}}  # fmt: skip
     cv_rows = np.sort(np.random.default_rng(seed + 1).permutation(len(x))[:_CV_ROWS])
     for suffix, stats in (("", {}), ("_all_std", {"mean": train.all_mean, "scale": train.all_std})):
         best, cv = choose_l2(x[cv_rows], y[cv_rows], ep[cv_rows], num_classes, grid, steps,
@@ -280,6 +289,12 @@ def masked_probe_from_steps(
         probe = fit_logistic(x, y, num_classes, steps, best, **stats)
         out[f"ce{suffix}"], out[f"accuracy{suffix}"] = evaluate(probe, test.rows, y_test)
         out[f"l2{suffix}"], out[f"cv_ce{suffix}"] = best, cv
+        if suffix == "" and sensitivity_rows:
+            sub = np.sort(np.random.default_rng(seed + 2).permutation(len(x))[:sensitivity_rows])
+            out["sensitivity"] = sensitivity.measure(
+                sensitivity.linear_fitter(num_classes, best, steps), (x[sub], y[sub]),
+                (test.rows, y_test, test.episodes), num_classes, seed=seed,
+            ).to_json()
     return out
 
 
@@ -330,6 +345,7 @@ def passive_linear_probe(
     batch_episodes: int = 256,
     max_rows: int = 50_000,
     state: str = "corrected",
+    sensitivity_rows: int | None = 20_000,
 ) -> dict:
     """``masked_probe`` of the shape class at the steps of ``window`` (``windows.WINDOWS``)
     from the frozen PreCo corrector states h^c_t (``preco.filter``; ``state`` may pick
@@ -341,11 +357,14 @@ def passive_linear_probe(
       train_ds, test_ds: the seed's splits, with ``shape_class`` [N] and ``phase`` [N, T].
       l2: the strength, or candidates to choose from by cross-validation (``choose_l2``).
       batch_episodes: episodes filtered per call (memory, not results).
+      sensitivity_rows: training rows of each positive-control fit
+        (``diagnostics.sensitivity``: a code planted into the same features and steps);
+        None skips it.
     Returns:
       JSON-able: ``window``; ``num_classes``; ``chance``; ``train_steps``, ``test_steps``;
       ``features[name]`` for ``preco_state`` and ``sensors``: ``masked_probe``'s ``dims``,
-      ``ce``, ``accuracy``, ``ce_all_std``, ``accuracy_all_std`` and the chosen ``l2``,
-      ``l2_all_std``.
+      ``ce``, ``accuracy``, ``ce_all_std``, ``accuracy_all_std``, the chosen ``l2``,
+      ``l2_all_std`` and ``sensitivity`` (``Sensitivity.to_json``).
     """
     import jax
     import jax.numpy as jnp
@@ -376,8 +395,11 @@ def passive_linear_probe(
         split = [masked_steps(feat(ds), ds.labels["shape_class"],
                               window_masks(ds.labels["phase"])[window], batch_episodes)
                  for ds in (train_ds, test_ds)]  # fmt: skip
-        r = masked_probe_from_steps(*split, num_classes, steps, l2, max_rows)
+        r = masked_probe_from_steps(*split, num_classes, steps, l2, max_rows,
+                                    sensitivity_rows=sensitivity_rows)  # fmt: skip
         out["train_steps"], out["test_steps"] = r["train_steps"], r["test_steps"]
-        out["features"][name] = {k: r[k] for k in ("dims", "ce", "accuracy", "ce_all_std",
-                                                    "accuracy_all_std", "l2", "l2_all_std")}  # fmt: skip
+        out["chance"] = r["chance"]
+        keys = ("dims", "ce", "accuracy", "ce_all_std", "accuracy_all_std", "l2", "l2_all_std",
+                "sensitivity")  # fmt: skip
+        out["features"][name] = {k: r[k] for k in keys if k in r}
     return out

@@ -175,15 +175,19 @@ def _linear_probe(r: Inputs) -> doc.Section | None:
     not_fitted = doc.Paragraph("Not fitted: " + "; ".join(skipped)) if skipped else None
     if not have:
         return doc.section("Linear probe at rest", not_fitted) if skipped else None
+    from preco_jax.diagnostics import sensitivity
+
     first = records[have[0]]["linear_probe"]
     rows = []
     for s in have:
         p = records[s]["linear_probe"]
         for name, f in p["features"].items():
+            sens = f.get("sensitivity")
             rows.append([s, name, f["dims"], p["train_steps"], p["test_steps"], fmt(f["ce"]),
                          fmt(f["accuracy"]), fmt(f.get("ce_all_std")),
                          fmt(f.get("accuracy_all_std")),
-                         f"{f.get('l2', 'n/a')} / {f.get('l2_all_std', 'n/a')}"])  # fmt: skip
+                         f"{f.get('l2', 'n/a')} / {f.get('l2_all_std', 'n/a')}",
+                         sensitivity.describe(sens) if sens else "not measured"])  # fmt: skip
     across = None
     if len(have) > 1:
         across = doc.Bullets(
@@ -206,7 +210,13 @@ def _linear_probe(r: Inputs) -> doc.Section | None:
             "a code with little variance at rest. PreCo states h^c_t vs the raw sensors "
             f"x_t (memoryless). Chance: CE {first['chance']['ce']:.3f}, accuracy "
             f"{first['chance']['accuracy']:.3f}. `l2`: the weight decay of each, chosen by "
-            "3-fold cross-validation over training episodes."
+            "3-fold cross-validation over training episodes. `sensitivity`: the positive "
+            "control, a class code of known strength planted along a random direction into "
+            "the same features at the same steps, the probe fitted again: the minimum "
+            "detectable effect (MDE) is how far below chance (the test split's class "
+            "entropy) the probe's CE falls at the weakest code it detects (CE below chance "
+            "in 95% of bootstrap resamples of the test episodes); a probe at chance rules "
+            "out a linear code larger than that, no more."
         ),
         doc.table(
             [
@@ -220,6 +230,7 @@ def _linear_probe(r: Inputs) -> doc.Section | None:
                 "CE, all-step std",
                 "accuracy, all-step std",
                 "l2",
+                "sensitivity",
             ],
             rows,
         ),

@@ -1,0 +1,180 @@
+"""How faint a shape code a probe can see: a positive control planted into the run's own features.
+
+A probe at chance says "no memory" only as far as it could have seen one. To state how far,
+a code of known strength is planted into the very features and steps the probe is judged
+on, the probe is fitted again, and the smallest strength it detects is its sensitivity.
+
+Planted code. One random unit direction ``u`` (seeded) in the standardised feature space;
+an episode of class c gets, at every judged step, the offset ``strength * a_c * u`` in
+units of each feature's spread at those steps (``scale``), with ``a_c`` spaced evenly in
+[-1, 1] over the C classes (-1, 0, 1 for three). So ``strength`` is the distance between
+neighbouring classes along ``u``, in standard deviations of the features there; the rest
+of the features (and whatever they already hold) is left as it is.
+
+Detection, as the verdict reads a probe: at each strength the planted probe is scored on
+the planted test steps, one mean CE per test episode; the strength is detected when that
+CE lies below chance (the entropy of the test episodes' class frequencies) in at least
+``1 - alpha`` of bootstrap resamples of the test episodes. The effect is chance minus the
+planted probe's CE, in nats; the minimum detectable effect (MDE) is the effect at the
+smallest detected strength: "no code larger than MDE nats" is what this probe at chance
+can claim. The unplanted probe is scored the same way (``base_*``): if it is already below
+chance, the features hold a code of their own and the MDE is not the statement to make.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from typing import NamedTuple
+
+import numpy as np
+
+# Strengths tried, in standard deviations of the judged features: from far below a
+# residual trace to an obvious code.
+STRENGTHS = (0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0)
+
+
+def class_codes(num_classes: int) -> np.ndarray:
+    """``[C]`` the code value ``a_c`` of each class, evenly spaced in [-1, 1]."""
+    if num_classes < 2:
+        raise ValueError(f"class_codes: need at least 2 classes, got {num_classes}")
+    return np.linspace(-1.0, 1.0, num_classes)
+
+
+def direction(dims: int, seed: int) -> np.ndarray:
+    """``[F]`` a random unit vector (the planted code's direction), fixed by ``seed``."""
+    u = np.random.default_rng(seed).normal(size=dims)
+    return u / np.linalg.norm(u)
+
+
+def plant(rows: np.ndarray, labels: np.ndarray, strength: float, scale: np.ndarray,
+          u: np.ndarray, num_classes: int) -> np.ndarray:  # fmt: skip
+    """``rows [M, F]`` with the code of each row's class ``labels [M]`` added: ``strength *
+    a_c * u * scale`` (``scale [F]``: the features' spread at these steps)."""
+    rows = np.asarray(rows, np.float64)
+    if rows.ndim != 2 or labels.shape != rows.shape[:1] or u.shape != rows.shape[1:]:
+        raise ValueError(f"plant: rows {rows.shape}, labels {labels.shape} and direction "
+                         f"{u.shape} must be [M, F], [M] and [F]")  # fmt: skip
+    a = class_codes(num_classes)[np.asarray(labels)]
+    return rows + strength * a[:, None] * (u * np.asarray(scale, np.float64))[None]
+
+
+def episode_means(values: np.ndarray, episodes: np.ndarray) -> np.ndarray:
+    """Mean of ``values [M]`` per episode id of ``episodes [M]``, in sorted id order."""
+    ids, inverse = np.unique(episodes, return_inverse=True)
+    return np.bincount(inverse, values) / np.bincount(inverse)
+
+
+def chance_ce(episode_classes: np.ndarray, num_classes: int) -> float:
+    """Entropy (nats) of the class frequencies of ``episode_classes [N]``: the CE of the
+    best reader that knows nothing but those frequencies."""
+    p = np.bincount(np.asarray(episode_classes), minlength=num_classes) / len(episode_classes)
+    p = p[p > 0]
+    return float(-(p * np.log(p)).sum())
+
+
+class Sensitivity(NamedTuple):
+    """One probe's positive control (module docstring): per strength the planted probe's
+    mean episode CE, its 95% bootstrap band, the fraction of resamples below chance and
+    whether that is detected; the same for the unplanted probe; the MDE in nats."""
+
+    strengths: tuple[float, ...]
+    chance: float
+    ce: list[float]
+    ce_lo: list[float]
+    ce_hi: list[float]
+    p_detect: list[float]
+    detected: list[bool]
+    base_ce: float
+    base_p_detect: float
+    mde: float | None  # nats below chance at the smallest detected strength; None: none
+    mde_strength: float | None
+
+    @property
+    def effect(self) -> list[float]:
+        """Chance minus the planted probe's CE at each strength (nats)."""
+        return [self.chance - c for c in self.ce]
+
+    def to_json(self) -> dict:
+        return {**self._asdict(), "strengths": list(self.strengths)}
+
+
+# fit(rows [M, F], labels [M]) -> a function (rows [M', F], labels [M']) -> per-row CE.
+Fitter = Callable[[np.ndarray, np.ndarray], Callable[[np.ndarray, np.ndarray], np.ndarray]]
+
+
+def measure(
+    fit: Fitter,
+    train: tuple[np.ndarray, np.ndarray],
+    test: tuple[np.ndarray, np.ndarray, np.ndarray],
+    num_classes: int,
+    strengths: Sequence[float] = STRENGTHS,
+    num_boot: int = 500,
+    alpha: float = 0.05,
+    seed: int = 0,
+) -> Sensitivity:
+    """The positive control of the probe ``fit`` makes (module docstring).
+
+    Args:
+      fit: ``fit(rows, labels) -> row_ce``, where ``row_ce(rows, labels)`` is the fitted
+        probe's CE (nats) of each row; called once unplanted and once per strength.
+      train: ``(rows [M, F], labels [M])`` the judged training steps.
+      test: ``(rows [M', F], labels [M'], episodes [M'])`` the judged test steps and the
+        episode of each (the bootstrap's unit; an episode has one class).
+      strengths: increasing, in standard deviations of the features at these steps.
+    """
+    x_tr, y_tr = np.asarray(train[0], np.float64), np.asarray(train[1])
+    x_te, y_te, ep = np.asarray(test[0], np.float64), np.asarray(test[1]), np.asarray(test[2])
+    if len(x_tr) == 0 or len(x_te) == 0:
+        raise ValueError("sensitivity: no training or test steps to plant a code into")
+    if list(strengths) != sorted(strengths) or min(strengths) <= 0:
+        raise ValueError(f"sensitivity: strengths must be positive and increasing, got {strengths}")
+    scale = x_tr.std(0)
+    u = direction(x_tr.shape[1], seed)
+    _, first_row = np.unique(ep, return_index=True)
+    chance = chance_ce(y_te[first_row], num_classes)
+    idx = np.random.default_rng(seed + 1).integers(0, len(first_row), (num_boot, len(first_row)))
+
+    def score(row_ce, x):
+        per_episode = episode_means(row_ce(x, y_te), ep)
+        boots = per_episode[idx].mean(1)
+        lo, hi = np.quantile(boots, [0.025, 0.975])
+        return float(per_episode.mean()), float(lo), float(hi), float((boots < chance).mean())
+
+    base_ce, _, _, base_p = score(fit(x_tr, y_tr), x_te)
+    out = {"ce": [], "ce_lo": [], "ce_hi": [], "p_detect": [], "detected": []}
+    for s in strengths:
+        ce, lo, hi, p = score(fit(plant(x_tr, y_tr, s, scale, u, num_classes), y_tr),
+                              plant(x_te, y_te, s, scale, u, num_classes))  # fmt: skip
+        for k, v in zip(("ce", "ce_lo", "ce_hi", "p_detect", "detected"),
+                        (ce, lo, hi, p, bool(p >= 1 - alpha)), strict=True):  # fmt: skip
+            out[k].append(v)
+    first = next((i for i, d in enumerate(out["detected"]) if d), None)
+    return Sensitivity(tuple(float(s) for s in strengths), chance, **out, base_ce=base_ce,
+                       base_p_detect=base_p,
+                       mde=None if first is None else chance - out["ce"][first],
+                       mde_strength=None if first is None else float(strengths[first]))  # fmt: skip
+
+
+def linear_fitter(num_classes: int, l2: float, steps: int = 500) -> Fitter:
+    """``measure``'s fitter for ``linear.fit_logistic`` at a fixed ``l2``, standardised on
+    the rows it fits (as the linear probe of the report is)."""
+    from preco_jax.diagnostics import linear
+
+    def fit(rows, labels):
+        probe = linear.fit_logistic(rows, np.asarray(labels, np.int64), num_classes, steps, l2)
+
+        def row_ce(x, y):
+            p = linear.predict_proba(probe, x)
+            return -np.log(p[np.arange(len(y)), np.asarray(y)] + 1e-12)
+
+        return row_ce
+
+    return fit
+
+
+def describe(s: Sensitivity | dict) -> str:
+    """``"MDE 0.031 nats (code strength 0.2 sd)"`` or ``"no planted code detected up to 1 sd"``."""
+    d = s.to_json() if isinstance(s, Sensitivity) else s
+    if d["mde"] is None:
+        return f"no planted code detected up to {max(d['strengths']):g} sd"
+    return f"MDE {d['mde']:.3f} nats (code strength {d['mde_strength']:g} sd)"
