@@ -252,3 +252,30 @@ def test_the_diagnostic_reads_the_chosen_part_of_the_preco_state():
         assert probe.apply(p, xs, us)["logits"].shape == (T, 3)
     with pytest.raises(ValueError, match="probe state 'cell' is not one of"):
         diagnostics.ProbeConfig(state="cell")
+
+
+def test_only_the_shape_trains_a_probe_s_features_size_and_yaw_are_readouts():
+    """The LSTM trunk, the head's hidden layer and the logits get the same gradient whatever
+    the size and yaw targets (the paper's diagnostic classifies the shape); the size and
+    yaw readouts do learn from theirs."""
+    ds = _dataset()
+    probe, params = _init("lstm")
+    y = diagnostics.episode_targets(ds)
+    other = {**y, "size": y["size"][::-1] * 3.0, "yaw": -y["yaw"]}
+
+    def grads(targets):
+        def loss(trainable):
+            total, _ = jax.vmap(probe.loss, in_axes=(None, 0, 0, 0))(
+                {**params, "trainable": trainable}, jnp.asarray(ds.observations),
+                jnp.asarray(ds.actions), jax.tree.map(jnp.asarray, targets))  # fmt: skip
+            return total.mean()
+
+        return jax.grad(loss)(params["trainable"])
+
+    g, g_other = grads(y), grads(other)
+    head, head_other = g.pop("head"), g_other.pop("head")
+    assert _bits(g) == _bits(g_other)  # the LSTM
+    for name in ("Dense_0", "Dense_1"):  # hidden layer and shape logits
+        assert _bits(head[name]) == _bits(head_other[name])
+    for name in ("Dense_2", "Dense_3"):  # size and yaw readouts
+        assert _bits(head[name]) != _bits(head_other[name])

@@ -19,8 +19,11 @@ Every probe maps an episode to per-timestep predictions ``logits [T, C]``, ``siz
 Params are ``{"trainable": ..., "frozen": ...}``; only ``trainable`` gets gradients and
 optimizer updates, and ``frozen`` additionally passes through ``stop_gradient``. The loss
 at step t is ``CE(logits_t, class) + size_weight * |size_t - size|^2 / 3 + yaw_weight *
-|yaw_t - yaw|^2 / 2`` in standardised size units; all probes share the optimiser
-(Adam, ``learning_rate``), batch size and number of steps.
+|yaw_t - yaw|^2 / 2`` in standardised size units, but only the shape CE trains the probe's
+features (its LSTM, its head's hidden layers): the size and yaw outputs are linear readouts
+of those features behind a ``stop_gradient``, so with plain Adam (per-parameter, no clip)
+the shape part of every probe is exactly a shape-only probe, as the paper's diagnostic is.
+All probes share the optimiser (Adam, ``learning_rate``), batch size and number of steps.
 
 Training them (S seeds as one program, checkpointed) is ``probe_training.py``.
 """
@@ -106,10 +109,14 @@ class _Head(nn.Module):
     def __call__(self, f):
         for _ in range(self.depth):
             f = nn.relu(nn.Dense(self.hidden_size)(f))
+        # Size and yaw are read off the shape's features without training them: the
+        # probe's trunk and hidden layers learn from the shape CE alone (the paper's
+        # diagnostic classifies the shape), and the two linear readouts are reported apart.
+        g = jax.lax.stop_gradient(f)
         return {
             "logits": nn.Dense(self.num_classes)(f),
-            "size": nn.Dense(3)(f),
-            "yaw": nn.Dense(2)(f),
+            "size": nn.Dense(3)(g),
+            "yaw": nn.Dense(2)(g),
         }
 
 
