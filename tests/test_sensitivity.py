@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from preco_jax.diagnostics import sensitivity
+from preco_jax.diagnostics import linear, sensitivity
 
 
 def _features(n_episodes, steps=12, dims=8, seed=0):
@@ -34,7 +34,7 @@ def test_plant_adds_the_class_code_along_one_direction_in_units_of_the_spread():
 def test_the_stated_sensitivity_holds_on_features_it_was_not_measured_on():
     """The MDE measured on one set of null features predicts what the same probe sees on
     another: a code 4x the detected strength is found there, one a fifth of it is not."""
-    fit = sensitivity.linear_fitter(3, l2=1.0, steps=300)
+    fit = linear.linear_fitter(3, l2=1.0, steps=300)
     tr, te = _features(60, seed=0), _features(45, seed=1)
     s = sensitivity.measure(fit, tr[:2], te, 3, num_boot=300, seed=0)
     assert s.mde is not None and s.mde > 0 and s.mde_strength in s.strengths
@@ -52,7 +52,7 @@ def test_the_stated_sensitivity_holds_on_features_it_was_not_measured_on():
 
 
 def test_bad_strengths_are_refused():
-    fit = sensitivity.linear_fitter(3, l2=1.0, steps=10)
+    fit = linear.linear_fitter(3, l2=1.0, steps=10)
     tr, te = _features(9, steps=2), _features(6, steps=2, seed=1)
     with pytest.raises(ValueError, match="positive and increasing"):
         sensitivity.measure(fit, tr[:2], te, 3, strengths=(0.5, 0.1))

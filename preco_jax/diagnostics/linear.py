@@ -105,6 +105,22 @@ def evaluate(probe: LinearProbe, x: np.ndarray, y: np.ndarray) -> tuple[float, f
     return float(ce), float((p.argmax(-1) == y).mean())
 
 
+def linear_fitter(num_classes: int, l2: float, steps: int = 500):
+    """``sensitivity.measure``'s fitter for ``fit_logistic`` at a fixed ``l2``,
+    standardised on the rows it fits (as the linear probe of the report is)."""
+
+    def fit(rows, labels):
+        probe = fit_logistic(rows, np.asarray(labels, np.int64), num_classes, steps, l2)
+
+        def row_ce(x, y):
+            p = predict_proba(probe, x)
+            return -np.log(p[np.arange(len(y)), np.asarray(y)] + 1e-12)
+
+        return row_ce
+
+    return fit
+
+
 def sensor_groups(sensor_names: tuple[str, ...] | list[str]) -> dict[str, list[int]]:
     """Sensor indices by the name's prefix before ``_`` (jointpos, touch, ...), plus ``all``."""
     groups: dict[str, list[int]] = {}
@@ -292,10 +308,31 @@ def masked_probe_from_steps(
         if suffix == "" and sensitivity_rows:
             sub = np.sort(np.random.default_rng(seed + 2).permutation(len(x))[:sensitivity_rows])
             out["sensitivity"] = sensitivity.measure(
-                sensitivity.linear_fitter(num_classes, best, steps), (x[sub], y[sub]),
+                linear_fitter(num_classes, best, steps), (x[sub], y[sub]),
                 (test.rows, y_test, test.episodes), num_classes, seed=seed,
             ).to_json()
     return out
+
+
+def best_group(train: MaskedSteps, groups: dict[str, list[int]], num_classes: int,
+               steps: int = 500, grid=L2_GRID, seed: int = 0) -> tuple[str, dict[str, float]]:
+    """The feature group (``{name: column indices}``) whose probe has the lowest
+    cross-validated CE on the training steps (each at its own best l2, folds of whole
+    episodes): chosen on the training split, so the test split still scores it fairly.
+    Returns ``(name, {name: CV CE})``."""
+    x, y, ep = train.rows, np.asarray(train.labels, np.int64), train.episodes
+    rows = np.sort(np.random.default_rng(seed + 1).permutation(len(x))[:_CV_ROWS])
+    cv = {}
+    for name, idx in groups.items():
+        best, ces = choose_l2(x[rows][:, idx], y[rows], ep[rows], num_classes, grid, steps, seed=seed)
+        cv[name] = ces[str(best)] if ces else float("nan")
+    return min(cv, key=lambda g: (np.isnan(cv[g]), cv[g])), cv
+
+
+def select_columns(steps: MaskedSteps, idx: list[int]) -> MaskedSteps:
+    """``steps`` with the feature columns ``idx`` only (a feature group)."""
+    return MaskedSteps(steps.rows[:, idx], steps.labels, steps.all_mean[idx], steps.all_std[idx],
+                       steps.episodes)  # fmt: skip
 
 
 def masked_probe(
@@ -362,9 +399,13 @@ def passive_linear_probe(
         None skips it.
     Returns:
       JSON-able: ``window``; ``num_classes``; ``chance``; ``train_steps``, ``test_steps``;
-      ``features[name]`` for ``preco_state`` and ``sensors``: ``masked_probe``'s ``dims``,
-      ``ce``, ``accuracy``, ``ce_all_std``, ``accuracy_all_std``, the chosen ``l2``,
-      ``l2_all_std`` and ``sensitivity`` (``Sensitivity.to_json``).
+      ``features[name]`` for ``preco_state``, ``sensors`` (all of them) and
+      ``sensor_group`` (the sensor group, ``sensor_groups``, whose reader cross-validates
+      best on the training split: a faint code in a few sensors is lost among 132):
+      ``masked_probe``'s ``dims``, ``ce``, ``accuracy``, ``ce_all_std``,
+      ``accuracy_all_std``, the chosen ``l2``, ``l2_all_std`` and ``sensitivity``
+      (``Sensitivity.to_json``); ``sensor_group`` also names its ``group`` and every
+      group's ``group_cv_ce``.
     """
     import jax
     import jax.numpy as jnp
@@ -395,11 +436,19 @@ def passive_linear_probe(
         split = [masked_steps(feat(ds), ds.labels["shape_class"],
                               window_masks(ds.labels["phase"])[window], batch_episodes)
                  for ds in (train_ds, test_ds)]  # fmt: skip
+        keys = ("dims", "ce", "accuracy", "ce_all_std", "accuracy_all_std", "l2", "l2_all_std",
+                "sensitivity")  # fmt: skip
         r = masked_probe_from_steps(*split, num_classes, steps, l2, max_rows,
                                     sensitivity_rows=sensitivity_rows)  # fmt: skip
         out["train_steps"], out["test_steps"] = r["train_steps"], r["test_steps"]
         out["chance"] = r["chance"]
-        keys = ("dims", "ce", "accuracy", "ce_all_std", "accuracy_all_std", "l2", "l2_all_std",
-                "sensitivity")  # fmt: skip
         out["features"][name] = {k: r[k] for k in keys if k in r}
+        if name == "sensors":
+            groups = {g: i for g, i in sensor_groups(train_ds.sensor_names).items() if g != "all"}
+            group, cv = best_group(split[0], groups, num_classes, steps,
+                                   l2 if isinstance(l2, tuple) else (l2,))  # fmt: skip
+            r = masked_probe_from_steps(*(select_columns(sp, groups[group]) for sp in split), num_classes,
+                                        steps, l2, max_rows, sensitivity_rows=sensitivity_rows)  # fmt: skip
+            out["features"]["sensor_group"] = {**{k: r[k] for k in keys if k in r},
+                                               "group": group, "group_cv_ce": cv}  # fmt: skip
     return out

@@ -155,26 +155,13 @@ def measure(
                        mde_strength=None if first is None else float(strengths[first]))  # fmt: skip
 
 
-def linear_fitter(num_classes: int, l2: float, steps: int = 500) -> Fitter:
-    """``measure``'s fitter for ``linear.fit_logistic`` at a fixed ``l2``, standardised on
-    the rows it fits (as the linear probe of the report is)."""
-    from preco_jax.diagnostics import linear
-
-    def fit(rows, labels):
-        probe = linear.fit_logistic(rows, np.asarray(labels, np.int64), num_classes, steps, l2)
-
-        def row_ce(x, y):
-            p = linear.predict_proba(probe, x)
-            return -np.log(p[np.arange(len(y)), np.asarray(y)] + 1e-12)
-
-        return row_ce
-
-    return fit
-
-
-def describe(s: Sensitivity | dict) -> str:
-    """``"MDE 0.031 nats (code strength 0.2 sd)"`` or ``"no planted code detected up to 1 sd"``."""
+def describe(s: Sensitivity | dict, alpha: float = 0.05) -> str:
+    """``"MDE 0.031 nats (code strength 0.2 sd)"``, ``"no planted code detected up to 2
+    sd"``, or, when the unplanted probe already beats chance, that (an MDE then says
+    nothing: the features hold a code of their own)."""
     d = s.to_json() if isinstance(s, Sensitivity) else s
+    if d["base_p_detect"] >= 1 - alpha:
+        return f"already below chance without a planted code (CE {d['base_ce']:.3f})"
     if d["mde"] is None:
         return f"no planted code detected up to {max(d['strengths']):g} sd"
     return f"MDE {d['mde']:.3f} nats (code strength {d['mde_strength']:g} sd)"

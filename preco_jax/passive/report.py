@@ -183,7 +183,8 @@ def _linear_probe(r: Inputs) -> doc.Section | None:
         p = records[s]["linear_probe"]
         for name, f in p["features"].items():
             sens = f.get("sensitivity")
-            rows.append([s, name, f["dims"], p["train_steps"], p["test_steps"], fmt(f["ce"]),
+            label = f"{name} ({f['group']})" if "group" in f else name
+            rows.append([s, label, f["dims"], p["train_steps"], p["test_steps"], fmt(f["ce"]),
                          fmt(f["accuracy"]), fmt(f.get("ce_all_std")),
                          fmt(f.get("accuracy_all_std")),
                          f"{f.get('l2', 'n/a')} / {f.get('l2_all_std', 'n/a')}",
@@ -208,7 +209,9 @@ def _linear_probe(r: Inputs) -> doc.Section | None:
             "with the mean and std of the training rest steps (`CE`, `accuracy`), and for "
             "contrast with those of all training steps (`CE, all-step std`), which can hide "
             "a code with little variance at rest. PreCo states h^c_t vs the raw sensors "
-            f"x_t (memoryless). Chance: CE {first['chance']['ce']:.3f}, accuracy "
+            "x_t (memoryless): all of them, and the sensor group whose reader "
+            "cross-validates best on the training split (`sensor_group`). Chance: CE "
+            f"{first['chance']['ce']:.3f}, accuracy "
             f"{first['chance']['accuracy']:.3f}. `l2`: the weight decay of each, chosen by "
             "3-fold cross-validation over training episodes. `sensitivity`: the positive "
             "control, a class code of known strength planted along a random direction into "
