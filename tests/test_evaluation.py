@@ -252,7 +252,7 @@ def test_window_masks_pick_exactly_the_release_and_rest_steps():
         [c, k, r, r, o, r, o, o, o, o, o, o, o, o],
     ])  # fmt: skip
     m = windows.window_masks(phase)
-    assert set(m) == set(windows.WINDOWS) == {"release", "rest"}
+    assert set(m) == set(windows.WINDOWS) == {"release", "rest", "closed"}
     assert m["release"].dtype == bool and m["release"].shape == phase.shape
     release = {0: [6, 7, 12], 1: [3, 4, 7, 8, 9, 10, 11, 12, 13], 2: [], 3: [2, 3, 5]}
     rest = {0: [8, 9, 13], 1: [], 2: [], 3: [4, *range(6, 14)]}
@@ -260,6 +260,8 @@ def test_window_masks_pick_exactly_the_release_and_rest_steps():
         assert np.flatnonzero(m["release"][n]).tolist() == release[n], n
         assert np.flatnonzero(m["rest"][n]).tolist() == rest[n], n
     assert not (m["release"] & m["rest"]).any()
+    assert np.flatnonzero(m["closed"][0]).tolist() == [4, 5, 11]
+    assert not ((m["release"] | m["rest"]) & m["closed"]).any()
     np.testing.assert_array_equal(evaluation.open_after_grasp_mask(phase), m["rest"])
     np.testing.assert_array_equal(windows.first_grasp(phase), [3, 1, 14, 0])
     with pytest.raises(ValueError, match=r"\[N, T\]"):
@@ -284,7 +286,8 @@ def test_summary_and_verdict_per_window():
         for k, v in ce.items()
     }  # fmt: skip
     s = evaluation.summarize(results, np.arange(n) % 3, phase, num_boot=100)
-    assert set(s["windows"]) == {"release", "rest"} and s["open_exact"] == s["windows"]["rest"]
+    assert set(s["windows"]) == {"release", "rest", "closed"}
+    assert s["open_exact"] == s["windows"]["rest"]
     assert (s["windows"]["release"]["num_steps"], s["windows"]["rest"]["num_steps"]) == (3 * n,) * 2
     per_ep = (results["mlp"]["ce"][:, 4:7]).mean(1)
     assert np.isclose(s["windows"]["release"]["median_ce"]["mlp"]["median"], np.median(per_ep))
@@ -297,6 +300,22 @@ def test_summary_and_verdict_per_window():
     assert f"{3 * n} release steps" in v_rel["sentence"]
     assert "opening after a grasp" in v_rel["criterion"]
     assert f"{3 * n} open-hand steps" in v_rest["sentence"]
+    # The gate: at closed steps (t = 2, 3) the MLP (0.2) reads the shape better than the
+    # diagnostic (0.3): the state does not hold all the sensors show. A clear rest result
+    # stands; an unclear one says the gate failed instead of "inconclusive".
+    gate = verdict.grip_gate(s["windows"]["closed"], 3)
+    assert gate["code"] == "not_held" and "clearly worse than the MLP" in gate["sentence"]
+    assert verdict.headline_verdict(s["windows"]["rest"], 3, gate=gate)["code"] == "supports"
+    level = {**s["windows"]["rest"], "median_ce": {**s["windows"]["rest"]["median_ce"],
+                                                   "mlp": s["windows"]["rest"]["median_ce"]["diagnostic"]}}  # fmt: skip
+    assert verdict.headline_verdict(level, 3)["code"] == "inconclusive"
+    gated = verdict.headline_verdict(level, 3, gate=gate)
+    assert gated["code"] == "not_held" and gated["sentence"].startswith(
+        "This run cannot test the paper's claim: the PreCo state does not hold the shape")
+    held = {**s["windows"]["closed"], "median_ce": {**s["windows"]["closed"]["median_ce"],
+                                                    "mlp": s["windows"]["closed"]["median_ce"]["diagnostic"]}}  # fmt: skip
+    assert verdict.grip_gate(held, 3)["code"] == "holds"
+    assert verdict.grip_gate({"num_episodes": 0}, 3)["code"] == "no_steps"
     with pytest.raises(ValueError, match="window 'grasp'"):
         verdict.headline_verdict(s["windows"]["rest"], 3, window="grasp")
     with pytest.raises(ValueError, match="window 'grasp'"):

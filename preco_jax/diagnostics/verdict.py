@@ -18,7 +18,10 @@ VERDICT_WORDS = {
     "supports": "supports the paper's claim",
     "contradicts": "contradicts the paper's claim",
     "inconclusive": "is inconclusive about the paper's claim",
+    "not_held": "cannot test the paper's claim",
 }
+# Windows the claim is read in; ``closed`` is the gate's (``grip_gate``), not a claim's.
+VERDICT_WINDOWS = ("rest", "release")
 _CHANCE_TOL = 1e-6  # float32 CE of an exactly uniform output rounds to ln C within this
 
 
@@ -48,9 +51,43 @@ _WINDOW_WORDS = {
 }
 
 
+def grip_gate(closed: Mapping | None, num_classes: int = 3) -> dict:
+    """Does the PreCo state hold the shape while the hand grips it? Read before the memory
+    question: a state that does not hold what the sensors show cannot be expected to keep
+    it once they stop showing it.
+
+    ``closed``: ``window_summary`` of the closed steps (``summary["windows"]["closed"]``).
+    Returns ``code``: ``holds`` (the diagnostic's 95% CI of the median episode CE lies
+    below chance and not entirely above the MLP's: it reads the shape about as well as
+    the memoryless reader of the sensors, its lower bound in the paper), ``not_held``
+    (at chance, or the MLP's CI entirely below the diagnostic's), ``no_steps``; and a
+    ``sentence`` with the numbers.
+    """
+    if not closed or not closed.get("num_episodes") or not closed.get("median_ce"):
+        return {"code": "no_steps", "sentence": "No test episode has closed steps: the grip "
+                                                "gate is not measured."}  # fmt: skip
+    med = closed["median_ce"]
+    d = _ci(med["diagnostic"], "median", "closed-window diagnostic median CE")
+    m = _ci(med["mlp"], "median", "closed-window MLP median CE")
+    chance = chance_levels(num_classes)["ce"]
+    at_chance = d[2] >= chance - _CHANCE_TOL
+    below_mlp = m[2] < d[1]
+    code = "not_held" if at_chance or below_mlp else "holds"
+    nums = (f"median episode CE at closed steps over {closed['num_episodes']} test episodes, "
+            f"diagnostic {_fmt_ci(d)} vs MLP {_fmt_ci(m)} nats, chance {chance:.3f}")  # fmt: skip
+    if code == "holds":
+        sentence = f"The PreCo state holds the shape while the hand grips it ({nums})."
+    else:
+        why = "is at chance" if at_chance else "reads it clearly worse than the MLP on the raw sensors"
+        sentence = (f"The PreCo state does not hold the shape while the hand grips it: the "
+                    f"diagnostic {why} ({nums}).")  # fmt: skip
+    return {"code": code, "diagnostic": d, "mlp": m, "sentence": sentence}
+
+
 def headline_verdict(
-    open_exact: Mapping, num_classes: int = 3, window: str = "rest", control: Mapping | None = None
-) -> dict:
+    open_exact: Mapping, num_classes: int = 3, window: str = "rest", control: Mapping | None = None,
+    gate: Mapping | None = None,
+) -> dict:  # fmt: skip
     """Whether a run's steps of one window support the paper's Fig. 4 claim, in words.
 
     The claim: once the hand is open again after a grasp (no touch), the diagnostic reading
@@ -75,10 +112,12 @@ def headline_verdict(
       window: ``rest`` (the claim's own window) or ``release``, where the joint positions
         still carry some of the shape for a memoryless reader; names the steps in the text.
       control: ``summary["control"]``, or None (old summaries) for no prior check.
+      gate: ``grip_gate``'s result, or None: when the state does not hold the shape even
+        while the hand grips it, an inconclusive comparison is ``not_held`` and says so.
     Returns:
       ``chance`` (ln C, nats); ``code``: ``supports`` (diagnostic better than both and below
-      chance), ``contradicts`` (a baseline better than the diagnostic), ``inconclusive``
-      or ``no_open_steps``; ``diagnostic_at_chance``; ``comparisons[kind]``: ``diagnostic_better``,
+      chance), ``contradicts`` (a baseline better than the diagnostic), ``not_held`` (the
+      gate failed and nothing here is clear), ``inconclusive`` or ``no_open_steps``; ``diagnostic_at_chance``; ``comparisons[kind]``: ``diagnostic_better``,
       ``baseline_better``, ``unclear`` or ``prior`` (``lstm`` too when present, never
       ``prior``); ``criterion``: what result would support the paper; ``sentence``:
       whether this run does, with its numbers.
@@ -168,6 +207,10 @@ def headline_verdict(
     if at_chance:
         why += (f"; the diagnostic is at chance (its CI reaches {c_txt}): it carries no shape "
                 "information in these steps")  # fmt: skip
+    if code == "inconclusive" and gate is not None and gate.get("code") == "not_held":
+        code = "not_held"
+        held = gate["sentence"][0].lower() + gate["sentence"][1:-1]
+        why = f"{held}, so it cannot be expected to keep the shape here ({why})"
     lead = "This run" if window == "rest" else f"In the {window} window, this run"
     sentence = (
         f"{lead} {VERDICT_WORDS[code]}: {why}. "
@@ -176,4 +219,5 @@ def headline_verdict(
         + "; ".join(parts)
         + "."
     )
-    return {**out, "code": code, "diagnostic_at_chance": bool(at_chance), "sentence": sentence}
+    return {**out, "code": code, "diagnostic_at_chance": bool(at_chance), "sentence": sentence,
+            **({"gate": gate} if gate is not None else {})}  # fmt: skip

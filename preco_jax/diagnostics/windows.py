@@ -19,8 +19,11 @@ step before g is the hand settling from its initial pose, not a release:
             joints"). Early release steps may still touch the object.
   rest      phase == open and t >= g: the hand back at its open pose, no touch; only a
             memory of the grasp can read the shape (the paper's Fig. 4 claim).
+  closed    phase == closed: the hand grips the object. The sensors show the shape here,
+            so a PreCo state that does not hold it here cannot be expected to remember it
+            at rest: the verdict's gate (``verdict.grip_gate``).
 
-The two windows are disjoint; an episode without a grasp has neither. The ``open`` steps
+The three windows are disjoint; an episode without a grasp has neither. The ``open`` steps
 before g (``before_grasp_mask``) are the verdict's control: no probe can know the shape
 there, so whatever ordering the probes show is their class priors.
 """
@@ -34,11 +37,12 @@ from preco_jax.data import NUM_PHASES
 # Indices into collection.policies.PHASES, copied so this module stays free of JAX
 # (tests/test_evaluation.py checks that they agree).
 OPEN, CLOSING, CLOSED, OPENING = range(NUM_PHASES)
-WINDOWS = ("release", "rest")
+WINDOWS = ("release", "rest", "closed")
 WINDOW_DESCRIPTIONS = {
     "release": "release: `opening` steps after the first grasp (hand commanded open, fingers "
     "still moving back to the open pose)",
     "rest": "rest: `open` steps after the first grasp (hand settled at its open pose, no touch)",
+    "closed": "closed: `closed` steps (the hand grips the object; the sensors show the shape)",
 }
 
 
@@ -50,15 +54,15 @@ def first_grasp(phase: np.ndarray) -> np.ndarray:
 
 
 def window_masks(phase: np.ndarray) -> dict[str, np.ndarray]:
-    """The release and rest steps of each episode (module docstring).
+    """The release, rest and closed steps of each episode (module docstring).
 
     Args:
       phase: ``[N, T]`` phase index into ``PHASES``.
     Returns:
-      ``{"release": bool [N, T], "rest": bool [N, T]}``, disjoint.
+      ``{"release": bool [N, T], "rest": bool [N, T], "closed": bool [N, T]}``, disjoint.
     """
     p, after = _after_first_grasp(phase, "window_masks")
-    return {"release": (p == OPENING) & after, "rest": (p == OPEN) & after}
+    return {"release": (p == OPENING) & after, "rest": (p == OPEN) & after, "closed": p == CLOSED}
 
 
 def before_grasp_mask(phase: np.ndarray) -> np.ndarray:

@@ -103,10 +103,12 @@ def _headline(r: Inputs) -> doc.Section:
             )
     blocks = [
         doc.Paragraph(
-            "Two windows after each test episode's first grasp (its first `closing` or `closed` step), "
-            "from its own phase labels: "
+            "Windows of each test episode's steps, from its own phase labels (release and "
+            "rest after its first grasp, its first `closing` or `closed` step): "
             + "; ".join(WINDOW_DESCRIPTIONS[w] for w in WINDOWS)
-            + ". The release window is where the memoryless MLP may still read the shape "
+            + ". The closed window is the gate: a PreCo state that does not hold the shape "
+            "while the sensors show it cannot be expected to remember it at rest. "
+            "The release window is where the memoryless MLP may still read the shape "
             "from the joint positions (the paper's \"residual information\"); the paper's "
             "claim is about the rest window. Each test episode's mean shape cross-entropy "
             "over its steps of the window; median over episodes [95% bootstrap CI]. Chance "
@@ -124,6 +126,10 @@ def _headline(r: Inputs) -> doc.Section:
             id="headline",
         ),
         doc.Paragraph(
+            "**Gate** (closed steps): "
+            + " ".join(f"seed {s}: {sums[s]['verdict']['gate']['sentence']}" for s in seeds)
+        ) if all("gate" in sums[s]["verdict"] for s in seeds) else None,
+        doc.Paragraph(
             "The **Verdict** is the rest window's, where the paper makes its claim; "
             "the release window's follows for comparison."
         ),
@@ -132,7 +138,7 @@ def _headline(r: Inputs) -> doc.Section:
         ),
     ]
     for w in WINDOWS:
-        verdicts = [(s, sums[s]["verdicts"][w]) for s in seeds if w in sums[s]["verdicts"]]
+        verdicts = [(s, sums[s]["verdicts"][w]) for s in seeds if w in sums[s].get("verdicts", {})]
         if w != "rest" and verdicts:
             blocks.append(
                 doc.Paragraph(
@@ -408,9 +414,10 @@ def write_outputs(workdir: str, size_name: str, size, seeds, records, joint=None
     for summary in sums.values():  # recomputed so a rerun picks up a changed definition
         summary["open_phase"] = evaluation.open_phase_summary(summary)
         c = len(summary.get("class_names", evaluation.SHAPE_NAMES))
+        gate = verdict.grip_gate(_windows(summary).get("closed"), c) if "closed" in _windows(summary) else None
         summary["verdicts"] = {
-            w: verdict.headline_verdict(o, c, window=w, control=summary.get("control"))
-            for w, o in _windows(summary).items()
+            w: verdict.headline_verdict(o, c, window=w, control=summary.get("control"), gate=gate)
+            for w, o in _windows(summary).items() if w in verdict.VERDICT_WINDOWS
         }
         summary["verdict"] = summary["verdicts"]["rest"]
     metrics = io.to_jsonable({**_metrics(size_name, seeds, sums, records),
