@@ -209,23 +209,3 @@ def test_passive_linear_probe_reads_states_and_sensors_at_rest():
     assert cell["features"]["preco_state"]["dims"] == cfg.preco_hidden_size
     with pytest.raises(ValueError, match="window 'grasp'"):
         linear.passive_linear_probe(preco, params, ds(6, 0), ds(6, 1), "grasp")
-
-
-def test_the_sensor_group_reader_finds_the_shape_left_in_the_resting_hand(env):
-    """On collected grasps the hand at rest still holds a trace of the last grasp in its
-    servo positions and forces (the pose the servos settle to): the reader of the sensor
-    group chosen on the training split finds it on held-out episodes, where a reader of
-    all 132 sensors, at the l2 its cross-validation picks, stays at chance."""
-    from preco_jax.collection import collect
-    from preco_jax.diagnostics.windows import window_masks
-
-    ds = collect.collect_chunk(env, "grasp", "mujoco", 0, 0, 90, 200)
-    tr, te = data.split(ds, 1 / 3, 0)
-    split = [linear.masked_steps(d.observations, d.labels["shape_class"],
-                                 window_masks(d.labels["phase"])["rest"]) for d in (tr, te)]  # fmt: skip
-    groups = {g: i for g, i in linear.sensor_groups(ds.sensor_names).items() if g != "all"}
-    group, cv = linear.best_group(split[0], groups, 3, steps=300)
-    assert group in ("actuatorpos", "actuatorfrc", "jointpos") and set(cv) == set(groups)
-    r = linear.masked_probe_from_steps(*(linear.select_columns(s, groups[group]) for s in split), 3,
-                                       300, linear.L2_GRID)  # fmt: skip
-    assert r["ce"] < r["chance"]["test_split_ce"] - 0.08 and r["accuracy"] > 0.45

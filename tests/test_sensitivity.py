@@ -1,8 +1,10 @@
 """The probes' positive control (diagnostics/sensitivity.py): a planted code of known strength."""
 
+import jax
 import numpy as np
 import pytest
 
+from preco_jax import data
 from preco_jax.diagnostics import linear, sensitivity
 
 
@@ -56,3 +58,59 @@ def test_bad_strengths_are_refused():
     tr, te = _features(9, steps=2), _features(6, steps=2, seed=1)
     with pytest.raises(ValueError, match="positive and increasing"):
         sensitivity.measure(fit, tr[:2], te, 3, strengths=(0.5, 0.1))
+
+
+@pytest.fixture(scope="module")
+def collected(env):
+    """90 scripted grasps of 200 steps on C MuJoCo (seed 0)."""
+    from preco_jax.collection import collect
+
+    return collect.collect_chunk(env, "grasp", "mujoco", 0, 0, 90, 200)
+
+
+def test_the_sensor_group_reader_finds_the_shape_left_in_the_resting_hand(collected):
+    """On collected grasps the hand at rest still holds a trace of the last grasp in its
+    servo positions and forces (the pose the servos settle to): the reader of the sensor
+    group chosen on the training split finds it on held-out episodes, where a reader of
+    all 132 sensors, at the l2 its cross-validation picks, stays at chance."""
+    from preco_jax.diagnostics.windows import window_masks
+
+    tr, te = data.split(collected, 1 / 3, 0)
+    split = [linear.masked_steps(d.observations, d.labels["shape_class"],
+                                 window_masks(d.labels["phase"])["rest"]) for d in (tr, te)]  # fmt: skip
+    groups = {g: i for g, i in linear.sensor_groups(collected.sensor_names).items() if g != "all"}
+    group, cv = linear.best_group(split[0], groups, 3, steps=300)
+    assert group in ("actuatorpos", "actuatorfrc", "jointpos") and set(cv) == set(groups)
+    r = linear.masked_probe_from_steps(*(linear.select_columns(s, groups[group]) for s in split),
+                                       3, 300, linear.L2_GRID)  # fmt: skip
+    assert r["ce"] < r["chance"]["test_split_ce"] - 0.08 and r["accuracy"] > 0.45
+
+
+def test_the_mlp_baseline_reads_a_planted_code_above_its_stated_sensitivity_not_below(collected):
+    """The MLP baseline's positive control, measured on half the collected episodes at the
+    open steps before any contact (where no reader can know the shape, so the probe starts
+    at chance), predicts what the same probe reads from the other half: a code 4x the
+    detected strength is read there, one a fifth of it is not."""
+    from preco_jax.diagnostics import probes
+    from preco_jax.diagnostics.windows import before_grasp_mask
+    from preco_jax.model.preco import compute_normalizer
+
+    config = probes.ProbeConfig(hidden_size=32, batch_size=16, learning_rate=3e-3)
+    probe = probes.make_probe("mlp", config)
+
+    def halves(first):
+        ds = collected.select(np.arange(first, first + 45))
+        tr, te = data.split(ds, 1 / 3, 0)
+        nz = compute_normalizer(tr.observations, tr.actions)
+        params = probe.init(jax.random.PRNGKey(first), obs_mean=nz["obs_mean"], obs_std=nz["obs_std"])
+        return params, tr, te
+
+    params, tr, te = halves(0)
+    s = sensitivity.measure_probe(probe, params, tr, te, before_grasp_mask, 200, num_boot=300)
+    assert s.base_p_detect < 0.95 and s.mde is not None and s.mde > 0
+    assert not any(s.detected[: s.strengths.index(s.mde_strength)])
+    params, tr, te = halves(45)
+    check = sensitivity.measure_probe(probe, params, tr, te, before_grasp_mask, 200,
+                                      strengths=(s.mde_strength / 5, 4 * s.mde_strength),
+                                      num_boot=300, seed=3)  # fmt: skip
+    assert check.detected == [False, True], (s, check)
