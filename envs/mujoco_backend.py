@@ -2,7 +2,7 @@
 path (``MplHand``, ``ShadowTurntable``), rolled out open-loop by ``mujoco.rollout`` across
 all cores.
 
-On a CPU, MJX is far slower than C MuJoCo (measured ~25x on the 2-core dev machine), so
+On a CPU, MJX is far slower than C MuJoCo (measured ~25x on a 2-core x86 CPU), so
 data collection with open-loop policies goes through here; closed-loop planning stays in
 MJX. Each episode gets its own ``MjModel`` copy carrying its target (``env.mj_model_for``,
 built by the same model-field code as the MJX path); ``env.observe`` turns the held

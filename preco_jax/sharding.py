@@ -1,4 +1,4 @@
-"""Data-parallel sharding over all devices with JAX's own ``jax.sharding`` (issue 6).
+"""Data-parallel sharding over all devices with JAX's own ``jax.sharding``.
 
 One 1-D mesh, axis ``"data"``, over ``jax.devices()`` (every device of every process). The
 batch axis of ``xs [B, T, D]``, ``us [B, T, A]``, or of a rollout's targets/actions ``[N, ...]``

@@ -25,6 +25,7 @@ from typing import NamedTuple
 import numpy as np
 
 from preco_jax.data import NUM_SHAPE_CLASSES, Dataset, DatasetError
+from preco_jax.diagnostics import sensitivity
 from preco_jax.diagnostics.windows import WINDOWS, window_masks
 
 
@@ -291,8 +292,6 @@ def masked_probe_from_steps(
         x, y, ep = x[keep], y[keep], ep[keep]
     y_test = np.asarray(test.labels, np.int64)
     grid = l2 if isinstance(l2, tuple) else (l2,)
-    from preco_jax.diagnostics import sensitivity
-
     _, first_row = np.unique(test.episodes, return_index=True)
     out = {"dims": int(x.shape[1]), "train_steps": int(len(train.rows)), "fit_steps": int(len(x)),
            "test_steps": int(len(test.rows)),

@@ -54,34 +54,32 @@ def with_empty_label(ds: data_lib.Dataset, num_classes: int = data_lib.NUM_SHAPE
     return dataclasses.replace(ds, actions=np.concatenate([ds.actions, zeros], -1), meta=meta)
 
 
-def _first_control_layer(net: dict) -> str:
-    return "hidden_0" if "hidden_0" in net["control_embed"] else "out"
+def _resize_label_slots(params: Params, num_classes: int, add: bool) -> Params:
+    """``params`` with C label slots added to (``add``) or removed from the control
+    embedding's first kernel (zero rows) and the action statistics (mean 0, std 1)."""
+    net = jax.tree.map(np.asarray, params["net"])
+    layer = "hidden_0" if "hidden_0" in net["control_embed"] else "out"
+    kernel = net["control_embed"][layer]["kernel"]  # [A, hidden]
+    nz = {k: np.asarray(v) for k, v in params["normalizer"].items()}
+    if add:
+        kernel = np.concatenate([kernel, np.zeros((num_classes, kernel.shape[1]), kernel.dtype)])
+        for k, fill in (("act_mean", 0.0), ("act_std", 1.0)):
+            nz[k] = np.concatenate([nz[k], np.full(num_classes, fill, nz[k].dtype)])
+    else:
+        kernel = kernel[:-num_classes]
+        nz["act_mean"], nz["act_std"] = nz["act_mean"][:-num_classes], nz["act_std"][:-num_classes]
+    embed = {**net["control_embed"], layer: {**net["control_embed"][layer], "kernel": kernel}}
+    return {**params, "net": {**net, "control_embed": embed}, "normalizer": nz}
 
 
 def pad_params(params: Params, num_classes: int = data_lib.NUM_SHAPE_CLASSES) -> Params:
     """Plain params -> the oracle-shaped params of the same function (module docstring)."""
-    net = jax.tree.map(np.asarray, params["net"])
-    layer = _first_control_layer(net)
-    kernel = net["control_embed"][layer]["kernel"]  # [A, hidden]
-    pad = np.zeros((num_classes, kernel.shape[1]), kernel.dtype)
-    embed = {**net["control_embed"], layer: {**net["control_embed"][layer],
-                                             "kernel": np.concatenate([kernel, pad])}}  # fmt: skip
-    nz = {k: np.asarray(v) for k, v in params["normalizer"].items()}
-    nz["act_mean"] = np.concatenate([nz["act_mean"], np.zeros(num_classes, nz["act_mean"].dtype)])
-    nz["act_std"] = np.concatenate([nz["act_std"], np.ones(num_classes, nz["act_std"].dtype)])
-    return {**params, "net": {**net, "control_embed": embed}, "normalizer": nz}
+    return _resize_label_slots(params, num_classes, add=True)
 
 
 def plain_params(params: Params, num_classes: int = data_lib.NUM_SHAPE_CLASSES) -> Params:
     """A plain lane's params -> the plain model's (the label slots removed)."""
-    net = jax.tree.map(np.asarray, params["net"])
-    layer = _first_control_layer(net)
-    kernel = net["control_embed"][layer]["kernel"]
-    embed = {**net["control_embed"], layer: {**net["control_embed"][layer],
-                                             "kernel": kernel[:-num_classes]}}  # fmt: skip
-    nz = {k: np.asarray(v) for k, v in params["normalizer"].items()}
-    nz["act_mean"], nz["act_std"] = nz["act_mean"][:-num_classes], nz["act_std"][:-num_classes]
-    return {**params, "net": {**net, "control_embed": embed}, "normalizer": nz}
+    return _resize_label_slots(params, num_classes, add=False)
 
 
 def lane_data(splits: Sequence[tuple[data_lib.Dataset, data_lib.Dataset]]):
@@ -92,20 +90,24 @@ def lane_data(splits: Sequence[tuple[data_lib.Dataset, data_lib.Dataset]]):
 
 
 def initial_params(plain: PreCo, told: PreCo, seeds: Sequence[int],
-                   splits: Sequence[tuple[data_lib.Dataset, data_lib.Dataset]]) -> list[Params]:  # fmt: skip
-    """Every lane's params of step 0: each model's init from its seed's init key, with the
-    normaliser of that seed's training split (the plain one padded)."""
+                   lane_train: Sequence[data_lib.Dataset]) -> list[Params]:  # fmt: skip
+    """Every lane's params of step 0 (``lane_train``: each lane's training split, in
+    ``lane_data`` order): each model's init from its seed's init key, with the normaliser
+    of the lane's training split (a plain lane's label slots get mean 0, std 1 there, as
+    constant channels do, so its plain model starts from the first A of them)."""
     from preco_jax.training.program import init_keys, jitted_init
 
-    out_plain, out_told = [], []
-    for s, (train_ds, _) in zip(seeds, splits, strict=True):
+    out = []
+    for i, (s, train_ds) in enumerate(zip([*seeds, *seeds], lane_train, strict=True)):
         k_init, _ = init_keys(s)
         nz = compute_normalizer(train_ds.observations, train_ds.actions)
-        out_plain.append(pad_params(jax.device_get(jitted_init(plain)(k_init, nz))))
-        labelled = oracle_lib.with_label(train_ds)
-        nz_told = compute_normalizer(labelled.observations, labelled.actions)
-        out_told.append(jax.device_get(jitted_init(told)(k_init, nz_told)))
-    return out_plain + out_told
+        if i < len(seeds):
+            a = plain.config.action_size
+            nz = {**nz, "act_mean": nz["act_mean"][:a], "act_std": nz["act_std"][:a]}
+            out.append(pad_params(jax.device_get(jitted_init(plain)(k_init, nz))))
+        else:
+            out.append(jax.device_get(jitted_init(told)(k_init, nz)))
+    return out
 
 
 def train_plain_and_oracle(plain: PreCo, seeds: Sequence[int],
@@ -118,10 +120,10 @@ def train_plain_and_oracle(plain: PreCo, seeds: Sequence[int],
     from preco_jax.training.train import train
 
     told = make_preco(oracle_lib.oracle_config(plain.config))
-    per_lane = lane_data(splits)
-    return train(told, [tr for tr, _ in per_lane], [te for _, te in per_lane], workdir, num_steps,
+    trains, tests = zip(*lane_data(splits), strict=True)
+    return train(told, list(trains), list(tests), workdir, num_steps,
                  seeds=[*seeds, *seeds], lanes=lane_names(seeds),
-                 init_params=initial_params(plain, told, seeds, splits), **train_kw)  # fmt: skip
+                 init_params=initial_params(plain, told, seeds, trains), **train_kw)  # fmt: skip
 
 
 def load_lane(plain: PreCo, workdir: str, model: str, seed: int) -> tuple[Params, int]:
