@@ -279,3 +279,78 @@ def test_only_the_shape_trains_a_probe_s_features_size_and_yaw_are_readouts():
         assert _bits(head[name]) == _bits(head_other[name])
     for name in ("Dense_2", "Dense_3"):  # size and yaw readouts
         assert _bits(head[name]) != _bits(head_other[name])
+
+
+def test_group_statistics_are_each_group_s_own_and_an_empty_group_takes_all_steps():
+    rng = np.random.default_rng(0)
+    values = rng.normal(size=(7, 5, 3)) * [1.0, 1e-3, 0.0] + [0.0, 5.0, 2.0]
+    groups = rng.integers(0, 3, (7, 5))  # group 3 of 4 has no step
+    mean, std = diagnostics.group_statistics(values, groups, 4, chunk=2)
+    for g in range(3):
+        rows = values[groups == g]
+        np.testing.assert_allclose(mean[g], rows.mean(0), rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(std[g, :2], rows.std(0)[:2], rtol=1e-4)
+    np.testing.assert_allclose(mean[3], values.reshape(-1, 3).mean(0), rtol=1e-5, atol=1e-6)
+    assert np.all(std[:, 2] == 1.0)  # a constant feature is not blown up
+
+
+def _phased(seed, n=N):
+    """``_dataset`` with phase labels: closed at steps 2-3, release at 4, rest from 5."""
+    import dataclasses
+
+    ds = _dataset(seed, n)
+    phase = np.tile(np.array([0, 1, 2, 2, 3, 0, 0, 0], np.int32), (n, 1))
+    return dataclasses.replace(ds, labels={**ds.labels, "phase": phase})
+
+
+def test_validation_keeps_each_window_s_best_checkpoint_and_a_resume_reproduces_it(tmp_path):
+    probe, params = _stacked("mlp", 2)
+    fit, val = [_phased(1), _phased(2)], [_phased(3, 6), _phased(4, 6)]
+    validation = probe_training.Validation(val, every=2)
+    straight = probe_training.train_probe_selected(probe, params, fit, validation, 8, [3, 4],
+                                                   chunk_steps=4, log=_quiet)  # fmt: skip
+    evaluate = diagnostics.make_eval_fn(probe)
+    for j, name in enumerate(straight.selections):
+        for i in range(2):
+            ce = evaluate(seeds_lib.unstack(straight.params[name], i), val[i])["ce"]
+            mask = probe_training.selection_masks(val[i].labels["phase"], ce.shape)[name]
+            score = probe_training.masked_episode_mean(ce, mask).mean()
+            # the kept params are the ones that scored the kept value, and it is the best seen
+            np.testing.assert_allclose(score, straight.val_ce[i, j], rtol=1e-5)
+            assert straight.step[i, j] in (2, 4, 6, 8)
+    path = str(tmp_path / "sel")
+    with pytest.raises(budget.BudgetExceeded):
+        probe_training.train_probe_selected(probe, params, fit, validation, 8, [3, 4],
+                                            checkpoint_dir=path, chunk_steps=4, log=_quiet,
+                                            deadline=budget.Deadline(0.0))  # fmt: skip
+    resumed = probe_training.train_probe_selected(probe, params, fit, validation, 8, [3, 4],
+                                                  checkpoint_dir=path, chunk_steps=4, log=_quiet)  # fmt: skip
+    assert _bits(resumed.params) == _bits(straight.params)
+    np.testing.assert_array_equal(resumed.step, straight.step)
+    loaded = probe_training.load_selected(probe, path, params)
+    assert _bits(loaded.params) == _bits(straight.params)
+    with pytest.raises(ValueError, match="with validation selection"):
+        probe_training.train_probe(probe, params, fit, 8, [3, 4], checkpoint_dir=path, log=_quiet)
+
+
+def test_per_group_standardisation_puts_a_faint_resting_trace_at_unit_scale():
+    import dataclasses
+
+    ds = _phased(0)
+    obs = np.array(ds.observations)
+    obs[:, 5:, 1] = 1e-3 * rng_normal((N, 3))  # the rest steps of sensor 1 barely move
+    ds = dataclasses.replace(ds, observations=obs)
+    groups = diagnostics.step_groups_of(ds)
+    mean, std = diagnostics.group_statistics(ds.observations, groups, len(diagnostics.GROUPS))
+    probe = diagnostics.make_probe("mlp", CFG)
+    p = probe.init(jax.random.PRNGKey(0), obs_mean=mean, obs_std=std)
+    features = diagnostics.probe_features("mlp", None, diagnostics.Lstm(8, 1))
+    z = jax.vmap(lambda x, u, g: features(p["frozen"], p["trainable"], x, u, g))(
+        jnp.asarray(ds.observations), jnp.asarray(ds.actions), jnp.asarray(groups))
+    np.testing.assert_allclose(np.asarray(z)[:, 5:, 1].std(), 1.0, rtol=1e-3)
+    with pytest.raises(ValueError, match="group"):
+        probe.apply(p, jnp.asarray(obs[0]), jnp.asarray(ds.actions[0]))
+
+
+def rng_normal(shape, seed=5):
+    return np.random.default_rng(seed).normal(size=shape)

@@ -286,7 +286,7 @@ def test_summary_and_verdict_per_window():
         for k, v in ce.items()
     }  # fmt: skip
     s = evaluation.summarize(results, np.arange(n) % 3, phase, num_boot=100)
-    assert set(s["windows"]) == {"release", "rest", "closed"}
+    assert set(s["windows"]) == {"release", "rest", "closed", "all"}
     assert s["open_exact"] == s["windows"]["rest"]
     assert (s["windows"]["release"]["num_steps"], s["windows"]["rest"]["num_steps"]) == (3 * n,) * 2
     per_ep = (results["mlp"]["ce"][:, 4:7]).mean(1)

@@ -53,7 +53,9 @@ def test_smoke_pipeline_writes_every_artefact(smoke_dir):
     assert "seed_0/fig4.png" in report and "Stage wall times" in report
     assert "ln 3 = 1.099" in report and "**Verdict**: seed 0:" in report
     assert m["per_seed"]["0"]["verdict"]["sentence"] in report
-    assert "## Linear probe at rest\n\nNot fitted: seed 0: " in report  # smoke episodes never rest
+    assert "## Linear probe by window" in report and "Not fitted: seed 0, rest: " in report  # smoke episodes never rest
+    assert "## Sensitivity: the smallest shape code the diagnostic and the MLP read" in report
+    assert m["per_seed"]["0"]["verdicts"]["release"]["sentence"].count("Sensitivity: ") == 1
     # The oracle is the same model with the label's one-hot in its actions, a lane of the
     # PreCo program, scored on the test split's pairs (the 'all' window is every pair the
     # loss scores).
@@ -385,3 +387,65 @@ def test_seeds_train_as_one_program_each_with_its_outputs(smoke_dir, tmp_path):
         np.testing.assert_allclose(beside, alone, rtol=1e-4, atol=1e-5)
         other = np.load(tmp_path / "seed_1" / "eval" / f"{kind}.npz")["total"]
         assert other.shape[1] == alone.shape[1] and not np.allclose(other.mean(), alone.mean())
+
+
+def _diagnose_cli(*args):
+    env = {**os.environ, "PYTHONPATH": ROOT, "JAX_PLATFORMS": "cpu"}
+    return subprocess.run([sys.executable, "-m", "experiments.diagnose", *args], cwd=ROOT, env=env,
+                          capture_output=True, text=True, timeout=600)  # fmt: skip
+
+
+def test_diagnose_is_the_pipeline_s_own_suite_on_any_dataset_and_preco(smoke_dir, tmp_path):
+    """``experiments.diagnose`` on the smoke run's data and PreCo lanes trains the same probes
+    as the pipeline's stages (same library, splits and seeds), so every window's numbers
+    match the run's own; it writes the report and metrics, skips what it has done, and
+    refuses another seed's lane in one line."""
+    from preco_jax.diagnostics import diagnose
+
+    d, _ = smoke_dir
+    out = str(tmp_path / "diag")
+    args = (os.path.join(d, "seed_0", "data.npz"), os.path.join(d, "preco"), out)
+    m = diagnose.run(*args, size_name="smoke", log=lambda s: None)
+    with open(os.path.join(d, "seed_0", "eval", "summary.json")) as f:
+        own = json.load(f)["windows"]
+    for w in ("release", "rest", "closed", "all"):
+        assert set(diagnose.PROBES) <= set(m["windows"][w])
+        for p in ("diagnostic", "mlp", "lstm", "randlstm"):
+            got = m["windows"][w][p]["median_ce"]
+            want = (own[w].get("median_ce") or {}).get(p, {}).get("median")
+            assert got == want, (w, p, got, want)
+    assert m["windows"]["closed"]["linear"]["median_ce"] > 0 and m["windows"]["rest"]["num_episodes"] == 0
+    assert m["sensitivity"]["release"]["mlp"]["strengths"][0] > 0  # measured where there are steps
+    assert "skipped" in m["sensitivity"]["rest"]["diagnostic"]  # smoke episodes never rest
+    with open(os.path.join(out, "metrics.json")) as f:
+        assert json.load(f)["gate"] == m["gate"]
+    report = open(os.path.join(out, "report.md")).read()
+    assert "**Gate** (closed steps): " + m["gate"]["sentence"] in report
+    assert os.path.getsize(os.path.join(out, "report.html")) > 0
+    t0 = time.time()
+    assert diagnose.run(*args, size_name="smoke", log=lambda s: None)["windows"] == m["windows"]
+    assert time.time() - t0 < 30  # every stage recorded: nothing retrains
+    with pytest.raises(ValueError, match="no plain lane of seed 1"):
+        diagnose.run(*args, seed=1, size_name="smoke", log=lambda s: None)
+
+
+def test_diagnose_refuses_unusable_inputs_in_one_line(smoke_dir, tmp_path):
+    d, _ = smoke_dir
+    ds = data.load(os.path.join(d, "seed_0", "data.npz"))
+    import dataclasses
+
+    four = ds.select(np.arange(4))
+    unlabelled, narrow = str(tmp_path / "unlabelled.npz"), str(tmp_path / "narrow.npz")
+    data.save(unlabelled, dataclasses.replace(
+        four, labels={k: v for k, v in four.labels.items() if k != "phase"}))
+    data.save(narrow, dataclasses.replace(four, observations=four.observations[..., :-1],
+                                          sensor_names=four.sensor_names[:-1]))  # fmt: skip
+    preco = os.path.join(d, "preco")
+    for path, why in ((unlabelled, "no 'phase' label"), (narrow, "reads 132 sensors")):
+        r = _diagnose_cli(f"--data={path}", f"--preco={preco}", f"--workdir={tmp_path / 'w'}",
+                          "--size=smoke")  # fmt: skip
+        last = r.stderr.strip().splitlines()[-1]
+        assert r.returncode == 1 and last.startswith("error: ") and why in last, r.stderr
+        assert "Traceback" not in r.stderr
+    r = _diagnose_cli(f"--data={narrow}", "--preco=/nonexistent", f"--workdir={tmp_path / 'w'}")
+    assert r.returncode == 2 and "--preco=/nonexistent: no such directory" in r.stderr

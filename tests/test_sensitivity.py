@@ -1,11 +1,10 @@
 """The probes' positive control (diagnostics/sensitivity.py): a planted code of known strength."""
 
-import jax
 import numpy as np
 import pytest
 
 from preco_jax import data
-from preco_jax.diagnostics import linear, sensitivity
+from preco_jax.diagnostics import linear, sensitivity, suite
 
 
 def _features(n_episodes, steps=12, dims=8, seed=0):
@@ -86,31 +85,52 @@ def test_the_sensor_group_reader_finds_the_shape_left_in_the_resting_hand(collec
     assert r["ce"] < r["chance"]["test_split_ce"] - 0.08 and r["accuracy"] > 0.45
 
 
-def test_the_mlp_baseline_reads_a_planted_code_above_its_stated_sensitivity_not_below(collected):
-    """The MLP baseline's positive control, measured on half the collected episodes at the
-    open steps before any contact (where no reader can know the shape, so the probe starts
-    at chance), predicts what the same probe reads from the other half: a code 4x the
-    detected strength is read there, one a fifth of it is not."""
-    from preco_jax.diagnostics import probes
-    from preco_jax.diagnostics.windows import before_grasp_mask
-    from preco_jax.model.preco import compute_normalizer
+def _suite_settings():
+    from preco_jax.diagnostics import probes, suite
 
     config = probes.ProbeConfig(hidden_size=32, batch_size=16, learning_rate=3e-3)
-    probe = probes.make_probe("mlp", config)
+    return suite.ProbeSettings(config, steps=200, chunk=200, eval_every=50, val_fraction=0.2,
+                               num_boot=300)  # fmt: skip
 
-    def halves(first):
-        ds = collected.select(np.arange(first, first + 45))
-        tr, te = data.split(ds, 1 / 3, 0)
-        nz = compute_normalizer(tr.observations, tr.actions)
-        params = probe.init(jax.random.PRNGKey(first), obs_mean=nz["obs_mean"], obs_std=nz["obs_std"])
-        return params, tr, te
 
-    params, tr, te = halves(0)
-    s = sensitivity.measure_probe(probe, params, tr, te, before_grasp_mask, 200, num_boot=300)
-    assert s.base_p_detect < 0.95 and s.mde is not None and s.mde > 0
+def _half(ds, first, settings):
+    """``(inputs, fit, val, test)`` of the 45 episodes from ``first``: the suite's splits."""
+    from preco_jax.diagnostics import suite
+
+    tr, te = data.split(ds.select(np.arange(first, first + 45)), 1 / 3, 0)
+    fit, val = suite.fit_val_split(tr, settings, 0)
+    return suite.probe_inputs(None, None, fit, settings), fit, val, te
+
+
+def test_the_mlp_baseline_standardised_at_rest_reads_the_shape_left_in_the_resting_hand(collected):
+    """With its inputs standardised on the rest steps, the memoryless MLP reads the trace of
+    the last grasp that the resting hand keeps (30 training episodes, 15 test): below the
+    test split's chance in every bootstrap resample. Standardised over whole episodes, the
+    trace is ~1e-3 of each input's spread and the same probe stays at chance."""
+    settings = _suite_settings()
+    s = suite.measure_learned("mlp", *_half(collected, 0, settings), "rest", settings,
+                                    strengths=(1.0,), num_boot=300)  # fmt: skip
+    assert s.base_p_detect >= 0.95 and s.base_ce < s.chance - 0.08, s
+
+
+def test_the_mlp_baseline_reads_a_planted_code_at_rest_above_its_stated_sensitivity_not_below(collected):
+    """The MLP baseline's positive control at rest under the suite's budget rule (inputs
+    standardised per window, the checkpoint chosen on validation episodes' rest steps). The
+    labels are drawn at random, independent of the object, so the hand's own trace of the
+    shape tells nothing of them and the planted code is the only signal. Measured on half
+    the episodes, the sensitivity predicts what the same probe reads from the other half: a
+    code 4x the detected strength is read there, one a fifth of it is not."""
+    import dataclasses
+
+    settings = _suite_settings()
+    labels = np.random.default_rng(11).permutation(np.arange(collected.num_episodes) % 3)
+    relabelled = dataclasses.replace(
+        collected, labels={**collected.labels, "shape_class": labels.astype(np.int32)})
+    s = suite.measure_learned("mlp", *_half(relabelled, 0, settings), "rest", settings,
+                                    num_boot=300)  # fmt: skip
+    assert s.base_p_detect < 0.95 and s.mde is not None and s.mde > 0, s
     assert not any(s.detected[: s.strengths.index(s.mde_strength)])
-    params, tr, te = halves(45)
-    check = sensitivity.measure_probe(probe, params, tr, te, before_grasp_mask, 200,
-                                      strengths=(s.mde_strength / 5, 4 * s.mde_strength),
-                                      num_boot=300, seed=3)  # fmt: skip
+    check = suite.measure_learned("mlp", *_half(relabelled, 45, settings), "rest", settings,
+                                        num_boot=300, seed=3,
+                                        strengths=(s.mde_strength / 5, 4 * s.mde_strength))  # fmt: skip
     assert check.detected == [False, True], (s, check)

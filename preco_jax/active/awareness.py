@@ -51,7 +51,6 @@ from preco_jax.collection import collect
 from preco_jax.collection.policies import PHASES
 from preco_jax.diagnostics import evaluation, probe_training, windows
 from preco_jax.diagnostics import probes as probes_lib
-from preco_jax.passive.stages import probe_inputs
 from preco_jax.training import seeds as seeds_lib
 
 Log = Callable[[str], None]
@@ -143,11 +142,12 @@ def diagnostic_losses(preco, params, train: data.Dataset, test: data.Dataset,
     """Trains the shape diagnostic on ``preco``'s frozen states of ``train``; its per-step
     test losses ``{ce, total, size_se, yaw_se, correct}``, each ``[N_test, T]``, and
     ``train_loss_per_chunk``."""
-    inputs = probe_inputs(preco, params, train)
+    state_mean, state_std = probes_lib.state_statistics(preco, params, train)
+    size = np.asarray(train.labels["size"], np.float64)
     probe = probes_lib.make_probe("diagnostic", config.probe_config(), preco)
     init = probe.init(jax.random.PRNGKey(config.probe_seed), preco_params=params,
-                      size_mean=inputs.size_mean, size_std=inputs.size_std,
-                      feat_mean=inputs.state_mean, feat_std=inputs.state_std)  # fmt: skip
+                      size_mean=size.mean(0), size_std=np.maximum(size.std(0), 1e-6),
+                      feat_mean=state_mean, feat_std=state_std)  # fmt: skip
     trained, losses = probe_training.train_probe(
         probe, seeds_lib.stack([init]), train, config.probe_steps, [config.probe_seed],
         chunk_steps=config.probe_chunk, log=log,

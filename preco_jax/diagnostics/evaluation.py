@@ -155,6 +155,7 @@ def summarize(
     num_boot: int = 1000,
     seed: int = 0,
     class_names: Sequence[str] = SHAPE_NAMES,
+    window_results: Mapping[str, Mapping[str, Mapping[str, np.ndarray]]] | None = None,
 ) -> dict:
     """All plotted numbers, as a JSON-ready dict.
 
@@ -163,6 +164,9 @@ def summarize(
         probe ``kind`` on the test episodes.
       shape_class: ``[N]`` class index of each episode's target, into ``class_names``.
       phase: ``[N, T]`` phase index (into ``PHASES``) of each episode and step.
+      window_results: optional ``{window: results}``: the losses window ``window``'s
+        headline is computed from (the probes selected on that window's validation steps,
+        ``suite.py``); a window without an entry uses ``results``.
     Returns:
       ``num_episodes``; ``class_names``; ``chance`` (``chance_levels``); ``phase`` (modal phase
       name per t) and ``markers``; ``models[kind]``: ``ce``, ``size_se``, ``yaw_se`` medians
@@ -220,7 +224,7 @@ def summarize(
                     results[kind]["ce"], results["diagnostic"]["ce"], num_boot, seed
                 )
                 out["prob_better"][kind] = {"p": _py(p), "lo": _py(lo), "hi": _py(hi)}
-    out["windows"] = windows_summary(results, ph, num_boot, seed)
+    out["windows"] = windows_summary(results, ph, num_boot, seed, window_results)
     out["open_exact"] = out["windows"]["rest"]  # the headline's key before the windows
     out["control"] = window_summary(results, before_grasp_mask(ph), num_boot, seed)
     cdf_t = sorted(markers["open"][:3] + markers["closed"][:2])
@@ -340,9 +344,14 @@ def windows_summary(
     phase: np.ndarray,
     num_boot: int = 1000,
     seed: int = 0,
+    window_results: Mapping[str, Mapping[str, Mapping[str, np.ndarray]]] | None = None,
 ) -> dict[str, dict]:
-    """``{window: window_summary}`` for every window of ``windows.window_masks(phase)``."""
-    return {w: window_summary(results, m, num_boot, seed) for w, m in window_masks(phase).items()}
+    """``{window: window_summary}`` for every window of ``windows.window_masks(phase)``, and
+    ``all`` (every step); window ``w`` reads ``window_results[w]`` when given, else
+    ``results``."""
+    chosen = dict(window_results or {})
+    masks = {**window_masks(phase), "all": np.ones(np.shape(phase), bool)}
+    return {w: window_summary(chosen.get(w, results), m, num_boot, seed) for w, m in masks.items()}
 
 
 # The verdict compares the diagnostic with these; the LSTM is the upper bound, reported only.

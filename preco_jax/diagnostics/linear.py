@@ -303,6 +303,8 @@ def masked_probe_from_steps(
                              seed=seed, **stats)  # fmt: skip
         probe = fit_logistic(x, y, num_classes, steps, best, **stats)
         out[f"ce{suffix}"], out[f"accuracy{suffix}"] = evaluate(probe, test.rows, y_test)
+        row_ce = -np.log(np.maximum(predict_proba(probe, test.rows)[np.arange(len(y_test)), y_test], 1e-12))
+        out[f"median_episode_ce{suffix}"] = float(np.median(sensitivity.episode_means(row_ce, test.episodes)))
         out[f"l2{suffix}"], out[f"cv_ce{suffix}"] = best, cv
         if suffix == "" and sensitivity_rows:
             sub = np.sort(np.random.default_rng(seed + 2).permutation(len(x))[:sensitivity_rows])
@@ -370,6 +372,11 @@ def masked_probe(
     return masked_probe_from_steps(train, test, num_classes, steps, l2, max_rows)
 
 
+def _window_mask(ds: Dataset, window: str) -> np.ndarray:
+    phase = np.asarray(ds.labels["phase"])
+    return np.ones(phase.shape, bool) if window == "all" else window_masks(phase)[window]
+
+
 def passive_linear_probe(
     preco,
     preco_params,
@@ -383,7 +390,8 @@ def passive_linear_probe(
     state: str = "corrected",
     sensitivity_rows: int | None = 20_000,
 ) -> dict:
-    """``masked_probe`` of the shape class at the steps of ``window`` (``windows.WINDOWS``)
+    """``masked_probe`` of the shape class at the steps of ``window`` (``windows.WINDOWS``,
+    or ``"all"`` steps)
     from the frozen PreCo corrector states h^c_t (``preco.filter``; ``state`` may pick
     another part, ``probes.PROBED_STATES``) and, as the memoryless comparison, from the raw
     sensors x_t.
@@ -402,7 +410,9 @@ def passive_linear_probe(
       ``sensor_group`` (the sensor group, ``sensor_groups``, whose reader cross-validates
       best on the training split: a faint code in a few sensors is lost among 132):
       ``masked_probe``'s ``dims``, ``ce``, ``accuracy``, ``ce_all_std``,
-      ``accuracy_all_std``, the chosen ``l2``, ``l2_all_std`` and ``sensitivity``
+      ``accuracy_all_std``, ``median_episode_ce`` (the median over test episodes of each
+      episode's mean CE, as the learned probes' headline), the chosen ``l2``, ``l2_all_std``
+      and ``sensitivity``
       (``Sensitivity.to_json``); ``sensor_group`` also names its ``group`` and every
       group's ``group_cv_ce``.
     """
@@ -411,8 +421,8 @@ def passive_linear_probe(
 
     from preco_jax.diagnostics.probes import select_state
 
-    if window not in WINDOWS:
-        raise ValueError(f"passive_linear_probe: window {window!r} is not one of {WINDOWS}")
+    if window not in (*WINDOWS, "all"):
+        raise ValueError(f"passive_linear_probe: window {window!r} is not one of {WINDOWS} or 'all'")
     for ds in (train_ds, test_ds):
         if "phase" not in ds.labels:
             raise DatasetError("dataset has no 'phase' label: collect it with --policy=grasp")
@@ -432,11 +442,10 @@ def passive_linear_probe(
            "features": {}}  # fmt: skip
     feats = {"preco_state": states, "sensors": lambda ds: ds.observations}
     for name, feat in feats.items():
-        split = [masked_steps(feat(ds), ds.labels["shape_class"],
-                              window_masks(ds.labels["phase"])[window], batch_episodes)
-                 for ds in (train_ds, test_ds)]  # fmt: skip
+        split = [masked_steps(feat(ds), ds.labels["shape_class"], _window_mask(ds, window),
+                              batch_episodes) for ds in (train_ds, test_ds)]  # fmt: skip
         keys = ("dims", "ce", "accuracy", "ce_all_std", "accuracy_all_std", "l2", "l2_all_std",
-                "sensitivity")  # fmt: skip
+                "sensitivity", "median_episode_ce")  # fmt: skip
         r = masked_probe_from_steps(*split, num_classes, steps, l2, max_rows,
                                     sensitivity_rows=sensitivity_rows)  # fmt: skip
         out["train_steps"], out["test_steps"] = r["train_steps"], r["test_steps"]

@@ -5,6 +5,15 @@
 ``lax.scan``, with a verified orbax checkpoint after each call. Seed ``s`` draws its
 batches from ``PRNGKey(s)`` and its own episodes only, so it ends bitwise where it would
 trained alone; a rerun resumes from the newest checkpoint.
+
+Selection on validation (``train_probe_selected``). Every ``eval_every`` steps each seed is
+scored on its validation episodes (whole episodes held out of its training split), one
+score per selection (``SELECTIONS``: all steps, and each window of ``windows.WINDOWS``):
+the mean over episodes of the episode's mean shape CE over the selection's steps. For each
+selection the seed keeps the trainable params of its best score so far (early stopping on
+the best validation checkpoint), so the probe judged on a window is the one whose training
+length was chosen on that window's validation steps. The diagnostic and every baseline get
+this same rule and the same step budget.
 """
 
 from __future__ import annotations
@@ -25,6 +34,7 @@ import orbax.checkpoint as ocp
 from preco_jax import budget
 from preco_jax import data as data_lib
 from preco_jax.diagnostics.probes import Probe, episode_targets
+from preco_jax.diagnostics.windows import WINDOWS, window_masks
 from preco_jax.training import seeds as seeds_lib
 from preco_jax.training.checkpoint import CheckpointError, make_checkpointer
 
@@ -120,6 +130,43 @@ def _train_chunk(probe: Probe, num_steps: int, shared_data: bool):
     return jax.jit(run)
 
 
+# The steps a validation score averages: every step, or one window's.
+SELECTIONS = ("all", *WINDOWS)
+
+
+def selection_masks(phase: np.ndarray | None, shape: tuple[int, int]) -> dict[str, np.ndarray]:
+    """``{selection: bool [N, T]}`` for ``SELECTIONS``; without phase labels only ``all``."""
+    masks = {"all": np.ones(shape, bool)}
+    if phase is not None:
+        masks.update(window_masks(np.asarray(phase)))
+    return masks
+
+
+def masked_episode_mean(ce: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """``[N']`` each episode's mean of ``ce [N, T]`` over its ``mask [N, T]`` steps, for the
+    N' episodes with at least one."""
+    has = mask.any(1)
+    m = mask[has].astype(np.float64)
+    return (np.asarray(ce, np.float64)[has] * m).sum(1) / m.sum(1)
+
+
+class Validation(NamedTuple):
+    """Validation episodes of every seed and how often to score them."""
+
+    data: Any  # one Dataset for every seed, or S of them
+    every: int  # steps between scores (and candidate checkpoints)
+
+
+class Selected(NamedTuple):
+    """``train_probe_selected``'s result; ``selections`` names the columns."""
+
+    params: dict[str, Any]  # {selection: full params stacked [S, ...]} (host numpy)
+    val_ce: np.ndarray  # [S, len(selections)] best validation score (inf: never scored)
+    step: np.ndarray  # [S, len(selections)] the step it was reached at
+    selections: tuple[str, ...]
+    losses: list[list[float]]  # per call, the S seeds' mean training losses
+
+
 class ProbeState(NamedTuple):
     """What a probe's training checkpoints, stacked on the seed axis: resuming from it
     continues bitwise."""
@@ -164,20 +211,116 @@ def _device_data(train_data, num_seeds: int, targets=episode_targets):
     return False, tree["xs"], tree["us"], tree["y"], jnp.asarray(padded.num_episodes)
 
 
-def _check_saved_seeds(checkpoint_dir: str, seeds: list[int]) -> None:
-    """ValueError if ``checkpoint_dir`` holds probe training of other seeds than ``seeds``.
+def _check_saved(checkpoint_dir: str, seeds: list[int], selecting: bool) -> None:
+    """ValueError if ``checkpoint_dir`` holds probe training of other seeds than ``seeds``,
+    or with validation selection where ``selecting`` is False (or the reverse).
 
     Checked on the metadata before any state is read: a template of another S would not
     restore, and ``restore_latest`` would take that for corruption and quarantine it."""
-    saved = saved_seeds(checkpoint_dir)
-    if saved is not None and saved != seeds:
+    meta = saved_meta(checkpoint_dir)
+    if meta is None:
+        return
+    saved = [int(s) for s in meta["seeds"]]
+    if saved != seeds:
         raise ValueError(
             f"{checkpoint_dir} holds probe training of seeds {saved} (S={len(saved)}); "
             f"asked to resume it with seeds {seeds} (S={len(seeds)})"
         )
+    if meta.get("selections") != (list(SELECTIONS) if selecting else None):
+        have = "with" if "selections" in meta else "without"
+        raise ValueError(f"{checkpoint_dir} holds probe training {have} validation selection "
+                         f"(selections {meta.get('selections')}); this run "
+                         f"{'selects on' if selecting else 'has no'} validation, remove it to retrain")  # fmt: skip
 
 
-def train_probe(
+def train_probe(probe: Probe, params: Any, train_data, num_steps: int, seeds: Sequence[int],
+                checkpoint_dir: str | None = None, chunk_steps: int = 100,
+                log: Callable[[str], None] = print, deadline: budget.Deadline = budget.NO_DEADLINE,
+                targets: Callable[[data_lib.Dataset], dict[str, np.ndarray]] = episode_targets,
+                ) -> tuple[Any, list[list[float]]]:  # fmt: skip
+    """``_train`` without validation: the params after ``num_steps`` (see ``_train``)."""
+    params, losses, _ = _train(probe, params, train_data, num_steps, seeds, checkpoint_dir,
+                               chunk_steps, log, deadline, targets, None)  # fmt: skip
+    return params, losses
+
+
+def train_probe_selected(probe: Probe, params: Any, train_data, validation: Validation,
+                         num_steps: int, seeds: Sequence[int], checkpoint_dir: str | None = None,
+                         chunk_steps: int = 100, log: Callable[[str], None] = print,
+                         deadline: budget.Deadline = budget.NO_DEADLINE) -> Selected:  # fmt: skip
+    """``_train`` scoring ``validation`` every ``validation.every`` steps (module docstring):
+    for each selection, each seed's params at its best validation score (a selection no
+    validation episode has steps in keeps the final params)."""
+    final, losses, best = _train(probe, params, train_data, num_steps, seeds, checkpoint_dir,
+                                 chunk_steps, log, deadline, episode_targets, validation)  # fmt: skip
+    return _selected(final, best, losses)
+
+
+def _selected(final: Any, best: dict, losses) -> Selected:
+    chosen = {}
+    for j, sel in enumerate(SELECTIONS):
+        never = ~np.isfinite(best["val"][:, j])
+        trainable = jax.tree.map(
+            lambda b, f, never=never: np.where(never.reshape((-1,) + (1,) * (f.ndim - 1)), f, b),
+            best["trainable"][sel], final["trainable"])  # fmt: skip
+        chosen[sel] = {**final, "trainable": trainable}
+    return Selected(chosen, np.asarray(best["val"]), np.asarray(best["step"]), SELECTIONS, losses)
+
+
+def _val_sets(validation: Validation, num_seeds: int):
+    """Per seed ``(dataset, targets on device, {selection: mask [N, T]})``."""
+    data = validation.data
+    sets = [data] * num_seeds if isinstance(data, data_lib.Dataset) else list(data)
+    if len(sets) != num_seeds:
+        raise ValueError(f"{len(sets)} validation datasets for {num_seeds} seeds")
+    if empty := [i for i, d in enumerate(sets) if d.num_episodes < 1]:
+        raise ValueError(f"validation datasets {empty} have no episodes")
+    if validation.every < 1:
+        raise ValueError(f"validation every must be >= 1 step, got {validation.every}")
+    out = []
+    for d in sets:
+        masks = selection_masks(d.labels.get("phase"), d.observations.shape[:2])
+        out.append((d, masks))
+    return out
+
+
+def _val_scores(probe: Probe, params: Any, val_sets) -> np.ndarray:
+    """``[S, len(SELECTIONS)]`` validation scores of the stacked ``params`` (nan where a
+    seed's validation episodes have no step of a selection)."""
+    from preco_jax.diagnostics.probes import make_eval_fn
+
+    evaluate = make_eval_fn(probe)
+    scores = np.full((len(val_sets), len(SELECTIONS)), np.nan)
+    for i, (ds, masks) in enumerate(val_sets):
+        ce = evaluate(seeds_lib.unstack(params, i), ds)["ce"]
+        for j, sel in enumerate(SELECTIONS):
+            if sel in masks and masks[sel].any():
+                scores[i, j] = masked_episode_mean(ce, masks[sel]).mean()
+    return scores
+
+
+def _update_best(best: dict, params: Any, scores: np.ndarray, step: int) -> dict:
+    """``best`` with each (seed, selection) whose score improved taking ``params``'s
+    trainable leaves of that seed."""
+    better = np.isfinite(scores) & (scores < best["val"])
+    trainable = {}
+    for j, sel in enumerate(SELECTIONS):
+        b = better[:, j]
+        trainable[sel] = jax.tree.map(
+            lambda old, new, b=b: np.where(b.reshape((-1,) + (1,) * (old.ndim - 1)), new, old),
+            best["trainable"][sel], jax.device_get(params["trainable"]))  # fmt: skip
+    return {"trainable": trainable, "val": np.where(better, scores, best["val"]).astype(np.float32),
+            "step": np.where(better, step, best["step"]).astype(np.int32)}  # fmt: skip
+
+
+def _initial_best(params: Any, num_seeds: int) -> dict:
+    host = jax.device_get(params["trainable"])
+    return {"trainable": {sel: jax.tree.map(np.array, host) for sel in SELECTIONS},
+            "val": np.full((num_seeds, len(SELECTIONS)), np.inf, np.float32),
+            "step": np.zeros((num_seeds, len(SELECTIONS)), np.int32)}  # fmt: skip
+
+
+def _train(
     probe: Probe,
     params: Any,
     train_data: data_lib.Dataset | Sequence[data_lib.Dataset],
@@ -188,7 +331,8 @@ def train_probe(
     log: Callable[[str], None] = print,
     deadline: budget.Deadline = budget.NO_DEADLINE,
     targets: Callable[[data_lib.Dataset], dict[str, np.ndarray]] = episode_targets,
-) -> tuple[Any, list[list[float]]]:
+    validation: Validation | None = None,
+) -> tuple[Any, list[list[float]], dict | None]:
     """Trains ``params["trainable"]`` of S seeds at once for ``num_steps`` Adam steps each,
     on random episode batches; one vmapped step over the seeds in one compiled scan.
 
@@ -208,10 +352,14 @@ def train_probe(
     per-episode targets ``probe.loss`` reads (default ``episode_targets``: shape, size, yaw;
     ``diagnostics/orientation.py`` passes the turntable angle's).
 
+    With ``validation``, a call lasts at most ``validation.every`` steps (checkpoints still
+    every ``chunk_steps``), after which every seed is scored and the best params per
+    selection are kept (``_update_best``) and checkpointed beside the state.
+
     Returns:
-      ``(params, losses)``: params stacked ``[S, ...]`` (host numpy), and per chunk the S
-      seeds' mean losses. A non-finite loss raises FloatingPointError (the last good
-      checkpoint is kept).
+      ``(params, losses, best)``: params stacked ``[S, ...]`` (host numpy), per call the S
+      seeds' mean losses, and the best-so-far record (None without validation). A
+      non-finite loss raises FloatingPointError (the last good checkpoint is kept).
     """
     if isinstance(seeds, (int, np.integer)):
         raise TypeError(f"seeds must be a sequence of ints (S seeds), got the int {seeds}")
@@ -226,23 +374,33 @@ def train_probe(
     shared, xs, us, y, num_episodes = _device_data(train_data, len(seeds), targets)
     state = _initial_state(probe, params, seeds)
     chex.assert_shape(state.rng, (len(seeds), 2))
+    val_sets = None if validation is None else _val_sets(validation, len(seeds))
+    best = None if validation is None else _initial_best(params, len(seeds))
+    call_steps = chunk_steps if validation is None else min(chunk_steps, validation.every)
     losses: list[list[float]] = []
     ckpt = None
     if checkpoint_dir is not None:
-        _check_saved_seeds(checkpoint_dir, seeds)
+        _check_saved(checkpoint_dir, seeds, validation is not None)
         ckpt = make_checkpointer(checkpoint_dir, max_to_keep=2)
+
+    def saved_tree():
+        return state if best is None else {"train": state, "best": best}
+
     try:
         if ckpt is not None:
-            restored = ckpt.restore_latest(state)
+            restored = ckpt.restore_latest(saved_tree())
             if restored is not None:
-                state, meta = restored
-                state = ProbeState(*state)
+                tree, meta = restored
+                if best is None:
+                    state = ProbeState(*tree)
+                else:
+                    state, best = ProbeState(*tree["train"]), tree["best"]
                 losses = [[float(v) for v in row] for row in meta["losses"]]
                 log(f"[{probe.kind}] resuming at step {int(state.step)}/{num_steps}")
         first, timed_steps, timed_s = True, 0, 0.0
         while int(state.step) < num_steps:
             start = int(state.step)
-            n = min(chunk_steps, num_steps - start)
+            n = min(call_steps, num_steps - start)
             run = _train_chunk(probe, n, shared)
             if first:
                 log(f"[{probe.kind}] compiling the probe's training chunk (first call)")
@@ -260,18 +418,26 @@ def train_probe(
             state = ProbeState(p, o, r, state.step + n)
             losses.append([float(v) for v in chunk_losses.mean(0)])
             step = start + n
+            val_note = ""
+            if val_sets is not None and (step % validation.every == 0 or step == num_steps):
+                scores = _val_scores(probe, p, val_sets)
+                best = _update_best(best, p, scores, step)
+                val_note = " val CE " + "/".join(f"{v:.4f}" for v in scores[:, 0])
             if not first:  # the first chunk's time is mostly compilation
                 timed_steps, timed_s = timed_steps + n, timed_s + time.perf_counter() - t0
             eta = (f", ETA {budget.format_duration((num_steps - step) * timed_s / timed_steps)}"
                    if timed_steps else "")  # fmt: skip
             per_seed = "/".join(f"{v:.4f}" for v in losses[-1])
-            log(f"[{probe.kind}] step {step}/{num_steps} loss {per_seed}{eta}")
+            log(f"[{probe.kind}] step {step}/{num_steps} loss {per_seed}{val_note}{eta}")
             first = False
-            if ckpt is not None:
-                ckpt.save(step, state, {"losses": losses, "seeds": seeds})
+            if ckpt is not None and (step % chunk_steps == 0 or step == num_steps):
+                meta = {"losses": losses, "seeds": seeds}
+                if best is not None:
+                    meta["selections"] = list(SELECTIONS)
+                ckpt.save(step, saved_tree(), meta)
                 if step < num_steps:
                     deadline.check()
-        return jax.device_get(state.params), losses
+        return jax.device_get(state.params), losses, best
     finally:
         if ckpt is not None:
             ckpt.close()
@@ -289,8 +455,14 @@ def saved_step(checkpoint_dir: str) -> int:
 
 
 def saved_seeds(checkpoint_dir: str) -> list[int] | None:
-    """The seeds of the probe training checkpointed in ``checkpoint_dir`` (None if none),
-    read from the newest checkpoint whose metadata reads.
+    """The seeds of the probe training checkpointed in ``checkpoint_dir`` (None if none)."""
+    meta = saved_meta(checkpoint_dir)
+    return None if meta is None else [int(s) for s in meta["seeds"]]
+
+
+def saved_meta(checkpoint_dir: str) -> dict | None:
+    """The metadata of the newest checkpoint in ``checkpoint_dir`` whose metadata reads
+    (None if none).
 
     Raises CheckpointError for a checkpoint that records no seeds (one written before
     probes trained S seeds at once: its state is not stacked)."""
@@ -308,20 +480,48 @@ def saved_seeds(checkpoint_dir: str) -> list[int] | None:
                     f"{checkpoint_dir}/{step}: a probe checkpoint without seeds (the unstacked "
                     "one-seed format); remove it to retrain"
                 )
-            return [int(s) for s in meta["seeds"]]
+            return dict(meta)
         return None
     finally:
         mgr.close()
+
+
+def load_selected(probe: Probe, checkpoint_dir: str, template: Any) -> Selected:
+    """``train_probe_selected``'s result from its newest verified checkpoint in
+    ``checkpoint_dir`` (``template``: the stacked initial params)."""
+    meta = saved_meta(checkpoint_dir)
+    if meta is None or "selections" not in meta:
+        raise CheckpointError(f"{checkpoint_dir}: no probe checkpoint with validation selection")
+    if len(meta["seeds"]) != seeds_lib.num_seeds(template):
+        raise ValueError(f"{checkpoint_dir} holds probe params of seeds {meta['seeds']}; the "
+                         f"template is stacked for S={seeds_lib.num_seeds(template)}")  # fmt: skip
+    tree = {"train": _initial_state(probe, template, meta["seeds"]),
+            "best": _initial_best(template, len(meta["seeds"]))}  # fmt: skip
+    ckpt = make_checkpointer(checkpoint_dir)
+    try:
+        restored = ckpt.restore_latest(tree)
+    finally:
+        ckpt.close()
+    if restored is None:
+        raise CheckpointError(f"{checkpoint_dir}: no probe checkpoint")
+    (tree, meta) = restored
+    final = jax.tree.map(np.asarray, {**template, "trainable": ProbeState(*tree["train"]).params["trainable"]})
+    return _selected(final, tree["best"], [[float(v) for v in row] for row in meta["losses"]])
 
 
 def load_params(probe: Probe, checkpoint_dir: str, template: Any) -> Any:
     """The stacked params ``[S, ...]`` of the newest verified checkpoint of ``train_probe``
     in ``checkpoint_dir``, in the structure of ``template`` (the stacked initial params).
 
-    ValueError if the checkpoint holds another number of seeds than ``template``."""
-    saved = saved_seeds(checkpoint_dir)
-    if saved is None:
+    ValueError if the checkpoint holds another number of seeds than ``template``, or was
+    written with validation selection (``load_selected`` reads those)."""
+    meta = saved_meta(checkpoint_dir)
+    if meta is None:
         raise CheckpointError(f"{checkpoint_dir}: no probe checkpoint")
+    if "selections" in meta:
+        raise ValueError(f"{checkpoint_dir} holds probe training with validation selection; "
+                         "read it with load_selected")  # fmt: skip
+    saved = [int(s) for s in meta["seeds"]]
     if len(saved) != seeds_lib.num_seeds(template):
         raise ValueError(
             f"{checkpoint_dir} holds probe params of seeds {saved} (S={len(saved)}); "

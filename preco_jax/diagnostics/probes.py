@@ -25,6 +25,15 @@ of those features behind a ``stop_gradient``, so with plain Adam (per-parameter,
 the shape part of every probe is exactly a shape-only probe, as the paper's diagnostic is.
 All probes share the optimiser (Adam, ``learning_rate``), batch size and number of steps.
 
+Standardisation. The inputs (sensors, or the PreCo state) are standardised with a mean and
+std per step group (``windows.GROUPS``: the release, rest and closed windows and the other
+steps), from the training split, when the statistics given to ``init`` are ``[G, F]``
+(``group_statistics``); ``[F]`` statistics standardise every step alike. Per group, a trace
+that is 1e-3 of a signal's spread over the episode but all of its spread at rest reaches
+the head at unit scale on the steps the probe is judged on, where a global scale would
+hand Adam a feature three orders of magnitude below the rest. The group of a step comes
+from the phase labels, which the hand's own commands and joints define (``windows.py``).
+
 Training them (S seeds as one program, checkpointed) is ``probe_training.py``.
 """
 
@@ -42,6 +51,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from preco_jax import data as data_lib
+from preco_jax.diagnostics.windows import GROUPS, step_groups
 from preco_jax.model.preco import PreCo
 
 KINDS = ("diagnostic", "mlp", "lstm", "randlstm")
@@ -141,19 +151,78 @@ class Lstm(nn.Module):
         return ys
 
 
+def standardise(f: jax.Array, mean: jax.Array, std: jax.Array, group: jax.Array | None):
+    """``f [T, F]`` standardised by ``mean``, ``std``: ``[F]`` for every step, or ``[G, F]``
+    per step group, indexed by ``group [T]`` (int)."""
+    if mean.ndim == 1:
+        return (f - mean) / std
+    if group is None:
+        raise ValueError("per-group standardisation needs the steps' group [T]")
+    chex.assert_shape(group, f.shape[:1])
+    return (f - mean[group]) / std[group]
+
+
+def with_plant(params, offsets, group: int):
+    """``params`` whose probe reads its input (the sensors, or the diagnostic's PreCo state)
+    with ``offsets[c]`` added at the steps of step group ``group`` of every episode of class
+    c (``offsets [C, F]``, raw input units): the positive control of ``sensitivity.py``."""
+    plant = {"offsets": jnp.asarray(offsets, jnp.float32), "group": jnp.asarray(group, jnp.int32)}
+    return {**params, "frozen": {**params["frozen"], "plant": plant}}
+
+
+def planted(f: jax.Array, frozen, group, shape_class) -> jax.Array:
+    """``f [T, F]`` with the planted code of ``with_plant`` added (unchanged without one)."""
+    if "plant" not in frozen:
+        return f
+    if group is None or shape_class is None:
+        raise ValueError("a planted code needs the steps' group and the episode's shape_class")
+    on = (group == frozen["plant"]["group"]).astype(f.dtype)[:, None]
+    return f + on * frozen["plant"]["offsets"][shape_class]
+
+
+def group_statistics(values, groups, num_groups: int, chunk: int = 256):
+    """Per-group mean and std ``[G, F]`` of ``values [N, T, F]`` over the steps of each group
+    ``groups [N, T]`` (int in ``[0, G)``), accumulated over ``chunk`` episodes at a time in
+    float64. A group without steps takes the statistics of all steps; a std below 1e-6
+    becomes 1."""
+    n, t, f = np.shape(values)
+    if np.shape(groups) != (n, t):
+        raise ValueError(f"group_statistics: values {np.shape(values)} and groups "
+                         f"{np.shape(groups)} must be [N, T, F] and [N, T]")  # fmt: skip
+    count = np.zeros(num_groups)
+    s1, s2 = np.zeros((num_groups, f)), np.zeros((num_groups, f))
+    for i in range(0, n, chunk):
+        v = np.asarray(values[i:i + chunk], np.float64).reshape(-1, f)
+        g = np.asarray(groups[i:i + chunk]).reshape(-1)
+        count += np.bincount(g, minlength=num_groups)[:num_groups]
+        for k in np.unique(g):
+            s1[k] += v[g == k].sum(0)
+            s2[k] += (v[g == k] ** 2).sum(0)
+    total = count.sum()
+    all_mean, all_sq = s1.sum(0) / total, s2.sum(0) / total
+    empty = count == 0
+    mean = np.where(empty[:, None], all_mean, s1 / np.maximum(count, 1)[:, None])
+    sq = np.where(empty[:, None], all_sq, s2 / np.maximum(count, 1)[:, None])
+    sd = np.sqrt(np.maximum(sq - mean**2, 0.0))
+    return mean.astype(np.float32), np.where(sd < 1e-6, 1.0, sd).astype(np.float32)
+
+
 @functools.cache
 def probe_features(kind: str, preco, lstm: Lstm, state: str = "corrected"):
-    """``features(frozen, trainable, xs [T,D], us [T,A]) -> [T, F]`` of a probe ``kind``:
-    the standardised PreCo ``state`` (diagnostic; ``PROBED_STATES``), the standardised
-    sensors (mlp), or an LSTM over them, trained (lstm) or frozen at its init (randlstm).
-    Nothing in ``frozen`` receives a gradient."""
+    """``features(frozen, trainable, xs [T,D], us [T,A], group [T] | None) -> [T, F]`` of a
+    probe ``kind``: the standardised PreCo ``state`` (diagnostic; ``PROBED_STATES``), the
+    standardised sensors (mlp), or an LSTM over them, trained (lstm) or frozen at its init
+    (randlstm); ``group`` picks per-group statistics (``standardise``). Nothing in
+    ``frozen`` receives a gradient."""
 
-    def features(frozen, trainable, xs, us):
+    def features(frozen, trainable, xs, us, group=None, shape_class=None):
         frozen = jax.tree.map(jax.lax.stop_gradient, frozen)
         if kind == "diagnostic":
             h = select_state(*preco.filter(frozen["preco"], xs, us), state)
-            return (jax.lax.stop_gradient(h) - frozen["feat_mean"]) / frozen["feat_std"]
-        z = (xs - frozen["obs_mean"]) / frozen["obs_std"]
+            h = planted(jax.lax.stop_gradient(h), frozen, group, shape_class)
+            return standardise(h, frozen["feat_mean"], frozen["feat_std"], group)
+        z = standardise(planted(xs, frozen, group, shape_class), frozen["obs_mean"],
+                        frozen["obs_std"], group)  # fmt: skip
         if kind == "mlp":
             return z
         lstm_params = trainable["lstm"] if kind == "lstm" else frozen["lstm"]
@@ -186,11 +255,14 @@ def make_probe(kind: str, config: ProbeConfig, preco: PreCo | None = None) -> Pr
         feat_mean=None,
         feat_std=None,
     ):
-        """Params for sensor statistics ``[D]`` (baselines) or ``preco_params`` (diagnostic).
+        """Params for sensor statistics ``[D]`` or ``[G, D]`` (baselines) or ``preco_params``
+        (diagnostic).
 
         ``size_mean``, ``size_std`` ``[3]`` standardise the size target (default 0, 1);
-        ``feat_mean``, ``feat_std`` ``[F]`` standardise the diagnostic's PreCo states, as the
-        baselines' sensors are standardised (default 0, 1; see ``state_statistics``).
+        ``feat_mean``, ``feat_std`` ``[F]`` or ``[G, F]`` standardise the diagnostic's PreCo
+        states, as the baselines' sensors are standardised (default 0, 1; see
+        ``state_statistics``). ``[G, ...]`` statistics standardise per step group (module
+        docstring); ``apply`` then needs each step's group.
         """
         k_lstm, k_head = jax.random.split(rng)
         frozen: dict[str, Any] = {
@@ -206,7 +278,10 @@ def make_probe(kind: str, config: ProbeConfig, preco: PreCo | None = None) -> Pr
         else:
             frozen["obs_mean"] = jnp.asarray(obs_mean, jnp.float32)
             frozen["obs_std"] = jnp.asarray(obs_std, jnp.float32)
-            feat = int(frozen["obs_mean"].shape[0])
+            if frozen["obs_mean"].shape != frozen["obs_std"].shape or frozen["obs_mean"].ndim > 2:
+                raise ValueError(f"obs_mean {frozen['obs_mean'].shape} and obs_std "
+                                 f"{frozen['obs_std'].shape} must both be [D] or [G, D]")  # fmt: skip
+            feat = int(frozen["obs_mean"].shape[-1])
             if kind in ("lstm", "randlstm"):
                 p = lstm.init(k_lstm, jnp.zeros((2, feat)))["params"]
                 (trainable if kind == "lstm" else frozen)["lstm"] = p
@@ -214,10 +289,12 @@ def make_probe(kind: str, config: ProbeConfig, preco: PreCo | None = None) -> Pr
         trainable["head"] = head.init(k_head, jnp.zeros(feat))["params"]
         return {"trainable": trainable, "frozen": frozen}
 
-    def apply(params, xs, us):
-        """Predictions for one episode: ``xs [T, D]``, ``us [T, A]`` -> dict of ``[T, ...]``."""
+    def apply(params, xs, us, group=None, shape_class=None):
+        """Predictions for one episode: ``xs [T, D]``, ``us [T, A]`` (each step's group
+        ``[T]`` for per-group statistics, and the class for a planted code) -> dict of
+        ``[T, ...]``."""
         chex.assert_rank([xs, us], 2)
-        f = features(params["frozen"], params["trainable"], xs, us)
+        f = features(params["frozen"], params["trainable"], xs, us, group, shape_class)
         return jax.vmap(lambda ft: head.apply({"params": params["trainable"]["head"]}, ft))(f)
 
     def loss(params, xs, us, y):
@@ -225,7 +302,7 @@ def make_probe(kind: str, config: ProbeConfig, preco: PreCo | None = None) -> Pr
 
         Returns ``(total [T], parts)`` with ``parts`` = ``ce, size_se, yaw_se, correct``, each ``[T]``.
         """
-        out = apply(params, xs, us)
+        out = apply(params, xs, us, y.get("group"), y["shape_class"])
         fr = params["frozen"]
         size_t = (y["size"] - jax.lax.stop_gradient(fr["size_mean"])) / jax.lax.stop_gradient(
             fr["size_std"]
@@ -243,23 +320,34 @@ def make_probe(kind: str, config: ProbeConfig, preco: PreCo | None = None) -> Pr
 
 
 def state_statistics(preco: PreCo, preco_params, ds: data_lib.Dataset, max_episodes: int = 256,
-                     state: str = "corrected"):  # fmt: skip
+                     state: str = "corrected", per_group: bool = False):  # fmt: skip
     """Per-dimension mean and std ``[F]`` of the probed ``state`` (the corrector states h^c_t
-    by default) over ``ds``'s first ``max_episodes`` episodes (std below 1e-6 becomes 1)."""
+    by default) over ``ds``'s first ``max_episodes`` episodes (std below 1e-6 becomes 1);
+    ``[G, F]``, one row per step group (``group_statistics``), with ``per_group``."""
     n = min(ds.num_episodes, max_episodes)
     h_c, h_p = jax.jit(jax.vmap(preco.filter, in_axes=(None, 0, 0)))(
         preco_params, jnp.asarray(ds.observations[:n]), jnp.asarray(ds.actions[:n])
     )
     h = np.asarray(select_state(h_c, h_p, state), np.float64)
-    h = h.reshape(-1, h.shape[-1])
-    sd = h.std(0)
-    return h.mean(0).astype(np.float32), np.where(sd < 1e-6, 1.0, sd).astype(np.float32)
+    groups = step_groups_of(ds)[:n] if per_group else np.zeros(h.shape[:2], np.int32)
+    mean, std = group_statistics(h, groups, len(GROUPS) if per_group else 1)
+    return (mean, std) if per_group else (mean[0], std[0])
+
+
+def step_groups_of(ds: data_lib.Dataset) -> np.ndarray:
+    """``[N, T]`` int32 step groups (``windows.step_groups``) of ``ds``; all 0 without phase
+    labels (every step in one group)."""
+    if "phase" not in ds.labels:
+        return np.zeros(ds.observations.shape[:2], np.int32)
+    return step_groups(np.asarray(ds.labels["phase"]))
 
 
 def episode_targets(ds: data_lib.Dataset) -> dict[str, np.ndarray]:
-    """Raw per-episode targets of ``ds``: shape_class [N], size [N, 3], yaw as (cos, sin) of 2 yaw."""
+    """Raw per-episode targets of ``ds``: shape_class [N], size [N, 3], yaw as (cos, sin) of
+    2 yaw; and each step's group [N, T] (``step_groups_of``) for per-group statistics."""
     yaw = np.asarray(ds.labels["yaw"], np.float32)
     return {
+        "group": step_groups_of(ds),
         "shape_class": np.asarray(ds.labels["shape_class"], np.int32),
         "size": np.asarray(ds.labels["size"], np.float32),
         "yaw": np.stack([np.cos(2 * yaw), np.sin(2 * yaw)], -1).astype(np.float32),

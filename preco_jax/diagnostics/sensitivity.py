@@ -167,57 +167,9 @@ def assemble(strengths: Sequence[float], chance: float, base: np.ndarray,
                        mde_strength=None if first is None else float(strengths[first]))  # fmt: skip
 
 
-def plant_dataset(ds, mask: np.ndarray, strength: float, scale: np.ndarray, u: np.ndarray,
-                  num_classes: int):  # fmt: skip
-    """``ds`` (a ``data.Dataset``) with the code of each episode's ``shape_class`` planted
-    into its sensors at the steps of ``mask [N, T]`` (``plant``; ``scale [D]``)."""
-    import dataclasses
-
-    obs = np.array(ds.observations, np.float32)
-    labels = np.broadcast_to(np.asarray(ds.labels["shape_class"])[:, None], mask.shape)[mask]
-    obs[mask] = plant(obs[mask], labels, strength, scale, u, num_classes).astype(np.float32)
-    return dataclasses.replace(ds, observations=obs)
-
-
-def measure_probe(probe, params, train_ds, test_ds, window: Callable[[np.ndarray], np.ndarray],
-                  num_steps: int, strengths: Sequence[float] = STRENGTHS, num_boot: int = 500,
-                  alpha: float = 0.05, seed: int = 0, chunk_steps: int = 100) -> Sensitivity:  # fmt: skip
-    """The positive control of a learned probe that reads the raw sensors (the MLP, LSTM or
-    RandLSTM baseline of ``probes.py``): the code is planted into the sensors of both splits
-    at the steps ``window(phase) -> bool [N, T]`` picks (e.g. ``windows.window_masks(p)
-    ["rest"]``), in units of the training steps' spread there; the unplanted probe and one
-    per strength train from the same initial ``params`` (unstacked) as lanes of one
-    program (``probe_training.train_probe``, ``num_steps`` each) and are scored on the
-    test split's window steps, one mean CE per episode.
-    """
-    from preco_jax.diagnostics import probe_training
-    from preco_jax.diagnostics.probes import make_eval_fn
-    from preco_jax.training import seeds as seeds_lib
-
-    masks = [np.asarray(window(np.asarray(d.labels["phase"])), bool) for d in (train_ds, test_ds)]
-    if not masks[0].any() or not masks[1].any():
-        raise ValueError("sensitivity: no training or test steps in the window to plant a code into")
-    num_classes = probe.config.num_classes
-    scale = np.asarray(train_ds.observations, np.float64)[masks[0]].std(0)
-    u = direction(train_ds.observations.shape[-1], seed)
-    trains = [train_ds] + [plant_dataset(train_ds, masks[0], s, scale, u, num_classes)
-                           for s in strengths]  # fmt: skip
-    tests = [test_ds] + [plant_dataset(test_ds, masks[1], s, scale, u, num_classes)
-                         for s in strengths]  # fmt: skip
-    stacked = seeds_lib.stack([params] * len(trains))
-    trained, _ = probe_training.train_probe(
-        probe, stacked, trains, num_steps, [seed * 1000 + i for i in range(len(trains))],
-        chunk_steps=chunk_steps, log=lambda _: None,
-    )  # fmt: skip
-    evaluate = make_eval_fn(probe)
-    per_episode = []
-    for i, te in enumerate(tests):
-        ce = np.asarray(evaluate(seeds_lib.unstack(trained, i), te)["ce"], np.float64)
-        per_episode.append(np.where(masks[1], ce, 0.0).sum(1)[masks[1].any(1)]
-                           / masks[1].sum(1)[masks[1].any(1)])  # fmt: skip
-    cls = np.asarray(test_ds.labels["shape_class"])[masks[1].any(1)]
-    return assemble(strengths, chance_ce(cls, num_classes), per_episode[0], per_episode[1:],
-                    num_boot, alpha, seed)  # fmt: skip
+def offsets(strength: float, scale: np.ndarray, u: np.ndarray, num_classes: int) -> np.ndarray:
+    """``[C, F]`` the code's offset of each class: ``strength * a_c * u * scale``."""
+    return strength * class_codes(num_classes)[:, None] * (u * np.asarray(scale, np.float64))[None]
 
 
 def describe(s: Sensitivity | dict, alpha: float = 0.05) -> str:

@@ -221,3 +221,17 @@ def headline_verdict(
     )
     return {**out, "code": code, "diagnostic_at_chance": bool(at_chance), "sentence": sentence,
             **({"gate": gate} if gate is not None else {})}  # fmt: skip
+
+
+def with_sensitivity(v: dict, sens: Mapping, alpha: float = 0.05) -> dict:
+    """Verdict ``v`` (``headline_verdict``) with the diagnostic's positive control on the same
+    window (``Sensitivity.to_json``) said in its terms: at chance, "no memory code larger
+    than MDE nats"; else what the control found. Adds ``sensitivity`` (the phrase)."""
+    from preco_jax.diagnostics.sensitivity import describe
+
+    if v.get("diagnostic_at_chance") and sens.get("mde") is not None and sens["base_p_detect"] < 1 - alpha:
+        phrase = (f"no memory code larger than {sens['mde']:.3f} nats is in the PreCo state "
+                  f"here (the weakest planted code the diagnostic read: {sens['mde_strength']:g} sd)")  # fmt: skip
+    else:
+        phrase = f"the diagnostic's positive control: {describe(sens, alpha)}"
+    return {**v, "sensitivity": phrase, "sentence": f"{v['sentence']} Sensitivity: {phrase}."}

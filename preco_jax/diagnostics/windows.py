@@ -65,6 +65,19 @@ def window_masks(phase: np.ndarray) -> dict[str, np.ndarray]:
     return {"release": (p == OPENING) & after, "rest": (p == OPEN) & after, "closed": p == CLOSED}
 
 
+# Step groups for standardising a probe's features on the steps it is judged on
+# (``probes.group_statistics``): 0 is every step outside the windows, 1 + i is ``WINDOWS[i]``.
+GROUPS = ("other", *WINDOWS)
+
+
+def step_groups(phase: np.ndarray) -> np.ndarray:
+    """``[N, T]`` int32: the group (index into ``GROUPS``) of every step of ``phase [N, T]``."""
+    groups = np.zeros(np.shape(phase), np.int32)
+    for i, m in enumerate(window_masks(phase).values()):
+        groups[m] = i + 1
+    return groups
+
+
 def before_grasp_mask(phase: np.ndarray) -> np.ndarray:
     """``[N, T]`` bool: the ``open`` steps of each episode before its first grasp."""
     p, after = _after_first_grasp(phase, "before_grasp_mask")

@@ -17,10 +17,12 @@ import os
 import time
 
 from preco_jax import budget, io
-from preco_jax.diagnostics import oracle
+from preco_jax.diagnostics import oracle, suite
 from preco_jax.diagnostics import probes as probes_lib
 from preco_jax.passive.sizes import PassiveSize, get_size, with_deviations
 from preco_jax.passive.stages import (
+    LINEAR_STAGES,
+    SENSITIVITY_STAGES,
     Log,
     Stages,
     calibrate_preco,
@@ -29,6 +31,7 @@ from preco_jax.passive.stages import (
     draw_figures,
     evaluate_preco,
     evaluate_probes,
+    learned_sensitivity,
     linear_probe,
     load_probes,
     oracle_check,
@@ -43,10 +46,12 @@ from preco_jax.passive.stages import (
 
 JOINT_STAGES = ("train_preco", *(f"probe_{k}" for k in probes_lib.KINDS))
 # after collect
-SEED_STAGES = ("eval_preco", "calibrate_preco", "oracle_check", "linear_probe", "evaluate", "figures")
+SEED_STAGES = ("eval_preco", "calibrate_preco", "oracle_check", *LINEAR_STAGES, "evaluate",
+               *SENSITIVITY_STAGES, "figures")  # fmt: skip
 # Size fields added after workdirs were first written: an experiment.json without one takes
 # the size's value (they only shape stages that such a workdir has not run).
-LATER_FIELDS = ("calibration_horizon", "calibration_stride", "probe_state", "grasp_cycles")
+LATER_FIELDS = ("calibration_horizon", "calibration_stride", "probe_state", "grasp_cycles",
+                "probe_eval_every", "probe_val_fraction", "probe_standardise", "linear_steps")
 
 
 def _seed_root(workdir: str, seed: int) -> str:
@@ -96,7 +101,7 @@ def run_stages(size: PassiveSize, label: str, workdir: str, seeds: list[int], lo
     lanes_dir = os.path.join(workdir, "preco")
     params = {s: load_lane(preco, lanes_dir, "plain", s)[0] for s in seeds}
     oracle_params = {s: load_lane(preco, lanes_dir, "oracle", s)[0] for s in seeds}
-    inputs = {}
+    inputs, fit_val = {}, []
     for s, (train_ds, test_ds) in zip(seeds, splits, strict=True):
         root = _seed_root(workdir, s)
         records[s]["eval_preco"] = per[s].run(
@@ -106,14 +111,16 @@ def run_stages(size: PassiveSize, label: str, workdir: str, seeds: list[int], lo
             calibrate_preco, preco, params[s], train_ds, test_ds, root, size))  # fmt: skip
         records[s]["oracle_check"] = per[s].run("oracle_check", functools.partial(
             oracle_check, (preco, params[s]), (oracle_preco, oracle_params[s]), test_ds, root, size, s))  # fmt: skip
-        records[s]["linear_probe"] = per[s].run(
-            "linear_probe", functools.partial(linear_probe, preco, params[s], train_ds, test_ds,
-                                              size.probe_state))  # fmt: skip
-        inputs[s] = probe_inputs(preco, params[s], train_ds, size.probe_state)
+        for name, w in LINEAR_STAGES.items():
+            records[s][name] = per[s].run(name, functools.partial(
+                linear_probe, preco, params[s], train_ds, test_ds, size.probe_state, w,
+                size.linear_steps))  # fmt: skip
+        fit_val.append(suite.fit_val_split(train_ds, size.probe_settings(), s))
+        inputs[s] = probe_inputs(preco, params[s], fit_val[-1][0], size)
     for kind in probes_lib.KINDS:
         fresh = not joint.done(f"probe_{kind}")
         jrec[f"probe_{kind}"] = joint.run(f"probe_{kind}", lambda kind=kind: train_probes(
-            kind, inputs, splits, workdir, size, seeds, log, deadline, scan_unroll))  # fmt: skip
+            kind, inputs, fit_val, workdir, size, seeds, log, deadline, scan_unroll))  # fmt: skip
         if fresh:  # a skipped stage spent nothing: checking there would stop every rerun
             deadline.check()
     probes = None
@@ -124,6 +131,12 @@ def run_stages(size: PassiveSize, label: str, workdir: str, seeds: list[int], lo
         records[s]["evaluate"] = per[s].run(
             "evaluate", functools.partial(evaluate_probes, probes, i, test_ds, root, size, s)
         )
+        for name, (kind, w) in SENSITIVITY_STAGES.items():
+            fresh = not per[s].done(name)
+            records[s][name] = per[s].run(name, functools.partial(
+                learned_sensitivity, kind, inputs[s], fit_val[i], test_ds, w, size, s, log))  # fmt: skip
+            if fresh:
+                deadline.check()
         records[s]["figures"] = per[s].run(
             "figures", functools.partial(draw_figures, root, label, s)
         )

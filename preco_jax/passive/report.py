@@ -79,7 +79,9 @@ def _metrics(size_name: str, seeds, sums, records) -> dict:
             "verdicts": sums[s]["verdicts"],
             **{k: sums[s]["models"][k]["ce"]["median"] for k in KINDS},
         }  # fmt: skip
-        for stage in ("linear_probe", "oracle_check"):
+        from preco_jax.passive.stages import LINEAR_STAGES, SENSITIVITY_STAGES
+
+        for stage in (*LINEAR_STAGES, "oracle_check", *SENSITIVITY_STAGES):
             if stage in records.get(s, {}):
                 metrics["per_seed"][str(s)][stage] = records[s][stage]
     return metrics
@@ -174,47 +176,51 @@ def _headline(r: Inputs) -> doc.Section:
 
 def _linear_probe(r: Inputs) -> doc.Section | None:
     """The table of ``linear.passive_linear_probe`` records, when the run has them."""
+    from preco_jax.passive.stages import LINEAR_STAGES
+
     seeds, records = r.seeds, r.records
-    recs = {s: records.get(s, {}).get("linear_probe") for s in seeds}
-    have = [s for s in seeds if recs[s] and "features" in recs[s]]
-    skipped = [f"seed {s}: {recs[s]['skipped']}" for s in seeds if recs[s] and "skipped" in recs[s]]
+    recs = {(s, st): records.get(s, {}).get(st) for s in seeds for st in LINEAR_STAGES}
+    have = [k for k, v in recs.items() if v and "features" in v]
+    skipped = [f"seed {s}, {LINEAR_STAGES[st]}: {v['skipped']}" for (s, st), v in recs.items()
+               if v and "skipped" in v]  # fmt: skip
     not_fitted = doc.Paragraph("Not fitted: " + "; ".join(skipped)) if skipped else None
     if not have:
-        return doc.section("Linear probe at rest", not_fitted) if skipped else None
+        return doc.section("Linear probe by window", not_fitted) if skipped else None
     from preco_jax.diagnostics import sensitivity
 
-    first = records[have[0]]["linear_probe"]
+    first = recs[have[0]]
     rows = []
-    for s in have:
-        p = records[s]["linear_probe"]
+    for s, st in have:
+        p = recs[(s, st)]
         for name, f in p["features"].items():
             sens = f.get("sensitivity")
             label = f"{name} ({f['group']})" if "group" in f else name
-            rows.append([s, label, f["dims"], p["train_steps"], p["test_steps"], fmt(f["ce"]),
+            rows.append([s, LINEAR_STAGES[st], label, f["dims"], p["train_steps"], p["test_steps"], fmt(f["ce"]),
                          fmt(f["accuracy"]), fmt(f.get("ce_all_std")),
                          fmt(f.get("accuracy_all_std")),
                          f"{f.get('l2', 'n/a')} / {f.get('l2_all_std', 'n/a')}",
                          sensitivity.describe(sens) if sens else "not measured"])  # fmt: skip
     across = None
-    if len(have) > 1:
+    rest = [s for s, st in have if st == "linear_probe"]
+    if len(rest) > 1:
         across = doc.Bullets(
             tuple(
-                f"{name} {key}: "
+                f"rest, {name} {key}: "
                 + spread_cell(
-                    spread([records[s]["linear_probe"]["features"][name][key] for s in have])
+                    spread([records[s]["linear_probe"]["features"][name][key] for s in rest])
                 )
                 for name in first["features"]
                 for key in ("ce", "accuracy")
             )
         )
     return doc.section(
-        "Linear probe at rest",
+        "Linear probe by window",
         doc.Paragraph(
-            "Multinomial logistic regression of the shape on single steps of the rest window "
-            "(train split's rest steps; test split's rest steps), features standardised "
-            "with the mean and std of the training rest steps (`CE`, `accuracy`), and for "
-            "contrast with those of all training steps (`CE, all-step std`), which can hide "
-            "a code with little variance at rest. PreCo states h^c_t vs the raw sensors "
+            "Multinomial logistic regression of the shape on single steps of each window "
+            "(train split's steps of the window; test split's), features standardised "
+            "with the mean and std of the training steps of the window (`CE`, `accuracy`), "
+            "and for contrast with those of all training steps (`CE, all-step std`), which "
+            "can hide a code with little variance at rest. PreCo states h^c_t vs the raw sensors "
             "x_t (memoryless): all of them, and the sensor group whose reader "
             "cross-validates best on the training split (`sensor_group`). Chance: CE "
             f"{first['chance']['ce']:.3f}, accuracy "
@@ -230,6 +236,7 @@ def _linear_probe(r: Inputs) -> doc.Section | None:
         doc.table(
             [
                 "seed",
+                "window",
                 "features",
                 "dims",
                 "train steps",
@@ -244,8 +251,42 @@ def _linear_probe(r: Inputs) -> doc.Section | None:
             rows,
         ),
         not_fitted,
-        doc.Paragraph("Across seeds, mean +- sd [min, max]:") if across else None,
+        doc.Paragraph("Across seeds at rest, mean +- sd [min, max]:") if across else None,
         across,
+    )
+
+
+def _sensitivity(r: Inputs) -> doc.Section | None:
+    """The learned probes' positive controls (``sensitivity_<kind>_<window>`` records)."""
+    from preco_jax.diagnostics import sensitivity
+    from preco_jax.passive.stages import SENSITIVITY_STAGES
+
+    rows = []
+    for s in r.seeds:
+        for name, (kind, w) in SENSITIVITY_STAGES.items():
+            rec = r.records.get(s, {}).get(name)
+            if rec:
+                sens = rec.get("sensitivity")
+                rows.append([s, w, kind, sensitivity.describe(sens) if sens else rec["skipped"],
+                             fmt(sens["base_ce"]) if sens else "n/a",
+                             fmt(sens["chance"]) if sens else "n/a"])  # fmt: skip
+    if not rows:
+        return None
+    return doc.section(
+        "Sensitivity: the smallest shape code the diagnostic and the MLP read",
+        doc.Paragraph(
+            "A class code of known strength (in standard deviations of the probe's input at "
+            "the window's steps: the PreCo state for the diagnostic, the sensors for the "
+            "MLP, along one random direction) planted into what the probe reads at the "
+            "window's steps, the probe retrained on it under the same budget rule (inputs "
+            "standardised per window, the checkpoint of best validation CE on the window); "
+            "detected when its test CE lies below the test split's chance in 95% of "
+            "bootstrap resamples. MDE: chance minus the CE at the weakest detected code, in "
+            "nats; a probe at chance rules out a code larger than its MDE, no more. The "
+            "linear probes' controls are in the table above."
+        ),
+        doc.table(["seed", "window", "probe", "sensitivity", "unplanted CE", "chance"], rows,
+                  id="sensitivity"),  # fmt: skip
     )
 
 
@@ -362,6 +403,7 @@ def _run(r: Inputs) -> doc.Section:
 SECTIONS = (
     _headline,
     _linear_probe,
+    _sensitivity,
     oracle_section,
     _per_timestep,
     preco_section,
@@ -419,6 +461,12 @@ def write_outputs(workdir: str, size_name: str, size, seeds, records, joint=None
             w: verdict.headline_verdict(o, c, window=w, control=summary.get("control"), gate=gate)
             for w, o in _windows(summary).items() if w in verdict.VERDICT_WINDOWS
         }
+        summary["verdict"] = summary["verdicts"]["rest"]
+    for s, summary in sums.items():
+        for w, v in summary["verdicts"].items():
+            rec = (records.get(s, {}).get(f"sensitivity_diagnostic_{w}") or {}).get("sensitivity")
+            if rec:
+                summary["verdicts"][w] = verdict.with_sensitivity(v, rec)
         summary["verdict"] = summary["verdicts"]["rest"]
     metrics = io.to_jsonable({**_metrics(size_name, seeds, sums, records),
                               "deviations": dict(deviations or {})})  # fmt: skip

@@ -48,6 +48,14 @@ class PassiveSize:
     # Grasp-release cycles per episode of the scripted grasp: 3 (a ~42-step no-contact gap
     # between grasps at 200 steps); fewer cycles lengthen the gap, more shorten it.
     grasp_cycles: int = 3
+    # The probes' budget rule (``diagnostics/suite.py``): validation every
+    # ``probe_eval_every`` steps on ``probe_val_fraction`` of the training episodes, the
+    # checkpoint of best validation CE per window; inputs standardised per window.
+    probe_eval_every: int = 100
+    probe_val_fraction: float = 0.2
+    probe_standardise: str = "window"
+    # Full-batch descent steps of each linear probe fit (``linear.py``).
+    linear_steps: int = 500
 
     def preco_config(self, scan_unroll: int = 1) -> PreCoConfig:
         """The PreCo model and training config; ``scan_unroll`` changes speed only."""
@@ -60,6 +68,14 @@ class PassiveSize:
         return ProbeConfig(hidden_size=self.probe_hidden, batch_size=self.probe_batch,
                            learning_rate=self.probe_lr, scan_unroll=scan_unroll,
                            state=self.probe_state)  # fmt: skip
+
+    def probe_settings(self, scan_unroll: int = 1):
+        """The ``suite.ProbeSettings`` every probe of the run trains under."""
+        from preco_jax.diagnostics.suite import ProbeSettings
+
+        return ProbeSettings(self.probe_config(scan_unroll), self.probe_steps, self.probe_chunk,
+                             min(self.probe_eval_every, self.probe_steps), self.probe_val_fraction,
+                             self.probe_standardise, self.num_boot)  # fmt: skip
 
 
 _SMALL_WIDTHS = dict(
@@ -80,6 +96,7 @@ SIZES: dict[str, PassiveSize] = {
                "adam_learning_rate": 3e-3, "eval_batch_size": 8},
         preco_steps=3, preco_chunk=2, probe_hidden=16, probe_steps=4, probe_chunk=2,
         probe_batch=4, probe_lr=1e-3, num_boot=50, collect_chunk=12, calibration_horizon=10,
+        probe_eval_every=2, linear_steps=50,
     ),
     "small": PassiveSize(
         num_episodes=200, episode_length=200, test_fraction=0.25,
@@ -94,13 +111,14 @@ SIZES: dict[str, PassiveSize] = {
         preco={**{k: 64 for k in _WIDTHS}, "num_overshoot_steps": 10, "batch_size": 16,
                "remat": False, "adam_learning_rate": 1e-3, "eval_batch_size": 50},
         preco_steps=3000, preco_chunk=500, probe_hidden=64, probe_steps=2000, probe_chunk=500,
-        probe_batch=32, probe_lr=1e-3, num_boot=500, collect_chunk=300,
+        probe_batch=32, probe_lr=1e-3, num_boot=500, collect_chunk=300, probe_eval_every=250,
     ),
     # Paper Table 2, passive: 132 sensors, 13 actions, 128 units, K = 30, lr 2.5e-4.
     "paper": PassiveSize(
         num_episodes=6000, episode_length=200, test_fraction=1 / 6, preco={"batch_size": 16},
         preco_steps=20000, preco_chunk=1000, probe_hidden=128, probe_steps=5000,
         probe_chunk=1000, probe_batch=32, probe_lr=1e-3, num_boot=1000, collect_chunk=500,
+        probe_eval_every=250,
     ),
 }  # fmt: skip
 
@@ -160,7 +178,10 @@ def with_deviations(size: PassiveSize, deviations: dict[str, Any]) -> PassiveSiz
     if not out.probe_lr > 0:
         raise ConfigError(f"deviation probe_lr: must be > 0, got {out.probe_lr}")
     out.preco_config()  # the model config's own checks
-    out.probe_config()
+    try:
+        out.probe_settings()
+    except ValueError as e:
+        raise ConfigError(f"deviation: {e}") from None
     return out
 
 

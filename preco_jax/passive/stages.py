@@ -9,9 +9,12 @@ The seeds' models train as one program (``training/train.py``, ``diagnostics/pro
   seed_<s>/      eval_preco   test NLL against persistence, by sensor kind   -> preco_eval/
   seed_<s>/      calibrate_preco open-loop NLL, coverage, PIT to horizon H -> preco_eval/
   seed_<s>/      oracle_check test NLL, plain vs oracle, where memory pays   -> oracle.json
-  seed_<s>/      linear_probe logistic regression at rest, PreCo states vs sensors (record)
+  seed_<s>/      linear_probe logistic regression at rest, PreCo states vs sensors (record;
+                 linear_probe_<window> the same at the release and closed steps)
   (all seeds)    probe_<kind> the diagnostic, MLP, LSTM, RandLSTM baselines  -> probes/<kind>/
   seed_<s>/      evaluate     per-timestep losses on the test split, stats   -> eval/
+  seed_<s>/      sensitivity_<kind>_<window>  the diagnostic's and the MLP's positive
+                              control: a planted code, retrained (record)
   seed_<s>/      figures      Fig. 4 and accuracy figures          -> fig4.png, accuracy.png
 
 ``pipeline.py`` runs them in that order for every seed, then (with ``render``,
@@ -30,16 +33,20 @@ import os
 import threading
 import time
 from collections.abc import Callable
-from typing import Any, NamedTuple
 
 import numpy as np
 
 from preco_jax import budget, data, io
-from preco_jax.diagnostics import linear, oracle, probe_training
-from preco_jax.diagnostics import probes as probes_lib
+from preco_jax.diagnostics import linear, oracle
+from preco_jax.diagnostics.suite import SENSITIVITY_KINDS
+from preco_jax.diagnostics.windows import WINDOWS
 from preco_jax.passive.sizes import PassiveSize
 
 Log = Callable[[str], None]
+# The per-seed linear probes' stages and their windows; the learned probes' positive controls.
+LINEAR_STAGES = {"linear_probe": "rest", "linear_probe_release": "release",
+                 "linear_probe_closed": "closed"}  # fmt: skip
+SENSITIVITY_STAGES = {f"sensitivity_{k}_{w}": (k, w) for k in SENSITIVITY_KINDS for w in WINDOWS}
 
 
 class _WallClock:
@@ -274,112 +281,65 @@ def calibrate_preco(preco, params, train_ds, test_ds, root: str, size: PassiveSi
                               size.calibration_horizon, size.calibration_stride)  # fmt: skip
 
 
-def linear_probe(preco, params, train_ds, test_ds, state: str = "corrected") -> dict:
-    """``linear.passive_linear_probe`` at rest, or why it was not fitted (episodes too short
-    to reach rest after a grasp, as at the smoke size)."""
+def linear_probe(preco, params, train_ds, test_ds, state: str = "corrected",
+                 window: str = "rest", steps: int = 500) -> dict:  # fmt: skip
+    """``linear.passive_linear_probe`` at the ``window``'s steps, or why it was not fitted
+    (episodes too short to reach rest after a grasp, as at the smoke size)."""
     from preco_jax.diagnostics.windows import window_masks
 
-    steps = [int(window_masks(np.asarray(d.labels["phase"]))["rest"].sum()) for d in (train_ds, test_ds)]
-    if min(steps) == 0:
-        return {"skipped": f"{steps[0]} training and {steps[1]} test steps at rest after a grasp"}
-    return linear.passive_linear_probe(preco, params, train_ds, test_ds, state=state)
+    have = [int(window_masks(np.asarray(d.labels["phase"]))[window].sum()) for d in (train_ds, test_ds)]
+    if min(have) == 0:
+        return {"skipped": f"{have[0]} training and {have[1]} test steps in the {window} window"}
+    return linear.passive_linear_probe(preco, params, train_ds, test_ds, state=state, window=window,
+                                       steps=steps)  # fmt: skip
+
+
+def learned_sensitivity(kind: str, inputs, fit_val, test_ds, window: str, size: PassiveSize,
+                        seed: int, log: Log) -> dict:  # fmt: skip
+    """``suite.learned_sensitivity`` of one seed (``inputs``: its ``ProbeInputs``)."""
+    from preco_jax.diagnostics import suite
+
+    settings = size.probe_settings()
+    fit_ds, val_ds = fit_val
+    inputs = suite.window_inputs(inputs, inputs.preco, inputs.preco_params, fit_ds, settings)
+    return suite.learned_sensitivity(kind, inputs, fit_ds, val_ds, test_ds, window, settings, seed, log)
 
 
 # ---------------------------------------------------------------------------- probes
+# The probes' library is ``diagnostics/suite.py``; these bind it to the passive layout.
 
 
-class ProbeInputs(NamedTuple):
-    """What the probes of one seed are built from."""
+def probe_inputs(preco, preco_params, fit_ds: data.Dataset, size: PassiveSize):
+    """``suite.probe_inputs`` of a seed's fitting episodes under the size's settings."""
+    from preco_jax.diagnostics import suite
 
-    preco: Any
-    preco_params: Any
-    obs_mean: np.ndarray  # [D] training-split sensor statistics (the baselines' inputs)
-    obs_std: np.ndarray
-    size_mean: np.ndarray  # [3] training-split target half-extents (the size target)
-    size_std: np.ndarray
-    state_mean: np.ndarray  # [F] training-split probed-state statistics (the diagnostic's)
-    state_std: np.ndarray
+    return suite.probe_inputs(preco, preco_params, fit_ds, size.probe_settings())
 
 
-def probe_inputs(preco, preco_params, train_ds: data.Dataset, state: str = "corrected") -> ProbeInputs:
-    from preco_jax.model.preco import compute_normalizer
-
-    nz = compute_normalizer(train_ds.observations, train_ds.actions)
-    target_size = np.asarray(train_ds.labels["size"], np.float64)
-    state_mean, state_std = probes_lib.state_statistics(preco, preco_params, train_ds, state=state)
-    return ProbeInputs(preco, preco_params, nz["obs_mean"], nz["obs_std"], target_size.mean(0),
-                       np.maximum(target_size.std(0), 1e-6), state_mean, state_std)  # fmt: skip
-
-
-def make_probe(kind: str, inputs: ProbeInputs, size: PassiveSize, seed: int, scan_unroll: int = 1):
-    """Probe ``kind`` and its initial params (init key fixed by seed and kind)."""
-    import jax
-
-    probe = probes_lib.make_probe(kind, size.probe_config(scan_unroll), inputs.preco)
-    kw = {"size_mean": inputs.size_mean, "size_std": inputs.size_std}
-    if kind == "diagnostic":
-        kw.update(preco_params=inputs.preco_params, feat_mean=inputs.state_mean,
-                  feat_std=inputs.state_std)  # fmt: skip
-    else:
-        kw.update(obs_mean=inputs.obs_mean, obs_std=inputs.obs_std)
-    k = probes_lib.KINDS.index(kind)
-    return probe, probe.init(jax.random.PRNGKey(1000 * seed + k), **kw)
-
-
-def train_probes(kind: str, inputs: dict, splits, workdir: str, size: PassiveSize, seeds,
+def train_probes(kind: str, inputs: dict, fit_val, workdir: str, size: PassiveSize, seeds,
                  log: Log, deadline: budget.Deadline = budget.NO_DEADLINE, scan_unroll: int = 1) -> dict:  # fmt: skip
-    """Trains (or resumes) probe ``kind`` of every seed as one program in
-    ``workdir/probes/<kind>``; ``inputs[s]`` are seed s's ``ProbeInputs``."""
-    from preco_jax.training import seeds as seeds_lib
+    """Probe ``kind`` of every seed as one program in ``workdir/probes/<kind>``
+    (``suite.train_probes``); ``fit_val[i]``: seed ``seeds[i]``'s (fit, validation) split."""
+    from preco_jax.diagnostics import suite
 
-    made = [make_probe(kind, inputs[s], size, s, scan_unroll) for s in seeds]
-    k = probes_lib.KINDS.index(kind)
-    _, losses = probe_training.train_probe(
-        made[0][0], seeds_lib.stack([p for _, p in made]), [tr for tr, _ in splits],
-        size.probe_steps, [s + 17 * k for s in seeds],
-        checkpoint_dir=os.path.join(workdir, "probes", kind), chunk_steps=size.probe_chunk,
-        log=log, deadline=deadline,
-    )  # fmt: skip
-    return {"steps": size.probe_steps, "train_loss_per_chunk": losses}
+    return suite.train_probes(kind, inputs, fit_val, os.path.join(workdir, "probes", kind),
+                              size.probe_settings(scan_unroll), seeds, log, deadline)  # fmt: skip
 
 
 def load_probes(inputs: dict, workdir: str, size: PassiveSize, seeds, scan_unroll: int = 1):
-    """``{kind: (probe, params stacked over seeds)}`` from ``workdir/probes/``."""
-    from preco_jax.training import seeds as seeds_lib
+    """``{kind: (probe, Selected)}`` from ``workdir/probes/``."""
+    from preco_jax.diagnostics import suite
 
-    out = {}
-    for kind in probes_lib.KINDS:
-        made = [make_probe(kind, inputs[s], size, s, scan_unroll) for s in seeds]
-        template = seeds_lib.stack([p for _, p in made])
-        out[kind] = made[0][0], probe_training.load_params(
-            made[0][0], os.path.join(workdir, "probes", kind), template
-        )
-    return out
+    return suite.load_probes(inputs, os.path.join(workdir, "probes"),
+                             size.probe_settings(scan_unroll), seeds)  # fmt: skip
 
 
 def evaluate_probes(probes: dict, i: int, test_ds, root: str, size: PassiveSize, seed: int) -> dict:
-    """Seed ``seed`` (index ``i`` of the stacked ``probes``, from ``load_probes``): every
-    probe's per-timestep test losses (``eval/<kind>.npz``) and their statistics
-    (``eval/summary.json``)."""
-    from preco_jax.diagnostics import evaluation
-    from preco_jax.training import seeds as seeds_lib
+    """``suite.evaluate_probes`` of seed ``seed`` (index ``i``) into ``root/eval``."""
+    from preco_jax.diagnostics import suite
 
-    eval_dir = os.path.join(root, "eval")
-    os.makedirs(eval_dir, exist_ok=True)
-    results = {}
-    for kind, (probe, params) in probes.items():
-        results[kind] = probes_lib.make_eval_fn(probe)(seeds_lib.unstack(params, i), test_ds)
-        for name, v in results[kind].items():
-            if not np.all(np.isfinite(v)):
-                raise FloatingPointError(
-                    f"probe {kind}, seed {seed}: non-finite test {name} on "
-                    f"{test_ds.num_episodes} episodes"
-                )
-        np.savez(os.path.join(eval_dir, f"{kind}.npz"), **results[kind])
-    summary = evaluation.summarize(results, test_ds.labels["shape_class"], test_ds.labels["phase"],
-                                   size.num_boot, seed)  # fmt: skip
-    io.write_json(os.path.join(eval_dir, "summary.json"), summary)
-    return {"num_test_episodes": test_ds.num_episodes}
+    return suite.evaluate_probes(probes, i, test_ds, os.path.join(root, "eval"),
+                                 size.probe_settings(), seed)  # fmt: skip
 
 
 def draw_figures(root: str, label: str, seed: int) -> dict:

@@ -1,0 +1,153 @@
+"""The whole diagnostic suite on any dataset in the project's format and any trained PreCo:
+``experiments.diagnose``'s library.
+
+Stages, each resumable and recorded in ``WORKDIR/stages/<name>.json`` (``passive.stages.
+Stages``):
+
+  linear_<window>     logistic readers of the PreCo state and of the sensors at the
+                      window's steps, with their positive controls (``linear.py``)
+  probe_<kind>        the diagnostic, MLP, LSTM, RandLSTM under the suite's budget rule
+                      (``suite.py``)                                   -> probes/<kind>/
+  evaluate            their test losses and statistics                  -> eval/
+  sensitivity_<kind>_<window>  the positive control of the diagnostic and of the MLP:
+                      a code planted where the probe reads, retrained (``sensitivity.py``)
+
+then ``metrics.json``, ``report.md`` and ``report.html`` (``diagnose_report.py``). The data
+are split by whole episodes, stratified by shape (``data.split``, deterministic in the
+seed); ``WORKDIR/diagnose.json`` names what the workdir diagnoses, and a rerun on other
+data, another PreCo or other settings is refused.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from collections.abc import Callable
+
+from preco_jax import budget, data, io
+from preco_jax.diagnostics import diagnose_report, linear, suite
+from preco_jax.diagnostics import probes as probes_lib
+from preco_jax.diagnostics.diagnose_report import PROBES, REPORT_WINDOWS  # noqa: F401 (the binary's)
+from preco_jax.diagnostics.windows import WINDOWS
+
+Log = Callable[[str], None]
+
+
+class InputError(ValueError):
+    """The dataset or the PreCo cannot be diagnosed together; the message says why."""
+
+
+def load_dataset(path: str) -> data.Dataset:
+    """The dataset at ``path``, with the labels the suite reads (``shape_class``, ``phase``)."""
+    ds = data.load(path)
+    missing = [k for k in ("shape_class", "phase") if k not in ds.labels]
+    if missing:
+        raise InputError(f"{path}: the dataset has no {' or '.join(repr(k) for k in missing)} "
+                         "label (the suite reads the shape class and the grasp phases)")  # fmt: skip
+    return ds
+
+
+def load_preco(preco_dir: str, seed: int, ds: data.Dataset):
+    """``(preco, params, step, what)`` of a ``train_preco`` workdir (its only seed, or
+    ``seed``) or of a passive run's ``preco/`` lanes (the plain lane of ``seed``); checked
+    to read ``ds``'s sensors and actions."""
+    from preco_jax.model.preco import make_preco
+    from preco_jax.training import lanes
+    from preco_jax.training import train as train_lib
+    from preco_jax.training.workdir import read_run_config
+
+    config = read_run_config(preco_dir)
+    named = train_lib.read_run_lanes(preco_dir)
+    if named is not None:  # the lanes are oracle-shaped: the plain model has the label slots removed
+        config = dataclasses.replace(config, action_size=config.action_size - data.NUM_SHAPE_CLASSES)
+    preco = make_preco(config)
+    if named is not None:
+        if f"plain/{seed}" not in named:
+            raise InputError(f"{preco_dir} trains lanes {named}; no plain lane of seed {seed}")
+        params, step = lanes.load_lane(preco, preco_dir, "plain", seed)
+        what = f"lane plain/{seed}"
+    else:
+        run_seeds = train_lib.read_run_seeds(preco_dir)
+        params, step = train_lib.load_params(preco, preco_dir, None if len(run_seeds) == 1 else seed)
+        what = f"seed {run_seeds[0] if len(run_seeds) == 1 else seed}"
+    d, a = ds.observations.shape[-1], ds.actions.shape[-1]
+    if (config.observation_size, config.action_size) != (d, a):
+        raise InputError(f"{preco_dir}: the PreCo reads {config.observation_size} sensors and "
+                         f"{config.action_size} actions, the dataset has {d} and {a}")  # fmt: skip
+    return preco, params, step, what
+
+
+def _identity(data_path: str, ds, preco_dir: str, what: str, step: int, seed: int,
+              size_name: str, test_fraction: float, settings) -> dict:  # fmt: skip
+    return {"data": os.path.abspath(data_path), "data_fingerprint": data.fingerprint(ds),
+            "preco": os.path.abspath(preco_dir), "preco_model": what, "preco_step": int(step),
+            "seed": int(seed), "size": size_name, "test_fraction": float(test_fraction),
+            "probe_settings": io.to_jsonable({**dataclasses.asdict(settings),
+                                              "config": dataclasses.asdict(settings.config)})}  # fmt: skip
+
+
+def run(data_path: str, preco_dir: str, workdir: str, seed: int = 0, size_name: str = "small",
+        test_fraction: float | None = None, log: Log = print,
+        deadline: budget.Deadline = budget.NO_DEADLINE) -> dict:  # fmt: skip
+    """Diagnoses ``preco_dir``'s PreCo on ``data_path`` into ``workdir`` (module docstring);
+    the probes train under the passive size ``size_name``'s settings, the test split is
+    ``test_fraction`` (default the size's). Returns the metrics written."""
+    from preco_jax.passive.sizes import get_size
+    from preco_jax.passive.stages import Stages
+
+    size = get_size(size_name)
+    test_fraction = size.test_fraction if test_fraction is None else test_fraction
+    settings = size.probe_settings()
+    ds = load_dataset(data_path)
+    preco, params, step, what = load_preco(preco_dir, seed, ds)
+    os.makedirs(workdir, exist_ok=True)
+    ident = _identity(data_path, ds, preco_dir, what, step, seed, size_name, test_fraction, settings)
+    ident_path = os.path.join(workdir, "diagnose.json")
+    if os.path.exists(ident_path) and io.read_json(ident_path) != ident:
+        old = io.read_json(ident_path)
+        changed = sorted(k for k in ident if old.get(k) != ident[k])
+        raise InputError(f"{workdir} diagnoses another run ({', '.join(changed)} differ); "
+                         "use a new --workdir")  # fmt: skip
+    io.write_json(ident_path, ident)
+    try:
+        train_ds, test_ds = data.split(ds, test_fraction, seed)
+        fit_ds, val_ds = suite.fit_val_split(train_ds, settings, seed)
+    except data.DatasetError as e:
+        raise InputError(f"{data_path}: {e}") from None
+    log(f"diagnosing {what} (step {step}) of {preco_dir} on {ds.num_episodes} episodes: "
+        f"{fit_ds.num_episodes} fit, {val_ds.num_episodes} validation, {test_ds.num_episodes} test")  # fmt: skip
+    stages = Stages(workdir, log)
+    records = {}
+    for w in REPORT_WINDOWS:
+        records[f"linear_{w}"] = stages.run(f"linear_{w}", lambda w=w: _linear(
+            preco, params, train_ds, test_ds, w, settings, size.linear_steps))  # fmt: skip
+    inputs = {seed: suite.probe_inputs(preco, params, fit_ds, settings)}
+    for kind in probes_lib.KINDS:
+        records[f"probe_{kind}"] = stages.run(f"probe_{kind}", lambda kind=kind: suite.train_probes(
+            kind, inputs, [(fit_ds, val_ds)], os.path.join(workdir, "probes", kind), settings,
+            [seed], log, deadline))  # fmt: skip
+    records["evaluate"] = stages.run("evaluate", lambda: suite.evaluate_probes(
+        suite.load_probes(inputs, os.path.join(workdir, "probes"), settings, [seed]), 0, test_ds,
+        os.path.join(workdir, "eval"), settings, seed))  # fmt: skip
+    window_inputs = suite.window_inputs(inputs[seed], preco, params, fit_ds, settings)
+    for kind in suite.SENSITIVITY_KINDS:
+        for w in WINDOWS:
+            records[f"sensitivity_{kind}_{w}"] = stages.run(
+                f"sensitivity_{kind}_{w}",
+                lambda kind=kind, w=w: suite.learned_sensitivity(kind, window_inputs, fit_ds, val_ds,
+                                                                 test_ds, w, settings, seed, log))  # fmt: skip
+            deadline.check()
+    summary = io.read_json(os.path.join(workdir, "eval", "summary.json"))
+    return diagnose_report.write(workdir, ident, summary, records, settings)
+
+
+def _linear(preco, params, train_ds, test_ds, window: str, settings, steps: int) -> dict:
+    from preco_jax.diagnostics.probe_training import selection_masks
+
+    have = [int(selection_masks(d.labels["phase"], d.observations.shape[:2])[window].sum())
+            for d in (train_ds, test_ds)]  # fmt: skip
+    if min(have) == 0:
+        return {"skipped": f"{have[0]} training and {have[1]} test steps in the {window} window"}
+    return linear.passive_linear_probe(preco, params, train_ds, test_ds, window=window,
+                                       steps=steps, state=settings.config.state,
+                                       sensitivity_rows=None if window == "all" else 20_000)  # fmt: skip
