@@ -449,3 +449,21 @@ def test_diagnose_refuses_unusable_inputs_in_one_line(smoke_dir, tmp_path):
         assert "Traceback" not in r.stderr
     r = _diagnose_cli(f"--data={narrow}", "--preco=/nonexistent", f"--workdir={tmp_path / 'w'}")
     assert r.returncode == 2 and "--preco=/nonexistent: no such directory" in r.stderr
+
+
+def test_the_evaluation_set_is_new_episodes_of_the_same_seed_and_is_recollected_if_deleted(tmp_path):
+    import dataclasses
+
+    size = dataclasses.replace(sizes.SIZES["smoke"], eval_episodes=3)
+    assert sizes.SIZES["paper"].eval_episodes == 5000 and sizes.SIZES["small"].eval_episodes == 0
+    st = stages.Stages(str(tmp_path), lambda s: None)
+    test_split = data.Dataset(np.zeros((1, 2, 1), np.float32), np.zeros((1, 2, 1), np.float32),
+                              np.zeros((1, 2), bool), {}, ("s",))  # fmt: skip
+    assert stages.probe_test_set(sizes.SIZES["smoke"], 0, str(tmp_path), test_split, st,
+                                 lambda s: None) is test_split  # fmt: skip
+    ev = stages.probe_test_set(size, 0, str(tmp_path), test_split, st, lambda s: None)
+    idx = np.asarray(ev.labels["episode_index"])
+    assert ev.num_episodes == 3 and idx.min() >= size.num_episodes  # none of the PreCo's episodes
+    os.unlink(os.path.join(tmp_path, "eval_data.npz"))
+    again = stages.probe_test_set(size, 0, str(tmp_path), test_split, st, lambda s: None)
+    assert data.targets_fingerprint(again) == data.targets_fingerprint(ev)

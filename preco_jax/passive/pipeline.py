@@ -37,6 +37,7 @@ from preco_jax.passive.stages import (
     oracle_check,
     preco_record,
     probe_inputs,
+    probe_test_set,
     recollect_missing,
     repoint_preco_run,
     split,
@@ -51,7 +52,8 @@ SEED_STAGES = ("eval_preco", "calibrate_preco", "oracle_check", *LINEAR_STAGES, 
 # Size fields added after workdirs were first written: an experiment.json without one takes
 # the size's value (they only shape stages that such a workdir has not run).
 LATER_FIELDS = ("calibration_horizon", "calibration_stride", "probe_state", "grasp_cycles",
-                "probe_eval_every", "probe_val_fraction", "probe_standardise", "linear_steps")
+                "probe_eval_every", "probe_val_fraction", "probe_standardise", "linear_steps",
+                "eval_episodes")
 
 
 def _seed_root(workdir: str, seed: int) -> str:
@@ -101,9 +103,10 @@ def run_stages(size: PassiveSize, label: str, workdir: str, seeds: list[int], lo
     lanes_dir = os.path.join(workdir, "preco")
     params = {s: load_lane(preco, lanes_dir, "plain", s)[0] for s in seeds}
     oracle_params = {s: load_lane(preco, lanes_dir, "oracle", s)[0] for s in seeds}
-    inputs, fit_val = {}, []
+    inputs, fit_val, probe_tests = {}, [], []
     for s, (train_ds, test_ds) in zip(seeds, splits, strict=True):
         root = _seed_root(workdir, s)
+        probe_tests.append(probe_test_set(size, s, root, test_ds, per[s], log, deadline))
         records[s]["eval_preco"] = per[s].run(
             "eval_preco", functools.partial(evaluate_preco, preco, params[s], train_ds, test_ds, root)
         )
@@ -113,7 +116,7 @@ def run_stages(size: PassiveSize, label: str, workdir: str, seeds: list[int], lo
             oracle_check, (preco, params[s]), (oracle_preco, oracle_params[s]), test_ds, root, size, s))  # fmt: skip
         for name, w in LINEAR_STAGES.items():
             records[s][name] = per[s].run(name, functools.partial(
-                linear_probe, preco, params[s], train_ds, test_ds, size.probe_state, w,
+                linear_probe, preco, params[s], train_ds, probe_tests[-1], size.probe_state, w,
                 size.linear_steps))  # fmt: skip
         fit_val.append(suite.fit_val_split(train_ds, size.probe_settings(), s))
         inputs[s] = probe_inputs(preco, params[s], fit_val[-1][0], size)
@@ -124,7 +127,7 @@ def run_stages(size: PassiveSize, label: str, workdir: str, seeds: list[int], lo
         if fresh:  # a skipped stage spent nothing: checking there would stop every rerun
             deadline.check()
     probes = None
-    for i, (s, (_, test_ds)) in enumerate(zip(seeds, splits, strict=True)):
+    for i, (s, test_ds) in enumerate(zip(seeds, probe_tests, strict=True)):
         root = _seed_root(workdir, s)
         if not per[s].done("evaluate") and probes is None:
             probes = load_probes(inputs, workdir, size, seeds, scan_unroll)

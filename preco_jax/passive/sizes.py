@@ -56,6 +56,10 @@ class PassiveSize:
     probe_standardise: str = "window"
     # Full-batch descent steps of each linear probe fit (``linear.py``).
     linear_steps: int = 500
+    # Episodes the probes are evaluated on: 0 for the test split; else a separate set of
+    # that many episodes per seed, collected after the training episodes (the paper's
+    # Fig. 4 evaluates on 5000), so the PreCo's training and test split stay the size's.
+    eval_episodes: int = 0
 
     def preco_config(self, scan_unroll: int = 1) -> PreCoConfig:
         """The PreCo model and training config; ``scan_unroll`` changes speed only."""
@@ -118,7 +122,7 @@ SIZES: dict[str, PassiveSize] = {
         num_episodes=6000, episode_length=200, test_fraction=1 / 6, preco={"batch_size": 16},
         preco_steps=20000, preco_chunk=1000, probe_hidden=128, probe_steps=5000,
         probe_chunk=1000, probe_batch=32, probe_lr=1e-3, num_boot=1000, collect_chunk=500,
-        probe_eval_every=250,
+        probe_eval_every=250, eval_episodes=5000,
     ),
 }  # fmt: skip
 
@@ -171,7 +175,7 @@ def with_deviations(size: PassiveSize, deviations: dict[str, Any]) -> PassiveSiz
                               preco={**size.preco, **preco})  # fmt: skip
     for f in dataclasses.fields(PassiveSize):
         v = getattr(out, f.name)
-        if isinstance(v, int) and not isinstance(v, bool) and v < 1:
+        if isinstance(v, int) and not isinstance(v, bool) and v < (0 if f.name == "eval_episodes" else 1):
             raise ConfigError(f"deviation {f.name}: must be >= 1, got {v}")
     if not 0 < out.test_fraction < 1:
         raise ConfigError(f"deviation test_fraction: must lie in (0, 1), got {out.test_fraction}")

@@ -187,6 +187,38 @@ def recollect_missing(
     return note
 
 
+def collect_eval(size: PassiveSize, seed: int, path: str, log: Log,
+                 deadline: budget.Deadline = budget.NO_DEADLINE) -> dict:  # fmt: skip
+    """Collects the seed's ``size.eval_episodes`` evaluation episodes into ``path``: episode
+    indices after the training episodes' (same seed, same policy), so none is one the
+    PreCo saw."""
+    import envs
+    from preco_jax.collection import collect
+
+    n, m = size.num_episodes, size.eval_episodes
+    ds = collect.collect(envs.make("mpl_hand"), "grasp", n + m, size.episode_length, "mujoco", seed,
+                         path, chunk_size=size.collect_chunk, log=log, episodes=slice(n, n + m),
+                         deadline=deadline, num_cycles=size.grasp_cycles)  # fmt: skip
+    return {"num_episodes": ds.num_episodes, "targets_fingerprint": data.targets_fingerprint(ds)}
+
+
+def probe_test_set(size: PassiveSize, seed: int, root: str, test_ds: data.Dataset,
+                   stages: Stages, log: Log, deadline: budget.Deadline = budget.NO_DEADLINE):  # fmt: skip
+    """The episodes the probes are evaluated on: the test split, or with
+    ``size.eval_episodes`` the separate evaluation set ``root/eval_data.npz`` (stage
+    ``collect_eval``; re-collected, and checked to be the same targets, if deleted)."""
+    if size.eval_episodes == 0:
+        return test_ds
+    path = os.path.join(root, "eval_data.npz")
+    rec = stages.run("collect_eval", lambda: collect_eval(size, seed, path, log, deadline))
+    if not os.path.exists(path):
+        log(f"[collect_eval] {path} is missing: re-collecting it from the seed")
+        again = collect_eval(size, seed, path, log, deadline)
+        if again["targets_fingerprint"] != rec["targets_fingerprint"]:
+            raise ValueError(f"{path}: re-collected evaluation episodes have other targets")
+    return data.load(path)
+
+
 def split(size: PassiveSize, seed: int, root: str) -> tuple[data.Dataset, data.Dataset]:
     """The seed's (train, test) episodes of ``root/data.npz``."""
     return data.split(data.load(os.path.join(root, "data.npz")), size.test_fraction, seed)
