@@ -188,7 +188,8 @@ def test_passive_linear_probe_reads_states_and_sensors_at_rest():
     assert out["window"] == "rest" and out["num_classes"] == 3
     assert (out["train_steps"], out["test_steps"]) == (24 * 5, 12 * 5)
     f = out["features"]
-    assert set(f) == {"preco_state", "sensors", "sensor_group"}
+    assert set(f) == {"preco_state", "preco_state_pca", "sensors", "sensor_group"}
+    assert f["preco_state_pca"]["group"] in f["preco_state_pca"]["group_cv_ce"]
     # The leak is in the three 'a' sensors: the group chosen on the training split.
     assert f["sensor_group"]["group"] == "a" and f["sensor_group"]["dims"] == 3
     assert set(f["sensor_group"]["group_cv_ce"]) == {"a", "b"}
@@ -209,3 +210,30 @@ def test_passive_linear_probe_reads_states_and_sensors_at_rest():
     assert cell["features"]["preco_state"]["dims"] == cfg.preco_hidden_size
     with pytest.raises(ValueError, match="window 'grasp'"):
         linear.passive_linear_probe(preco, params, ds(6, 0), ds(6, 1), "grasp")
+
+
+def test_the_principal_component_reader_gathers_a_code_spread_over_many_units():
+    """A class code on two latent factors loaded onto all 128 features, under unit noise
+    per feature: the projections of both splits use the training rows' basis (the training
+    projections are uncorrelated, in decreasing variance), and the reader of the leading
+    components chosen by cross-validation reads the shape on held-out episodes."""
+    rng = np.random.default_rng(0)
+    load = rng.normal(size=(2, 128))
+
+    def split(n, seed):
+        r = np.random.default_rng(seed)
+        cls = np.arange(n) % 3
+        z = r.normal(size=(n, 6, 2)) + 0.8 * np.stack([cls - 1, (cls == 1) * 1.0], -1)[:, None]
+        rows = (z @ load + r.normal(size=(n, 6, 128))).reshape(-1, 128)
+        return linear.MaskedSteps(rows, np.repeat(cls, 6), rows.mean(0), rows.std(0), np.repeat(np.arange(n), 6))
+
+    train, test = split(60, 1), split(30, 2)
+    p_train, p_test = linear.principal_steps(train, test, 8)
+    cov = np.cov(p_train.rows.T)
+    assert p_train.rows.shape == (360, 8) and p_test.rows.shape == (180, 8)
+    assert np.allclose(cov - np.diag(np.diag(cov)), 0, atol=1e-6) and np.all(np.diff(np.diag(cov)) <= 1e-9)
+    dims = {f"pc{k}": list(range(k)) for k in (2, 4, 8)}
+    group, _ = linear.best_group(p_train, dims, 3, steps=200)
+    r = linear.masked_probe_from_steps(*(linear.select_columns(s, dims[group]) for s in (p_train, p_test)),
+                                       3, 200, linear.L2_GRID)  # fmt: skip
+    assert r["ce"] < r["chance"]["test_split_ce"] - 0.15, (group, r["ce"])

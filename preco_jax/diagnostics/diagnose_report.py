@@ -5,7 +5,8 @@ from the suite's summary (``eval/summary.json``) and stage records (``diagnose.p
 each episode's mean shape CE over its steps of window W) with its 95% bootstrap band
 (``lo``, ``hi``; the linear readers have none), for W in ``rest``, ``release``, ``closed``,
 ``all`` and P in ``diagnostic``, ``mlp``, ``lstm``, ``randlstm``, ``linear`` (the logistic
-reader of the PreCo state), plus ``linear_sensors`` and ``linear_sensor_group``.
+reader of the PreCo state), plus ``linear_state_pcs`` (of its leading principal
+components), ``linear_sensors`` and ``linear_sensor_group``.
 """
 
 from __future__ import annotations
@@ -25,7 +26,8 @@ from preco_jax.diagnostics.windows import WINDOW_DESCRIPTIONS, WINDOWS
 REPORT_WINDOWS = (*WINDOWS, "all")
 PROBES = (*KINDS, "linear")
 
-_LINEAR = {"linear": "preco_state", "linear_sensors": "sensors", "linear_sensor_group": "sensor_group"}
+_LINEAR = {"linear": "preco_state", "linear_state_pcs": "preco_state_pca", "linear_sensors": "sensors",
+           "linear_sensor_group": "sensor_group"}  # fmt: skip
 
 
 def _fmt(v, p: int = 3) -> str:
@@ -66,11 +68,12 @@ def _sensitivity(records: dict) -> dict:
 
 
 def _verdicts(summary: dict, sens: dict, num_classes: int) -> tuple[dict, dict]:
-    gate = verdict.grip_gate(summary["windows"].get("closed"), num_classes)
+    chance = summary.get("chance", {}).get("test_split_ce")
+    gate = verdict.grip_gate(summary["windows"].get("closed"), num_classes, chance)
     out = {}
     for w in verdict.VERDICT_WINDOWS:
         v = verdict.headline_verdict(summary["windows"][w], num_classes, window=w,
-                                     control=summary.get("control"), gate=gate)  # fmt: skip
+                                     control=summary.get("control"), gate=gate, chance=chance)  # fmt: skip
         d = sens.get(w, {}).get("diagnostic", {})
         if "mde" in d:
             v = verdict.with_sensitivity(v, d)
@@ -115,9 +118,11 @@ def document(m: dict) -> doc.Document:
         doc.Paragraph("; ".join(m["window_descriptions"][w] for w in REPORT_WINDOWS) + ". "
                       "Median over test episodes [95% bootstrap CI of the median]; the linear "
                       "readers (logistic regression fitted at the window's steps) without a CI."),  # fmt: skip
-        doc.table(["window", "episodes", *PROBES, "linear (sensors)", "linear (best sensor group)"],
+        doc.table(["window", "episodes", *PROBES, "linear (state PCs)", "linear (sensors)",
+                   "linear (best sensor group)"],
                   [[w, m["windows"][w]["num_episodes"],
                     *(_cell(m["windows"][w].get(p)) for p in PROBES),
+                    _cell(m["windows"][w].get("linear_state_pcs")),
                     _cell(m["windows"][w].get("linear_sensors")),
                     _cell(m["windows"][w].get("linear_sensor_group"))] for w in REPORT_WINDOWS],
                   id="windows"),  # fmt: skip
@@ -157,12 +162,7 @@ def document(m: dict) -> doc.Document:
 
 def write(workdir: str, ident: dict, summary: dict, records: dict, settings) -> dict:
     """Writes ``metrics.json``, ``report.md`` and ``report.html``; returns the metrics."""
-    from preco_jax.diagnostics.sensitivity import chance_ce
-
-    by_shape = summary["models"]["mlp"]["by_shape"]
-    counts = np.concatenate([[i] * by_shape[n]["num_episodes"]
-                             for i, n in enumerate(summary["class_names"]) if n in by_shape])  # fmt: skip
-    m = metrics_of(ident, summary, records, chance_ce(counts.astype(int), settings.config.num_classes))
+    m = metrics_of(ident, summary, records, summary["chance"]["test_split_ce"])
     io.write_json(os.path.join(workdir, "metrics.json"), m)
     doc.write(document(m), workdir)
     return m

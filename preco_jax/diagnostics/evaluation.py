@@ -35,6 +35,7 @@ from collections.abc import Callable, Mapping, Sequence
 import numpy as np
 
 from preco_jax.collection.policies import PHASES
+from preco_jax.diagnostics.sensitivity import chance_ce
 from preco_jax.diagnostics.windows import WINDOWS, before_grasp_mask, window_masks
 
 COLORS = {"mlp": "#6ccc80", "randlstm": "#e9c040", "lstm": "#d02e33", "diagnostic": "#2115a0"}
@@ -194,7 +195,8 @@ def summarize(
     out = {
         "num_episodes": int(cls.shape[0]),
         "class_names": list(class_names),
-        "chance": chance_levels(len(class_names)),
+        "chance": {**chance_levels(len(class_names)),
+                   "test_split_ce": chance_ce(cls, len(class_names))},
         "phase": [PHASES[int(k)] for k in modal],
         "markers": markers,
         "models": {},

@@ -23,7 +23,7 @@ from preco_jax.io import write_json
 
 def _chance_of(summary: dict) -> tuple[int, dict[str, float]]:
     c = len(summary.get("class_names", SHAPE_NAMES))
-    return c, chance_levels(c)
+    return c, {**chance_levels(c), **summary.get("chance", {})}
 
 
 def _mark(ax, markers):

@@ -330,6 +330,30 @@ def best_group(train: MaskedSteps, groups: dict[str, list[int]], num_classes: in
     return min(cv, key=lambda g: (np.isnan(cv[g]), cv[g])), cv
 
 
+# Leading principal components the PreCo-state reader may keep (chosen by cross-validation).
+PCA_DIMS = (2, 4, 8, 16, 32)
+
+
+def principal_steps(train: MaskedSteps, test: MaskedSteps, dims: int) -> tuple[MaskedSteps, MaskedSteps]:
+    """Both splits' rows projected on the first ``dims`` principal components of the
+    training rows (standardised on them): a faint code spread over many state units is
+    gathered into few features, where 256 raw ones would need a decay that hides it.
+    The projections' all-step statistics are the training rows' own (both of
+    ``masked_probe_from_steps``'s standardisations are then the window's)."""
+    mean, scale = train.rows.mean(0), train.rows.std(0)
+    scale = np.where(scale < 1e-12, 1.0, scale)
+    _, _, vt = np.linalg.svd((train.rows - mean) / scale, full_matrices=False)
+    comps = vt[: min(dims, vt.shape[0])].T  # [F, K]
+
+    def project(s: MaskedSteps) -> np.ndarray:
+        return ((s.rows - mean) / scale) @ comps
+
+    p_train, p_test = project(train), project(test)
+    m, sd = p_train.mean(0), p_train.std(0)
+    return (MaskedSteps(p_train, train.labels, m, sd, train.episodes),
+            MaskedSteps(p_test, test.labels, m, sd, test.episodes))  # fmt: skip
+
+
 def select_columns(steps: MaskedSteps, idx: list[int]) -> MaskedSteps:
     """``steps`` with the feature columns ``idx`` only (a feature group)."""
     return MaskedSteps(steps.rows[:, idx], steps.labels, steps.all_mean[idx], steps.all_std[idx],
@@ -408,13 +432,15 @@ def passive_linear_probe(
       JSON-able: ``window``; ``num_classes``; ``chance``; ``train_steps``, ``test_steps``;
       ``features[name]`` for ``preco_state``, ``sensors`` (all of them) and
       ``sensor_group`` (the sensor group, ``sensor_groups``, whose reader cross-validates
-      best on the training split: a faint code in a few sensors is lost among 132):
+      best on the training split: a faint code in a few sensors is lost among 132) and
+      ``preco_state_pca`` (the leading principal components of the states at the window,
+      as many, ``PCA_DIMS``, as cross-validate best: ``principal_steps``):
       ``masked_probe``'s ``dims``, ``ce``, ``accuracy``, ``ce_all_std``,
       ``accuracy_all_std``, ``median_episode_ce`` (the median over test episodes of each
       episode's mean CE, as the learned probes' headline), the chosen ``l2``, ``l2_all_std``
       and ``sensitivity``
-      (``Sensitivity.to_json``); ``sensor_group`` also names its ``group`` and every
-      group's ``group_cv_ce``.
+      (``Sensitivity.to_json``); ``sensor_group`` and ``preco_state_pca`` also name their
+      ``group`` (``pc<k>``: k components) and every candidate's ``group_cv_ce``.
     """
     import jax
     import jax.numpy as jnp
@@ -451,6 +477,15 @@ def passive_linear_probe(
         out["train_steps"], out["test_steps"] = r["train_steps"], r["test_steps"]
         out["chance"] = r["chance"]
         out["features"][name] = {k: r[k] for k in keys if k in r}
+        if name == "preco_state":
+            pcs = principal_steps(*split, max(PCA_DIMS))
+            dims = {f"pc{k}": list(range(k)) for k in PCA_DIMS if k <= pcs[0].rows.shape[1]}
+            group, cv = best_group(pcs[0], dims, num_classes, steps,
+                                   l2 if isinstance(l2, tuple) else (l2,))  # fmt: skip
+            r = masked_probe_from_steps(*(select_columns(sp, dims[group]) for sp in pcs), num_classes,
+                                        steps, l2, max_rows, sensitivity_rows=sensitivity_rows)  # fmt: skip
+            out["features"]["preco_state_pca"] = {**{k: r[k] for k in keys if k in r},
+                                                  "group": group, "group_cv_ce": cv}  # fmt: skip
         if name == "sensors":
             groups = {g: i for g, i in sensor_groups(train_ds.sensor_names).items() if g != "all"}
             group, cv = best_group(split[0], groups, num_classes, steps,

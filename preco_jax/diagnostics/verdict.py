@@ -51,7 +51,7 @@ _WINDOW_WORDS = {
 }
 
 
-def grip_gate(closed: Mapping | None, num_classes: int = 3) -> dict:
+def grip_gate(closed: Mapping | None, num_classes: int = 3, chance: float | None = None) -> dict:
     """Does the PreCo state hold the shape while the hand grips it? Read before the memory
     question: a state that does not hold what the sensors show cannot be expected to keep
     it once they stop showing it.
@@ -69,7 +69,7 @@ def grip_gate(closed: Mapping | None, num_classes: int = 3) -> dict:
     med = closed["median_ce"]
     d = _ci(med["diagnostic"], "median", "closed-window diagnostic median CE")
     m = _ci(med["mlp"], "median", "closed-window MLP median CE")
-    chance = chance_levels(num_classes)["ce"]
+    chance = chance_levels(num_classes)["ce"] if chance is None else chance
     at_chance = d[2] >= chance - _CHANCE_TOL
     below_mlp = m[2] < d[1]
     code = "not_held" if at_chance or below_mlp else "holds"
@@ -86,7 +86,7 @@ def grip_gate(closed: Mapping | None, num_classes: int = 3) -> dict:
 
 def headline_verdict(
     open_exact: Mapping, num_classes: int = 3, window: str = "rest", control: Mapping | None = None,
-    gate: Mapping | None = None,
+    gate: Mapping | None = None, chance: float | None = None,
 ) -> dict:  # fmt: skip
     """Whether a run's steps of one window support the paper's Fig. 4 claim, in words.
 
@@ -96,7 +96,8 @@ def headline_verdict(
     ``VERDICT_BASELINES`` the comparison is ``diagnostic_better`` when the diagnostic's 95%
     CI of the median episode CE lies entirely below the baseline's and the band of
     P(baseline better) entirely below 1/2, ``baseline_better`` for the mirror image, else
-    ``unclear``. The diagnostic is at chance when its CI reaches ``ln C``.
+    ``unclear``. The diagnostic is at chance when its CI reaches ``chance`` (default ``ln
+    C``; the summaries pass the test split's class entropy, ``evaluation.summarize``).
 
     Near chance every probe's output barely depends on the episode, so which probe has the
     lower CE is often set by the probes' class priors alone. ``control``, the same summary
@@ -125,8 +126,11 @@ def headline_verdict(
     if window not in _WINDOW_WORDS:
         raise ValueError(f"headline_verdict: window {window!r} is not one of {WINDOWS}")
     steps_noun, where = _WINDOW_WORDS[window]
-    chance = chance_levels(num_classes)["ce"]
-    c_txt = f"ln {num_classes} = {chance:.3f} nats"
+    if chance is None:
+        chance = chance_levels(num_classes)["ce"]
+        c_txt = f"ln {num_classes} = {chance:.3f} nats"
+    else:  # the test split's class entropy: the floor of a reader that knows only the priors
+        c_txt = f"the test split's class entropy, {chance:.4f} nats"
     criterion = (
         f"Chance is {c_txt} (a uniform guess over {num_classes} balanced shapes). The paper's "
         f"claim is supported when, in the steps where {where}, "

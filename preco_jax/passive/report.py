@@ -456,9 +456,11 @@ def write_outputs(workdir: str, size_name: str, size, seeds, records, joint=None
     for summary in sums.values():  # recomputed so a rerun picks up a changed definition
         summary["open_phase"] = evaluation.open_phase_summary(summary)
         c = len(summary.get("class_names", evaluation.SHAPE_NAMES))
-        gate = verdict.grip_gate(_windows(summary).get("closed"), c) if "closed" in _windows(summary) else None
+        chance = summary.get("chance", {}).get("test_split_ce")
+        gate = verdict.grip_gate(_windows(summary).get("closed"), c, chance) if "closed" in _windows(summary) else None
         summary["verdicts"] = {
-            w: verdict.headline_verdict(o, c, window=w, control=summary.get("control"), gate=gate)
+            w: verdict.headline_verdict(o, c, window=w, control=summary.get("control"), gate=gate,
+                                        chance=chance)
             for w, o in _windows(summary).items() if w in verdict.VERDICT_WINDOWS
         }
         summary["verdict"] = summary["verdicts"]["rest"]
