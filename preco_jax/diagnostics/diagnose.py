@@ -134,8 +134,9 @@ def run(data_path: str, preco_dir: str, workdir: str, seed: int = 0, size_name: 
         for w in WINDOWS:
             records[f"sensitivity_{kind}_{w}"] = stages.run(
                 f"sensitivity_{kind}_{w}",
-                lambda kind=kind, w=w: suite.learned_sensitivity(kind, window_inputs, fit_ds, val_ds,
-                                                                 test_ds, w, settings, seed, log))  # fmt: skip
+                lambda kind=kind, w=w: suite.learned_sensitivity(
+                    kind, window_inputs, fit_ds, val_ds, test_ds, w, settings, seed, log,
+                    os.path.join(workdir, "sensitivity", f"{kind}_{w}"), deadline))  # fmt: skip
             deadline.check()
     summary = io.read_json(os.path.join(workdir, "eval", "summary.json"))
     return diagnose_report.write(workdir, ident, summary, records, settings)

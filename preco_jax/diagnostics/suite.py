@@ -9,6 +9,10 @@ cut again, by whole episodes stratified by shape, into the episodes the probes f
 on validation every ``eval_every`` steps, and the probe judged on a window (and on all
 steps) is its checkpoint of best validation CE there. Inputs are standardised per step
 group (``probes.py``: ``standardise = "window"``) or over all steps (``"global"``).
+
+Positive controls (``measure_learned``): a shape code of known strength planted into what
+a probe reads at a window's steps (``probes.with_plant``), the probe retrained under this
+same rule, once per strength, as lanes of one program (``sensitivity.py`` scores them).
 """
 
 from __future__ import annotations
@@ -201,10 +205,12 @@ def window_inputs(inputs: ProbeInputs, preco, preco_params, fit_ds: data.Dataset
 
 
 def learned_sensitivity(kind: str, inputs: ProbeInputs, fit_ds, val_ds, test_ds, window: str,
-                        settings: ProbeSettings, seed: int, log: Log) -> dict:  # fmt: skip
+                        settings: ProbeSettings, seed: int, log: Log, directory: str | None = None,
+                        deadline: budget.Deadline = budget.NO_DEADLINE) -> dict:  # fmt: skip
     """The record of probe ``kind``'s positive control on ``window``
-    (``measure_learned`` at ``LEARNED_STRENGTHS``; ``inputs`` from
-    ``window_inputs``), or why it was skipped (no steps of the window in a split)."""
+    (``measure_learned`` at ``LEARNED_STRENGTHS``; ``inputs`` from ``window_inputs``;
+    checkpointed in ``directory``), or why it was skipped (no steps of the window in a
+    split)."""
     from preco_jax.diagnostics.windows import window_masks
 
     have = [int(window_masks(np.asarray(d.labels["phase"]))[window].sum()) for d in (fit_ds, val_ds, test_ds)]
@@ -213,15 +219,17 @@ def learned_sensitivity(kind: str, inputs: ProbeInputs, fit_ds, val_ds, test_ds,
                            f"in the {window} window"}  # fmt: skip
     log(f"[sensitivity] {kind}, {window} window: {len(LEARNED_STRENGTHS)} planted codes + the "
         "unplanted probe as lanes of one program")  # fmt: skip
-    s = measure_learned(kind, inputs, fit_ds, val_ds, test_ds, window, settings,
-                                    LEARNED_STRENGTHS, settings.num_boot, seed=seed)  # fmt: skip
+    s = measure_learned(kind, inputs, fit_ds, val_ds, test_ds, window, settings, LEARNED_STRENGTHS,
+                        settings.num_boot, seed=seed, log=log, checkpoint_dir=directory,
+                        deadline=deadline)  # fmt: skip
     return {"sensitivity": s.to_json(), "described": sensitivity.describe(s)}
 
 
 def measure_learned(kind: str, inputs, fit_ds, val_ds, test_ds, window: str, settings,
                     strengths: Sequence[float] = LEARNED_STRENGTHS, num_boot: int = 500,
                     alpha: float = 0.05, seed: int = 0, log: Callable[[str], None] = lambda _: None,
-                    ) -> sensitivity.Sensitivity:  # fmt: skip
+                    checkpoint_dir: str | None = None,
+                    deadline: budget.Deadline = budget.NO_DEADLINE) -> sensitivity.Sensitivity:  # fmt: skip
     """The positive control of a learned probe ``kind`` (``probes.KINDS``) on window
     ``window`` (``windows.WINDOWS``), under the suite's budget rule (module docstring).
 
@@ -231,7 +239,8 @@ def measure_learned(kind: str, inputs, fit_ds, val_ds, test_ds, window: str, set
     ``fit_ds`` under window standardisation); the unplanted probe and one per strength
     train as lanes of one program (``probe_training.train_probe_selected``) from the same
     initial params, each lane's checkpoint chosen on the window's validation steps, and
-    are scored on the test split's window steps, one mean CE per episode.
+    are scored on the test split's window steps, one mean CE per episode. With
+    ``checkpoint_dir`` the lanes' training resumes there (``deadline``: as ``train_probe``).
     """
     from preco_jax.diagnostics.windows import GROUPS, WINDOWS, window_masks
     from preco_jax.training import seeds as seeds_lib
@@ -255,8 +264,8 @@ def measure_learned(kind: str, inputs, fit_ds, val_ds, test_ds, window: str, set
              for s in (0.0, *strengths)]  # fmt: skip
     sel = probe_training.train_probe_selected(
         probe, seeds_lib.stack(lanes), fit_ds, probe_training.Validation(val_ds, settings.eval_every),
-        settings.steps, [seed * 1000 + i for i in range(len(lanes))], chunk_steps=settings.chunk,
-        log=log,
+        settings.steps, [seed * 1000 + i for i in range(len(lanes))], checkpoint_dir=checkpoint_dir,
+        chunk_steps=settings.chunk, log=log, deadline=deadline,
     )  # fmt: skip
     evaluate = probes_lib.make_eval_fn(probe)
     per_episode = []
@@ -264,5 +273,5 @@ def measure_learned(kind: str, inputs, fit_ds, val_ds, test_ds, window: str, set
         ce = evaluate(seeds_lib.unstack(sel.params[window], i), test_ds)["ce"]
         per_episode.append(probe_training.masked_episode_mean(ce, masks[2]))
     cls = np.asarray(test_ds.labels["shape_class"])[masks[2].any(1)]
-    return sensitivity.assemble(strengths, sensitivity.chance_ce(cls, num_classes), per_episode[0], per_episode[1:],
-                    num_boot, alpha, seed)  # fmt: skip
+    chance = sensitivity.chance_ce(cls, num_classes)
+    return sensitivity.assemble(strengths, chance, per_episode[0], per_episode[1:], num_boot, alpha, seed)

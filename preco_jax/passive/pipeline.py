@@ -137,7 +137,8 @@ def run_stages(size: PassiveSize, label: str, workdir: str, seeds: list[int], lo
         for name, (kind, w) in SENSITIVITY_STAGES.items():
             fresh = not per[s].done(name)
             records[s][name] = per[s].run(name, functools.partial(
-                learned_sensitivity, kind, inputs[s], fit_val[i], test_ds, w, size, s, log))  # fmt: skip
+                learned_sensitivity, kind, inputs[s], fit_val[i], test_ds, w, size, s, root, log,
+                deadline))  # fmt: skip
             if fresh:
                 deadline.check()
         records[s]["figures"] = per[s].run(

@@ -327,14 +327,17 @@ def linear_probe(preco, params, train_ds, test_ds, state: str = "corrected",
 
 
 def learned_sensitivity(kind: str, inputs, fit_val, test_ds, window: str, size: PassiveSize,
-                        seed: int, log: Log) -> dict:  # fmt: skip
-    """``suite.learned_sensitivity`` of one seed (``inputs``: its ``ProbeInputs``)."""
+                        seed: int, root: str, log: Log,
+                        deadline: budget.Deadline = budget.NO_DEADLINE) -> dict:  # fmt: skip
+    """``suite.learned_sensitivity`` of one seed (``inputs``: its ``ProbeInputs``),
+    checkpointed in ``root/sensitivity/<kind>_<window>``."""
     from preco_jax.diagnostics import suite
 
     settings = size.probe_settings()
     fit_ds, val_ds = fit_val
     inputs = suite.window_inputs(inputs, inputs.preco, inputs.preco_params, fit_ds, settings)
-    return suite.learned_sensitivity(kind, inputs, fit_ds, val_ds, test_ds, window, settings, seed, log)
+    return suite.learned_sensitivity(kind, inputs, fit_ds, val_ds, test_ds, window, settings, seed, log,
+                                     os.path.join(root, "sensitivity", f"{kind}_{window}"), deadline)  # fmt: skip
 
 
 # ---------------------------------------------------------------------------- probes
