@@ -27,18 +27,18 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 BINARIES = ("collect", "grasp_quality", "open_phase_leak", "train_preco", "plan", "passive",
             "compare_backends", "bench_env", "bench_train", "bench_planner", "bench_scaling",
             "collect_shadow", "import_logs", "shadow", "active", "bench_active",
-            "compare_strategies")  # fmt: skip
+            "compare_strategies", "diagnose")  # fmt: skip
 BAD_FILES = ("missing", "text", "npy")
 _PARALLEL = 6  # subprocesses at a time: start-up is CPU-bound, and each holds ~200 MB
 _TIMEOUT_S = 240
 
 
 FILE_BINARIES = ("collect", "grasp_quality", "open_phase_leak", "train_preco", "plan", "passive",
-                 "active")  # fmt: skip
+                 "active", "diagnose")  # fmt: skip
 # What the error line must name: the bad file, or the workdir holding it.
 _NAMED = {"collect": "merged.proc0of2.npz", "grasp_quality": "bad.npz", "open_phase_leak": "bad.npz",
           "train_preco": "bad.npz", "plan": "plan_workdir", "passive": "workdir",
-          "active": "workdir"}  # fmt: skip
+          "active": "workdir", "diagnose": "bad.npz"}  # fmt: skip
 
 
 def _write_bad_files(tmp) -> None:
@@ -64,6 +64,8 @@ def _bad_file_args(binary: str, kind: str, tmp) -> list[str]:
     bad, bad_json = d / "bad.npz", d / "bad.json"
     if binary in ("grasp_quality", "open_phase_leak"):
         return [f"--data={bad}"]
+    if binary == "diagnose":  # the dataset is read before the PreCo
+        return [f"--data={bad}", f"--preco={d}", f"--workdir={d / 'diag'}"]
     if binary == "train_preco":
         return [f"--data={bad}", f"--workdir={d / 'train'}"]
     if binary == "collect":  # a merge's inputs are the process files
