@@ -306,7 +306,7 @@ def _phased(seed, n=N):
 def test_validation_keeps_each_window_s_best_checkpoint_and_a_resume_reproduces_it(tmp_path):
     probe, params = _stacked("mlp", 2)
     fit, val = [_phased(1), _phased(2)], [_phased(3, 6), _phased(4, 6)]
-    validation = probe_training.Validation(val, every=2)
+    validation = probe_training.Validation(val, every=3)  # scored at 3, 6, 8; saved at 4, 8
     straight = probe_training.train_probe_selected(probe, params, fit, validation, 8, [3, 4],
                                                    chunk_steps=4, log=_quiet)  # fmt: skip
     evaluate = diagnostics.make_eval_fn(probe)
@@ -317,7 +317,7 @@ def test_validation_keeps_each_window_s_best_checkpoint_and_a_resume_reproduces_
             score = probe_training.masked_episode_mean(ce, mask).mean()
             # the kept params are the ones that scored the kept value, and it is the best seen
             np.testing.assert_allclose(score, straight.val_ce[i, j], rtol=1e-5)
-            assert straight.step[i, j] in (2, 4, 6, 8)
+            assert straight.step[i, j] in (3, 6, 8)
     path = str(tmp_path / "sel")
     with pytest.raises(budget.BudgetExceeded):
         probe_training.train_probe_selected(probe, params, fit, validation, 8, [3, 4],

@@ -352,9 +352,10 @@ def _train(
     per-episode targets ``probe.loss`` reads (default ``episode_targets``: shape, size, yaw;
     ``diagnostics/orientation.py`` passes the turntable angle's).
 
-    With ``validation``, a call lasts at most ``validation.every`` steps (checkpoints still
-    every ``chunk_steps``), after which every seed is scored and the best params per
-    selection are kept (``_update_best``) and checkpointed beside the state.
+    With ``validation``, every seed is also scored at each multiple of
+    ``validation.every`` steps (a call ends there or at the next checkpoint, whichever
+    comes first) and the best params per selection are kept (``_update_best``) and
+    checkpointed beside the state.
 
     Returns:
       ``(params, losses, best)``: params stacked ``[S, ...]`` (host numpy), per call the S
@@ -376,7 +377,6 @@ def _train(
     chex.assert_shape(state.rng, (len(seeds), 2))
     val_sets = None if validation is None else _val_sets(validation, len(seeds))
     best = None if validation is None else _initial_best(params, len(seeds))
-    call_steps = chunk_steps if validation is None else min(chunk_steps, validation.every)
     losses: list[list[float]] = []
     ckpt = None
     if checkpoint_dir is not None:
@@ -400,7 +400,11 @@ def _train(
         first, timed_steps, timed_s = True, 0, 0.0
         while int(state.step) < num_steps:
             start = int(state.step)
-            n = min(call_steps, num_steps - start)
+            # A call ends at the next checkpoint or validation step, whichever comes first.
+            ends = [num_steps, (start // chunk_steps + 1) * chunk_steps]
+            if validation is not None:
+                ends.append((start // validation.every + 1) * validation.every)
+            n = min(ends) - start
             run = _train_chunk(probe, n, shared)
             if first:
                 log(f"[{probe.kind}] compiling the probe's training chunk (first call)")
