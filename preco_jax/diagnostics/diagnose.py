@@ -25,7 +25,7 @@ import os
 from collections.abc import Callable
 
 from preco_jax import budget, data, io
-from preco_jax.diagnostics import diagnose_report, linear, suite
+from preco_jax.diagnostics import diagnose_report, suite
 from preco_jax.diagnostics import probes as probes_lib
 from preco_jax.diagnostics.diagnose_report import PROBES, REPORT_WINDOWS  # noqa: F401 (the binary's)
 from preco_jax.diagnostics.windows import WINDOWS
@@ -93,7 +93,7 @@ def run(data_path: str, preco_dir: str, workdir: str, seed: int = 0, size_name: 
     the probes train under the passive size ``size_name``'s settings, the test split is
     ``test_fraction`` (default the size's). Returns the metrics written."""
     from preco_jax.passive.sizes import get_size
-    from preco_jax.passive.stages import Stages
+    from preco_jax.passive.stages import Stages, linear_probe
 
     size = get_size(size_name)
     test_fraction = size.test_fraction if test_fraction is None else test_fraction
@@ -119,8 +119,9 @@ def run(data_path: str, preco_dir: str, workdir: str, seed: int = 0, size_name: 
     stages = Stages(workdir, log)
     records = {}
     for w in REPORT_WINDOWS:
-        records[f"linear_{w}"] = stages.run(f"linear_{w}", lambda w=w: _linear(
-            preco, params, train_ds, test_ds, w, settings, size.linear_steps))  # fmt: skip
+        records[f"linear_{w}"] = stages.run(f"linear_{w}", lambda w=w: linear_probe(
+            preco, params, train_ds, test_ds, settings.config.state, w, size.linear_steps,
+            None if w == "all" else 20_000))  # fmt: skip
     inputs = {seed: suite.probe_inputs(preco, params, fit_ds, settings)}
     for kind in probes_lib.KINDS:
         records[f"probe_{kind}"] = stages.run(f"probe_{kind}", lambda kind=kind: suite.train_probes(
@@ -140,15 +141,3 @@ def run(data_path: str, preco_dir: str, workdir: str, seed: int = 0, size_name: 
             deadline.check()
     summary = io.read_json(os.path.join(workdir, "eval", "summary.json"))
     return diagnose_report.write(workdir, ident, summary, records, settings)
-
-
-def _linear(preco, params, train_ds, test_ds, window: str, settings, steps: int) -> dict:
-    from preco_jax.diagnostics.probe_training import selection_masks
-
-    have = [int(selection_masks(d.labels["phase"], d.observations.shape[:2])[window].sum())
-            for d in (train_ds, test_ds)]  # fmt: skip
-    if min(have) == 0:
-        return {"skipped": f"{have[0]} training and {have[1]} test steps in the {window} window"}
-    return linear.passive_linear_probe(preco, params, train_ds, test_ds, window=window,
-                                       steps=steps, state=settings.config.state,
-                                       sensitivity_rows=None if window == "all" else 20_000)  # fmt: skip

@@ -463,6 +463,17 @@ def passive_linear_probe(
 
         return get
 
+    keys = ("dims", "ce", "accuracy", "ce_all_std", "accuracy_all_std", "l2", "l2_all_std",
+            "sensitivity", "median_episode_ce")  # fmt: skip
+
+    def group_reader(split, groups):
+        """The reader of the column group chosen on the training split, and the choice."""
+        group, cv = best_group(split[0], groups, num_classes, steps,
+                               l2 if isinstance(l2, tuple) else (l2,))  # fmt: skip
+        r = masked_probe_from_steps(*(select_columns(sp, groups[group]) for sp in split), num_classes,
+                                    steps, l2, max_rows, sensitivity_rows=sensitivity_rows)  # fmt: skip
+        return {**{k: r[k] for k in keys if k in r}, "group": group, "group_cv_ce": cv}
+
     out = {"window": window, "num_classes": num_classes,
            "chance": {"ce": float(np.log(num_classes)), "accuracy": 1.0 / num_classes},
            "features": {}}  # fmt: skip
@@ -470,8 +481,6 @@ def passive_linear_probe(
     for name, feat in feats.items():
         split = [masked_steps(feat(ds), ds.labels["shape_class"], _window_mask(ds, window),
                               batch_episodes) for ds in (train_ds, test_ds)]  # fmt: skip
-        keys = ("dims", "ce", "accuracy", "ce_all_std", "accuracy_all_std", "l2", "l2_all_std",
-                "sensitivity", "median_episode_ce")  # fmt: skip
         r = masked_probe_from_steps(*split, num_classes, steps, l2, max_rows,
                                     sensitivity_rows=sensitivity_rows)  # fmt: skip
         out["train_steps"], out["test_steps"] = r["train_steps"], r["test_steps"]
@@ -480,18 +489,8 @@ def passive_linear_probe(
         if name == "preco_state":
             pcs = principal_steps(*split, max(PCA_DIMS))
             dims = {f"pc{k}": list(range(k)) for k in PCA_DIMS if k <= pcs[0].rows.shape[1]}
-            group, cv = best_group(pcs[0], dims, num_classes, steps,
-                                   l2 if isinstance(l2, tuple) else (l2,))  # fmt: skip
-            r = masked_probe_from_steps(*(select_columns(sp, dims[group]) for sp in pcs), num_classes,
-                                        steps, l2, max_rows, sensitivity_rows=sensitivity_rows)  # fmt: skip
-            out["features"]["preco_state_pca"] = {**{k: r[k] for k in keys if k in r},
-                                                  "group": group, "group_cv_ce": cv}  # fmt: skip
+            out["features"]["preco_state_pca"] = group_reader(pcs, dims)
         if name == "sensors":
             groups = {g: i for g, i in sensor_groups(train_ds.sensor_names).items() if g != "all"}
-            group, cv = best_group(split[0], groups, num_classes, steps,
-                                   l2 if isinstance(l2, tuple) else (l2,))  # fmt: skip
-            r = masked_probe_from_steps(*(select_columns(sp, groups[group]) for sp in split), num_classes,
-                                        steps, l2, max_rows, sensitivity_rows=sensitivity_rows)  # fmt: skip
-            out["features"]["sensor_group"] = {**{k: r[k] for k in keys if k in r},
-                                               "group": group, "group_cv_ce": cv}  # fmt: skip
+            out["features"]["sensor_group"] = group_reader(split, groups)
     return out

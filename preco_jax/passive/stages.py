@@ -314,16 +314,18 @@ def calibrate_preco(preco, params, train_ds, test_ds, root: str, size: PassiveSi
 
 
 def linear_probe(preco, params, train_ds, test_ds, state: str = "corrected",
-                 window: str = "rest", steps: int = 500) -> dict:  # fmt: skip
-    """``linear.passive_linear_probe`` at the ``window``'s steps, or why it was not fitted
-    (episodes too short to reach rest after a grasp, as at the smoke size)."""
-    from preco_jax.diagnostics.windows import window_masks
+                 window: str = "rest", steps: int = 500, sensitivity_rows: int | None = 20_000) -> dict:  # fmt: skip
+    """``linear.passive_linear_probe`` at the ``window``'s steps (a window, or ``all``), or
+    why it was not fitted (episodes too short to reach rest after a grasp, as at the smoke
+    size)."""
+    from preco_jax.diagnostics.probe_training import selection_masks
 
-    have = [int(window_masks(np.asarray(d.labels["phase"]))[window].sum()) for d in (train_ds, test_ds)]
+    have = [int(selection_masks(d.labels["phase"], d.observations.shape[:2])[window].sum())
+            for d in (train_ds, test_ds)]  # fmt: skip
     if min(have) == 0:
         return {"skipped": f"{have[0]} training and {have[1]} test steps in the {window} window"}
     return linear.passive_linear_probe(preco, params, train_ds, test_ds, state=state, window=window,
-                                       steps=steps)  # fmt: skip
+                                       steps=steps, sensitivity_rows=sensitivity_rows)  # fmt: skip
 
 
 def learned_sensitivity(kind: str, inputs, fit_val, test_ds, window: str, size: PassiveSize,
