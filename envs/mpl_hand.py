@@ -16,23 +16,17 @@ hand feels the target (the hand collides with nothing else: no self or table con
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import functools
-import io
 
 import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
-from flax import struct
-
-with contextlib.redirect_stdout(io.StringIO()):
-    # MJX prints the absence of its optional Warp backend on stdout, which would corrupt
-    # the JSON that binaries print there.
-    from mujoco import mjx
 
 from envs import mpl_hand_model as hm
+from envs.core import MjxEnv, group_slices, mjx, with_overrides
+from envs.core import State as State  # the hand's state: envs.mpl_hand.State
 from envs.target import MODEL_FIELDS, Target, TargetRanges, model_fields, sample_target, target_qpos
 
 _GROUPS = (
@@ -64,12 +58,8 @@ def sensor_names() -> tuple[str, ...]:
 
 
 def sensor_slices() -> dict[str, slice]:
-    """Observation slice of each sensor group (plus ``fingertip_touch`` indices helper)."""
-    out, start = {}, 0
-    for name, n in _GROUPS:
-        out[name] = slice(start, start + n)
-        start += n
-    return out
+    """Observation slice of each sensor group."""
+    return group_slices(_GROUPS)
 
 
 def fingertip_touch_indices() -> np.ndarray:
@@ -87,18 +77,8 @@ def digit_touch_indices() -> dict[str, np.ndarray]:
     }
 
 
-@struct.dataclass
-class State:
-    data: mjx.Data
-    obs: jax.Array  # [132]
-    target: Target
-    contact: jax.Array  # bool []
-    rng: jax.Array
-    step_count: jax.Array  # int32 []
-
-
-class MplHand:
-    """The MPL hand environment: static model and config, pure reset/step."""
+class MplHand(MjxEnv):
+    """The MPL hand environment: static model and config, pure reset/step (``core.MjxEnv``)."""
 
     name = "mpl_hand"
     observation_size = 132
@@ -200,32 +180,6 @@ class MplHand:
             return qpos
         return qpos.at[a : a + 7].set(q)
 
-    def reset(self, rng: jax.Array) -> State:
-        rng, k_target = jax.random.split(rng)
-        return self.reset_with_target(rng, self.sample_target(k_target))
-
-    def reset_with_target(self, rng: jax.Array, target: Target) -> State:
-        """Reset with a given (unbatched) target: hand open and at rest, target on the table."""
-        model = self.model_for(target)
-        data = mjx.make_data(model).replace(qpos=self.initial_qpos(jnp, target))
-        data = data.replace(ctrl=self.action_to_ctrl(jnp, -jnp.ones(self.action_size)).astype(data.ctrl.dtype))
-        data = mjx.forward(model, data)
-        return self._observe(data, target, rng, jnp.zeros((), jnp.int32))
-
-    def step(self, state: State, action: jax.Array) -> State:
-        model = self.model_for(state.target)
-        data = state.data.replace(ctrl=self.action_to_ctrl(jnp, action).astype(state.data.ctrl.dtype))
-
-        def substep(d, _):
-            return mjx.step(model, d), None
-
-        data, _ = jax.lax.scan(substep, data, None, length=self.config.substeps)
-        return self._observe(data, state.target, state.rng, state.step_count + 1)
-
-    def _observe(self, data, target, rng, step_count) -> State:
-        obs, contact = self.observe(jnp, data.ctrl, data.sensordata)
-        return State(data=data, obs=obs, target=target, contact=contact, rng=rng, step_count=step_count)
-
 
 @functools.cache
 def _cached(config: MplHandConfig) -> MplHand:
@@ -238,25 +192,7 @@ def make_mpl_hand(**overrides) -> MplHand:
     Keys may name ``MplHandConfig`` fields (``substeps``) or fields of its ``geometry``
     (``timestep``, ``shape_classes``, ...) and ``target`` ranges (``centre_x``, ...).
     """
-    cfg = default_config()
-    geo, tgt, top = {}, {}, {}
-    geo_fields = {f.name for f in dataclasses.fields(hm.HandGeometry)}
-    tgt_fields = {f.name for f in dataclasses.fields(TargetRanges)}
-    for k, v in overrides.items():
-        if k in geo_fields:
-            geo[k] = tuple(v) if isinstance(v, list) else v
-        elif k in tgt_fields:
-            tgt[k] = tuple(v) if isinstance(v, list) else v
-        elif k in {f.name for f in dataclasses.fields(MplHandConfig)}:
-            top[k] = v
-        else:
-            raise ValueError(f"mpl_hand: unknown config key {k!r}")
-    cfg = dataclasses.replace(
-        cfg,
-        geometry=dataclasses.replace(cfg.geometry, **geo),
-        target=dataclasses.replace(cfg.target, **tgt),
-        **top,
-    )
+    cfg = with_overrides("mpl_hand", default_config(), overrides)
     bad = set(cfg.geometry.shape_classes) - {0, 1, 2}
     if bad or not cfg.geometry.shape_classes:
         raise ValueError(f"mpl_hand: shape_classes must be a non-empty subset of (0, 1, 2), got {cfg.geometry.shape_classes}")

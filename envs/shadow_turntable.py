@@ -30,10 +30,8 @@ the thumb touches a finger (the only hand-hand contacts, see ``shadow_hand_model
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import functools
-import io
 
 import jax
 import jax.numpy as jnp
@@ -41,10 +39,9 @@ import mujoco
 import numpy as np
 from flax import struct
 
-with contextlib.redirect_stdout(io.StringIO()):
-    from mujoco import mjx  # its warp notice would corrupt JSON on stdout
-
 from envs import shadow_hand_model as hm
+from envs.core import MjxEnv, group_slices, mjx, with_overrides
+from envs.core import State as State  # the rig's state: envs.shadow_turntable.State
 
 NUM_ORIENTATIONS = 255
 GROUPS = (("actions", 20), ("angles", 24), ("efforts", 20), ("pressures", 5))
@@ -90,25 +87,11 @@ def sensor_names() -> tuple[str, ...]:
 
 def sensor_slices() -> dict[str, slice]:
     """Observation slice of each of the four groups."""
-    out, start = {}, 0
-    for name, n in GROUPS:
-        out[name] = slice(start, start + n)
-        start += n
-    return out
+    return group_slices(GROUPS)
 
 
-@struct.dataclass
-class State:
-    data: mjx.Data
-    obs: jax.Array  # [69]
-    target: Turntable
-    contact: jax.Array  # bool []
-    rng: jax.Array
-    step_count: jax.Array  # int32 []
-
-
-class ShadowTurntable:
-    """The turntable rig: static model and config, pure reset/step."""
+class ShadowTurntable(MjxEnv):
+    """The turntable rig: static model and config, pure reset/step (``core.MjxEnv``)."""
 
     name = "shadow_turntable"
     observation_size = 69
@@ -242,36 +225,6 @@ class ShadowTurntable:
             raise ValueError(f"shadow_turntable has one object (shape class 0), not {shape_class}")
         return self
 
-    def reset(self, rng: jax.Array) -> State:
-        rng, k_target = jax.random.split(rng)
-        return self.reset_with_target(rng, self.sample_target(k_target))
-
-    def reset_with_target(self, rng: jax.Array, target: Turntable) -> State:
-        """Reset with a given (unbatched) label: the hand at rest in its rest pose."""
-        model = self.model_for(target)
-        data = mjx.make_data(model).replace(qpos=self.initial_qpos(jnp, target))
-        ctrl = self.action_to_ctrl(jnp, jnp.asarray(self.initial_action))
-        data = mjx.forward(model, data.replace(ctrl=ctrl.astype(data.ctrl.dtype)))
-        return self._state(data, target, rng, jnp.zeros((), jnp.int32))
-
-    def step(self, state: State, action: jax.Array) -> State:
-        model = self.model_for(state.target)
-        data = state.data.replace(
-            ctrl=self.action_to_ctrl(jnp, action).astype(state.data.ctrl.dtype)
-        )
-
-        def substep(d, _):
-            return mjx.step(model, d), None
-
-        data, _ = jax.lax.scan(substep, data, None, length=self.config.substeps)
-        return self._state(data, state.target, state.rng, state.step_count + 1)
-
-    def _state(self, data, target, rng, step_count) -> State:
-        obs, contact = self.observe(jnp, data.ctrl, data.sensordata)
-        return State(
-            data=data, obs=obs, target=target, contact=contact, rng=rng, step_count=step_count
-        )
-
 
 @functools.cache
 def _cached(config: ShadowTurntableConfig) -> ShadowTurntable:
@@ -284,19 +237,7 @@ def make_shadow_turntable(**overrides) -> ShadowTurntable:
     Keys may name ``ShadowTurntableConfig`` fields (``substeps``, ``slip_limit``) or fields
     of its ``geometry`` (``slip``, ``slip_torque``, ``timestep``, ``wedge_size``, ...).
     """
-    cfg = default_config()
-    geo, top = {}, {}
-    geo_fields = {f.name for f in dataclasses.fields(hm.ShadowGeometry)}
-    top_fields = {f.name for f in dataclasses.fields(ShadowTurntableConfig)} - {"geometry"}
-    for k, v in overrides.items():
-        v = tuple(v) if isinstance(v, list) else v
-        if k in geo_fields:
-            geo[k] = v
-        elif k in top_fields:
-            top[k] = v
-        else:
-            raise ValueError(f"shadow_turntable: unknown config key {k!r}")
-    cfg = dataclasses.replace(cfg, geometry=dataclasses.replace(cfg.geometry, **geo), **top)
+    cfg = with_overrides("shadow_turntable", default_config(), overrides)
     lo, hi = cfg.slip_limit
     if not 0 < lo <= hi < np.pi:
         raise ValueError(

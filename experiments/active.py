@@ -20,19 +20,14 @@ from __future__ import annotations
 from absl import flags
 
 from experiments import cli
+from preco_jax.active.names import SIZE_NAMES, STRATEGIES
 
-STRATEGIES = ("indnoise", "cornoise", "axent", "axtask", "grasp")
-SIZES = ("smoke", "small", "paper")
-
-_SIZE = flags.DEFINE_enum("size", "small", list(SIZES), "experiment size (preco_jax/active/sizes.py)")
-_WORKDIR = flags.DEFINE_string("workdir", None, "output directory (created; resumed if present)")
+_SIZE = flags.DEFINE_enum("size", "small", list(SIZE_NAMES), "experiment size (preco_jax/active/sizes.py)")
+_WORKDIR = cli.workdir_flag()
 _STRATEGY = flags.DEFINE_list("strategy", list(STRATEGIES), "strategies to run, in order")
-_SEEDS = flags.DEFINE_string("seeds", "0", "comma-separated seeds, e.g. 0,1,2")
+_SEEDS = cli.seeds_flag()
 _COMPARE = flags.DEFINE_bool("compare", True, "evaluate every finished run in --workdir at the end")
-_BUDGET = flags.DEFINE_float(
-    "time_budget_s", 0.0, "stop after the iteration that crosses this many seconds (0: no "
-    "limit); exit status 75, rerun to continue", lower_bound=0.0,
-)  # fmt: skip
+_BUDGET = cli.time_budget_flag("iteration")
 
 
 def main(argv) -> None:
@@ -47,12 +42,8 @@ def main(argv) -> None:
     os.environ.setdefault("MUJOCO_GL", "egl")  # the behaviours' GIFs
     from preco_jax import budget
     from preco_jax.active import experiment
-    from preco_jax.passive.stages import parse_seeds
 
-    try:
-        seeds = parse_seeds(_SEEDS.value)
-    except ValueError as e:
-        raise cli.UsageError(str(e)) from None
+    seeds = cli.parse_seeds(_SEEDS.value)
     log = lambda m: print(m, flush=True)  # noqa: E731
     deadline = budget.Deadline.after(_BUDGET.value)
     experiment.run_all(_SIZE.value, workdir, tuple(_STRATEGY.value), seeds, log, deadline)

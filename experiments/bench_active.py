@@ -19,11 +19,10 @@ the initial ones (speed does not depend on them) and the buffer holds zeros.
 
 from __future__ import annotations
 
-import time
-
 from absl import flags
 
 from experiments import bench_common, cli
+from preco_jax import benchmarking
 
 PARTS = ("iteration", "actors", "physics", "learner")
 _BATCHES = flags.DEFINE_list("batches", ["256", "1024", "4096"], "actor batch sizes B")
@@ -35,18 +34,6 @@ _LEARNER = flags.DEFINE_integer("learner_steps", 50, "learner steps M per iterat
 _REPEATS = flags.DEFINE_integer("repeats", 2, "timed repeats (best is reported)", lower_bound=1)
 _CLASSES = flags.DEFINE_list("shape_classes", ["0", "1", "2"], "target classes of the hands")
 _OUT = flags.DEFINE_string("out", None, "write the table as JSON here (after every row)")
-
-
-def _best(fn, args, repeats):
-    import jax
-
-    jax.block_until_ready(fn(*args))  # one untimed call after the compile
-    best = float("inf")
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        best = min(best, time.perf_counter() - t0)
-    return best
 
 
 def main(argv) -> None:
@@ -110,10 +97,8 @@ def main(argv) -> None:
                 def fn(s, _f=prog.iteration):  # noqa: E306
                     return _f(jax.tree.map(jnp.copy, s))
                 fn = jax.jit(fn)
-            t0 = time.perf_counter()
-            compiled = fn.lower(*args).compile()
-            row[f"{part}_compile_s"] = time.perf_counter() - t0
-            secs = _best(compiled, args, _REPEATS.value)
+            compiled, row[f"{part}_compile_s"] = benchmarking.compile_timed(fn, *args)
+            secs = benchmarking.time_calls(lambda c=compiled, a=args: c(*a), _REPEATS.value).best_s
             row[f"{part}_s"] = secs
             if part != "learner":
                 row[f"{part}_env_steps_per_s"] = b * t / secs
@@ -123,7 +108,7 @@ def main(argv) -> None:
             for part in ("actors", "physics", "learner"):
                 if f"{part}_s" in row:
                     row[f"{part}_share_of_iteration"] = row[f"{part}_s"] / row["iteration_s"]
-        row.update(bench_common.device_memory_mib(device))
+        row.update(benchmarking.device_memory_mib(device))
         rows["rows"].append(row)
         bench_common.write_json(_OUT.value, rows)
     cli.emit_json(rows, _OUT.value)

@@ -17,6 +17,7 @@ import time
 from absl import flags
 
 from experiments import bench_common, cli
+from preco_jax import benchmarking
 
 _BATCHES = flags.DEFINE_list("batches", ["1", "64", "1024", "4096", "8192"], "MJX batch sizes.")
 _STEPS = flags.DEFINE_integer("steps", 50, "Control steps per rollout.", lower_bound=1)
@@ -61,15 +62,10 @@ def main(argv):
         policy = policies.make_policy("grasp", env, _STEPS.value + 1)
         for b in batches if shape_set == "all" else single_batches:
             targets, acts = collect.draw_episodes(env, policy, 0, 0, b, _STEPS.value + 1)
-            t0 = time.perf_counter()
-            jax.block_until_ready(rollout.mjx_rollout_jit(env, targets, acts))
-            compile_s = time.perf_counter() - t0
-            best = float("inf")
-            for _ in range(_REPEATS.value):
-                t0 = time.perf_counter()
-                jax.block_until_ready(rollout.mjx_rollout_jit(env, targets, acts))
-                best = min(best, time.perf_counter() - t0)
-            ctrl = b * _STEPS.value / best
+            t = benchmarking.time_calls(
+                lambda e=env, t=targets, a=acts: rollout.mjx_rollout_jit(e, t, a), _REPEATS.value)  # fmt: skip
+            compile_s = t.first_s  # the first call compiles
+            ctrl = b * _STEPS.value / t.best_s
             rows.append({"backend": "mjx", "device": device.device_kind, "shapes": shape_set, "batch": b,
                          "contact_slots": int(ncon), "compile_s": round(compile_s, 1),
                          "control_steps_per_s": ctrl, "physics_steps_per_s": ctrl * env.config.substeps})  # fmt: skip
@@ -90,13 +86,10 @@ def main(argv):
                          "control_steps_per_s": ctrl, "physics_steps_per_s": ctrl * env.config.substeps})  # fmt: skip
             print(rows[-1], flush=True)
             bench_common.write_json(_OUT.value, rows)
-    print(
-        "\n| backend | device | shapes | batch | contact slots | physics steps/s | control steps/s |"
-    )
-    print("|---|---|---|---|---|---|---|")
-    for r in rows:
-        print(f"| {r['backend']} | {r['device']} | {r['shapes']} | {r['batch']} | {r['contact_slots']} | "
-              f"{r['physics_steps_per_s']:,.0f} | {r['control_steps_per_s']:,.0f} |")  # fmt: skip
+    print("\n" + benchmarking.markdown_table(rows, [
+        ("backend", "backend"), ("device", "device"), ("shapes", "shapes"), ("batch", "batch"),
+        ("contact_slots", "contact slots"), ("physics_steps_per_s", "physics steps/s"),
+        ("control_steps_per_s", "control steps/s")]))  # fmt: skip
 
 
 if __name__ == "__main__":

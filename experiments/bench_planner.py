@@ -32,7 +32,6 @@ from __future__ import annotations
 import functools
 import os
 import statistics
-import time
 
 # JAX and PyTorch share the GPU here: let JAX allocate on demand instead of taking 75% upfront.
 os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
@@ -86,20 +85,10 @@ def _row(variant, batch, times, compile_s, horizon, iterations):
 
 
 def _time_calls(call, warmup, repeats, sync):
-    t0 = time.perf_counter()
-    call()
-    sync()
-    first = time.perf_counter() - t0
-    for _ in range(warmup - 1):
-        call()
-    sync()
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        call()
-        sync()
-        times.append(time.perf_counter() - t0)
-    return times, first
+    from preco_jax import benchmarking
+
+    t = benchmarking.time_calls(call, repeats, max(warmup, 1), sync=lambda _: sync())
+    return list(t.times_s), t.first_s
 
 
 def _jax_setup(config):

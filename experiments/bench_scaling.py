@@ -26,11 +26,11 @@ rewritten after every row.
 from __future__ import annotations
 
 import os
-import time
 
 from absl import flags
 
 from experiments import bench_common, cli
+from preco_jax import benchmarking
 
 _DEVICES = flags.DEFINE_list("devices", None, "Device counts N (default: 1, 2, 4, ... and all).")
 _BENCHES = flags.DEFINE_list("benchmarks", ["env", "train"], "Which to run: env, train.")
@@ -86,15 +86,9 @@ def _env_row(mesh, n: int) -> dict:
         functools.partial(rollout.mjx_rollout, env), in_shardings=batch, out_shardings=batch
     )
     targets, acts = sharding.shard_batch((targets, acts), mesh)
-    t0 = time.perf_counter()
-    jax.block_until_ready(rollout(targets, acts))
-    compile_s = time.perf_counter() - t0
-    best = float("inf")
-    for _ in range(_REPEATS.value):
-        t0 = time.perf_counter()
-        jax.block_until_ready(rollout(targets, acts))
-        best = min(best, time.perf_counter() - t0)
-    physics = b * steps * env.config.substeps / best
+    t = benchmarking.time_calls(lambda: rollout(targets, acts), _REPEATS.value)
+    compile_s = t.first_s  # the first call compiles
+    physics = b * steps * env.config.substeps / t.best_s
     return {"bench": "env", "shapes": _SHAPES.value, "global_batch": b, "compile_s": compile_s,
             "throughput": physics, "unit": "physics_steps_per_s",
             "control_steps_per_s": physics / env.config.substeps}  # fmt: skip
@@ -117,9 +111,7 @@ def _train_row(mesh, n: int) -> dict:
     state = train.init_state(preco, 0, compute_normalizer(xs, us))
     state = sharding.replicate(state, mesh)
     xs, us = sharding.shard_batch((xs, us), mesh)
-    t0 = time.perf_counter()
-    step = train.make_sharded_train_step(preco, mesh).lower(state, xs, us).compile()
-    compile_s = time.perf_counter() - t0
+    step, compile_s = benchmarking.compile_timed(train.make_sharded_train_step(preco, mesh), state, xs, us)
     sps, state, out = bench_common.time_train_steps(
         step, state, xs, us, _WARMUP.value, _REPEATS.value, _TRAIN_STEPS.value
     )
@@ -159,14 +151,10 @@ def main(argv):
             bench_common.log(row, flush=True)
             bench_common.write_json(_OUT.value, result)
     bench_common.log(f"\n{len(local)} x {kind}")
-    bench_common.log(
-        "| bench | devices | global batch | compile s | throughput | unit | efficiency |"
-    )
-    bench_common.log("|---|---|---|---|---|---|---|")
-    for r in result["rows"]:
-        eff = "n/a" if r["efficiency"] is None else f"{r['efficiency']:.2f}"
-        bench_common.log(f"| {r['bench']} | {r['devices']} | {r['global_batch']} | {r['compile_s']:.1f} | "
-              f"{r['throughput']:,.0f} | {r['unit']} | {eff} |")  # fmt: skip
+    bench_common.log(benchmarking.markdown_table(result["rows"], [
+        ("bench", "bench"), ("devices", "devices"), ("global_batch", "global batch"),
+        ("compile_s", "compile s"), ("throughput", "throughput"), ("unit", "unit"),
+        ("efficiency", "efficiency")]))  # fmt: skip
     cli.emit_json(result, _OUT.value)
 
 

@@ -71,6 +71,7 @@ import os
 from absl import flags
 
 from experiments import bench_common, cli
+from preco_jax import benchmarking
 
 VARIANTS = ("naive", "vectorised", "chunked", "chunked_map")
 _SEED_BATCHING = {"chunked": "vmap", "chunked_map": "map"}
@@ -170,13 +171,13 @@ def _step_row(step, state, xs, us) -> dict:
     """naive / vectorised: one step per host call, best of ``--repeats`` runs."""
     import jax
 
-    compiled, compile_s = bench_common.compile_timed(step, state, xs, us)
+    compiled, compile_s = benchmarking.compile_timed(step, state, xs, us)
     sps, state, out = bench_common.time_train_steps(
         compiled, state, xs, us, _WARMUP.value, _REPEATS.value, _STEPS.value
     )
-    memory = bench_common.device_memory_mib(jax.devices()[0])  # with the state still alive
+    memory = benchmarking.device_memory_mib(jax.devices()[0])  # with the state still alive
     return {"seeds": 1, "steps_per_call": 1, "compile_s": compile_s, "steps_per_s": sps,
-            "final_loss": float(out["loss"]), "program_mib": bench_common.program_mib(compiled),
+            "final_loss": float(out["loss"]), "program_mib": benchmarking.program_mib(compiled),
             **memory}  # fmt: skip
 
 
@@ -185,15 +186,15 @@ def _chunk_row(chunk, state, data) -> dict:
     import jax
     import numpy as np
 
-    compiled, compile_s = bench_common.compile_timed(chunk, state, data)
+    compiled, compile_s = benchmarking.compile_timed(chunk, state, data)
     secs, state, out = bench_common.time_chunks(
         compiled, state, data, _WARMUP.value, _REPEATS.value
     )
-    memory = bench_common.device_memory_mib(jax.devices()[0])  # with the state still alive
+    memory = benchmarking.device_memory_mib(jax.devices()[0])  # with the state still alive
     return {"seeds": int(data.num_episodes.shape[0]), "steps_per_call": _STEPS_PER_CALL.value,
             "compile_s": compile_s, "steps_per_s": _STEPS_PER_CALL.value * _REPEATS.value / secs,
             "final_loss": float(np.mean(np.asarray(out["loss"])[-1])),
-            "program_mib": bench_common.program_mib(compiled), **memory}  # fmt: skip
+            "program_mib": benchmarking.program_mib(compiled), **memory}  # fmt: skip
 
 
 def _host_step_rows(preco, variants, xs, us, t_naive: int, normalizer, result):
@@ -268,22 +269,14 @@ def _ratios(rows) -> tuple[list[dict], list[dict]]:
     return speedups, seed_ratios
 
 
-def _num(x) -> str:
-    if x is None:
-        return "n/a"
-    return f"{x:,.0f}" if x >= 100 else f"{x:.1f}" if x >= 10 else f"{x:.2f}"
-
-
 def _log_table(result) -> None:
     bench_common.log(f"\n{result['device']}, preset {result['preset']}, K={result['K']}, "
                      f"chunked: {result['steps_per_call']} steps/call, {result['episodes']} episodes")  # fmt: skip
-    bench_common.log("| variant | T | batch | seeds | scan_unroll | steps/s | seed-steps/s | "
-                     "compile s | ms/step | peak MiB (cumulative) | program MiB |")  # fmt: skip
-    bench_common.log("|---|---|---|---|---|---|---|---|---|---|---|")
-    for r in result["rows"]:
-        bench_common.log(f"| {r['variant']} | {r['T']} | {r['batch']} | {r['seeds']} | {r['scan_unroll']} | "
-                         f"{_num(r['steps_per_s'])} | {_num(r['seed_steps_per_s'])} | {r['compile_s']:.1f} | "
-                         f"{_num(r['ms_per_step'])} | {_num(r['peak_mib'])} | {_num(r['program_mib'])} |")  # fmt: skip
+    bench_common.log(benchmarking.markdown_table(result["rows"], [
+        ("variant", "variant"), ("T", "T"), ("batch", "batch"), ("seeds", "seeds"),
+        ("scan_unroll", "scan_unroll"), ("steps_per_s", "steps/s"), ("seed_steps_per_s", "seed-steps/s"),
+        ("compile_s", "compile s"), ("ms_per_step", "ms/step"), ("peak_mib", "peak MiB (cumulative)"),
+        ("program_mib", "program MiB")]))  # fmt: skip
     for s in result["speedups"]:
         bench_common.log(f"speedup vectorised / naive at B={s['batch']}, unroll {s['scan_unroll']}, "
                          f"T={s['T']}: {s['vectorised_over_naive']:.2f}x")  # fmt: skip

@@ -114,3 +114,37 @@ def emit_json(obj: Any, out: str | None) -> None:
         print(f"wrote {out}", flush=True)
     else:
         print(json.dumps(io.to_jsonable(obj), indent=1, sort_keys=True), flush=True)
+
+
+def parse_seeds(text: str) -> list[int]:
+    """``--seeds=0,1,2`` -> ``[0, 1, 2]``: distinct non-negative integers, else a
+    ``UsageError`` naming the flag."""
+    try:
+        seeds = [int(s) for s in text.split(",") if s.strip()]
+    except ValueError:
+        raise UsageError(f"--seeds must be comma-separated integers, got {text!r}") from None
+    if not seeds or len(set(seeds)) != len(seeds) or min(seeds) < 0:
+        raise UsageError(f"--seeds must be distinct non-negative integers, got {text!r}")
+    return seeds
+
+
+# The flags every resumable binary shares, one meaning each.
+
+
+def workdir_flag(help: str = "output directory (created; resumed if present)"):
+    """``--workdir``: where the run writes and, rerun, resumes (required: ``require``)."""
+    return flags.DEFINE_string("workdir", None, help)
+
+
+def seeds_flag(help: str = "comma-separated seeds, e.g. 0,1,2"):
+    """``--seeds``: a string that ``parse_seeds`` reads."""
+    return flags.DEFINE_string("seeds", "0", help)
+
+
+def time_budget_flag(unit: str = "chunk"):
+    """``--time_budget_s``: stop after the ``unit`` (a chunk, an iteration, a checkpoint)
+    that crosses this many seconds, with exit status 75 (rerun to continue); 0: no limit."""
+    return flags.DEFINE_float(
+        "time_budget_s", 0.0, f"stop after the {unit} that crosses this many seconds (0: no "
+        "limit); exit status 75, rerun the same command to continue", lower_bound=0.0,
+    )  # fmt: skip

@@ -39,12 +39,7 @@ _CHUNK = flags.DEFINE_integer("chunk_size", 256, "Episodes per resumable chunk."
 _RENDER = flags.DEFINE_string(
     "render", None, "If set, render episode 0 to this .gif (+ a .png contact sheet)."
 )
-_BUDGET = flags.DEFINE_float(
-    "time_budget_s",
-    0.0,
-    "Stop after the chunk crossing this many seconds (0: none); exit 75.",
-    lower_bound=0.0,
-)
+_BUDGET = cli.time_budget_flag("chunk")
 _MERGE = flags.DEFINE_integer(
     "merge_processes",
     None,

@@ -21,10 +21,7 @@ _SLIP = flags.DEFINE_bool("slip", False, "Let the turntable slip under a firm gr
 _BACKEND = flags.DEFINE_enum(
     "backend", "mujoco", ["mujoco", "mjx"], "mujoco: C MuJoCo (fast on CPU); mjx: JAX."
 )
-_BUDGET = flags.DEFINE_float(
-    "time_budget_s", 0.0, "Stop after the chunk crossing this many seconds (0: none); exit 75.",
-    lower_bound=0.0,
-)  # fmt: skip
+_BUDGET = cli.time_budget_flag("chunk")
 
 
 def main(argv):

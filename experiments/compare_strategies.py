@@ -18,9 +18,9 @@ import os
 from absl import flags
 
 from experiments import cli
+from preco_jax.active.names import SIZE_NAMES
 
-SIZES = ("smoke", "small", "paper")
-_SIZE = flags.DEFINE_enum("size", "small", list(SIZES), "the size the runs were made at (its evaluation settings)")
+_SIZE = flags.DEFINE_enum("size", "small", list(SIZE_NAMES), "the size the runs were made at (its evaluation settings)")
 _WORKDIR = flags.DEFINE_string("workdir", None, "the experiments.active workdir")
 
 

@@ -24,14 +24,11 @@ from preco_jax.passive.sizes import SIZES
 
 _DATA = flags.DEFINE_string("data", None, "dataset .npz with shape_class and phase labels")
 _PRECO = flags.DEFINE_string("preco", None, "trained PreCo: a train_preco workdir or a passive run's preco/")
-_WORKDIR = flags.DEFINE_string("workdir", None, "output directory (created; resumed if present)")
+_WORKDIR = cli.workdir_flag()
 _SEED = flags.DEFINE_integer("seed", 0, "split seed (and the PreCo's seed or lane)", lower_bound=0)
 _SIZE = flags.DEFINE_enum("size", "small", list(SIZES), "passive size whose probe settings to use")
 _TEST_FRACTION = flags.DEFINE_float("test_fraction", None, "test episodes (default: the size's)")
-_BUDGET = flags.DEFINE_float(
-    "time_budget_s", 0.0, "stop after the chunk that crosses this many seconds (0: no limit); "
-    "exit status 75, rerun to continue", lower_bound=0.0,
-)  # fmt: skip
+_BUDGET = cli.time_budget_flag("chunk")
 
 
 def main(argv) -> None:
@@ -50,7 +47,9 @@ def main(argv) -> None:
     if tf is not None and not 0 < tf < 1:
         raise cli.UsageError(f"--test_fraction must lie in (0, 1), got {tf}")
     log = lambda m: print(m, flush=True)  # noqa: E731
-    m = diagnose.run(data_path, preco_dir, workdir, _SEED.value, _SIZE.value, tf, log,
+    size = SIZES[_SIZE.value]
+    m = diagnose.run(data_path, preco_dir, workdir, size.probe_settings(), _SEED.value,
+                     size.test_fraction if tf is None else tf, _SIZE.value, log,
                      budget.Deadline.after(_BUDGET.value))  # fmt: skip
     for w in ("rest", "release", "closed"):
         row = m["windows"][w]

@@ -28,12 +28,9 @@ from preco_jax.passive.sizes import SIZES
 _SIZE = flags.DEFINE_enum(
     "size", "small", list(SIZES), "experiment size (preco_jax/passive/sizes.py)"
 )
-_WORKDIR = flags.DEFINE_string("workdir", None, "output directory (created; resumed if present)")
-_SEEDS = flags.DEFINE_string("seeds", "0", "comma-separated seeds, e.g. 0,1,2")
-_BUDGET = flags.DEFINE_float(
-    "time_budget_s", 0.0, "stop after the chunk that crosses this many seconds (0: no limit); "
-    "exit status 75, rerun to continue", lower_bound=0.0,
-)  # fmt: skip
+_WORKDIR = cli.workdir_flag()
+_SEEDS = cli.seeds_flag()
+_BUDGET = cli.time_budget_flag("chunk")
 _UNROLL = flags.DEFINE_integer(
     "scan_unroll", 1, "PreCo and LSTM scan steps per loop iteration: speed only, a run may "
     "resume under another value", lower_bound=1,
@@ -57,11 +54,11 @@ def main(argv) -> None:
     del argv
     distributed_flags.initialize()
     from preco_jax import budget
-    from preco_jax.passive import pipeline, report, sizes, stages
+    from preco_jax.passive import pipeline, report, sizes
 
     workdir = cli.require(_WORKDIR.value, "workdir")
     try:
-        seeds = stages.parse_seeds(_SEEDS.value)
+        seeds = cli.parse_seeds(_SEEDS.value)
         deviations = sizes.parse_deviations(_DEVIATION.value)
         sizes.with_deviations(sizes.get_size(_SIZE.value), deviations)  # before any work
     except ValueError as e:
@@ -73,7 +70,8 @@ def main(argv) -> None:
         o = metrics["per_seed"][str(s)]
         ce = (o["open_exact"] or {}).get("median_ce", {})
         log(f"seed {s}, open hand after a grasp, median CE: "
-            + ", ".join(f"{k} {report.fmt(v['median'])}" for k, v in ce.items()))  # fmt: skip
+            + (", ".join(f"{k} {report.fmt(v['median'])}" for k, v in ce.items())
+               or "none (no test episode reaches rest after a grasp at this size)"))  # fmt: skip
         log(f"seed {s}: {o['verdict']['sentence']}")
 
 

@@ -21,25 +21,18 @@ from preco_jax.shadow.sizes import SIZES
 _SIZE = flags.DEFINE_enum(
     "size", "small", list(SIZES), "experiment size (preco_jax/shadow/sizes.py)"
 )
-_WORKDIR = flags.DEFINE_string("workdir", None, "output directory (created; resumed if present)")
-_SEEDS = flags.DEFINE_string("seeds", "0", "comma-separated model seeds, e.g. 0,1,2")
-_BUDGET = flags.DEFINE_float(
-    "time_budget_s", 0.0, "stop after the chunk that crosses this many seconds (0: no limit); "
-    "exit status 75, rerun to continue", lower_bound=0.0,
-)  # fmt: skip
+_WORKDIR = cli.workdir_flag()
+_SEEDS = cli.seeds_flag("comma-separated model seeds, e.g. 0,1,2")
+_BUDGET = cli.time_budget_flag("chunk")
 
 
 def main(argv) -> None:
     del argv
     from preco_jax import budget
-    from preco_jax.passive.stages import parse_seeds
     from preco_jax.shadow import report, stages
 
     workdir = cli.require(_WORKDIR.value, "workdir")
-    try:
-        seeds = parse_seeds(_SEEDS.value)
-    except ValueError as e:
-        raise cli.UsageError(str(e)) from None
+    seeds = cli.parse_seeds(_SEEDS.value)
     log = lambda m: print(m, flush=True)  # noqa: E731
     metrics = stages.run(_SIZE.value, workdir, seeds, log, budget.Deadline.after(_BUDGET.value))
     for s in seeds:

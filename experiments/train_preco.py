@@ -35,9 +35,9 @@ _SYNTHETIC = flags.DEFINE_bool("synthetic", False, "train on preco_jax.synthetic
 _SYN_EPISODES = flags.DEFINE_integer("synthetic_episodes", 128, "synthetic episodes")
 _SYN_LENGTH = flags.DEFINE_integer("synthetic_length", 40, "synthetic episode length")
 _TEST_FRACTION = flags.DEFINE_float("test_fraction", 0.1, "episodes held out for testing")
-_WORKDIR = flags.DEFINE_string("workdir", None, "run directory (created; resumed if present)")
+_WORKDIR = cli.workdir_flag("run directory (created; resumed if present)")
 _NUM_STEPS = flags.DEFINE_integer("num_steps", 1000, "total training steps")
-_SEEDS = flags.DEFINE_list("seeds", ["0"], "seeds trained as one program (init, data order, split)")
+_SEEDS = cli.seeds_flag("comma-separated seeds trained as one program (init, data order, split)")
 _PER_CALL = flags.DEFINE_integer(
     "steps_per_call", None, "train steps per device call (default: gcd of the three intervals)"
 )
@@ -52,12 +52,7 @@ _LR = flags.DEFINE_float("learning_rate", None, "override adam_learning_rate")
 _OVERRIDE = flags.DEFINE_multi_string(
     "override", [], "PreCoConfig field=value, typed by the field; repeatable"
 )
-_BUDGET = flags.DEFINE_float(
-    "time_budget_s",
-    None,
-    "stop at the first checkpoint past this many seconds; exit 75, rerun to continue",
-    lower_bound=0,
-)
+_BUDGET = cli.time_budget_flag("checkpoint")
 _REPORT = flags.DEFINE_bool("report", True, "write eval/ (figure + JSON) and report.html / report.md after training")
 _REPORT_ROLLOUT = flags.DEFINE_integer(
     "report_rollout", None, "open-loop steps in the figure (default: num_overshoot_steps)"
@@ -114,12 +109,7 @@ def _summary(r: dict, out: str) -> str:
 def main(argv) -> None:
     del argv
     workdir = cli.require(_WORKDIR.value, "workdir")
-    try:
-        seeds = [int(s) for s in _SEEDS.value]
-    except ValueError:
-        raise cli.UsageError(f"--seeds must be integers, got {','.join(_SEEDS.value)}") from None
-    if not seeds or len(set(seeds)) != len(seeds) or min(seeds) < 0:
-        raise cli.UsageError(f"--seeds must be distinct non-negative integers, got {seeds}")
+    seeds = cli.parse_seeds(_SEEDS.value)
     if not 0.0 < _TEST_FRACTION.value < 1.0:
         raise cli.UsageError(f"--test_fraction must be in (0, 1), got {_TEST_FRACTION.value}")
     _check_data_flags()

@@ -103,6 +103,9 @@ def validate(ds: Dataset, where: str = "dataset") -> Dataset:
     if obs.ndim != 3:
         raise DatasetError(f"{where}: observations must be [N, T, D], got shape {obs.shape}")
     n, t, d = obs.shape
+    for count, what in ((n, "no episodes"), (t, "episodes of zero time steps"), (d, "no sensor values")):
+        if count == 0:
+            raise DatasetError(f"{where}: {what} (observations have shape {obs.shape})")
     if act.ndim != 3 or act.shape[:2] != (n, t):
         raise DatasetError(f"{where}: actions must be [{n}, {t}, A], got shape {act.shape}")
     if con.shape != (n, t):
@@ -193,12 +196,7 @@ def load(path: str | os.PathLike) -> Dataset:
     path = os.fspath(path)
     if not os.path.exists(path):
         raise DatasetError(f"{path}: no such dataset file")
-    try:
-        arrays = _read_npz(path)
-    except DatasetError:
-        raise
-    except (zipfile.BadZipFile, zlib.error, OSError, EOFError, ValueError) as e:
-        raise DatasetError(f"{path}: not a readable dataset (truncated or corrupt): {e}") from None
+    arrays = read_npz(path, _REQUIRED)
     meta_arr, names = arrays["meta"], arrays["sensor_names"]
     if meta_arr.dtype.kind != "U" or meta_arr.ndim != 0:
         raise DatasetError(
@@ -227,11 +225,22 @@ def load(path: str | os.PathLike) -> Dataset:
     return validate(ds, where=path)
 
 
-def _read_npz(path: str) -> dict[str, np.ndarray]:
-    """The arrays of the ``.npz`` at ``path``, each member's header checked before reading."""
+def read_npz(path: str, required: tuple[str, ...] = (), what: str = "dataset") -> dict[str, np.ndarray]:
+    """The arrays of the ``.npz`` at ``path`` (a ``what``: the error messages' word), each
+    member's header checked before reading: no pickled objects, no forged sizes. Raises
+    DatasetError (one line) for anything else, a missing ``required`` key included."""
+    try:
+        return _read_npz(path, required, what)
+    except DatasetError:
+        raise
+    except (zipfile.BadZipFile, zlib.error, OSError, EOFError, ValueError) as e:
+        raise DatasetError(f"{path}: not a readable {what} (truncated or corrupt): {e}") from None
+
+
+def _read_npz(path: str, required: tuple[str, ...], what: str) -> dict[str, np.ndarray]:
     with open(path, "rb") as f:
         head = f.read(6)
-    not_npz = "not an .npz dataset (a zip of .npy arrays)"
+    not_npz = f"not an .npz {what} (a zip of .npy arrays)"
     if head == b"\x93NUMPY":
         raise DatasetError(f"{path}: a single .npy array, {not_npz}")
     if head[:4] not in (b"PK\x03\x04", b"PK\x05\x06"):  # a zip's first entry, or an empty zip
@@ -246,7 +255,7 @@ def _read_npz(path: str) -> dict[str, np.ndarray]:
             if key in arrays:
                 raise DatasetError(f"{path}: member '{name}' appears twice")
             arrays[key] = _read_member(z, info, f"{path}: member '{name}'")
-    missing = [k for k in _REQUIRED if k not in arrays]
+    missing = [k for k in required if k not in arrays]
     if missing:
         raise DatasetError(f"{path}: missing required key(s) {', '.join(missing)}")
     return arrays

@@ -69,10 +69,21 @@ def jax_devices() -> list[str]:
     return [f"{n} x {p} ({k})" for (p, k), n in kinds.items()]
 
 
+# Environment variables that change what a run does or where it runs: the recorded command
+# sets them as this process had them, so that it reproduces the run as written.
+RECORDED_ENV = ("MUJOCO_GL", "JAX_PLATFORMS", "CUDA_VISIBLE_DEVICES", "XLA_FLAGS")
+
+
+def command() -> str:
+    """This process's command line, prefixed by the ``RECORDED_ENV`` variables it has."""
+    env = [f"{k}={shlex.quote(os.environ[k])}" for k in RECORDED_ENV if k in os.environ]
+    return " ".join([*env, shlex.join(getattr(sys, "orig_argv", None) or [sys.executable, *sys.argv])])
+
+
 def run_info() -> dict:
     """The command, working directory, versions and hardware of this process, and the time."""
     return {
-        "command": shlex.join(getattr(sys, "orig_argv", None) or [sys.executable, *sys.argv]),
+        "command": command(),
         "cwd": os.getcwd(),
         "time": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M:%S UTC"),
         "python": f"{platform.python_implementation()} {platform.python_version()}",

@@ -135,6 +135,17 @@ def test_summarize_drops_unstable_episodes_and_counts_them():
     assert list(out["strategies"]) == ["AxEnt", "IndNoise", "CorNoise"]  # the paper's order
 
 
+def test_summarize_states_how_many_seeds_the_observed_differences_need():
+    runs = _runs({"AxEnt": 5.0, "IndNoise": 1.0, "CorNoise": 4.5}, seeds=3, sd=2.0)
+    runs["AxEnt"][0]["reward_per_episode"][2] = np.nan  # an unstable seed leaves the components
+    p = summarize(runs, np.full(12, 1.0), 100)["power"]
+    assert p["episodes"] == [12, 50, 200] and p["components"]["AxEnt"]["num_seeds"] == 2
+    small, close = p["against"]["IndNoise"]["seeds"], p["against"]["CorNoise"]["seeds"]
+    assert len(small) == 3 and small == sorted(small, reverse=True)
+    assert close[0] is None or close[0] > small[0]  # a smaller difference needs more seeds
+    assert summarize(_runs({"IndNoise": 1.0, "CorNoise": 2.0}), np.full(12, 1.0), 50)["power"] is None
+
+
 @pytest.mark.parametrize(
     "means, code, words",
     [({"AxEnt": 9.0, "IndNoise": 1.0, "CorNoise": 2.0}, "holds", "supports"),
@@ -268,6 +279,7 @@ def test_report_files_and_table(evaluated, tmp_path):
     text = open(md).read()
     assert "| IndNoise | 2 | 6 (0 dropped) |" in text and "0.500 [0.500, 0.500]" in text
     assert "scripted grasp (reference)" in text and result["finding"]["sentence"] in text
+    assert ("## Power: how many seeds this comparison needs" in text) == (result["power"] is not None)
 
 
 # ------------------------------------------------------------------ behaviours, MJX

@@ -1,4 +1,5 @@
-"""The import graph: no cycles, and the library never imports the binaries."""
+"""The import graph: no cycles, the library never imports the binaries, and the experiment
+recipes (passive, active, shadow) import the shared layers, never each other."""
 
 import ast
 import os
@@ -93,6 +94,38 @@ def test_library_never_imports_the_binaries():
         if n.startswith("experiments")
     }
     assert not bad, f"library modules import experiments: {sorted(bad)}"
+
+
+RECIPES = ("preco_jax.passive", "preco_jax.active", "preco_jax.shadow")
+
+
+def _recipe(module: str) -> str | None:
+    return next((r for r in RECIPES if module == r or module.startswith(r + ".")), None)
+
+
+def _crossings(graph) -> set[tuple[str, str]]:
+    """Library module -> recipe, or recipe -> another recipe: the imports the layering forbids."""
+    return {
+        (m, n)
+        for m, deps in graph.items()
+        if not m.startswith("experiments")
+        for n in deps
+        if _recipe(n) is not None and _recipe(n) != _recipe(m)
+    }
+
+
+def test_finds_a_planted_crossing():
+    graph = {"preco_jax.shadow.stages": {"preco_jax.passive.stages", "preco_jax.data"},
+             "preco_jax.diagnostics.diagnose": {"preco_jax.passive.sizes"},
+             "preco_jax.passive.pipeline": {"preco_jax.passive.stages"},
+             "experiments.diagnose": {"preco_jax.passive.sizes"}}  # fmt: skip
+    assert _crossings(graph) == {("preco_jax.shadow.stages", "preco_jax.passive.stages"),
+                                 ("preco_jax.diagnostics.diagnose", "preco_jax.passive.sizes")}  # fmt: skip
+
+
+def test_recipes_import_the_shared_layers_never_each_other():
+    bad = _crossings(_graph())
+    assert not bad, f"imports across experiment recipes or up into one: {sorted(bad)}"
 
 
 def test_sharding_is_a_leaf():

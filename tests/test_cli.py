@@ -215,3 +215,12 @@ def test_every_binary_is_covered():
     assert mains == set(BINARIES), (
         "list new binaries in BINARIES (FILE_BINARIES if they read files)"
     )
+
+
+def test_seeds_flag_parsing():
+    from experiments import cli
+
+    assert cli.parse_seeds("0, 1,2") == [0, 1, 2]
+    for bad in ("0,x", "", "1,1", "-1"):
+        with pytest.raises(ValueError, match="--seeds must be"):
+            cli.parse_seeds(bad)

@@ -86,6 +86,12 @@ def test_round_trip(tmp_path):
         (lambda d: dict(meta={"format_version": "1"}), "format_version '1'"),
         (lambda d: dict(meta={"format_version": 1.0}), "format_version 1.0"),
         (lambda d: dict(meta={"format_version": True}), "format_version True"),
+        (lambda d: dict(observations=d.observations[:0], actions=d.actions[:0], contact=d.contact[:0],
+                        labels={k: v[:0] for k, v in d.labels.items()}), "no episodes"),  # fmt: skip
+        (lambda d: dict(observations=d.observations[:, :0], actions=d.actions[:, :0],
+                        contact=d.contact[:, :0], labels={"shape_class": d.labels["shape_class"]}),
+         "episodes of zero time steps"),  # fmt: skip
+        (lambda d: dict(observations=d.observations[..., :0], sensor_names=()), "no sensor values"),
     ],
 )
 def test_validation_errors(tmp_path, change, message):

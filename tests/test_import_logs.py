@@ -187,6 +187,19 @@ def test_npz_errors(sim, tmp_path):
     frame = good["frame"].copy()
     frame[81:162] = np.arange(1, 82)
     raises({**good, "frame": frame}, r"episode 1's frame indices are not 0..80: frame 1 where 0")
+    raises({**good, "angle": np.stack([good["angle"]] * 2, 1)},
+           r"'angle' must hold one value per frame \(\[F\]\), got shape \(243, 2\)")  # fmt: skip
+    raises({**good, "slip_limit": np.array(["a", None] * 121 + ["b"], object)},
+           "member 'slip_limit.npy' is an object array")  # fmt: skip
+
+
+@pytest.mark.parametrize("ext, message", [("csv", "not a text CSV log"), ("npz", "not an .npz log")])
+def test_a_log_of_random_bytes_is_refused_in_one_line(tmp_path, ext, message):
+    path = tmp_path / f"noise.{ext}"
+    path.write_bytes(np.random.default_rng(0).integers(128, 256, 300, np.uint8).tobytes())
+    with pytest.raises(data_lib.DatasetError, match=message) as e:
+        logs.read_log(path)
+    assert "\n" not in str(e.value) and "allow_pickle" not in str(e.value)
 
 
 def test_binary_error_line(sim, tmp_path):

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from preco_jax import budget, data
+from preco_jax.experiment.stages import Stages
 from preco_jax.passive import pipeline, sizes, stages
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -133,13 +134,6 @@ def test_the_binary_reruns_a_finished_run_skipping_every_stage(smoke_dir):
     assert os.path.getmtime(os.path.join(d, "stages", "train_preco.json")) == before
 
 
-def test_seeds_flag_parsing():
-    assert stages.parse_seeds("0, 1,2") == [0, 1, 2]
-    for bad in ("0,x", "", "1,1", "-1"):
-        with pytest.raises(ValueError, match="--seeds must be"):
-            stages.parse_seeds(bad)
-
-
 def test_deviations_parse_to_typed_fields_and_bad_ones_name_the_problem():
     got = sizes.parse_deviations(["num_overshoot_steps=30", "preco_steps = 6000", "probe_lr=3e-4"])
     assert got == {"num_overshoot_steps": 30, "preco_steps": 6000, "probe_lr": 3e-4}
@@ -186,58 +180,17 @@ def test_a_deviation_changes_the_model_and_is_named_in_the_report(smoke_dir, tmp
     assert "**Deviation from the paper** (an ablation): this run changes grasp_cycles = 2 (size " \
         "`smoke`: 3); num_overshoot_steps = 2 (size `smoke`: 3)" in report
     assert "Deviation from the paper" not in open(os.path.join(d, "report.md")).read()
-    with pytest.raises(ValueError, match="another size or configuration"):
+    with pytest.raises(ValueError, match=r"different run \(deviations\.grasp_cycles: 2 there"):
         pipeline.run("smoke", str(tmp_path), [0], lambda s: None)  # without the deviation
-
-
-_SLOW_STAGE = """
-import sys, time
-from preco_jax.passive import stages
-stages.Stages(sys.argv[1], print, clock_every_s=0.1).run("slow", lambda: time.sleep(60))
-"""
-
-
-def test_a_stage_killed_mid_chunk_counts_its_time_when_resumed(tmp_path):
-    # SIGKILL runs no handler: only the running clock's file can carry the killed call's time.
-    env = {**os.environ, "PYTHONPATH": ROOT}
-    p = subprocess.Popen([sys.executable, "-c", _SLOW_STAGE, str(tmp_path)], env=env)
-    partial = tmp_path / "stages" / "slow.partial.json"
-    try:
-        t0 = time.time()
-        while not (partial.exists() and json.load(open(partial))["wall_s"] >= 1.0):
-            assert time.time() - t0 < 60 and p.poll() is None
-            time.sleep(0.05)
-    finally:
-        p.kill()
-        p.wait()
-    killed_s = json.load(open(partial))["wall_s"]
-    rec = stages.Stages(str(tmp_path), lambda s: None).run("slow", lambda: {"x": 1})
-    assert rec["resumed"] and rec["x"] == 1
-    assert killed_s >= 1.0 and rec["wall_s"] >= killed_s
-    assert not partial.exists()
-
-
-def test_a_failing_stage_keeps_its_time_for_the_rerun(tmp_path):
-    st = stages.Stages(str(tmp_path), lambda s: None)
-
-    def fail():
-        time.sleep(0.2)
-        raise RuntimeError("boom")
-
-    with pytest.raises(RuntimeError, match="boom"):
-        st.run("s", fail)
-    assert json.load(open(tmp_path / "stages" / "s.partial.json"))["wall_s"] >= 0.2
-    rec = st.run("s", dict)
-    assert rec["resumed"] and rec["wall_s"] >= 0.2
 
 
 def test_workdir_of_another_size_is_refused(smoke_dir):
     d, _ = smoke_dir
-    with pytest.raises(ValueError, match="another size"):
+    with pytest.raises(ValueError, match=r"different run \(size: 'smoke' there, 'small' now"):
         pipeline.run("small", d, [0], log=lambda s: None)
-    with pytest.raises(ValueError, match=r"holds a run of seeds \[0\], not \[0, 1\]"):
+    with pytest.raises(ValueError, match=r"different run \(seeds: \[0\] there, \[0, 1\] now\)"):
         pipeline.run("smoke", d, [0, 1], log=lambda s: None)
-    with pytest.raises(ValueError, match="another size"):
+    with pytest.raises(ValueError, match=r"different run \(deviations\.probe_steps: None there"):
         pipeline.run("smoke", d, [0], log=lambda s: None, deviations={"probe_steps": 5})
 
 
@@ -404,8 +357,11 @@ def test_diagnose_is_the_pipeline_s_own_suite_on_any_dataset_and_preco(smoke_dir
 
     d, _ = smoke_dir
     out = str(tmp_path / "diag")
-    args = (os.path.join(d, "seed_0", "data.npz"), os.path.join(d, "preco"), out)
-    m = diagnose.run(*args, size_name="smoke", log=lambda s: None)
+    smoke = sizes.SIZES["smoke"]
+    args = (os.path.join(d, "seed_0", "data.npz"), os.path.join(d, "preco"), out,
+            smoke.probe_settings())  # fmt: skip
+    kw = {"test_fraction": smoke.test_fraction, "label": "smoke", "log": lambda s: None}
+    m = diagnose.run(*args, **kw)
     with open(os.path.join(d, "seed_0", "eval", "summary.json")) as f:
         own = json.load(f)["windows"]
     for w in ("release", "rest", "closed", "all"):
@@ -423,10 +379,10 @@ def test_diagnose_is_the_pipeline_s_own_suite_on_any_dataset_and_preco(smoke_dir
     assert "**Gate** (closed steps): " + m["gate"]["sentence"] in report
     assert os.path.getsize(os.path.join(out, "report.html")) > 0
     t0 = time.time()
-    assert diagnose.run(*args, size_name="smoke", log=lambda s: None)["windows"] == m["windows"]
+    assert diagnose.run(*args, **kw)["windows"] == m["windows"]
     assert time.time() - t0 < 30  # every stage recorded: nothing retrains
     with pytest.raises(ValueError, match="no plain lane of seed 1"):
-        diagnose.run(*args, seed=1, size_name="smoke", log=lambda s: None)
+        diagnose.run(*args, seed=1, **kw)
 
 
 def test_diagnose_refuses_unusable_inputs_in_one_line(smoke_dir, tmp_path):
@@ -456,7 +412,7 @@ def test_the_evaluation_set_is_new_episodes_of_the_same_seed_and_is_recollected_
 
     size = dataclasses.replace(sizes.SIZES["smoke"], eval_episodes=3)
     assert sizes.SIZES["paper"].eval_episodes == 5000 and sizes.SIZES["small"].eval_episodes == 0
-    st = stages.Stages(str(tmp_path), lambda s: None)
+    st = Stages(str(tmp_path), lambda s: None)
     test_split = data.Dataset(np.zeros((1, 2, 1), np.float32), np.zeros((1, 2, 1), np.float32),
                               np.zeros((1, 2), bool), {}, ("s",))  # fmt: skip
     assert stages.probe_test_set(sizes.SIZES["smoke"], 0, str(tmp_path), test_split, st,

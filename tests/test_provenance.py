@@ -13,7 +13,9 @@ from preco_jax import provenance, report_doc
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
-def test_run_info_names_this_process():
+def test_run_info_names_this_process(monkeypatch):
+    for k in provenance.RECORDED_ENV:
+        monkeypatch.delenv(k, raising=False)
     info = provenance.run_info()
     assert info["command"] == shlex.join(sys.orig_argv)
     assert shlex.split(info["command"])[0] == sys.orig_argv[0]
@@ -22,6 +24,16 @@ def test_run_info_names_this_process():
     assert info["packages"]["mujoco"] == importlib.metadata.version("mujoco")
     assert info["devices"] == [f"{len(jax.devices())} x cpu (cpu)"]
     assert info["cpu"].endswith(f", {os.cpu_count()} logical cores")
+
+
+def test_the_recorded_command_sets_the_environment_the_run_had(monkeypatch):
+    monkeypatch.setenv("MUJOCO_GL", "egl")
+    monkeypatch.setenv("XLA_FLAGS", "--xla_a=1 --xla_b=2")
+    monkeypatch.delenv("JAX_PLATFORMS", raising=False)
+    monkeypatch.delenv("CUDA_VISIBLE_DEVICES", raising=False)
+    words = shlex.split(provenance.command())
+    assert words[:2] == ["MUJOCO_GL=egl", "XLA_FLAGS=--xla_a=1 --xla_b=2"]
+    assert words[2:] == list(sys.orig_argv)
 
 
 def test_source_revision_is_the_checkout_commit():

@@ -137,7 +137,7 @@ def test_smoke_end_to_end(tmp_path):
         assert os.path.exists(os.path.join(workdir, "stages", f"{name}.json")), name
     again = stages.run("smoke", workdir, [0], log=lambda m: None)  # every stage skips
     assert again["per_seed"] == metrics["per_seed"]
-    with pytest.raises(ValueError, match="another configuration"):
+    with pytest.raises(ValueError, match="different run .*'smoke' there, 'small' now"):
         stages.run("small", workdir, [0], log=lambda m: None)
-    with pytest.raises(ValueError, match="other seeds"):
+    with pytest.raises(ValueError, match=r"different run \(seeds: \[0\] there, \[0, 1\] now\)"):
         stages.run("smoke", workdir, [0, 1], log=lambda m: None)

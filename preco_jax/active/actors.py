@@ -36,14 +36,13 @@ import numpy as np
 
 from envs.mpl_hand import MplHand, fingertip_touch_indices
 from preco_jax.active.buffer import Episodes
+from preco_jax.active.names import PLANNING, STRATEGIES
 from preco_jax.collection import policies
 from preco_jax.control import closed_loop, objectives
 from preco_jax.control.planner import PlannerConfig, make_planner
 from preco_jax.model.preco import Params, PreCo
 
 Array = jax.Array
-STRATEGIES = ("indnoise", "cornoise", "axent", "axtask", "grasp")
-PLANNING = ("axent", "axtask")
 
 
 @dataclasses.dataclass(frozen=True)

@@ -35,7 +35,7 @@ import numpy as np
 
 from preco_jax import io, provenance
 from preco_jax import report_doc as doc
-from preco_jax.active import stats
+from preco_jax.active import power, stats
 from preco_jax.active.planning import EvalConfig, episode_stats, plan_episodes, save_figure
 from preco_jax.control import mpc_run
 from preco_jax.model.preco import PreCo
@@ -144,7 +144,44 @@ def summarize(runs: dict[str, list[dict]], scripted: np.ndarray, num_boot: int) 
             p, lo, hi, n = stats.prob_better(rewards[AXENT], r, num_boot)
             out["prob_axent_better"][name] = {"p": p, "lo": lo, "hi": hi, "num_pairs": n}
     out["finding"] = finding(out)
+    out["power"] = power_analysis(rewards)
     return out
+
+
+POWER_EPISODES = (12, 50, 200)  # evaluation episodes per seed the power table reads
+
+
+def power_analysis(rewards: dict[str, np.ndarray]) -> dict | None:
+    """``power.table`` of AxEnt against the others, from each strategy's variance
+    components (its seeds whose episodes all stayed finite: at least 2 of them); None when
+    AxEnt or every other strategy lacks them."""
+    comps = {}
+    for name, r in rewards.items():
+        kept = r[np.isfinite(r).all(1)]
+        if kept.shape[0] >= 2 and kept.shape[1] >= 2:
+            comps[name] = power.components(kept)
+    if AXENT not in comps or len(comps) < 2:
+        return None
+    episodes = sorted({*POWER_EPISODES, int(rewards[AXENT].shape[1])})
+    return {"alpha": 0.05, "power": 0.8, "episodes": episodes,
+            "components": {k: c._asdict() for k, c in comps.items()},
+            "against": power.table(comps, AXENT, episodes)}  # fmt: skip
+
+
+def _power_section(result: dict) -> doc.Section | None:
+    p = result.get("power")
+    if not p:
+        return None
+    rows = [[name, f"{t['difference']:.1f}", *("> 10000" if s is None else s for s in t["seeds"])]
+            for name, t in p["against"].items()]  # fmt: skip
+    text = ("Seeds per strategy needed to tell AxEnt from each strategy by the difference "
+            f"observed here, with power {p['power']:.0%} at a two-sided level {p['alpha']} "
+            "(normal approximation), from each strategy's between-seed and within-seed "
+            "variance of the reward (`preco_jax/active/power.py`); with few seeds the "
+            "between-seed variance is itself uncertain: read it as an order of magnitude.")  # fmt: skip
+    return doc.section("Power: how many seeds this comparison needs", doc.Paragraph(text),
+                       doc.table(["against", "AxEnt minus it",
+                                  *(f"seeds at {e} episodes" for e in p["episodes"])], rows))
 
 
 def finding(result: dict) -> dict:
@@ -297,6 +334,7 @@ def write_report(out: str, result: dict, sections: Sequence[doc.Section] = ()) -
                     doc.Paragraph(METHODS),
                     doc.Figure("rewards_boxplot.png", "Episode rewards per strategy (seeds "
                                "pooled); diamonds: each seed's mean; grey: the scripted grasp")),
+        *((s,) if (s := _power_section(result)) else ()),
         doc.section("Per model", doc.table(["strategy", "seed", "mean reward", "dropped",
                                             "steps in contact"], per_seed)),
         doc.section("What the models share (identity)",

@@ -19,11 +19,9 @@ import numpy as np
 from preco_jax import budget, io
 from preco_jax.active import run as run_lib
 from preco_jax.active import sizes
+from preco_jax.active.names import DISPLAY, STRATEGIES
 
 Log = Callable[[str], None]
-STRATEGIES = ("indnoise", "cornoise", "axent", "axtask", "grasp")
-DISPLAY = {"indnoise": "IndNoise", "cornoise": "CorNoise", "axent": "AxEnt", "axtask": "AxTask",
-           "grasp": "Grasp"}  # fmt: skip
 
 
 def run_dir(workdir: str, strategy: str, seed: int) -> str:

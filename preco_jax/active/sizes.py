@@ -20,6 +20,7 @@ from typing import Any
 
 from preco_jax.active.actors import ActorConfig
 from preco_jax.active.loop import ActiveConfig
+from preco_jax.active.names import SIZE_NAMES
 from preco_jax.config import ConfigError, get_preset
 
 
@@ -85,6 +86,8 @@ SIZES: dict[str, ActiveSize] = {
                         buffer_capacity=256 * 40, window=150, checkpoint_every=10,
                         eval_episodes=60, eval_steps=150, eval_horizon=100, eval_iterations=20),
 }  # fmt: skip
+if tuple(SIZES) != SIZE_NAMES:  # the binaries offer SIZE_NAMES before this module loads
+    raise ImportError(f"active sizes {tuple(SIZES)} are not names.SIZE_NAMES {SIZE_NAMES}")
 
 
 def get_size(name: str) -> ActiveSize:

@@ -125,6 +125,10 @@ def frames_to_dataset(frames: Mapping[str, np.ndarray], where: str = "log") -> d
         raise Error(f"{where}: missing the episode ids ('episode')")
     if not any(k in frames for k in LABEL_COLUMNS):
         raise Error(f"{where}: missing the label: an 'orientation' or 'angle' column")
+    for k in (*INDEX_COLUMNS, *LABEL_COLUMNS, *OPTIONAL_COLUMNS):
+        if k in frames and frames[k].ndim != 1:
+            raise Error(f"{where}: '{k}' must hold one value per frame ([F]), got shape "
+                        f"{frames[k].shape}")  # fmt: skip
     num_frames = frames["episode"].shape[0]
     for k, v in frames.items():
         if v.shape[:1] != (num_frames,):
@@ -273,13 +277,18 @@ def _actions(commands: np.ndarray, ids, where: str) -> np.ndarray:
 
 
 def _read_csv(path: str) -> tuple[dict[str, np.ndarray], list[str]]:
-    with open(path, newline="") as f:
-        reader = csv.reader(f)
-        header = next(reader, None)
-        if not header:
-            raise Error(f"{path}: empty CSV (no header row)")
-        header = [h.strip() for h in header]
-        rows = list(reader)
+    try:
+        with open(path, newline="", encoding="utf-8") as f:
+            reader = csv.reader(f)
+            header = next(reader, None)
+            if not header:
+                raise Error(f"{path}: empty CSV (no header row)")
+            header = [h.strip() for h in header]
+            rows = list(reader)
+    except UnicodeDecodeError as e:
+        raise Error(f"{path}: not a text CSV log (byte {e.start} is not UTF-8 text)") from None
+    except csv.Error as e:
+        raise Error(f"{path}: not a readable CSV log ({e})") from None
     dup = sorted({h for h in header if header.count(h) > 1})
     if dup:
         raise Error(f"{path}: column '{dup[0]}' appears twice")
@@ -328,13 +337,7 @@ def _check_group_columns(header, where: str) -> None:
 
 
 def _read_npz(path: str) -> tuple[dict[str, np.ndarray], list[str]]:
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            arrays = {k: np.asarray(z[k]) for k in z.files}
-    except ValueError as e:
-        raise Error(f"{path}: not a readable NPZ log: {e}") from None
-    except (OSError, EOFError) as e:
-        raise Error(f"{path}: not a readable NPZ log (truncated or corrupt): {e}") from None
+    arrays = data_lib.read_npz(path, what="log")
     known = {*INDEX_COLUMNS, *LABEL_COLUMNS, *OPTIONAL_COLUMNS, *(g for g, _ in GROUPS)}
     for g, n in GROUPS:
         if g not in arrays:

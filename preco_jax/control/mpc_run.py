@@ -66,6 +66,13 @@ class MpcRunConfig:
             raise ValueError(f"shape_class must be -1 (all), 0, 1 or 2, got {self.shape_class}")
 
 
+def _fmt(v) -> str:
+    """A logged number (or list of them) to 4 significant digits; None (non-finite) as nan."""
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_fmt(x) for x in v) + "]"
+    return "nan" if v is None else f"{v:.4g}"
+
+
 def _objective(name: str, model):
     if name == "max_entropy":
         return objectives.make_max_entropy(model.decode)
@@ -134,12 +141,12 @@ def run(workdir: str, out: str, config: MpcRunConfig, log: Callable[[str], None]
         summary.update(scripted_reference(env, rewards, finite, config.seed))
     summary = io.to_jsonable(summary)  # NaN (an unstable episode) -> null
     io.write_json(os.path.join(out, "reward.json"), summary)
-    log(f"fingertip reward per episode {summary['reward_per_episode']} (mean per step "
-          f"{summary['mean_reward_per_step']}); contact in {summary['contact_fraction']:.1%} of "
-          f"steps; {wall:.1f} s incl. compile -> {out}")  # fmt: skip
+    log(f"fingertip reward per episode {_fmt(summary['reward_per_episode'])} (mean per step "
+        f"{_fmt(summary['mean_reward_per_step'])}); contact in {summary['contact_fraction']:.1%} "
+        f"of steps; {wall:.1f} s incl. compile -> {out}")  # fmt: skip
     if config.compare_scripted:
-        log(f"scripted grasp on the same targets: {summary['scripted_reward_per_episode']}; "
-              f"mean MPC / scripted (x_1..x_T-1) {summary['mean_mpc_over_scripted']}")  # fmt: skip
+        log(f"scripted grasp on the same targets: {_fmt(summary['scripted_reward_per_episode'])}; "
+            f"mean MPC / scripted (x_1..x_T-1) {_fmt(summary['mean_mpc_over_scripted'])}")  # fmt: skip
 
     png = os.path.join(out, "planned_vs_realised.png")
     plot_planned_vs_realised(traj, list(env.sensor_names), list(config.plot_sensors), png, env.dt)

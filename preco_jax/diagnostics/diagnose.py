@@ -1,7 +1,7 @@
 """The whole diagnostic suite on any dataset in the project's format and any trained PreCo:
 ``experiments.diagnose``'s library.
 
-Stages, each resumable and recorded in ``WORKDIR/stages/<name>.json`` (``passive.stages.
+Stages, each resumable and recorded in ``WORKDIR/stages/<name>.json`` (``experiment.stages.
 Stages``):
 
   linear_<window>     logistic readers of the PreCo state and of the sensors at the
@@ -24,8 +24,8 @@ import dataclasses
 import os
 from collections.abc import Callable
 
-from preco_jax import budget, data, io
-from preco_jax.diagnostics import diagnose_report, suite
+from preco_jax import budget, data, identity, io
+from preco_jax.diagnostics import diagnose_report, linear, suite
 from preco_jax.diagnostics import probes as probes_lib
 from preco_jax.diagnostics.diagnose_report import PROBES, REPORT_WINDOWS  # noqa: F401 (the binary's)
 from preco_jax.diagnostics.windows import WINDOWS
@@ -78,37 +78,27 @@ def load_preco(preco_dir: str, seed: int, ds: data.Dataset):
 
 
 def _identity(data_path: str, ds, preco_dir: str, what: str, step: int, seed: int,
-              size_name: str, test_fraction: float, settings) -> dict:  # fmt: skip
+              label: str, test_fraction: float, settings) -> dict:  # fmt: skip
     return {"data": os.path.abspath(data_path), "data_fingerprint": data.fingerprint(ds),
             "preco": os.path.abspath(preco_dir), "preco_model": what, "preco_step": int(step),
-            "seed": int(seed), "size": size_name, "test_fraction": float(test_fraction),
+            "seed": int(seed), "size": label, "test_fraction": float(test_fraction),
             "probe_settings": io.to_jsonable({**dataclasses.asdict(settings),
                                               "config": dataclasses.asdict(settings.config)})}  # fmt: skip
 
 
-def run(data_path: str, preco_dir: str, workdir: str, seed: int = 0, size_name: str = "small",
-        test_fraction: float | None = None, log: Log = print,
+def run(data_path: str, preco_dir: str, workdir: str, settings: suite.ProbeSettings,
+        seed: int = 0, test_fraction: float = 0.2, label: str = "", log: Log = print,
         deadline: budget.Deadline = budget.NO_DEADLINE) -> dict:  # fmt: skip
     """Diagnoses ``preco_dir``'s PreCo on ``data_path`` into ``workdir`` (module docstring);
-    the probes train under the passive size ``size_name``'s settings, the test split is
-    ``test_fraction`` (default the size's). Returns the metrics written."""
-    from preco_jax.passive.sizes import get_size
-    from preco_jax.passive.stages import Stages, linear_probe
+    the probes train under ``settings`` (``label`` names them, e.g. a passive size), the
+    test split is ``test_fraction``. Returns the metrics written."""
+    from preco_jax.experiment.stages import Stages
 
-    size = get_size(size_name)
-    test_fraction = size.test_fraction if test_fraction is None else test_fraction
-    settings = size.probe_settings()
     ds = load_dataset(data_path)
     preco, params, step, what = load_preco(preco_dir, seed, ds)
     os.makedirs(workdir, exist_ok=True)
-    ident = _identity(data_path, ds, preco_dir, what, step, seed, size_name, test_fraction, settings)
-    ident_path = os.path.join(workdir, "diagnose.json")
-    if os.path.exists(ident_path) and io.read_json(ident_path) != ident:
-        old = io.read_json(ident_path)
-        changed = sorted(k for k in ident if old.get(k) != ident[k])
-        raise InputError(f"{workdir} diagnoses another run ({', '.join(changed)} differ); "
-                         "use a new --workdir")  # fmt: skip
-    io.write_json(ident_path, ident)
+    ident = _identity(data_path, ds, preco_dir, what, step, seed, label, test_fraction, settings)
+    identity.claim(os.path.join(workdir, "diagnose.json"), ident, error=InputError)
     try:
         train_ds, test_ds = data.split(ds, test_fraction, seed)
         fit_ds, val_ds = suite.fit_val_split(train_ds, settings, seed)
@@ -119,9 +109,9 @@ def run(data_path: str, preco_dir: str, workdir: str, seed: int = 0, size_name: 
     stages = Stages(workdir, log)
     records = {}
     for w in REPORT_WINDOWS:
-        records[f"linear_{w}"] = stages.run(f"linear_{w}", lambda w=w: linear_probe(
-            preco, params, train_ds, test_ds, settings.config.state, w, size.linear_steps,
-            None if w == "all" else 20_000))  # fmt: skip
+        records[f"linear_{w}"] = stages.run(f"linear_{w}", lambda w=w: linear.passive_linear_probe(
+            preco, params, train_ds, test_ds, w, settings.linear_steps, state=settings.config.state,
+            sensitivity_rows=None if w == "all" else 20_000))  # fmt: skip
     inputs = {seed: suite.probe_inputs(preco, params, fit_ds, settings)}
     for kind in probes_lib.KINDS:
         records[f"probe_{kind}"] = stages.run(f"probe_{kind}", lambda kind=kind: suite.train_probes(

@@ -429,7 +429,8 @@ def passive_linear_probe(
         (``diagnostics.sensitivity``: a code planted into the same features and steps);
         None skips it.
     Returns:
-      JSON-able: ``window``; ``num_classes``; ``chance``; ``train_steps``, ``test_steps``;
+      JSON-able, ``{"skipped": why}`` when a split has no step in the window (episodes
+      too short to reach rest after a grasp, as at the smoke size); else ``window``; ``num_classes``; ``chance``; ``train_steps``, ``test_steps``;
       ``features[name]`` for ``preco_state``, ``sensors`` (all of them) and
       ``sensor_group`` (the sensor group, ``sensor_groups``, whose reader cross-validates
       best on the training split: a faint code in a few sensors is lost among 132) and
@@ -452,6 +453,9 @@ def passive_linear_probe(
     for ds in (train_ds, test_ds):
         if "phase" not in ds.labels:
             raise DatasetError("dataset has no 'phase' label: collect it with --policy=grasp")
+    have = [int(_window_mask(ds, window).sum()) for ds in (train_ds, test_ds)]
+    if min(have) == 0:
+        return {"skipped": f"{have[0]} training and {have[1]} test steps in the {window} window"}
     num_classes = NUM_SHAPE_CLASSES
     filt = jax.jit(jax.vmap(preco.filter, in_axes=(None, 0, 0)))
 

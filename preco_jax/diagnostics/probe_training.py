@@ -39,6 +39,17 @@ from preco_jax.training import seeds as seeds_lib
 from preco_jax.training.checkpoint import CheckpointError, make_checkpointer
 
 
+def init_key(seed: int, kind_index: int) -> jax.Array:
+    """The init key of probe kind ``kind_index`` of model seed ``seed``: every experiment
+    derives it so, so a probe trained beside others is the probe trained alone."""
+    return jax.random.PRNGKey(1000 * seed + kind_index)
+
+
+def train_seed(seed: int, kind_index: int) -> int:
+    """The training seed (batch order) of probe kind ``kind_index`` of model seed ``seed``."""
+    return seed + 17 * kind_index
+
+
 def _sample_batch(key: jax.Array, num_valid: jax.Array, batch_size: int) -> jax.Array:
     """``[batch_size]`` episode indices, uniform with replacement over ``range(num_valid)``.
 

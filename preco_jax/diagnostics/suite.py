@@ -47,13 +47,14 @@ class ProbeSettings:
     val_fraction: float  # of each seed's training episodes held out for validation
     standardise: str = "window"  # STANDARDISE
     num_boot: int = 500  # bootstrap resamples of the test episodes
+    linear_steps: int = 500  # L-BFGS-free gradient steps of each linear reader (``linear.py``)
 
     def __post_init__(self):
         if self.standardise not in STANDARDISE:
             raise ValueError(f"standardise {self.standardise!r} is not one of {', '.join(STANDARDISE)}")
         if not 0 < self.val_fraction < 1:
             raise ValueError(f"val_fraction must lie in (0, 1), got {self.val_fraction}")
-        for name in ("steps", "chunk", "eval_every", "num_boot"):
+        for name in ("steps", "chunk", "eval_every", "num_boot", "linear_steps"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
 
@@ -97,8 +98,6 @@ def probe_inputs(preco, preco_params, fit_ds: data.Dataset, settings: ProbeSetti
 
 def make_probe(kind: str, inputs: ProbeInputs, settings: ProbeSettings, seed: int):
     """Probe ``kind`` and its initial params (init key fixed by seed and kind)."""
-    import jax
-
     probe = probes_lib.make_probe(kind, settings.config, inputs.preco)
     kw = {"size_mean": inputs.size_mean, "size_std": inputs.size_std}
     if kind == "diagnostic":
@@ -107,7 +106,7 @@ def make_probe(kind: str, inputs: ProbeInputs, settings: ProbeSettings, seed: in
     else:
         kw.update(obs_mean=inputs.obs_mean, obs_std=inputs.obs_std)
     k = probes_lib.KINDS.index(kind)
-    return probe, probe.init(jax.random.PRNGKey(1000 * seed + k), **kw)
+    return probe, probe.init(probe_training.init_key(seed, k), **kw)
 
 
 def _stacked(kind: str, inputs: dict, settings: ProbeSettings, seeds):
@@ -128,7 +127,7 @@ def train_probes(kind: str, inputs: dict, fit_val: list, directory: str, setting
     sel = probe_training.train_probe_selected(
         probe, stacked, [f for f, _ in fit_val],
         probe_training.Validation([v for _, v in fit_val], settings.eval_every),
-        settings.steps, [s + 17 * k for s in seeds], checkpoint_dir=directory,
+        settings.steps, [probe_training.train_seed(s, k) for s in seeds], checkpoint_dir=directory,
         chunk_steps=settings.chunk, log=log, deadline=deadline,
     )  # fmt: skip
     return {"steps": settings.steps, "eval_every": settings.eval_every,

@@ -16,15 +16,14 @@ import json
 import os
 import time
 
-from preco_jax import budget, io
-from preco_jax.diagnostics import oracle, suite
+from preco_jax import budget, identity, io
+from preco_jax.diagnostics import linear, oracle, suite
 from preco_jax.diagnostics import probes as probes_lib
+from preco_jax.experiment.stages import Log, Stages
 from preco_jax.passive.sizes import PassiveSize, get_size, with_deviations
 from preco_jax.passive.stages import (
     LINEAR_STAGES,
     SENSITIVITY_STAGES,
-    Log,
-    Stages,
     calibrate_preco,
     check_preco_layout,
     collect_data,
@@ -32,7 +31,6 @@ from preco_jax.passive.stages import (
     evaluate_preco,
     evaluate_probes,
     learned_sensitivity,
-    linear_probe,
     load_probes,
     oracle_check,
     preco_record,
@@ -116,8 +114,8 @@ def run_stages(size: PassiveSize, label: str, workdir: str, seeds: list[int], lo
             oracle_check, (preco, params[s]), (oracle_preco, oracle_params[s]), test_ds, root, size, s))  # fmt: skip
         for name, w in LINEAR_STAGES.items():
             records[s][name] = per[s].run(name, functools.partial(
-                linear_probe, preco, params[s], train_ds, probe_tests[-1], size.probe_state, w,
-                size.linear_steps))  # fmt: skip
+                linear.passive_linear_probe, preco, params[s], train_ds, probe_tests[-1], w,
+                size.linear_steps, state=size.probe_state))  # fmt: skip
         fit_val.append(suite.fit_val_split(train_ds, size.probe_settings(), s))
         inputs[s] = probe_inputs(preco, params[s], fit_val[-1][0], size)
     for kind in probes_lib.KINDS:
@@ -167,20 +165,11 @@ def run(size_name: str, workdir: str, seeds: list[int], log: Log = print,
     size = with_deviations(get_size(size_name), deviations)
     label = size_name + "".join(f", {k}={v}" for k, v in sorted(deviations.items()))
     os.makedirs(workdir, exist_ok=True)
-    spec_path = os.path.join(workdir, "experiment.json")
     spec = json.loads(json.dumps({"size": size_name, "seeds": list(seeds),
                                   "deviations": deviations, **dataclasses.asdict(size)}))  # fmt: skip
-    if os.path.exists(spec_path):
-        # a workdir written before deviations existed has none
-        old = {**{k: spec[k] for k in LATER_FIELDS}, "deviations": {}, **io.read_json(spec_path)}
-        if old.get("seeds") != spec["seeds"] and {**old, "seeds": None} == {**spec, "seeds": None}:
-            raise ValueError(f"{workdir} holds a run of seeds {old.get('seeds')}, not "
-                             f"{spec['seeds']}; use a new --workdir")  # fmt: skip
-        if old != spec:
-            raise ValueError(
-                f"{workdir} holds a run of another size or configuration; use a new --workdir"
-            )
-    io.write_json(spec_path, spec)
+    # a workdir written before deviations existed has none
+    identity.claim(os.path.join(workdir, "experiment.json"), spec,
+                   defaults={**{k: spec[k] for k in LATER_FIELDS}, "deviations": {}})  # fmt: skip
     t0 = time.time()
     records, joint = run_stages(size, label, workdir, seeds, log, deadline, scan_unroll, seed_batching)
     render_error = None
@@ -208,7 +197,12 @@ def render_first_test_episode(size: PassiveSize, workdir: str, seed: int, log: L
 
     _, test_ds = split(size, seed, os.path.join(workdir, f"seed_{seed}"))
     i = int(test_ds.labels["episode_index"][0])
-    path = os.path.join(workdir, "episode0.gif")
+    path, info = os.path.join(workdir, "episode0.gif"), os.path.join(workdir, "episode0.json")
+    if os.path.exists(path) and os.path.exists(info):
+        done = io.read_json(info)
+        if (done.get("seed"), done.get("episode_index")) == (seed, i):
+            log(f"[render] {path} shows seed {seed}'s test episode {i} already, skipping")
+            return path
     t0 = time.time()
     try:
         sheet = render_episode(envs.make("mpl_hand"), "grasp", seed, i, size.episode_length, path,
@@ -216,7 +210,6 @@ def render_first_test_episode(size: PassiveSize, workdir: str, seed: int, log: L
     except RuntimeError as e:  # no OpenGL: the results are complete without the animation
         raise ValueError(f"rendering needs OpenGL: {e}") from None
     shape = SHAPE_NAMES[int(test_ds.labels["shape_class"][0])]
-    io.write_json(os.path.join(workdir, "episode0.json"),
-                  {"seed": seed, "episode_index": i, "shape": shape, "wall_s": time.time() - t0})  # fmt: skip
+    io.write_json(info, {"seed": seed, "episode_index": i, "shape": shape, "wall_s": time.time() - t0})  # fmt: skip
     log(f"rendered test episode {i} (a {shape}) to {path} and {sheet}")
     return path

@@ -79,7 +79,7 @@ class PassiveSize:
 
         return ProbeSettings(self.probe_config(scan_unroll), self.probe_steps, self.probe_chunk,
                              min(self.probe_eval_every, self.probe_steps), self.probe_val_fraction,
-                             self.probe_standardise, self.num_boot)  # fmt: skip
+                             self.probe_standardise, self.num_boot, self.linear_steps)  # fmt: skip
 
 
 _SMALL_WIDTHS = dict(

@@ -30,89 +30,21 @@ belongs to one size and one seed list (``experiment.json``).
 from __future__ import annotations
 
 import os
-import threading
 import time
-from collections.abc import Callable
 
 import numpy as np
 
 from preco_jax import budget, data, io
-from preco_jax.diagnostics import linear, oracle
+from preco_jax.diagnostics import oracle
 from preco_jax.diagnostics.suite import SENSITIVITY_KINDS
 from preco_jax.diagnostics.windows import WINDOWS
+from preco_jax.experiment.stages import Log, Stages
 from preco_jax.passive.sizes import PassiveSize
 
-Log = Callable[[str], None]
 # The per-seed linear probes' stages and their windows; the learned probes' positive controls.
 LINEAR_STAGES = {"linear_probe": "rest", "linear_probe_release": "release",
                  "linear_probe_closed": "closed"}  # fmt: skip
 SENSITIVITY_STAGES = {f"sensitivity_{k}_{w}": (k, w) for k in SENSITIVITY_KINDS for w in WINDOWS}
-
-
-class _WallClock:
-    """Keeps ``path`` (``{"wall_s": ...}``) current every ``every_s`` seconds while a stage
-    runs, so a run killed mid-chunk (no ``except`` runs under SIGKILL or a machine's loss)
-    still counts its time, to within ``every_s``, when the stage is resumed."""
-
-    def __init__(self, path: str, spent: float, every_s: float):
-        self.path, self.spent, self.t0 = path, spent, time.time()
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._beat, args=(every_s,), daemon=True)
-        self._thread.start()
-
-    def elapsed(self) -> float:
-        return self.spent + time.time() - self.t0
-
-    def _beat(self, every_s: float) -> None:
-        while not self._stop.wait(every_s):
-            io.write_json(self.path, {"wall_s": self.elapsed()})
-
-    def stop(self) -> float:
-        """Stops the updates (none is in flight afterwards); returns the stage's wall time."""
-        self._stop.set()
-        self._thread.join()
-        return self.elapsed()
-
-
-class Stages:
-    """Which stages of one seed are finished: ``stages/<name>.json`` holds each record."""
-
-    def __init__(self, root: str, log: Log, clock_every_s: float = 30.0):
-        self.dir = os.path.join(root, "stages")
-        os.makedirs(self.dir, exist_ok=True)
-        self.log = log
-        self.clock_every_s = clock_every_s
-
-    def _path(self, name: str) -> str:
-        return os.path.join(self.dir, f"{name}.json")
-
-    def done(self, name: str) -> bool:
-        return os.path.exists(self._path(name))
-
-    def record(self, name: str) -> dict:
-        return io.read_json(self._path(name))
-
-    def run(self, name: str, fn: Callable[[], dict | None]) -> dict:
-        """``fn()``'s record, or the saved one when the stage finished earlier. The wall
-        time adds up over the calls a budgeted, failed or killed run needed."""
-        if self.done(name):
-            rec = self.record(name)
-            self.log(f"[{name}] done earlier ({rec['wall_s']:.1f} s), skipping")
-            return rec
-        partial = os.path.join(self.dir, f"{name}.partial.json")
-        spent = io.read_json(partial)["wall_s"] if os.path.exists(partial) else 0.0
-        clock = _WallClock(partial, spent, self.clock_every_s)
-        try:
-            info = fn() or {}
-        except BaseException:
-            io.write_json(partial, {"wall_s": clock.stop()})
-            raise
-        rec = {"wall_s": clock.stop(), "resumed": spent > 0, **info}
-        io.write_json(self._path(name), rec)
-        if os.path.exists(partial):
-            os.unlink(partial)
-        self.log(f"[{name}] finished in {rec['wall_s']:.1f} s")
-        return rec
 
 
 # ---------------------------------------------------------------------------- collect
@@ -313,21 +245,6 @@ def calibrate_preco(preco, params, train_ds, test_ds, root: str, size: PassiveSi
                               size.calibration_horizon, size.calibration_stride)  # fmt: skip
 
 
-def linear_probe(preco, params, train_ds, test_ds, state: str = "corrected",
-                 window: str = "rest", steps: int = 500, sensitivity_rows: int | None = 20_000) -> dict:  # fmt: skip
-    """``linear.passive_linear_probe`` at the ``window``'s steps (a window, or ``all``), or
-    why it was not fitted (episodes too short to reach rest after a grasp, as at the smoke
-    size)."""
-    from preco_jax.diagnostics.probe_training import selection_masks
-
-    have = [int(selection_masks(d.labels["phase"], d.observations.shape[:2])[window].sum())
-            for d in (train_ds, test_ds)]  # fmt: skip
-    if min(have) == 0:
-        return {"skipped": f"{have[0]} training and {have[1]} test steps in the {window} window"}
-    return linear.passive_linear_probe(preco, params, train_ds, test_ds, state=state, window=window,
-                                       steps=steps, sensitivity_rows=sensitivity_rows)  # fmt: skip
-
-
 def learned_sensitivity(kind: str, inputs, fit_val, test_ds, window: str, size: PassiveSize,
                         seed: int, root: str, log: Log,
                         deadline: budget.Deadline = budget.NO_DEADLINE) -> dict:  # fmt: skip
@@ -388,14 +305,3 @@ def draw_figures(root: str, label: str, seed: int) -> dict:
     fig4.plot_fig4(summary, os.path.join(root, "fig4.png"), title)
     fig4.plot_accuracy(summary, os.path.join(root, "accuracy.png"), title)
     return {}
-
-
-def parse_seeds(text: str) -> list[int]:
-    """``"0,1,2"`` -> ``[0, 1, 2]``: distinct non-negative integers."""
-    try:
-        seeds = [int(s) for s in text.split(",") if s.strip()]
-    except ValueError:
-        raise ValueError(f"--seeds must be comma-separated integers, got {text!r}") from None
-    if not seeds or len(set(seeds)) != len(seeds) or min(seeds) < 0:
-        raise ValueError(f"--seeds must be distinct non-negative integers, got {text!r}")
-    return seeds

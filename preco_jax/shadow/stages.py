@@ -7,9 +7,9 @@
   seed_<s>/      figures      Fig. 10: median error, P(fail), polar plots at step 40 -> fig10.png
 
 then ``report.write_outputs`` writes ``metrics.json`` and ``report.md``. Records, resuming,
-``deadline`` and ``experiment.json`` work as in ``passive/stages.py`` (its ``Stages``). The
-data are one collection, as the paper's robot logs were; the seeds vary the models' inits
-and batch orders.
+``deadline`` and ``experiment.json`` work as in every experiment (``experiment/stages.py``,
+``identity.py``). The data are one collection, as the paper's robot logs were; the seeds
+vary the models' inits and batch orders.
 
 What the model sees (the paper models angles, efforts and pressures and feeds the commanded
 positions as inputs): the PreCo observations x_t are the 49 non-action values of a frame
@@ -28,9 +28,9 @@ import time
 
 import numpy as np
 
-from preco_jax import budget, data, io
+from preco_jax import budget, data, identity, io
 from preco_jax.diagnostics import orientation
-from preco_jax.passive.stages import Log, Stages
+from preco_jax.experiment.stages import Log, Stages
 from preco_jax.shadow.sizes import POLAR_STEP, ShadowSize, get_size
 
 ACTION_PREFIX = "actions_"
@@ -92,13 +92,12 @@ def _probe_data(kind: str, ds: data.Dataset) -> data.Dataset:
 
 def make_probes(kind: str, preco, params: dict, train_ds, size: ShadowSize, seeds):
     """Probe ``kind`` and its initial params stacked over ``seeds``."""
-    import jax
-
+    from preco_jax.diagnostics import probe_training
     from preco_jax.training import seeds as seeds_lib
 
     probe = orientation.make_orientation_probe(kind, size.probe_config(), preco)
     k = orientation.KINDS.index(kind)
-    made = [probe.init(jax.random.PRNGKey(1000 * s + k),
+    made = [probe.init(probe_training.init_key(s, k),
                        **probe_init_kwargs(kind, preco, params[s], train_ds)) for s in seeds]  # fmt: skip
     return probe, seeds_lib.stack(made)
 
@@ -110,7 +109,7 @@ def train_probes(kind: str, preco, params: dict, train_ds, workdir: str, size: S
     probe, init = make_probes(kind, preco, params, train_ds, size, seeds)
     k = orientation.KINDS.index(kind)
     _, losses = probe_training.train_probe(
-        probe, init, _probe_data(kind, train_ds), size.probe_steps, [s + 17 * k for s in seeds],
+        probe, init, _probe_data(kind, train_ds), size.probe_steps, [probe_training.train_seed(s, k) for s in seeds],
         checkpoint_dir=os.path.join(workdir, "probes", kind), chunk_steps=size.probe_chunk,
         log=log, deadline=deadline, targets=orientation.angle_targets,
     )  # fmt: skip
@@ -203,17 +202,9 @@ def run(size_name: str, workdir: str, seeds: list[int], log: Log = print,
 
     size = get_size(size_name)
     os.makedirs(workdir, exist_ok=True)
-    spec_path = os.path.join(workdir, "experiment.json")
     spec = {"experiment": "shadow", "size": size_name, "seeds": list(seeds),
             **json.loads(json.dumps(dataclasses.asdict(size)))}  # fmt: skip
-    if os.path.exists(spec_path):
-        old = io.read_json(spec_path)
-        if old != spec:
-            same = {**old, "seeds": None} == {**spec, "seeds": None}
-            what = "other seeds" if same else "another configuration"
-            raise ValueError(f"{workdir} holds a run of {what} (size {old.get('size')}, seeds "
-                             f"{old.get('seeds')}); use a new --workdir")  # fmt: skip
-    io.write_json(spec_path, spec)
+    identity.claim(os.path.join(workdir, "experiment.json"), spec)
     t0 = time.time()
     records, joint = run_stages(size_name, workdir, seeds, log, deadline)
     metrics = report.write_outputs(workdir, size_name, seeds, records, joint)

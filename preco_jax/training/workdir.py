@@ -17,7 +17,7 @@ from collections.abc import Callable
 from typing import Any
 
 from preco_jax import data as data_lib
-from preco_jax import io
+from preco_jax import identity, io
 from preco_jax.config import EXECUTION_FIELDS, PreCoConfig
 
 
@@ -47,32 +47,7 @@ def run_info(config: PreCoConfig, seeds, train_sets, test_sets, lanes=None) -> d
 
 def check_run_file(workdir: str, run_info: dict[str, Any]) -> None:
     """Writes ``run.json`` for a new run; else raises TrainingError unless it matches."""
-    path = os.path.join(workdir, "run.json")
-    if not os.path.exists(path):
-        io.write_json(path, run_info)
-        return
-    try:
-        old = io.read_json(path)
-    except (OSError, ValueError) as e:
-        raise TrainingError(f"{path}: unreadable run description ({e})") from None
-    old, new = _flatten(old), _flatten(io.to_jsonable(run_info))
-    diff = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
-    if diff:
-        k = diff[0]
-        raise TrainingError(
-            f"{workdir} holds a different run ({k}: {old.get(k)!r} there, {new.get(k)!r} "
-            "now); use a new --workdir or the original settings"
-        )
-
-
-def _flatten(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
-    out = {}
-    for k, v in d.items():
-        if isinstance(v, dict):
-            out.update(_flatten(v, f"{prefix}{k}."))
-        else:
-            out[f"{prefix}{k}"] = v
-    return out
+    identity.claim(os.path.join(workdir, "run.json"), run_info, error=TrainingError)
 
 
 def read_run_config(workdir: str) -> PreCoConfig:

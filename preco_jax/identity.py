@@ -1,0 +1,66 @@
+"""What a workdir holds: one JSON file that names the run, so a rerun resumes the same run.
+
+Every resumable run (a PreCo training run's ``run.json``, an experiment's
+``experiment.json``, a diagnosis's ``diagnose.json``) writes its identity on first use;
+a later run in the same workdir must name the same one, or it is refused with one line
+that says which field differs. Fields added to an identity after workdirs were written
+take their ``defaults`` when an old file lacks them.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping
+from typing import Any
+
+from preco_jax import io
+
+# Fields that name a run before its details: the one a refusal cites when several differ.
+PRIMARY = ("experiment", "size", "seeds", "strategy", "seed")
+
+
+class IdentityError(ValueError):
+    """The workdir holds another run (or an unreadable identity); the message says which."""
+
+
+def flatten(d: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+    """Nested dicts as one dict of dotted keys: ``{"a": {"b": 1}}`` -> ``{"a.b": 1}``."""
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, Mapping):
+            out.update(flatten(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def difference(old: Mapping[str, Any], new: Mapping[str, Any]) -> list[str]:
+    """The dotted keys whose values differ between two identities, sorted."""
+    a, b = flatten(io.to_jsonable(old)), flatten(io.to_jsonable(new))
+    return sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
+
+
+def claim(path: str, identity: Mapping[str, Any], defaults: Mapping[str, Any] | None = None,
+          error: type[ValueError] = IdentityError) -> None:  # fmt: skip
+    """Writes ``identity`` to ``path`` for a new run; else raises ``error`` (one line) unless
+    the file there names the same run. ``defaults``: values of fields an older file may lack."""
+    workdir = os.path.dirname(path) or "."
+    if not os.path.exists(path):
+        io.write_json(path, identity)
+        return
+    try:
+        old = io.read_json(path)
+    except (OSError, ValueError) as e:
+        raise error(f"{path}: unreadable run description ({e})") from None
+    if not isinstance(old, dict):
+        raise error(f"{path}: unreadable run description (not a JSON object)")
+    diff = difference({**(defaults or {}), **old}, identity)
+    if not diff:
+        if difference(old, identity):  # an older file, complete now
+            io.write_json(path, identity)
+        return
+    a, b = flatten(io.to_jsonable(old)), flatten(io.to_jsonable(identity))
+    k = min(diff, key=lambda d: (PRIMARY.index(d) if d in PRIMARY else len(PRIMARY), d))
+    more = f" and {len(diff) - 1} more field(s)" if len(diff) > 1 else ""
+    raise error(f"{workdir} holds a different run ({k}: {a.get(k)!r} there, {b.get(k)!r} now"
+                f"{more}); use a new --workdir or the original settings")  # fmt: skip
