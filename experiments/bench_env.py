@@ -1,8 +1,8 @@
 """Benchmark (not a test): MJX and C MuJoCo throughput of the MPL hand, same model, same actions.
 
-  python -m experiments.bench_env --batches=1,64,1024,4096,8192 --steps=50 --out=runs/bench_env.json
+  python -m experiments.bench_env --batches=1,64,1024,4096,8192 --episode_length=50 --out=runs/bench_env.json
 
-MJX runs ``--steps`` control steps (x substeps physics steps) of the grasp policy's actions
+MJX runs ``--episode_length`` control steps (x substeps physics steps) of the grasp policy's actions
 under one jit-compiled ``lax.scan`` over a ``vmap`` batch; timing excludes compilation and
 takes the best of ``--repeats``. C MuJoCo runs the same episodes through ``mujoco.rollout``
 on all cores. ``--shape_sets`` also times a single-shape model (one target geom), which
@@ -20,7 +20,7 @@ from experiments import bench_common, cli
 from preco_jax import benchmarking
 
 _BATCHES = flags.DEFINE_list("batches", ["1", "64", "1024", "4096", "8192"], "MJX batch sizes.")
-_STEPS = flags.DEFINE_integer("steps", 50, "Control steps per rollout.", lower_bound=1)
+_STEPS = flags.DEFINE_integer("episode_length", 50, "Control steps per rollout.", lower_bound=1)
 _REPEATS = flags.DEFINE_integer("repeats", 3, "Timed repeats (best is reported).", lower_bound=1)
 _C_EPISODES = flags.DEFINE_integer(
     "c_episodes", 512, "Episodes for the C MuJoCo rollout.", lower_bound=1

@@ -2,7 +2,7 @@
 
   python -m experiments.bench_scaling --out=runs/bench_scaling.json
   XLA_FLAGS=--xla_force_host_platform_device_count=2 JAX_PLATFORMS=cpu \\
-      python -m experiments.bench_scaling --per_device_batch=2 --steps=2 --T=20 \\
+      python -m experiments.bench_scaling --per_device_batch=2 --episode_length=2 --T=20 \\
       --preset=tiny --train_steps=2 --repeats=1 --out=runs/bench_scaling.json  # CPU check
 
 For each N in ``--devices`` (default: 1, 2, 4, ... and the local device count), over a 1-D
@@ -10,7 +10,7 @@ mesh of the first N local devices (``sharding.data_mesh``), with the work per de
 (weak scaling):
 
   env    MJX rollout of the hand (``rollout.mjx_rollout``, episodes split over the mesh):
-         ``--per_device_batch`` episodes per device, ``--steps`` control steps of the grasp
+         ``--per_device_batch`` episodes per device, ``--episode_length`` control steps of the grasp
          policy's actions; physics steps/s = episodes x control steps x substeps / time, as
          in ``bench_env`` (``--shapes``: its ``all`` union model or the ``box``-only one).
          One compile, then the best of ``--repeats`` runs.
@@ -37,7 +37,7 @@ _BENCHES = flags.DEFINE_list("benchmarks", ["env", "train"], "Which to run: env,
 _PER_DEVICE = flags.DEFINE_integer(
     "per_device_batch", 1024, "MJX episodes per device.", lower_bound=1
 )
-_STEPS = flags.DEFINE_integer("steps", 50, "Control steps per MJX rollout.", lower_bound=1)
+_STEPS = flags.DEFINE_integer("episode_length", 50, "Control steps per MJX rollout.", lower_bound=1)
 _SHAPES = flags.DEFINE_enum("shapes", "all", ["all", "box"], "MJX model: 3-geom union or box only.")
 _PRESET = flags.DEFINE_string("preset", "passive", "PreCo preset (preco_jax.config).")
 _PER_DEVICE_TRAIN = flags.DEFINE_integer(

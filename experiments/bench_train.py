@@ -2,7 +2,7 @@
 host call, and S seeds x N steps per call with the data on the device.
 
     python -m experiments.bench_train --out=runs/bench_train.json
-    python -m experiments.bench_train --preset=tiny --T=40 --steps=5 --steps_per_call=5 --episodes=32
+    python -m experiments.bench_train --preset=tiny --T=40 --timed_steps=5 --steps_per_call=5 --num_episodes=32
         # every variant on CPU in a few minutes; JSON on stdout
 
 One train step = overshooting loss (paper Section 4, K = ``num_overshoot_steps``) -> grads ->
@@ -30,7 +30,7 @@ scans' ``unroll``; default the preset's) and, for the chunked variants, each S o
                horizon step ``jax.checkpoint``ed if the preset's ``remat``.
   chunked      ``program.make_chunk(seed_batching="vmap")``: the vectorised step ``vmap``ped
                over S seeds and ``lax.scan``ned over ``--steps_per_call`` steps in one jitted
-               call; ``--episodes`` random episodes of length T resident on the device, one
+               call; ``--num_episodes`` random episodes of length T resident on the device, one
                dataset shared by all seeds, each seed drawing its batches there from its own
                key (epochs of a seeded shuffle). On a mesh of one device (``jax.devices()[:1]``;
                multi-device scaling is ``bench_scaling``'s).
@@ -40,7 +40,7 @@ scans' ``unroll``; default the preset's) and, for the chunked variants, each S o
 Before timing, naive and vectorised losses and gradients are compared at matmul precision
 ``highest`` on the same parameters and batch (``--check``; at the first batch and unroll).
 Timing: trace + ``.lower().compile()`` time is reported separately (compile s). naive and
-vectorised: ``--warmup`` untimed steps, then ``--repeats`` timed runs of ``--steps`` steps
+vectorised: ``--warmup`` untimed steps, then ``--repeats`` timed runs of ``--timed_steps`` steps
 (each synchronised once at its end), the best run kept. chunked: ``--warmup`` untimed calls,
 then ``--repeats`` calls timed together (one synchronisation at the end). A fresh state per
 row; the returned state is fed back each call (it is donated on GPU).
@@ -93,11 +93,11 @@ _OVERSHOOT_STARTS = flags.DEFINE_integer(
 _UNROLL = flags.DEFINE_list("scan_unroll", None, "PreCo scans' unrolls; default: the preset's.")
 _NUM_SEEDS = flags.DEFINE_list("num_seeds", ["1", "3"], "Seeds S per chunked program.")
 _VARIANTS = flags.DEFINE_list("variants", ["vectorised", "naive", "chunked"], ", ".join(VARIANTS))
-_STEPS = flags.DEFINE_integer("steps", 20, "naive/vectorised: steps per timed run.", lower_bound=1)
+_STEPS = flags.DEFINE_integer("timed_steps", 20, "naive/vectorised: steps per timed run.", lower_bound=1)
 _STEPS_PER_CALL = flags.DEFINE_integer(
     "steps_per_call", 50, "chunked: steps per call.", lower_bound=1
 )
-_EPISODES = flags.DEFINE_integer("episodes", 256, "chunked: episodes on the device.", lower_bound=1)
+_EPISODES = flags.DEFINE_integer("num_episodes", 256, "chunked: episodes on the device.", lower_bound=1)
 _REPEATS = flags.DEFINE_integer(
     "repeats", 3, "naive/vectorised: timed runs (best kept); chunked: timed calls.", lower_bound=1
 )
@@ -311,7 +311,7 @@ def main(argv):
     chunked = [v for v in variants if v in _SEED_BATCHING]
     host = [v for v in variants if v not in _SEED_BATCHING]
     if chunked and _EPISODES.value < max(batches):
-        raise cli.UsageError(f"--episodes={_EPISODES.value} is fewer than a batch of "
+        raise cli.UsageError(f"--num_episodes={_EPISODES.value} is fewer than a batch of "
                              f"{max(batches)}; the chunked variants draw batches from them")  # fmt: skip
     k, t = base.num_overshoot_steps, _T.value
     t_naive = min(t, _NAIVE_T.value or t)

@@ -128,7 +128,10 @@ def parse_seeds(text: str) -> list[int]:
     return seeds
 
 
-# The flags every resumable binary shares, one meaning each.
+# The flags every resumable binary shares, one meaning each. A binary's ``--help`` lists its
+# key flags, which absl takes to be those its own module defines: disclaimed here, the flags
+# these functions define count as the calling binary's.
+flags.disclaim_key_flags()
 
 
 def workdir_flag(help: str = "output directory (created; resumed if present)"):

@@ -15,7 +15,7 @@ from absl import flags
 from experiments import cli
 
 _SIZE = flags.DEFINE_enum("size", "paper", ["tiny", "small", "paper"], "Dataset size.")
-_WORKDIR = flags.DEFINE_string("workdir", None, "Output folder.", required=True)
+_WORKDIR = cli.workdir_flag("output folder (created; resumed if present)")
 _SEED = flags.DEFINE_integer("seed", 0, "Seed of orientations and grasps.")
 _SLIP = flags.DEFINE_bool("slip", False, "Let the turntable slip under a firm grasp.")
 _BACKEND = flags.DEFINE_enum(
@@ -30,9 +30,10 @@ def main(argv):
     from preco_jax import budget
     from preco_jax.collection import shadow_data
 
+    workdir = cli.require(_WORKDIR.value, "workdir")
     env = envs.make("shadow_turntable", slip=_SLIP.value)
     train, test = shadow_data.collect_splits(
-        env, shadow_data.get_size(_SIZE.value), _SEED.value, _WORKDIR.value, _BACKEND.value,
+        env, shadow_data.get_size(_SIZE.value), _SEED.value, workdir, _BACKEND.value,
         deadline=budget.Deadline.after(_BUDGET.value),
     )  # fmt: skip
     pressures = train.observations[..., env.sensor_slices["pressures"]]

@@ -1,6 +1,6 @@
 """MJX against C MuJoCo on the same grasp episodes: sensor differences per group.
 
-  python -m experiments.compare_backends --episodes=2 --steps=40 [--x64] [--out=diff.json]
+  python -m experiments.compare_backends --num_episodes=2 --episode_length=40 [--x64] [--out=diff.json]
 
 Prints, per sensor group, the largest absolute difference at reset, before the first
 hand-target contact, and over the whole rollout (and writes them as JSON to ``--out``).
@@ -14,8 +14,8 @@ from absl import flags
 
 from experiments import cli
 
-_EPISODES = flags.DEFINE_integer("episodes", 2, "Episodes to compare.", lower_bound=1)
-_STEPS = flags.DEFINE_integer("steps", 40, "Control steps per episode.", lower_bound=2)
+_EPISODES = flags.DEFINE_integer("num_episodes", 2, "Episodes to compare.", lower_bound=1)
+_STEPS = flags.DEFINE_integer("episode_length", 40, "Control steps per episode.", lower_bound=2)
 _X64 = flags.DEFINE_bool("x64", False, "Run MJX in float64.")
 _SEED = flags.DEFINE_integer("seed", 0, "Episode seed.")
 _OUT = flags.DEFINE_string("out", None, "Also write the differences as JSON here.")

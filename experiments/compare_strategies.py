@@ -21,7 +21,7 @@ from experiments import cli
 from preco_jax.active.names import SIZE_NAMES
 
 _SIZE = flags.DEFINE_enum("size", "small", list(SIZE_NAMES), "the size the runs were made at (its evaluation settings)")
-_WORKDIR = flags.DEFINE_string("workdir", None, "the experiments.active workdir")
+_WORKDIR = cli.workdir_flag("the experiments.active workdir")
 
 
 def main(argv) -> None:

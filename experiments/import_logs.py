@@ -1,6 +1,6 @@
 """Imports a robot log of the turntable rig (CSV or NPZ) into a dataset.
 
-  python -m experiments.import_logs --input=logs/session1.csv --output=runs/real/test.npz
+  python -m experiments.import_logs --input=logs/session1.csv --out=runs/real/test.npz
 
 The log's schema (per-frame groups, units, label and episode columns) is in
 ``preco_jax/collection/logs.py`` and ``notes/shadow_rig.md``. A log that breaks it (a
@@ -16,7 +16,7 @@ from absl import flags
 from experiments import cli
 
 _INPUT = flags.DEFINE_string("input", None, "The log: a .csv or .npz file.")
-_OUTPUT = flags.DEFINE_string("output", None, "The dataset to write (.npz).")
+_OUTPUT = flags.DEFINE_string("out", None, "The dataset to write (.npz).")
 _FORMAT = flags.DEFINE_enum("format", "auto", ["auto", "csv", "npz"],
                             "Log format; auto: by the input's extension.")  # fmt: skip
 
@@ -26,7 +26,7 @@ def main(argv):
     from preco_jax.collection import logs
 
     src = cli.input_file(_INPUT.value, "input")
-    out = cli.require(_OUTPUT.value, "output")
+    out = cli.require(_OUTPUT.value, "out")
     ds = logs.import_log(src, out, _FORMAT.value)
     ignored = ds.meta["ignored_columns"]
     print(f"wrote {out}: {ds.num_episodes} episodes of {ds.episode_length} frames, "

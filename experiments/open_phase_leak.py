@@ -23,7 +23,7 @@ from experiments import cli
 
 _DATA = flags.DEFINE_string("data", None, "grasp dataset (.npz) with a phase label")
 _TEST = flags.DEFINE_float("test_fraction", 1 / 3, "episodes held out (the last ones)")
-_STEPS = flags.DEFINE_integer("steps", 500, "gradient steps", lower_bound=1)
+_STEPS = flags.DEFINE_integer("num_steps", 500, "gradient steps", lower_bound=1)
 _L2 = flags.DEFINE_float("l2", 1e-3, "weight decay", lower_bound=0.0)
 _OUT = flags.DEFINE_string("out", None, "write the JSON here (else it goes alone to stdout)")
 

@@ -1,10 +1,10 @@
 """Closed-loop MPC on the simulated hand with a trained PreCo model (paper Sections 5, 6.3).
 
   python -m experiments.plan --workdir=runs/active --objective=max_fingertip \
-      --num_episodes=4 --num_steps=150 --horizon=100 --iterations=20 --out=runs/plan_fingertip
+      --num_episodes=4 --episode_length=150 --horizon=100 --iterations=20 --out_dir=runs/plan_fingertip
 
 Loads the newest good checkpoint of a ``train_preco`` workdir, runs the episodes in MJX
-(one compiled program per target class present) and writes to ``--out``:
+(one compiled program per target class present) and writes to ``--out_dir``:
 
   trajectories.npz          executed episodes, ``preco_jax.data`` format (atomic)
   reward.json               true fingertip pressure per episode and step, planner objective
@@ -29,11 +29,11 @@ OBJECTIVES = ("max_entropy", "min_entropy", "max_fingertip")
 DEFAULT_PLOT_SENSORS = ("touch_index_distal", "touch_thumb_distal", "jointpos_index_MCP",
                         "jointpos_thumb_MCP")  # fmt: skip
 
-_WORKDIR = flags.DEFINE_string("workdir", None, "train_preco workdir holding the checkpoint")
+_WORKDIR = cli.workdir_flag("train_preco workdir holding the checkpoint")
 _OBJECTIVE = flags.DEFINE_enum("objective", "max_fingertip", list(OBJECTIVES), "planner objective")
-_OUT = flags.DEFINE_string("out", None, "output folder (created)")
+_OUT = flags.DEFINE_string("out_dir", None, "output folder (created)")
 _NUM_EPISODES = flags.DEFINE_integer("num_episodes", 2, "episodes")
-_NUM_STEPS = flags.DEFINE_integer("num_steps", 50, "control steps per episode (50 Hz)")
+_NUM_STEPS = flags.DEFINE_integer("episode_length", 50, "control steps per episode (50 Hz)")
 _HORIZON = flags.DEFINE_integer("horizon", 20, "planning horizon H (paper: 100)")
 _ITERATIONS = flags.DEFINE_integer("iterations", 10, "Adam iterations per solve")
 _LR = flags.DEFINE_float("learning_rate", 0.1, "planner Adam step size")
@@ -55,7 +55,7 @@ _SENSORS = flags.DEFINE_list(
 def main(argv) -> None:
     del argv
     workdir = cli.require(_WORKDIR.value, "workdir")
-    out = cli.require(_OUT.value, "out")
+    out = cli.require(_OUT.value, "out_dir")
     if not os.path.isdir(workdir):
         raise cli.UsageError(f"--workdir={workdir}: no such folder")
     os.environ.setdefault("MUJOCO_GL", "egl")

@@ -2,15 +2,19 @@
 
 The package, by what each part is (README's layout table has every module):
 
-  config, data, io, budget, sharding, synthetic    leaf modules the rest builds on
+  config, data, io, budget, identity, sharding, synthetic    leaf modules the rest builds on
   report_doc, provenance    a run's report as one document (markdown and HTML); its command,
                             versions and hardware
+  benchmarking  the benchmarks' timer, memory probe and table
   model/        mdn, networks, preco (the PreCo model), overshoot (its loss)
   training/     train (resumable loop), checkpoint (verified orbax), model_eval, workdir
   control/      planner (projected-Adam MPC), objectives, closed_loop (on the MJX hand)
   collection/   policies, collect, rollout, grasp_quality, render
-  diagnostics/  probes (diagnostic and baselines), evaluation (Fig. 4), linear
-  passive/      the passive experiment: sizes, stages, report
+  diagnostics/  probes (diagnostic and baselines), evaluation (Fig. 4), linear, suite, diagnose
+  experiment/   what the experiment recipes share: the stage runner
+  passive/      the passive experiment: sizes, stages, pipeline, report
+  active/       active collection and the strategy comparison (Figs. 5-6)
+  shadow/       the turntable orientation experiment (Fig. 10)
 
 The names below are the model-side API, importable from the package itself:
 

@@ -23,11 +23,15 @@ class IdentityError(ValueError):
     """The workdir holds another run (or an unreadable identity); the message says which."""
 
 
+_MISSING = object()  # a field one identity has and the other lacks (None is a value)
+
+
 def flatten(d: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
-    """Nested dicts as one dict of dotted keys: ``{"a": {"b": 1}}`` -> ``{"a.b": 1}``."""
+    """Nested dicts as one dict of dotted keys: ``{"a": {"b": 1}}`` -> ``{"a.b": 1}``; an
+    empty dict stays a value."""
     out = {}
     for k, v in d.items():
-        if isinstance(v, Mapping):
+        if isinstance(v, Mapping) and v:
             out.update(flatten(v, f"{prefix}{k}."))
         else:
             out[f"{prefix}{k}"] = v
@@ -37,13 +41,22 @@ def flatten(d: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
 def difference(old: Mapping[str, Any], new: Mapping[str, Any]) -> list[str]:
     """The dotted keys whose values differ between two identities, sorted."""
     a, b = flatten(io.to_jsonable(old)), flatten(io.to_jsonable(new))
-    return sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
+    return sorted(k for k in set(a) | set(b) if a.get(k, _MISSING) != b.get(k, _MISSING))
+
+
+def _with_defaults(old: dict[str, Any], defaults: dict[str, Any]) -> dict[str, Any]:
+    """Flat ``old`` with each flat default whose field (or a part of it) it lacks."""
+    def known(k: str) -> bool:
+        return any(o == k or o.startswith(k + ".") or k.startswith(o + ".") for o in old)
+
+    return {**{k: v for k, v in defaults.items() if not known(k)}, **old}
 
 
 def claim(path: str, identity: Mapping[str, Any], defaults: Mapping[str, Any] | None = None,
           error: type[ValueError] = IdentityError) -> None:  # fmt: skip
     """Writes ``identity`` to ``path`` for a new run; else raises ``error`` (one line) unless
-    the file there names the same run. ``defaults``: values of fields an older file may lack."""
+    the file there names the same run. ``defaults``: values of fields an older file may lack
+    (nested like the identity: ``{"settings": {"new_field": 3}}`` fills only that field)."""
     workdir = os.path.dirname(path) or "."
     if not os.path.exists(path):
         io.write_json(path, identity)
@@ -54,13 +67,20 @@ def claim(path: str, identity: Mapping[str, Any], defaults: Mapping[str, Any] | 
         raise error(f"{path}: unreadable run description ({e})") from None
     if not isinstance(old, dict):
         raise error(f"{path}: unreadable run description (not a JSON object)")
-    diff = difference({**(defaults or {}), **old}, identity)
+    diff = difference(_with_defaults(flatten(old), flatten(io.to_jsonable(defaults or {}))),
+                      flatten(identity))  # fmt: skip
     if not diff:
         if difference(old, identity):  # an older file, complete now
             io.write_json(path, identity)
         return
     a, b = flatten(io.to_jsonable(old)), flatten(io.to_jsonable(identity))
-    k = min(diff, key=lambda d: (PRIMARY.index(d) if d in PRIMARY else len(PRIMARY), d))
+    # an empty dict on one side (no deviations) says less than the field it lacks
+    k = min(diff, key=lambda d: (PRIMARY.index(d) if d in PRIMARY else len(PRIMARY),
+                                 {} in (a.get(d), b.get(d)), d))  # fmt: skip
     more = f" and {len(diff) - 1} more field(s)" if len(diff) > 1 else ""
-    raise error(f"{workdir} holds a different run ({k}: {a.get(k)!r} there, {b.get(k)!r} now"
+    raise error(f"{workdir} holds a different run ({k}: {_show(a, k)} there, {_show(b, k)} now"
                 f"{more}); use a new --workdir or the original settings")  # fmt: skip
+
+
+def _show(flat: dict[str, Any], key: str) -> str:
+    return repr(flat[key]) if key in flat else "absent"

@@ -279,7 +279,9 @@ def test_report_files_and_table(evaluated, tmp_path):
     text = open(md).read()
     assert "| IndNoise | 2 | 6 (0 dropped) |" in text and "0.500 [0.500, 0.500]" in text
     assert "scripted grasp (reference)" in text and result["finding"]["sentence"] in text
-    assert ("## Power: how many seeds this comparison needs" in text) == (result["power"] is not None)
+    assert result["power"] is not None and "## Power: how many seeds this comparison needs" in text
+    # the fixture's strategies hold the same models: no difference, no seed count resolves it
+    assert "| IndNoise | 0.0 | > 10000 |" in text
 
 
 # ------------------------------------------------------------------ behaviours, MJX

@@ -20,8 +20,8 @@ def _run(*args: str) -> subprocess.CompletedProcess:
 def test_rows_for_every_variant_and_seed_count():
     # The subprocess inherits conftest's 4 CPU devices; B=4 runs on the benchmark's one.
     p = _run("--preset=tiny", "--T=12", "--batches=4", "--num_seeds=1,2",
-             "--variants=vectorised,chunked", "--steps=2", "--steps_per_call=3", "--repeats=1",
-             "--warmup=0", "--check=false", "--episodes=8")  # fmt: skip
+             "--variants=vectorised,chunked", "--timed_steps=2", "--steps_per_call=3", "--repeats=1",
+             "--warmup=0", "--check=false", "--num_episodes=8")  # fmt: skip
     assert p.returncode == 0, p.stderr[-2000:]
     result = json.loads(p.stdout)
     rows = {(r["variant"], r["seeds"]): r for r in result["rows"]}
@@ -43,6 +43,6 @@ def test_rows_for_every_variant_and_seed_count():
 
 def test_too_few_episodes_for_a_batch_is_a_usage_error():
     # ``--batch`` is an alias of ``--batches`` (older commands keep working).
-    p = _run("--preset=tiny", "--batch=16", "--episodes=8", "--variants=chunked")
+    p = _run("--preset=tiny", "--batch=16", "--num_episodes=8", "--variants=chunked")
     assert p.returncode == 2
-    assert p.stderr.strip().splitlines()[-1].startswith("error: --episodes=8")
+    assert p.stderr.strip().splitlines()[-1].startswith("error: --num_episodes=8")

@@ -75,7 +75,7 @@ def _bad_file_args(binary: str, kind: str, tmp) -> list[str]:
     if binary == "plan":  # a train_preco workdir: missing, or its run.json not JSON
         if kind != "missing":
             _copy(bad_json, d / "plan_workdir" / "run.json")
-        return [f"--workdir={d / 'plan_workdir'}", f"--out={d / 'plan_out'}"]
+        return [f"--workdir={d / 'plan_workdir'}", f"--out_dir={d / 'plan_out'}"]
     if binary == "passive":  # its one input is its workdir, created if missing
         if kind == "missing":  # ... unless a regular file is in the way
             (d / "a_file").write_text("")
@@ -119,7 +119,7 @@ def _cases(tmp) -> dict[str, list[str]]:
     cases["active-seeds"] = ["active", f"--workdir={tmp / 'aseeds'}", "--seeds=0,x"]
     cases["active-strategy"] = ["active", f"--workdir={tmp / 'astrat'}", "--strategy=axent,greedy"]
     cases["grasp_quality-json"] = ["grasp_quality", f"--data={good}"]
-    cases["open_phase_leak-json"] = ["open_phase_leak", f"--data={good}", "--steps=20"]
+    cases["open_phase_leak-json"] = ["open_phase_leak", f"--data={good}", "--num_steps=20"]
     return cases
 
 
@@ -205,6 +205,9 @@ def test_help_exits_zero_and_lists_the_flags(results):
     r = results["passive-help"]
     assert r.returncode == 0, r.stderr
     assert "--size" in r.stdout and "--workdir" in r.stdout
+    for shared in ("output directory (created; resumed if present)", "comma-separated seeds",
+                   "stop after the chunk that crosses"):  # the flags cli.py defines for it
+        assert shared in r.stdout, shared
 
 
 def test_every_binary_is_covered():
@@ -224,3 +227,25 @@ def test_seeds_flag_parsing():
     for bad in ("0,x", "", "1,1", "-1"):
         with pytest.raises(ValueError, match="--seeds must be"):
             cli.parse_seeds(bad)
+
+
+def test_every_binary_gives_a_shared_flag_one_meaning():
+    """``--workdir``, ``--seeds``, ``--time_budget_s`` come from ``cli``'s definitions, and
+    the ambiguous names (``steps``, ``episodes``, ``output``) are defined nowhere: control
+    steps per episode are ``--episode_length``, episodes ``--num_episodes``, optimisation
+    steps ``--num_steps``, an output file ``--out``."""
+    import ast
+
+    shared, banned, found = {"workdir", "seeds", "time_budget_s"}, {"steps", "episodes", "output"}, []
+    folder = os.path.join(ROOT, "experiments")
+    for f in sorted(os.listdir(folder)):
+        if not f.endswith(".py") or f == "cli.py":
+            continue
+        for node in ast.walk(ast.parse(open(os.path.join(folder, f)).read())):
+            if (isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute)
+                    and node.func.attr.startswith("DEFINE_") and node.args
+                    and isinstance(node.args[0], ast.Constant)):  # fmt: skip
+                found.append((f, node.args[0].value))
+    assert len(found) > 100  # the walk sees the binaries' flags
+    bad = [(f, n) for f, n in found if n in shared | banned]
+    assert not bad, f"define these through experiments.cli or rename them: {bad}"

@@ -31,12 +31,23 @@ def test_an_older_file_takes_the_defaults_of_later_fields_and_is_completed(tmp_p
     path = str(tmp_path / "experiment.json")
     identity.claim(path, {"size": "paper", "seeds": [0]})
     new = {"size": "paper", "seeds": [0], "eval_episodes": 5000}
-    with pytest.raises(identity.IdentityError, match="eval_episodes: None there, 5000 now"):
+    with pytest.raises(identity.IdentityError, match="eval_episodes: absent there, 5000 now"):
         identity.claim(path, new)
     identity.claim(path, new, defaults={"eval_episodes": 5000})
     assert json.load(open(path)) == new
     with pytest.raises(identity.IdentityError, match="eval_episodes: 5000 there, 0 now"):
         identity.claim(path, {**new, "eval_episodes": 0}, defaults={"eval_episodes": 0})
+
+
+def test_nested_defaults_fill_only_the_field_an_older_file_lacks(tmp_path):
+    path = str(tmp_path / "diagnose.json")
+    identity.claim(path, {"seed": 0, "settings": {"steps": 10}, "deviations": {"k": 3}})
+    new = {"seed": 0, "settings": {"steps": 10, "linear_steps": 500}, "deviations": {"k": 3}}
+    identity.claim(path, new, defaults={"settings": {"linear_steps": 500}, "deviations": {}})
+    with pytest.raises(identity.IdentityError, match=r"\(deviations\.k: 3 there, absent now and 1 more"):
+        identity.claim(path, {**new, "deviations": {}}, defaults={"deviations": {}})
+    with pytest.raises(identity.IdentityError, match="settings.extra: absent there, None now"):
+        identity.claim(path, {**new, "settings": {**new["settings"], "extra": None}})  # None != absent
 
 
 def test_an_unreadable_identity_is_refused_with_the_callers_error(tmp_path):

@@ -209,7 +209,7 @@ def test_binary_error_line(sim, tmp_path):
     _csv_case(tmp_path / "bad.csv", header, rows, "ragged")
     env = {**os.environ, "JAX_PLATFORMS": "cpu", "PYTHONPATH": ROOT}
     p = subprocess.run([sys.executable, "-m", "experiments.import_logs",
-                        f"--input={tmp_path / 'bad.csv'}", f"--output={tmp_path / 'out.npz'}"],
+                        f"--input={tmp_path / 'bad.csv'}", f"--out={tmp_path / 'out.npz'}"],
                        cwd=ROOT, env=env, capture_output=True, text=True, timeout=120)  # fmt: skip
     assert p.returncode == 1, p.stderr
     lines = p.stderr.strip().splitlines()

@@ -180,7 +180,7 @@ def test_a_deviation_changes_the_model_and_is_named_in_the_report(smoke_dir, tmp
     assert "**Deviation from the paper** (an ablation): this run changes grasp_cycles = 2 (size " \
         "`smoke`: 3); num_overshoot_steps = 2 (size `smoke`: 3)" in report
     assert "Deviation from the paper" not in open(os.path.join(d, "report.md")).read()
-    with pytest.raises(ValueError, match=r"different run \(deviations\.grasp_cycles: 2 there"):
+    with pytest.raises(ValueError, match=r"different run \(deviations\.grasp_cycles: 2 there, absent now"):
         pipeline.run("smoke", str(tmp_path), [0], lambda s: None)  # without the deviation
 
 
@@ -190,7 +190,7 @@ def test_workdir_of_another_size_is_refused(smoke_dir):
         pipeline.run("small", d, [0], log=lambda s: None)
     with pytest.raises(ValueError, match=r"different run \(seeds: \[0\] there, \[0, 1\] now\)"):
         pipeline.run("smoke", d, [0, 1], log=lambda s: None)
-    with pytest.raises(ValueError, match=r"different run \(deviations\.probe_steps: None there"):
+    with pytest.raises(ValueError, match=r"different run \(deviations\.probe_steps: absent there, 5 now"):
         pipeline.run("smoke", d, [0], log=lambda s: None, deviations={"probe_steps": 5})
 
 

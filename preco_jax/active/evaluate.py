@@ -180,7 +180,7 @@ def _power_section(result: dict) -> doc.Section | None:
             "variance of the reward (`preco_jax/active/power.py`); with few seeds the "
             "between-seed variance is itself uncertain: read it as an order of magnitude.")  # fmt: skip
     return doc.section("Power: how many seeds this comparison needs", doc.Paragraph(text),
-                       doc.table(["against", "AxEnt minus it",
+                       doc.table(["against", "AxEnt minus it (seeds with every episode kept)",
                                   *(f"seeds at {e} episodes" for e in p["episodes"])], rows))
 
 

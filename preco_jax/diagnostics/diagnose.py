@@ -98,7 +98,8 @@ def run(data_path: str, preco_dir: str, workdir: str, settings: suite.ProbeSetti
     preco, params, step, what = load_preco(preco_dir, seed, ds)
     os.makedirs(workdir, exist_ok=True)
     ident = _identity(data_path, ds, preco_dir, what, step, seed, label, test_fraction, settings)
-    identity.claim(os.path.join(workdir, "diagnose.json"), ident, error=InputError)
+    identity.claim(os.path.join(workdir, "diagnose.json"), ident, error=InputError,  # before linear_steps
+                   defaults={"probe_settings": {"linear_steps": settings.linear_steps}})  # fmt: skip
     try:
         train_ds, test_ds = data.split(ds, test_fraction, seed)
         fit_ds, val_ds = suite.fit_val_split(train_ds, settings, seed)
