@@ -20,6 +20,12 @@ def make(name: str, **config_overrides):
 
 
 __all__ = [
-    "MplHand", "MplHandConfig", "ShadowTurntable", "ShadowTurntableConfig", "State", "Target",
-    "Turntable", "make",
-]  # fmt: skip
+    "MplHand",
+    "MplHandConfig",
+    "ShadowTurntable",
+    "ShadowTurntableConfig",
+    "State",
+    "Target",
+    "Turntable",
+    "make",
+]

@@ -58,14 +58,16 @@ class MjxEnv:
         def substep(d, _):
             return mjx.step(model, d), None
 
-        data, _ = jax.lax.scan(substep, state.data.replace(ctrl=ctrl), None,
-                               length=self.config.substeps)  # fmt: skip
+        data, _ = jax.lax.scan(
+            substep, state.data.replace(ctrl=ctrl), None, length=self.config.substeps
+        )
         return self._state(data, state.target, state.rng, state.step_count + 1)
 
     def _state(self, data, target, rng, step_count) -> State:
         obs, contact = self.observe(jnp, data.ctrl, data.sensordata)
-        return State(data=data, obs=obs, target=target, contact=contact, rng=rng,
-                     step_count=step_count)  # fmt: skip
+        return State(
+            data=data, obs=obs, target=target, contact=contact, rng=rng, step_count=step_count
+        )
 
 
 def group_slices(groups: tuple[tuple[str, int], ...]) -> dict[str, slice]:
@@ -81,8 +83,11 @@ def with_overrides(name: str, config, overrides: dict[str, Any]):
     """``config`` (a frozen dataclass) with ``overrides`` applied: a key names a field of
     the config itself or of one of its dataclass-valued fields (``geometry``, ``target``);
     lists become tuples (frozen configs hash). An unknown key is a ValueError naming it."""
-    nested = {f.name: getattr(config, f.name) for f in dataclasses.fields(config)
-              if dataclasses.is_dataclass(getattr(config, f.name))}  # fmt: skip
+    nested = {
+        f.name: getattr(config, f.name)
+        for f in dataclasses.fields(config)
+        if dataclasses.is_dataclass(getattr(config, f.name))
+    }
     owner = {f.name: part for part, sub in nested.items() for f in dataclasses.fields(sub)}
     top_fields = {f.name for f in dataclasses.fields(config)} - set(nested)
     changes: dict[str, dict[str, Any]] = {part: {} for part in nested}

@@ -30,9 +30,15 @@ from envs.core import State as State  # the hand's state: envs.mpl_hand.State
 from envs.target import MODEL_FIELDS, Target, TargetRanges, model_fields, sample_target, target_qpos
 
 _GROUPS = (
-    ("jointpos", 22), ("jointvel", 22), ("actuatorpos", 13), ("actuatorvel", 13),
-    ("actuatorfrc", 13), ("accelerometer", 15), ("gyro", 15), ("touch", 19),
-)  # fmt: skip
+    ("jointpos", 22),
+    ("jointvel", 22),
+    ("actuatorpos", 13),
+    ("actuatorvel", 13),
+    ("actuatorfrc", 13),
+    ("accelerometer", 15),
+    ("gyro", 15),
+    ("touch", 19),
+)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -100,8 +106,12 @@ class MplHand(MjxEnv):
             k: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, f"target_{hm.SHAPE_NAMES[k]}")
             for k in config.geometry.shape_classes
         }
-        self.target_qposadr = int(m.jnt_qposadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, "target")])
-        self.target_dofadr = int(m.jnt_dofadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, "target")])
+        self.target_qposadr = int(
+            m.jnt_qposadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, "target")]
+        )
+        self.target_dofadr = int(
+            m.jnt_dofadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, "target")]
+        )
         self._base_np = {k: np.array(getattr(m, k)) for k in MODEL_FIELDS}
 
     @property
@@ -139,7 +149,9 @@ class MplHand(MjxEnv):
 
     def sample_target(self, rng: jax.Array, shape_class=None) -> Target:
         """A random target; ``shape_class`` (a class this model holds) fixes its class."""
-        return sample_target(rng, self.config.geometry.shape_classes, self.config.target, shape_class)
+        return sample_target(
+            rng, self.config.geometry.shape_classes, self.config.target, shape_class
+        )
 
     def for_shape(self, shape_class: int) -> MplHand:
         """The same hand whose model holds only ``shape_class``'s target geom.
@@ -195,5 +207,7 @@ def make_mpl_hand(**overrides) -> MplHand:
     cfg = with_overrides("mpl_hand", default_config(), overrides)
     bad = set(cfg.geometry.shape_classes) - {0, 1, 2}
     if bad or not cfg.geometry.shape_classes:
-        raise ValueError(f"mpl_hand: shape_classes must be a non-empty subset of (0, 1, 2), got {cfg.geometry.shape_classes}")
+        raise ValueError(
+            f"mpl_hand: shape_classes must be a non-empty subset of (0, 1, 2), got {cfg.geometry.shape_classes}"
+        )
     return _cached(cfg)

@@ -25,23 +25,59 @@ FINGERS = ("index", "middle", "ring", "pinky")
 DIGITS = ("thumb",) + FINGERS
 
 JOINTS = (
-    "wrist_PRO", "wrist_UDEV", "wrist_FLEX",
-    "thumb_ABD", "thumb_MCP", "thumb_PIP", "thumb_DIP",
-    "index_ABD", "index_MCP", "index_PIP", "index_DIP",
-    "middle_MCP", "middle_PIP", "middle_DIP",
-    "ring_ABD", "ring_MCP", "ring_PIP", "ring_DIP",
-    "pinky_ABD", "pinky_MCP", "pinky_PIP", "pinky_DIP",
-)  # fmt: skip
+    "wrist_PRO",
+    "wrist_UDEV",
+    "wrist_FLEX",
+    "thumb_ABD",
+    "thumb_MCP",
+    "thumb_PIP",
+    "thumb_DIP",
+    "index_ABD",
+    "index_MCP",
+    "index_PIP",
+    "index_DIP",
+    "middle_MCP",
+    "middle_PIP",
+    "middle_DIP",
+    "ring_ABD",
+    "ring_MCP",
+    "ring_PIP",
+    "ring_DIP",
+    "pinky_ABD",
+    "pinky_MCP",
+    "pinky_PIP",
+    "pinky_DIP",
+)
 ACTUATORS = (
-    "wrist_PRO", "wrist_UDEV", "wrist_FLEX",
-    "thumb_ABD", "thumb_MCP", "thumb_PIP", "thumb_DIP",
-    "index_ABD", "index_MCP", "middle_MCP", "ring_MCP", "pinky_ABD", "pinky_MCP",
-)  # fmt: skip
+    "wrist_PRO",
+    "wrist_UDEV",
+    "wrist_FLEX",
+    "thumb_ABD",
+    "thumb_MCP",
+    "thumb_PIP",
+    "thumb_DIP",
+    "index_ABD",
+    "index_MCP",
+    "middle_MCP",
+    "ring_MCP",
+    "pinky_ABD",
+    "pinky_MCP",
+)
 ACTUATOR_RANGES = (
-    (-1.57, 1.57), (-0.26, 0.79), (-1.0, 1.0),
-    (0.0, 2.1), (0.0, 1.0), (0.0, 1.0), (-0.82, 1.3),
-    (0.0, 0.34), (0.0, 1.6), (0.0, 1.6), (0.0, 1.6), (0.0, 0.34), (0.0, 1.6),
-)  # fmt: skip
+    (-1.57, 1.57),
+    (-0.26, 0.79),
+    (-1.0, 1.0),
+    (0.0, 2.1),
+    (0.0, 1.0),
+    (0.0, 1.0),
+    (-0.82, 1.3),
+    (0.0, 0.34),
+    (0.0, 1.6),
+    (0.0, 1.6),
+    (0.0, 1.6),
+    (0.0, 0.34),
+    (0.0, 1.6),
+)
 TOUCH_SITES = ("palm_thumb", "palm_pinky", "palm_side", "palm_back") + tuple(
     f"{d}_{seg}" for d in DIGITS for seg in ("proximal", "medial", "distal")
 )
@@ -122,8 +158,16 @@ def _chain(segs: list[_Seg], along: np.ndarray, palmar: np.ndarray) -> str:
         size = np.full(3, 1.35 * seg.radius)
         size[2] = 1.2 * seg.radius
         size[np.argmax(along)] = half
-        imu = f'<site name="{seg.digit}_imu" pos="{_fmt(along * min(0.009, seg.length * 0.6))}" size="0.003"/>' if seg.imu else ""
-        child = f'<body name="{seg.digit}{i + 2}" pos="{_fmt(along * seg.length)}">{xml}</body>' if xml else ""
+        imu = (
+            f'<site name="{seg.digit}_imu" pos="{_fmt(along * min(0.009, seg.length * 0.6))}" size="0.003"/>'
+            if seg.imu
+            else ""
+        )
+        child = (
+            f'<body name="{seg.digit}{i + 2}" pos="{_fmt(along * seg.length)}">{xml}</body>'
+            if xml
+            else ""
+        )
         xml = f"""
       <joint name="{seg.digit}_{seg.joint}" axis="{seg.axis}" range="{seg.joint_range[0]} {seg.joint_range[1]}"/>
       <geom name="{seg.digit}_{seg.joint}_geom" type="capsule" fromto="0 0 0 {_fmt(end)}" size="{seg.radius}" mass="{seg.mass}" class="hand"/>
@@ -136,10 +180,23 @@ def _finger(finger: str) -> str:
     lengths, r, flex = _FINGER_LEN[finger], _FINGER_RADIUS[finger], _FLEX_AXIS[finger]
     ranges = ((-0.785, 1.57), (0, 1.72), (0, 1.38))
     segs = [
-        _Seg(finger, j, lengths[i], r * (1.0, 0.95, 0.9)[i], _SEG_MASS[i], flex, ranges[i], imu=j == "DIP")
+        _Seg(
+            finger,
+            j,
+            lengths[i],
+            r * (1.0, 0.95, 0.9)[i],
+            _SEG_MASS[i],
+            flex,
+            ranges[i],
+            imu=j == "DIP",
+        )
         for i, j in enumerate(("MCP", "PIP", "DIP"))
     ]
-    abd = f'<joint name="{finger}_ABD" axis="{_ABD_AXIS[finger]}" range="0 0.345"/>' if finger in _ABD_AXIS else ""
+    abd = (
+        f'<joint name="{finger}_ABD" axis="{_ABD_AXIS[finger]}" range="0 0.345"/>'
+        if finger in _ABD_AXIS
+        else ""
+    )
     x, y, z = _FINGER_BASE[finger]
     chain = _chain(segs, np.array([1.0, 0, 0]), np.array([0, 0, -1.0]))
     return f'<body name="{finger}1" pos="{x} {y} {z}">{abd}{chain}</body>'
@@ -149,8 +206,16 @@ def _thumb(g: HandGeometry) -> str:
     ax = np.asarray(g.thumb_flex_axis, float)
     ranges = ((0, 1.03), (0, 1.03), (-0.819, 1.28))
     segs = [
-        _Seg("thumb", j, _THUMB_LEN[i], _THUMB_RADIUS * (1.0, 0.95, 0.9)[i], _SEG_MASS[i], _fmt(ax), ranges[i],
-             imu=j == "DIP")  # fmt: skip
+        _Seg(
+            "thumb",
+            j,
+            _THUMB_LEN[i],
+            _THUMB_RADIUS * (1.0, 0.95, 0.9)[i],
+            _SEG_MASS[i],
+            _fmt(ax),
+            ranges[i],
+            imu=j == "DIP",
+        )
         for i, j in enumerate(("MCP", "PIP", "DIP"))
     ]
     along = np.array([0, 1.0, 0])
@@ -183,7 +248,11 @@ def hand_xml(geom: HandGeometry = HandGeometry()) -> str:
     fingers = "\n".join(_finger(f) for f in FINGERS)
     acts = []
     for name, (lo, hi) in zip(ACTUATORS, ACTUATOR_RANGES, strict=True):
-        kp = g.wrist_kp if name.startswith("wrist") else (g.thumb_kp if name.startswith("thumb") else g.finger_kp)
+        kp = (
+            g.wrist_kp
+            if name.startswith("wrist")
+            else (g.thumb_kp if name.startswith("thumb") else g.finger_kp)
+        )
         fmax = g.wrist_force if name.startswith("wrist") else g.finger_force
         acts.append(
             f'<position name="{name}" joint="{name}" kp="{kp}" ctrlrange="{lo} {hi}" '

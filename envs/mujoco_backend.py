@@ -70,13 +70,17 @@ class MujocoBackend:
         """
         return self.run(*self.reset(targets), actions)
 
-    def run(self, models, init: np.ndarray, obs0: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def run(
+        self, models, init: np.ndarray, obs0: np.ndarray, actions: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
         """``rollout`` from the output of ``reset`` (so benchmarks can time stepping alone)."""
         env = self.env
         actions = np.asarray(actions, np.float32)
         n, t, a = actions.shape
         if a != env.action_size or n != len(models):
-            raise ValueError(f"actions must be [{len(models)}, T, {env.action_size}], got {actions.shape}")
+            raise ValueError(
+                f"actions must be [{len(models)}, T, {env.action_size}], got {actions.shape}"
+            )
         ctrl = env.action_to_ctrl(np, actions[:, : t - 1]).astype(np.float64)
         ctrl = np.repeat(ctrl, env.config.substeps, axis=1)  # held over the substeps
         obs = np.empty((n, t, env.observation_size), np.float32)
@@ -87,7 +91,9 @@ class MujocoBackend:
             states, sens = mj_rollout.rollout(models, self._datas, init, ctrl)
             # Sensors after physics step k*substeps - 1 are those env.step reports.
             every = env.config.substeps
-            obs[:, 1:], contact[:, 1:] = env.observe(np, ctrl[:, every - 1 :: every], sens[:, every - 1 :: every])
+            obs[:, 1:], contact[:, 1:] = env.observe(
+                np, ctrl[:, every - 1 :: every], sens[:, every - 1 :: every]
+            )
             # MuJoCo resets a diverging simulation (time jumps back to 0) and warns; mark
             # such episodes non-finite so callers cannot mistake them for data.
             times = np.concatenate([init[:, :1], states[:, :, 0]], axis=1)

@@ -41,21 +41,53 @@ FINGERS = ("FF", "MF", "RF", "LF")
 DIGITS = ("TH",) + FINGERS
 
 JOINTS = (
-    "WRJ2", "WRJ1",
-    "THJ5", "THJ4", "THJ3", "THJ2", "THJ1",
-    "FFJ4", "FFJ3", "FFJ2", "FFJ1",
-    "MFJ4", "MFJ3", "MFJ2", "MFJ1",
-    "RFJ4", "RFJ3", "RFJ2", "RFJ1",
-    "LFJ5", "LFJ4", "LFJ3", "LFJ2", "LFJ1",
-)  # fmt: skip
+    "WRJ2",
+    "WRJ1",
+    "THJ5",
+    "THJ4",
+    "THJ3",
+    "THJ2",
+    "THJ1",
+    "FFJ4",
+    "FFJ3",
+    "FFJ2",
+    "FFJ1",
+    "MFJ4",
+    "MFJ3",
+    "MFJ2",
+    "MFJ1",
+    "RFJ4",
+    "RFJ3",
+    "RFJ2",
+    "RFJ1",
+    "LFJ5",
+    "LFJ4",
+    "LFJ3",
+    "LFJ2",
+    "LFJ1",
+)
 ACTUATORS = (
-    "WRJ2", "WRJ1",
-    "THJ5", "THJ4", "THJ3", "THJ2", "THJ1",
-    "FFJ4", "FFJ3", "FFJ0",
-    "MFJ4", "MFJ3", "MFJ0",
-    "RFJ4", "RFJ3", "RFJ0",
-    "LFJ5", "LFJ4", "LFJ3", "LFJ0",
-)  # fmt: skip
+    "WRJ2",
+    "WRJ1",
+    "THJ5",
+    "THJ4",
+    "THJ3",
+    "THJ2",
+    "THJ1",
+    "FFJ4",
+    "FFJ3",
+    "FFJ0",
+    "MFJ4",
+    "MFJ3",
+    "MFJ0",
+    "RFJ4",
+    "RFJ3",
+    "RFJ0",
+    "LFJ5",
+    "LFJ4",
+    "LFJ3",
+    "LFJ0",
+)
 
 # Joint ranges, radians. Wrist, thumb, knuckle and distal ranges are the Shadow hand's.
 # Abduction (J4, positive towards the thumb) is narrowed so neighbouring fingers cannot
@@ -64,12 +96,19 @@ ACTUATORS = (
 # stays spread 3-7 degrees beyond the ring's side (a curled finger's tip points back, so
 # spreading it moves the tip towards its neighbour). LFJ5 cups at most 7 degrees.
 JOINT_RANGES = {
-    "WRJ2": (-0.524, 0.175), "WRJ1": (-0.698, 0.489),
-    "THJ5": (-1.047, 1.047), "THJ4": (0.0, 1.222), "THJ3": (-0.209, 0.209),
-    "THJ2": (-0.698, 0.698), "THJ1": (-0.262, 1.571),
-    "FFJ4": (0.0, 0.2), "MFJ4": (-0.02, 0.02), "RFJ4": (-0.08, 0.0), "LFJ4": (-0.12, -0.06),
+    "WRJ2": (-0.524, 0.175),
+    "WRJ1": (-0.698, 0.489),
+    "THJ5": (-1.047, 1.047),
+    "THJ4": (0.0, 1.222),
+    "THJ3": (-0.209, 0.209),
+    "THJ2": (-0.698, 0.698),
+    "THJ1": (-0.262, 1.571),
+    "FFJ4": (0.0, 0.2),
+    "MFJ4": (-0.02, 0.02),
+    "RFJ4": (-0.08, 0.0),
+    "LFJ4": (-0.12, -0.06),
     "LFJ5": (0.0, 0.12),
-}  # fmt: skip
+}
 for _f in FINGERS:
     JOINT_RANGES[f"{_f}J3"] = (-0.262, 1.571)
     JOINT_RANGES[f"{_f}J2"] = (0.0, 1.571)
@@ -219,9 +258,15 @@ def _thumb() -> str:
     side = _fmt(palmar / np.linalg.norm(palmar))
     segs = [
         _Seg("TH_proximal", (), _THUMB_LEN[0], _THUMB_RADIUS[0], _SEG_MASS[0]),
-        _Seg("TH_middle", (("THJ3", side), ("THJ2", _fmt(flex))), _THUMB_LEN[1], _THUMB_RADIUS[1], _SEG_MASS[1]),
+        _Seg(
+            "TH_middle",
+            (("THJ3", side), ("THJ2", _fmt(flex))),
+            _THUMB_LEN[1],
+            _THUMB_RADIUS[1],
+            _SEG_MASS[1],
+        ),
         _Seg("TH_distal", (("THJ1", _fmt(flex)),), _THUMB_LEN[2], _THUMB_RADIUS[2], _SEG_MASS[2]),
-    ]  # fmt: skip
+    ]
     chain = _chain(segs, along, palmar, "thumb")
     # THJ5 = 0 leaves the thumb turned 60 degrees below the palm plane (a turn of
     # 1.047 rad about -x); its range reaches from the palm plane to 120 degrees.
@@ -241,10 +286,17 @@ def wedge_vertices(size: tuple[float, float, float, float]) -> np.ndarray:
     """The wedge mesh's 6 vertices [6, 3] in the turntable frame: tall end at +x."""
     length, width, tall, low = size
     x, y = length / 2, width / 2
-    return np.array([
-        [-x, -y, 0.0], [-x, y, 0.0], [x, -y, 0.0], [x, y, 0.0],  # base
-        [x, -y, tall], [x, y, tall],  # tall end
-    ] + [[-x, -y, low], [-x, y, low]])  # fmt: skip
+    return np.array(
+        [
+            [-x, -y, 0.0],
+            [-x, y, 0.0],
+            [x, -y, 0.0],
+            [x, y, 0.0],  # base
+            [x, -y, tall],
+            [x, y, tall],  # tall end
+        ]
+        + [[-x, -y, low], [-x, y, low]]
+    )
 
 
 def _turntable(g: ShadowGeometry) -> str:
@@ -282,8 +334,11 @@ def hand_xml(geom: ShadowGeometry = ShadowGeometry()) -> str:
         group = (
             "wrist" if name.startswith("WR") else ("thumb" if name.startswith("TH") else "finger")
         )
-        kp, fmax = {"wrist": (g.wrist_kp, g.wrist_force), "thumb": (g.thumb_kp, g.thumb_force),
-                    "finger": (g.finger_kp, g.finger_force)}[group]  # fmt: skip
+        kp, fmax = {
+            "wrist": (g.wrist_kp, g.wrist_force),
+            "thumb": (g.thumb_kp, g.thumb_force),
+            "finger": (g.finger_kp, g.finger_force),
+        }[group]
         trn = f'tendon="{name}"' if name.endswith("J0") else f'joint="{name}"'
         acts.append(
             f'<position name="{name}" {trn} kp="{kp}" ctrlrange="{lo} {hi}" '

@@ -48,7 +48,9 @@ class TargetRanges:
     density: float = 5000.0  # heavy; lighter targets drift out of later grasps (BUILD_NOTES)
 
 
-def sample_target(rng: jax.Array, shape_classes: tuple[int, ...], ranges: TargetRanges, shape_class=None) -> Target:
+def sample_target(
+    rng: jax.Array, shape_classes: tuple[int, ...], ranges: TargetRanges, shape_class=None
+) -> Target:
     """Draws one target of a class in ``shape_classes`` (or of ``shape_class`` if given)."""
     k_cls, k_xy, k_z, k_exy, k_yaw, k_pos = jax.random.split(rng, 6)
     classes = jnp.asarray(shape_classes, jnp.int32)
@@ -64,24 +66,43 @@ def sample_target(rng: jax.Array, shape_classes: tuple[int, ...], ranges: Target
     ell = jnp.array([exy[0], exy[1], jnp.minimum(z, jnp.min(exy))])
     size = jnp.select([cls == 0, cls == 1], [box, cyl], ell)
     yaw = u(k_yaw, (), (-np.pi / 2, np.pi / 2))
-    pos = jnp.stack([u(k_pos, (), ranges.centre_x), u(jax.random.fold_in(k_pos, 1), (), ranges.centre_y)])
+    pos = jnp.stack(
+        [u(k_pos, (), ranges.centre_x), u(jax.random.fold_in(k_pos, 1), (), ranges.centre_y)]
+    )
     return Target(shape_class=cls, size=size, yaw=yaw, position=pos)
 
 
 def _per_class(xp, size):
     """(geom_size [3], rbound, aabb half [3], volume, inertia/m [3]) of each class."""
     a, b, c = size[0], size[1], size[2]
-    box = (xp.stack([a, b, c]), xp.sqrt(a * a + b * b + c * c), xp.stack([a, b, c]), 8 * a * b * c,
-           xp.stack([b * b + c * c, a * a + c * c, a * a + b * b]) / 3)  # fmt: skip
+    box = (
+        xp.stack([a, b, c]),
+        xp.sqrt(a * a + b * b + c * c),
+        xp.stack([a, b, c]),
+        8 * a * b * c,
+        xp.stack([b * b + c * c, a * a + c * c, a * a + b * b]) / 3,
+    )
     cyl_i = (3 * a * a + 4 * c * c) / 12
-    cyl = (xp.stack([a, c, 0 * a]), xp.sqrt(a * a + c * c), xp.stack([a, a, c]), 2 * np.pi * a * a * c,
-           xp.stack([cyl_i, cyl_i, a * a / 2]))  # fmt: skip
-    ell = (xp.stack([a, b, c]), xp.maximum(xp.maximum(a, b), c), xp.stack([a, b, c]), 4 / 3 * np.pi * a * b * c,
-           xp.stack([b * b + c * c, a * a + c * c, a * a + b * b]) / 5)  # fmt: skip
+    cyl = (
+        xp.stack([a, c, 0 * a]),
+        xp.sqrt(a * a + c * c),
+        xp.stack([a, a, c]),
+        2 * np.pi * a * a * c,
+        xp.stack([cyl_i, cyl_i, a * a / 2]),
+    )
+    ell = (
+        xp.stack([a, b, c]),
+        xp.maximum(xp.maximum(a, b), c),
+        xp.stack([a, b, c]),
+        4 / 3 * np.pi * a * b * c,
+        xp.stack([b * b + c * c, a * a + c * c, a * a + b * b]) / 5,
+    )
     return box, cyl, ell
 
 
-def model_fields(xp, target: Target, base: dict, geom_ids: dict, body_id: int, dof_adr: int, density: float) -> dict:
+def model_fields(
+    xp, target: Target, base: dict, geom_ids: dict, body_id: int, dof_adr: int, density: float
+) -> dict:
     """Model arrays for ``target``: the base arrays with the target's rows replaced.
 
     Besides geometry and inertia this sets the constants MuJoCo derives from them at
@@ -114,7 +135,11 @@ def model_fields(xp, target: Target, base: dict, geom_ids: dict, body_id: int, d
         on = cls == k
         put("geom_size", gid, xp.where(on, per[k][0], tiny))
         put("geom_rbound", gid, xp.where(on, per[k][1], per_tiny[k][1]))
-        put("geom_aabb", gid, xp.concatenate([xp.zeros(3, xp.float32), xp.where(on, per[k][2], tiny)]))
+        put(
+            "geom_aabb",
+            gid,
+            xp.concatenate([xp.zeros(3, xp.float32), xp.where(on, per[k][2], tiny)]),
+        )
     vol = xp.select([cls == 0, cls == 1], [per[0][3], per[1][3]], per[2][3])
     inertia = density * vol * xp.select([cls == 0, cls == 1], [per[0][4], per[1][4]], per[2][4])
     mass = density * vol
@@ -130,17 +155,41 @@ def model_fields(xp, target: Target, base: dict, geom_ids: dict, body_id: int, d
 
 
 MODEL_FIELDS = (
-    "geom_size", "geom_rbound", "geom_aabb", "body_mass", "body_inertia", "body_subtreemass",
-    "body_invweight0", "dof_M0", "dof_invweight0",
-)  # fmt: skip
+    "geom_size",
+    "geom_rbound",
+    "geom_aabb",
+    "body_mass",
+    "body_inertia",
+    "body_subtreemass",
+    "body_invweight0",
+    "dof_M0",
+    "dof_invweight0",
+)
 
 
 def target_qpos(xp, target: Target):
     """Free-joint qpos [7] that rests the target on the table at its yaw."""
     half_height = target.size[2]
     half_yaw = target.yaw / 2
-    return xp.stack([target.position[0], target.position[1], half_height + 1e-4,
-                     xp.cos(half_yaw), 0 * half_yaw, 0 * half_yaw, xp.sin(half_yaw)])  # fmt: skip
+    return xp.stack(
+        [
+            target.position[0],
+            target.position[1],
+            half_height + 1e-4,
+            xp.cos(half_yaw),
+            0 * half_yaw,
+            0 * half_yaw,
+            xp.sin(half_yaw),
+        ]
+    )
 
 
-__all__ = ["MODEL_FIELDS", "SHAPE_NAMES", "Target", "TargetRanges", "model_fields", "sample_target", "target_qpos"]
+__all__ = [
+    "MODEL_FIELDS",
+    "SHAPE_NAMES",
+    "Target",
+    "TargetRanges",
+    "model_fields",
+    "sample_target",
+    "target_qpos",
+]

@@ -22,7 +22,9 @@ from absl import flags
 from experiments import cli
 from preco_jax.active.names import SIZE_NAMES, STRATEGIES
 
-_SIZE = flags.DEFINE_enum("size", "small", list(SIZE_NAMES), "experiment size (preco_jax/active/sizes.py)")
+_SIZE = flags.DEFINE_enum(
+    "size", "small", list(SIZE_NAMES), "experiment size (preco_jax/active/sizes.py)"
+)
 _WORKDIR = cli.workdir_flag()
 _STRATEGY = flags.DEFINE_list("strategy", list(STRATEGIES), "strategies to run, in order")
 _SEEDS = cli.seeds_flag()
@@ -35,8 +37,10 @@ def main(argv) -> None:
     workdir = cli.require(_WORKDIR.value, "workdir")
     bad = [s for s in _STRATEGY.value if s not in STRATEGIES]
     if bad or not _STRATEGY.value:
-        raise cli.UsageError(f"--strategy: unknown {', '.join(bad) or '(none given)'}; "
-                             f"choose from {', '.join(STRATEGIES)}")  # fmt: skip
+        raise cli.UsageError(
+            f"--strategy: unknown {', '.join(bad) or '(none given)'}; "
+            f"choose from {', '.join(STRATEGIES)}"
+        )
     import os
 
     os.environ.setdefault("MUJOCO_GL", "egl")  # the behaviours' GIFs

@@ -63,12 +63,22 @@ def main(argv):
         for b in batches if shape_set == "all" else single_batches:
             targets, acts = collect.draw_episodes(env, policy, 0, 0, b, _STEPS.value + 1)
             t = benchmarking.time_calls(
-                lambda e=env, t=targets, a=acts: rollout.mjx_rollout_jit(e, t, a), _REPEATS.value)  # fmt: skip
+                lambda e=env, t=targets, a=acts: rollout.mjx_rollout_jit(e, t, a), _REPEATS.value
+            )
             compile_s = t.first_s  # the first call compiles
             ctrl = b * _STEPS.value / t.best_s
-            rows.append({"backend": "mjx", "device": device.device_kind, "shapes": shape_set, "batch": b,
-                         "contact_slots": int(ncon), "compile_s": round(compile_s, 1),
-                         "control_steps_per_s": ctrl, "physics_steps_per_s": ctrl * env.config.substeps})  # fmt: skip
+            rows.append(
+                {
+                    "backend": "mjx",
+                    "device": device.device_kind,
+                    "shapes": shape_set,
+                    "batch": b,
+                    "contact_slots": int(ncon),
+                    "compile_s": round(compile_s, 1),
+                    "control_steps_per_s": ctrl,
+                    "physics_steps_per_s": ctrl * env.config.substeps,
+                }
+            )
             print(rows[-1], flush=True)
             bench_common.write_json(_OUT.value, rows)
         if shape_set == "all":
@@ -81,15 +91,35 @@ def main(argv):
             backend.run(*reset, np.asarray(acts))
             dt = time.perf_counter() - t0
             ctrl = n * _STEPS.value / dt
-            rows.append({"backend": "mujoco-c", "device": f"{backend.num_threads} CPU threads", "shapes": shape_set,
-                         "batch": n, "contact_slots": None, "compile_s": 0.0,
-                         "control_steps_per_s": ctrl, "physics_steps_per_s": ctrl * env.config.substeps})  # fmt: skip
+            rows.append(
+                {
+                    "backend": "mujoco-c",
+                    "device": f"{backend.num_threads} CPU threads",
+                    "shapes": shape_set,
+                    "batch": n,
+                    "contact_slots": None,
+                    "compile_s": 0.0,
+                    "control_steps_per_s": ctrl,
+                    "physics_steps_per_s": ctrl * env.config.substeps,
+                }
+            )
             print(rows[-1], flush=True)
             bench_common.write_json(_OUT.value, rows)
-    print("\n" + benchmarking.markdown_table(rows, [
-        ("backend", "backend"), ("device", "device"), ("shapes", "shapes"), ("batch", "batch"),
-        ("contact_slots", "contact slots"), ("physics_steps_per_s", "physics steps/s"),
-        ("control_steps_per_s", "control steps/s")]))  # fmt: skip
+    print(
+        "\n"
+        + benchmarking.markdown_table(
+            rows,
+            [
+                ("backend", "backend"),
+                ("device", "device"),
+                ("shapes", "shapes"),
+                ("batch", "batch"),
+                ("contact_slots", "contact slots"),
+                ("physics_steps_per_s", "physics steps/s"),
+                ("control_steps_per_s", "control steps/s"),
+            ],
+        )
+    )
 
 
 if __name__ == "__main__":

@@ -89,9 +89,15 @@ def _env_row(mesh, n: int) -> dict:
     t = benchmarking.time_calls(lambda: rollout(targets, acts), _REPEATS.value)
     compile_s = t.first_s  # the first call compiles
     physics = b * steps * env.config.substeps / t.best_s
-    return {"bench": "env", "shapes": _SHAPES.value, "global_batch": b, "compile_s": compile_s,
-            "throughput": physics, "unit": "physics_steps_per_s",
-            "control_steps_per_s": physics / env.config.substeps}  # fmt: skip
+    return {
+        "bench": "env",
+        "shapes": _SHAPES.value,
+        "global_batch": b,
+        "compile_s": compile_s,
+        "throughput": physics,
+        "unit": "physics_steps_per_s",
+        "control_steps_per_s": physics / env.config.substeps,
+    }
 
 
 def _train_row(mesh, n: int) -> dict:
@@ -111,13 +117,23 @@ def _train_row(mesh, n: int) -> dict:
     state = train.init_state(preco, 0, compute_normalizer(xs, us))
     state = sharding.replicate(state, mesh)
     xs, us = sharding.shard_batch((xs, us), mesh)
-    step, compile_s = benchmarking.compile_timed(train.make_sharded_train_step(preco, mesh), state, xs, us)
+    step, compile_s = benchmarking.compile_timed(
+        train.make_sharded_train_step(preco, mesh), state, xs, us
+    )
     sps, state, out = bench_common.time_train_steps(
         step, state, xs, us, _WARMUP.value, _REPEATS.value, _TRAIN_STEPS.value
     )
-    return {"bench": "train", "preset": _PRESET.value, "T": _T.value, "global_batch": b,
-            "compile_s": compile_s, "throughput": b * sps, "unit": "sequences_per_s",
-            "steps_per_s": sps, "final_loss": float(out["loss"])}  # fmt: skip
+    return {
+        "bench": "train",
+        "preset": _PRESET.value,
+        "T": _T.value,
+        "global_batch": b,
+        "compile_s": compile_s,
+        "throughput": b * sps,
+        "unit": "sequences_per_s",
+        "steps_per_s": sps,
+        "final_loss": float(out["loss"]),
+    }
 
 
 def main(argv):
@@ -129,12 +145,23 @@ def main(argv):
     local = jax.local_devices()
     counts = _device_counts(len(local))
     kind = local[0].device_kind
-    bench_common.log(f"device: {len(local)} x {kind} ({jax.default_backend()}), jax {jax.__version__}, "
-          f"host cores {os.cpu_count()}; N = {counts}", flush=True)  # fmt: skip
-    result = {"device": kind, "backend": jax.default_backend(), "jax": jax.__version__,
-              "local_devices": len(local), "per_device_batch": _PER_DEVICE.value,
-              "steps": _STEPS.value, "per_device_train_batch": _PER_DEVICE_TRAIN.value,
-              "train_steps": _TRAIN_STEPS.value, "repeats": _REPEATS.value, "rows": []}  # fmt: skip
+    bench_common.log(
+        f"device: {len(local)} x {kind} ({jax.default_backend()}), jax {jax.__version__}, "
+        f"host cores {os.cpu_count()}; N = {counts}",
+        flush=True,
+    )
+    result = {
+        "device": kind,
+        "backend": jax.default_backend(),
+        "jax": jax.__version__,
+        "local_devices": len(local),
+        "per_device_batch": _PER_DEVICE.value,
+        "steps": _STEPS.value,
+        "per_device_train_batch": _PER_DEVICE_TRAIN.value,
+        "train_steps": _TRAIN_STEPS.value,
+        "repeats": _REPEATS.value,
+        "rows": [],
+    }
     benches = {"env": _env_row, "train": _train_row}
     for name in _BENCHES.value:
         if name not in benches:
@@ -151,10 +178,20 @@ def main(argv):
             bench_common.log(row, flush=True)
             bench_common.write_json(_OUT.value, result)
     bench_common.log(f"\n{len(local)} x {kind}")
-    bench_common.log(benchmarking.markdown_table(result["rows"], [
-        ("bench", "bench"), ("devices", "devices"), ("global_batch", "global batch"),
-        ("compile_s", "compile s"), ("throughput", "throughput"), ("unit", "unit"),
-        ("efficiency", "efficiency")]))  # fmt: skip
+    bench_common.log(
+        benchmarking.markdown_table(
+            result["rows"],
+            [
+                ("bench", "bench"),
+                ("devices", "devices"),
+                ("global_batch", "global batch"),
+                ("compile_s", "compile s"),
+                ("throughput", "throughput"),
+                ("unit", "unit"),
+                ("efficiency", "efficiency"),
+            ],
+        )
+    )
     cli.emit_json(result, _OUT.value)
 
 

@@ -93,11 +93,15 @@ _OVERSHOOT_STARTS = flags.DEFINE_integer(
 _UNROLL = flags.DEFINE_list("scan_unroll", None, "PreCo scans' unrolls; default: the preset's.")
 _NUM_SEEDS = flags.DEFINE_list("num_seeds", ["1", "3"], "Seeds S per chunked program.")
 _VARIANTS = flags.DEFINE_list("variants", ["vectorised", "naive", "chunked"], ", ".join(VARIANTS))
-_STEPS = flags.DEFINE_integer("timed_steps", 20, "naive/vectorised: steps per timed run.", lower_bound=1)
+_STEPS = flags.DEFINE_integer(
+    "timed_steps", 20, "naive/vectorised: steps per timed run.", lower_bound=1
+)
 _STEPS_PER_CALL = flags.DEFINE_integer(
     "steps_per_call", 50, "chunked: steps per call.", lower_bound=1
 )
-_EPISODES = flags.DEFINE_integer("num_episodes", 256, "chunked: episodes on the device.", lower_bound=1)
+_EPISODES = flags.DEFINE_integer(
+    "num_episodes", 256, "chunked: episodes on the device.", lower_bound=1
+)
 _REPEATS = flags.DEFINE_integer(
     "repeats", 3, "naive/vectorised: timed runs (best kept); chunked: timed calls.", lower_bound=1
 )
@@ -176,9 +180,15 @@ def _step_row(step, state, xs, us) -> dict:
         compiled, state, xs, us, _WARMUP.value, _REPEATS.value, _STEPS.value
     )
     memory = benchmarking.device_memory_mib(jax.devices()[0])  # with the state still alive
-    return {"seeds": 1, "steps_per_call": 1, "compile_s": compile_s, "steps_per_s": sps,
-            "final_loss": float(out["loss"]), "program_mib": benchmarking.program_mib(compiled),
-            **memory}  # fmt: skip
+    return {
+        "seeds": 1,
+        "steps_per_call": 1,
+        "compile_s": compile_s,
+        "steps_per_s": sps,
+        "final_loss": float(out["loss"]),
+        "program_mib": benchmarking.program_mib(compiled),
+        **memory,
+    }
 
 
 def _chunk_row(chunk, state, data) -> dict:
@@ -191,10 +201,15 @@ def _chunk_row(chunk, state, data) -> dict:
         compiled, state, data, _WARMUP.value, _REPEATS.value
     )
     memory = benchmarking.device_memory_mib(jax.devices()[0])  # with the state still alive
-    return {"seeds": int(data.num_episodes.shape[0]), "steps_per_call": _STEPS_PER_CALL.value,
-            "compile_s": compile_s, "steps_per_s": _STEPS_PER_CALL.value * _REPEATS.value / secs,
-            "final_loss": float(np.mean(np.asarray(out["loss"])[-1])),
-            "program_mib": benchmarking.program_mib(compiled), **memory}  # fmt: skip
+    return {
+        "seeds": int(data.num_episodes.shape[0]),
+        "steps_per_call": _STEPS_PER_CALL.value,
+        "compile_s": compile_s,
+        "steps_per_s": _STEPS_PER_CALL.value * _REPEATS.value / secs,
+        "final_loss": float(np.mean(np.asarray(out["loss"])[-1])),
+        "program_mib": benchmarking.program_mib(compiled),
+        **memory,
+    }
 
 
 def _host_step_rows(preco, variants, xs, us, t_naive: int, normalizer, result):
@@ -211,11 +226,13 @@ def _host_step_rows(preco, variants, xs, us, t_naive: int, normalizer, result):
     if _CHECK.value and "naive" in variants and "check" not in result:
         params = program.init_state(preco, _SEED.value, normalizer).params
         c = result["check"] = _check(params, xs_n, us_n, naive_loss, make_overshoot(preco).loss)
-        bench_common.log(f"check (B={config.batch_size}, unroll {config.scan_unroll}, T={t_naive}, highest "
-              f"precision): loss vectorised {c['loss_vectorised']:.6f} naive {c['loss_naive']:.6f} (rel "
-              f"diff {c['loss_rel_diff']:.1e}); per-horizon max |diff| {c['nll_per_horizon_max_abs_diff']:.1e}; "
-              f"grad rel diff {c['grad_rel_diff']:.1e}; {'PASSED' if c['passed'] else 'FAILED'} "
-              f"({c['seconds']:.1f} s incl. compiles)")  # fmt: skip
+        bench_common.log(
+            f"check (B={config.batch_size}, unroll {config.scan_unroll}, T={t_naive}, highest "
+            f"precision): loss vectorised {c['loss_vectorised']:.6f} naive {c['loss_naive']:.6f} (rel "
+            f"diff {c['loss_rel_diff']:.1e}); per-horizon max |diff| {c['nll_per_horizon_max_abs_diff']:.1e}; "
+            f"grad rel diff {c['grad_rel_diff']:.1e}; {'PASSED' if c['passed'] else 'FAILED'} "
+            f"({c['seconds']:.1f} s incl. compiles)"
+        )
         if not c["passed"]:
             raise ValueError("naive and vectorised losses disagree; not timing")
     jobs = []
@@ -243,8 +260,9 @@ def _chunk_rows(preco, variants, num_seeds, data, normalizer, mesh):
     for s in num_seeds:
         train_data = sharding.replicate(program.TrainData(*data, np.full((s,), n, np.int32)), mesh)
         for v in variants:
-            chunk = program.make_chunk(preco, _STEPS_PER_CALL.value, True, mesh,
-                                       seed_batching=_SEED_BATCHING[v])  # fmt: skip
+            chunk = program.make_chunk(
+                preco, _STEPS_PER_CALL.value, True, mesh, seed_batching=_SEED_BATCHING[v]
+            )
             states = [program.init_state(preco, _SEED.value + i, normalizer) for i in range(s)]
             state = sharding.replicate(seeds_lib.stack(states), mesh)
             yield v, t, _chunk_row(chunk, state, train_data)
@@ -264,25 +282,50 @@ def _ratios(rows) -> tuple[list[dict], list[dict]]:
         if r["variant"] == "naive":
             speedups.append({**where, "vectorised_over_naive": v["steps_per_s"] / r["steps_per_s"]})
         elif r["variant"] in _SEED_BATCHING:
-            seed_ratios.append({**where, "variant": r["variant"], "seeds": r["seeds"],
-                                "ratio": r["seed_steps_per_s"] / v["seed_steps_per_s"]})  # fmt: skip
+            seed_ratios.append(
+                {
+                    **where,
+                    "variant": r["variant"],
+                    "seeds": r["seeds"],
+                    "ratio": r["seed_steps_per_s"] / v["seed_steps_per_s"],
+                }
+            )
     return speedups, seed_ratios
 
 
 def _log_table(result) -> None:
-    bench_common.log(f"\n{result['device']}, preset {result['preset']}, K={result['K']}, "
-                     f"chunked: {result['steps_per_call']} steps/call, {result['episodes']} episodes")  # fmt: skip
-    bench_common.log(benchmarking.markdown_table(result["rows"], [
-        ("variant", "variant"), ("T", "T"), ("batch", "batch"), ("seeds", "seeds"),
-        ("scan_unroll", "scan_unroll"), ("steps_per_s", "steps/s"), ("seed_steps_per_s", "seed-steps/s"),
-        ("compile_s", "compile s"), ("ms_per_step", "ms/step"), ("peak_mib", "peak MiB (cumulative)"),
-        ("program_mib", "program MiB")]))  # fmt: skip
+    bench_common.log(
+        f"\n{result['device']}, preset {result['preset']}, K={result['K']}, "
+        f"chunked: {result['steps_per_call']} steps/call, {result['episodes']} episodes"
+    )
+    bench_common.log(
+        benchmarking.markdown_table(
+            result["rows"],
+            [
+                ("variant", "variant"),
+                ("T", "T"),
+                ("batch", "batch"),
+                ("seeds", "seeds"),
+                ("scan_unroll", "scan_unroll"),
+                ("steps_per_s", "steps/s"),
+                ("seed_steps_per_s", "seed-steps/s"),
+                ("compile_s", "compile s"),
+                ("ms_per_step", "ms/step"),
+                ("peak_mib", "peak MiB (cumulative)"),
+                ("program_mib", "program MiB"),
+            ],
+        )
+    )
     for s in result["speedups"]:
-        bench_common.log(f"speedup vectorised / naive at B={s['batch']}, unroll {s['scan_unroll']}, "
-                         f"T={s['T']}: {s['vectorised_over_naive']:.2f}x")  # fmt: skip
+        bench_common.log(
+            f"speedup vectorised / naive at B={s['batch']}, unroll {s['scan_unroll']}, "
+            f"T={s['T']}: {s['vectorised_over_naive']:.2f}x"
+        )
     for s in result["seed_ratios"]:
-        bench_common.log(f"seed-steps/s {s['variant']} (S={s['seeds']}) / vectorised (S=1) at "
-                         f"B={s['batch']}, unroll {s['scan_unroll']}, T={s['T']}: {s['ratio']:.2f}x")  # fmt: skip
+        bench_common.log(
+            f"seed-steps/s {s['variant']} (S={s['seeds']}) / vectorised (S=1) at "
+            f"B={s['batch']}, unroll {s['scan_unroll']}, T={s['T']}: {s['ratio']:.2f}x"
+        )
 
 
 def main(argv):
@@ -298,7 +341,10 @@ def main(argv):
     unknown = sorted(set(variants) - set(VARIANTS))
     if unknown or not variants:
         raise cli.UsageError(f"--variants: unknown {unknown}; choose from {', '.join(VARIANTS)}")
-    batches, num_seeds = bench_common.positive_ints(_BATCHES.value, "batches"), bench_common.positive_ints(_NUM_SEEDS.value, "num_seeds")
+    batches, num_seeds = (
+        bench_common.positive_ints(_BATCHES.value, "batches"),
+        bench_common.positive_ints(_NUM_SEEDS.value, "num_seeds"),
+    )
     overrides = {}
     if _K.value is not None:
         overrides["num_overshoot_steps"] = _K.value
@@ -307,22 +353,32 @@ def main(argv):
     if _OVERSHOOT_STARTS.value is not None:
         overrides["overshoot_starts"] = _OVERSHOOT_STARTS.value
     base = bench_common.preset(_PRESET.value, **overrides)
-    unrolls = [base.scan_unroll] if _UNROLL.value is None else bench_common.positive_ints(_UNROLL.value, "scan_unroll")
+    unrolls = (
+        [base.scan_unroll]
+        if _UNROLL.value is None
+        else bench_common.positive_ints(_UNROLL.value, "scan_unroll")
+    )
     chunked = [v for v in variants if v in _SEED_BATCHING]
     host = [v for v in variants if v not in _SEED_BATCHING]
     if chunked and _EPISODES.value < max(batches):
-        raise cli.UsageError(f"--num_episodes={_EPISODES.value} is fewer than a batch of "
-                             f"{max(batches)}; the chunked variants draw batches from them")  # fmt: skip
+        raise cli.UsageError(
+            f"--num_episodes={_EPISODES.value} is fewer than a batch of "
+            f"{max(batches)}; the chunked variants draw batches from them"
+        )
     k, t = base.num_overshoot_steps, _T.value
     t_naive = min(t, _NAIVE_T.value or t)
     dev = jax.devices()[0]
     mesh = sharding.data_mesh(jax.devices()[:1])
-    bench_common.log(f"device: {dev.device_kind} ({jax.default_backend()}), jax {jax.__version__}, "
-                     f"host cores {os.cpu_count()}")  # fmt: skip
-    bench_common.log(f"preset {_PRESET.value}: B={batches} T={t} (naive T={t_naive}) K={k} "
-                     f"D={base.observation_size} A={base.action_size} remat={base.remat} "
-                     f"scan_unroll={unrolls} seeds={num_seeds} "
-                     f"overshoot_starts={base.overshoot_starts}")  # fmt: skip
+    bench_common.log(
+        f"device: {dev.device_kind} ({jax.default_backend()}), jax {jax.__version__}, "
+        f"host cores {os.cpu_count()}"
+    )
+    bench_common.log(
+        f"preset {_PRESET.value}: B={batches} T={t} (naive T={t_naive}) K={k} "
+        f"D={base.observation_size} A={base.action_size} remat={base.remat} "
+        f"scan_unroll={unrolls} seeds={num_seeds} "
+        f"overshoot_starts={base.overshoot_starts}"
+    )
 
     rng = np.random.default_rng(_SEED.value)
     n = max(_EPISODES.value, max(batches))
@@ -330,14 +386,30 @@ def main(argv):
     us_all = rng.uniform(-1, 1, (n, t, base.action_size)).astype(np.float32)
     normalizer = compute_normalizer(xs_all, us_all)
     data = (xs_all[: _EPISODES.value], us_all[: _EPISODES.value])
-    result = {"device": dev.device_kind, "backend": jax.default_backend(), "jax": jax.__version__,
-              "preset": _PRESET.value, "batches": batches, "T": t, "naive_T": t_naive, "K": k,
-              "remat": base.remat, "scan_unrolls": unrolls, "num_seeds": num_seeds,
-              "overshoot_starts": base.overshoot_starts,
-              "variants": variants, "steps_per_run": _STEPS.value, "steps_per_call": _STEPS_PER_CALL.value,
-              "episodes": _EPISODES.value, "repeats": _REPEATS.value, "warmup": _WARMUP.value,
-              "peak_mib_note": "process peak so far (cumulative over rows), not per row",
-              "rows": [], "speedups": [], "seed_ratios": []}  # fmt: skip
+    result = {
+        "device": dev.device_kind,
+        "backend": jax.default_backend(),
+        "jax": jax.__version__,
+        "preset": _PRESET.value,
+        "batches": batches,
+        "T": t,
+        "naive_T": t_naive,
+        "K": k,
+        "remat": base.remat,
+        "scan_unrolls": unrolls,
+        "num_seeds": num_seeds,
+        "overshoot_starts": base.overshoot_starts,
+        "variants": variants,
+        "steps_per_run": _STEPS.value,
+        "steps_per_call": _STEPS_PER_CALL.value,
+        "episodes": _EPISODES.value,
+        "repeats": _REPEATS.value,
+        "warmup": _WARMUP.value,
+        "peak_mib_note": "process peak so far (cumulative over rows), not per row",
+        "rows": [],
+        "speedups": [],
+        "seed_ratios": [],
+    }
 
     for b in batches:
         for u in unrolls:

@@ -38,9 +38,11 @@ def _expected_errors() -> tuple[type[BaseException], ...]:
     # and importing them here would start JAX and orbax for a run that never needed them.
     found = [
         getattr(sys.modules.get(module), name, None)
-        for module, name in (("preco_jax.training.checkpoint", "CheckpointError"),
-                             ("preco_jax.training.train", "NonFiniteError"))
-    ]  # fmt: skip
+        for module, name in (
+            ("preco_jax.training.checkpoint", "CheckpointError"),
+            ("preco_jax.training.train", "NonFiniteError"),
+        )
+    ]
     return (ValueError, OSError, FloatingPointError, *(e for e in found if e is not None))
 
 
@@ -148,6 +150,9 @@ def time_budget_flag(unit: str = "chunk"):
     """``--time_budget_s``: stop after the ``unit`` (a chunk, an iteration, a checkpoint)
     that crosses this many seconds, with exit status 75 (rerun to continue); 0: no limit."""
     return flags.DEFINE_float(
-        "time_budget_s", 0.0, f"stop after the {unit} that crosses this many seconds (0: no "
-        "limit); exit status 75, rerun the same command to continue", lower_bound=0.0,
-    )  # fmt: skip
+        "time_budget_s",
+        0.0,
+        f"stop after the {unit} that crosses this many seconds (0: no "
+        "limit); exit status 75, rerun the same command to continue",
+        lower_bound=0.0,
+    )

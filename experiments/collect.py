@@ -75,17 +75,34 @@ def main(argv):
     index, count = jax.process_index(), jax.process_count()
     out = collect.process_path(_OUT.value, index, count)  # --out itself with one process
     episodes = sharding.process_shard(_NUM_EPISODES.value, index, count)
-    ds = collect.collect(env, _POLICY.value, _NUM_EPISODES.value, _EPISODE_LENGTH.value, _BACKEND.value,
-                         _SEED.value, out, chunk_size=_CHUNK.value, episodes=episodes,
-                         deadline=deadline)  # fmt: skip
+    ds = collect.collect(
+        env,
+        _POLICY.value,
+        _NUM_EPISODES.value,
+        _EPISODE_LENGTH.value,
+        _BACKEND.value,
+        _SEED.value,
+        out,
+        chunk_size=_CHUNK.value,
+        episodes=episodes,
+        deadline=deadline,
+    )
     touch = ds.observations[..., env.sensor_slices["touch"]]
     per_shape = np.bincount(ds.labels["shape_class"], minlength=len(SHAPE_NAMES)).tolist()
-    print(f"contact in {ds.contact.mean():.1%} of steps; max touch {touch.max():.2f}; "
-          f"episodes per shape {dict(zip(SHAPE_NAMES, per_shape, strict=True))}")  # fmt: skip
+    print(
+        f"contact in {ds.contact.mean():.1%} of steps; max touch {touch.max():.2f}; "
+        f"episodes per shape {dict(zip(SHAPE_NAMES, per_shape, strict=True))}"
+    )
     if _RENDER.value and index == 0:
         try:
-            sheet = render_episode(env, _POLICY.value, _SEED.value, int(ds.labels["episode_index"][0]),
-                                           _EPISODE_LENGTH.value, _RENDER.value)  # fmt: skip
+            sheet = render_episode(
+                env,
+                _POLICY.value,
+                _SEED.value,
+                int(ds.labels["episode_index"][0]),
+                _EPISODE_LENGTH.value,
+                _RENDER.value,
+            )
         except RuntimeError as e:
             cli.fail(f"--render: {e}")
         print(f"rendered {_RENDER.value} and {sheet}")

@@ -33,13 +33,19 @@ def main(argv):
     workdir = cli.require(_WORKDIR.value, "workdir")
     env = envs.make("shadow_turntable", slip=_SLIP.value)
     train, test = shadow_data.collect_splits(
-        env, shadow_data.get_size(_SIZE.value), _SEED.value, workdir, _BACKEND.value,
+        env,
+        shadow_data.get_size(_SIZE.value),
+        _SEED.value,
+        workdir,
+        _BACKEND.value,
         deadline=budget.Deadline.after(_BUDGET.value),
-    )  # fmt: skip
+    )
     pressures = train.observations[..., env.sensor_slices["pressures"]]
-    print(f"contact in {train.contact.mean():.1%} of training steps; max pad pressure "
-          f"{pressures.max():.1f} N; {len(set(train.labels['orientation'].tolist()))} distinct "
-          f"orientations in training")  # fmt: skip
+    print(
+        f"contact in {train.contact.mean():.1%} of training steps; max pad pressure "
+        f"{pressures.max():.1f} N; {len(set(train.labels['orientation'].tolist()))} distinct "
+        f"orientations in training"
+    )
 
 
 if __name__ == "__main__":

@@ -41,23 +41,35 @@ def main(argv):
     obs_mjx, con_mjx = rollout.mjx_rollout_by_shape(env, targets, acts, classes)
     obs_c, con_c = MujocoBackend(env).rollout(targets, np.asarray(acts))
     first = int(np.argmax(con_c.any(0))) if con_c.any() else t
-    print(f"MJX dtype {'float64' if _X64.value else 'float32'}; first contact at step {first}; "
-          f"contact flags agree on {(con_mjx == con_c).mean():.1%} of steps")  # fmt: skip
+    print(
+        f"MJX dtype {'float64' if _X64.value else 'float32'}; first contact at step {first}; "
+        f"contact flags agree on {(con_mjx == con_c).mean():.1%} of steps"
+    )
     print(f"{'group':14s} {'reset':>9s} {'pre-contact':>12s} {'all':>9s} {'scale':>9s}")
     groups = {}
     for name, sl in env.sensor_slices.items():
         d = np.abs(obs_mjx[..., sl] - obs_c[..., sl])
         pre = d[:, :first].max() if first > 0 else float("nan")
-        groups[name] = {"reset": float(d[:, 0].max()), "pre_contact": float(pre),
-                        "all": float(d.max()), "scale": float(np.abs(obs_c[..., sl]).max())}  # fmt: skip
+        groups[name] = {
+            "reset": float(d[:, 0].max()),
+            "pre_contact": float(pre),
+            "all": float(d.max()),
+            "scale": float(np.abs(obs_c[..., sl]).max()),
+        }
         g = groups[name]
         print(
             f"{name:14s} {g['reset']:9.2e} {g['pre_contact']:12.2e} {g['all']:9.2e} {g['scale']:9.2e}"
         )
     if _OUT.value:
-        result = {"mjx_dtype": "float64" if _X64.value else "float32", "episodes": n, "steps": t,
-                  "seed": _SEED.value, "first_contact_step": first,
-                  "contact_agreement": float((con_mjx == con_c).mean()), "groups": groups}  # fmt: skip
+        result = {
+            "mjx_dtype": "float64" if _X64.value else "float32",
+            "episodes": n,
+            "steps": t,
+            "seed": _SEED.value,
+            "first_contact_step": first,
+            "contact_agreement": float((con_mjx == con_c).mean()),
+            "groups": groups,
+        }
         cli.emit_json(result, _OUT.value)
 
 

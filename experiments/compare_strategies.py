@@ -20,7 +20,9 @@ from absl import flags
 from experiments import cli
 from preco_jax.active.names import SIZE_NAMES
 
-_SIZE = flags.DEFINE_enum("size", "small", list(SIZE_NAMES), "the size the runs were made at (its evaluation settings)")
+_SIZE = flags.DEFINE_enum(
+    "size", "small", list(SIZE_NAMES), "the size the runs were made at (its evaluation settings)"
+)
 _WORKDIR = cli.workdir_flag("the experiments.active workdir")
 
 

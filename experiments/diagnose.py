@@ -23,7 +23,9 @@ from experiments import cli
 from preco_jax.passive.sizes import SIZES
 
 _DATA = flags.DEFINE_string("data", None, "dataset .npz with shape_class and phase labels")
-_PRECO = flags.DEFINE_string("preco", None, "trained PreCo: a train_preco workdir or a passive run's preco/")
+_PRECO = flags.DEFINE_string(
+    "preco", None, "trained PreCo: a train_preco workdir or a passive run's preco/"
+)
 _WORKDIR = cli.workdir_flag()
 _SEED = flags.DEFINE_integer("seed", 0, "split seed (and the PreCo's seed or lane)", lower_bound=0)
 _SIZE = flags.DEFINE_enum("size", "small", list(SIZES), "passive size whose probe settings to use")
@@ -48,14 +50,27 @@ def main(argv) -> None:
         raise cli.UsageError(f"--test_fraction must lie in (0, 1), got {tf}")
     log = lambda m: print(m, flush=True)  # noqa: E731
     size = SIZES[_SIZE.value]
-    m = diagnose.run(data_path, preco_dir, workdir, size.probe_settings(), _SEED.value,
-                     size.test_fraction if tf is None else tf, _SIZE.value, log,
-                     budget.Deadline.after(_BUDGET.value))  # fmt: skip
+    m = diagnose.run(
+        data_path,
+        preco_dir,
+        workdir,
+        size.probe_settings(),
+        _SEED.value,
+        size.test_fraction if tf is None else tf,
+        _SIZE.value,
+        log,
+        budget.Deadline.after(_BUDGET.value),
+    )
     for w in ("rest", "release", "closed"):
         row = m["windows"][w]
-        log(f"{w}: median CE " + ", ".join(
-            f"{p} {row[p]['median_ce']:.3f}" for p in diagnose.PROBES
-            if row.get(p, {}).get("median_ce") is not None))  # fmt: skip
+        log(
+            f"{w}: median CE "
+            + ", ".join(
+                f"{p} {row[p]['median_ce']:.3f}"
+                for p in diagnose.PROBES
+                if row.get(p, {}).get("median_ce") is not None
+            )
+        )
     log(m["gate"]["sentence"])
     log(f"rest: {m['verdicts']['rest']['sentence']}")
     log(f"report: {os.path.join(workdir, 'report.html')}")

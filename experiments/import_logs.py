@@ -17,8 +17,9 @@ from experiments import cli
 
 _INPUT = flags.DEFINE_string("input", None, "The log: a .csv or .npz file.")
 _OUTPUT = flags.DEFINE_string("out", None, "The dataset to write (.npz).")
-_FORMAT = flags.DEFINE_enum("format", "auto", ["auto", "csv", "npz"],
-                            "Log format; auto: by the input's extension.")  # fmt: skip
+_FORMAT = flags.DEFINE_enum(
+    "format", "auto", ["auto", "csv", "npz"], "Log format; auto: by the input's extension."
+)
 
 
 def main(argv):
@@ -29,10 +30,13 @@ def main(argv):
     out = cli.require(_OUTPUT.value, "out")
     ds = logs.import_log(src, out, _FORMAT.value)
     ignored = ds.meta["ignored_columns"]
-    print(f"wrote {out}: {ds.num_episodes} episodes of {ds.episode_length} frames, "
-          f"{len(set(ds.labels['orientation'].tolist()))} distinct orientations, contact in "
-          f"{ds.contact.mean():.1%} of frames"
-          + (f"; ignored columns {', '.join(ignored)}" if ignored else ""), flush=True)  # fmt: skip
+    print(
+        f"wrote {out}: {ds.num_episodes} episodes of {ds.episode_length} frames, "
+        f"{len(set(ds.labels['orientation'].tolist()))} distinct orientations, contact in "
+        f"{ds.contact.mean():.1%} of frames"
+        + (f"; ignored columns {', '.join(ignored)}" if ignored else ""),
+        flush=True,
+    )
 
 
 if __name__ == "__main__":

@@ -38,11 +38,17 @@ def main(argv):
 
     out = linear.open_phase_leak(data.load(path), _TEST.value, _STEPS.value, _L2.value)
     table = sys.stdout if _OUT.value else sys.stderr
-    print(f"open steps after the first grasp: {out['open_steps_train']} train, "
-          f"{out['open_steps_test']} test; chance CE {out['chance_ce']:.3f}", file=table)  # fmt: skip
+    print(
+        f"open steps after the first grasp: {out['open_steps_train']} train, "
+        f"{out['open_steps_test']} test; chance CE {out['chance_ce']:.3f}",
+        file=table,
+    )
     for g, r in out["groups"].items():
-        print(f"{g:12s} dims {r['dims']:3d}  test CE {r['test_ce']:.3f}  "
-              f"accuracy {r['test_accuracy']:.3f}", file=table)  # fmt: skip
+        print(
+            f"{g:12s} dims {r['dims']:3d}  test CE {r['test_ce']:.3f}  "
+            f"accuracy {r['test_accuracy']:.3f}",
+            file=table,
+        )
     cli.emit_json(out, _OUT.value)
 
 

@@ -32,22 +32,32 @@ _WORKDIR = cli.workdir_flag()
 _SEEDS = cli.seeds_flag()
 _BUDGET = cli.time_budget_flag("chunk")
 _UNROLL = flags.DEFINE_integer(
-    "scan_unroll", 1, "PreCo and LSTM scan steps per loop iteration: speed only, a run may "
-    "resume under another value", lower_bound=1,
-)  # fmt: skip
+    "scan_unroll",
+    1,
+    "PreCo and LSTM scan steps per loop iteration: speed only, a run may "
+    "resume under another value",
+    lower_bound=1,
+)
 _SEED_BATCHING = flags.DEFINE_enum(
-    "seed_batching", "vmap", ["vmap", "map"], "PreCo seeds batched in one program (vmap) or "
+    "seed_batching",
+    "vmap",
+    ["vmap", "map"],
+    "PreCo seeds batched in one program (vmap) or "
     "one after another inside it (map, bitwise the single-seed runs); speed only",
-)  # fmt: skip
+)
 _DEVIATION = flags.DEFINE_multi_string(
-    "deviation", [], "FIELD=VALUE: change one field of the size (preco_steps, num_episodes, "
+    "deviation",
+    [],
+    "FIELD=VALUE: change one field of the size (preco_steps, num_episodes, "
     "probe_steps, ...) or of its PreCo model (num_overshoot_steps, preco_hidden_size, ...) "
     "for an ablation; repeatable; the report names it as a deviation from the paper",
-)  # fmt: skip
+)
 _RENDER = flags.DEFINE_bool(
-    "render", False, "render the first test episode to WORKDIR/episode0.gif, shown in "
+    "render",
+    False,
+    "render the first test episode to WORKDIR/episode0.gif, shown in "
     "report.html (needs OpenGL, e.g. MUJOCO_GL=egl)",
-)  # fmt: skip
+)
 
 
 def main(argv) -> None:
@@ -64,14 +74,27 @@ def main(argv) -> None:
     except ValueError as e:
         raise cli.UsageError(str(e)) from None
     log = lambda m: print(m, flush=True)  # noqa: E731
-    metrics = pipeline.run(_SIZE.value, workdir, seeds, log, budget.Deadline.after(_BUDGET.value),
-                         _UNROLL.value, _SEED_BATCHING.value, _RENDER.value, deviations)  # fmt: skip
+    metrics = pipeline.run(
+        _SIZE.value,
+        workdir,
+        seeds,
+        log,
+        budget.Deadline.after(_BUDGET.value),
+        _UNROLL.value,
+        _SEED_BATCHING.value,
+        _RENDER.value,
+        deviations,
+    )
     for s in seeds:
         o = metrics["per_seed"][str(s)]
         ce = (o["open_exact"] or {}).get("median_ce", {})
-        log(f"seed {s}, open hand after a grasp, median CE: "
-            + (", ".join(f"{k} {report.fmt(v['median'])}" for k, v in ce.items())
-               or "none (no test episode reaches rest after a grasp at this size)"))  # fmt: skip
+        log(
+            f"seed {s}, open hand after a grasp, median CE: "
+            + (
+                ", ".join(f"{k} {report.fmt(v['median'])}" for k, v in ce.items())
+                or "none (no test episode reaches rest after a grasp at this size)"
+            )
+        )
         log(f"seed {s}: {o['verdict']['sentence']}")
 
 

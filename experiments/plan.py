@@ -26,8 +26,12 @@ from experiments import cli
 
 # Constants only: the module's heavy imports (MJX, orbax) happen when main runs.
 OBJECTIVES = ("max_entropy", "min_entropy", "max_fingertip")
-DEFAULT_PLOT_SENSORS = ("touch_index_distal", "touch_thumb_distal", "jointpos_index_MCP",
-                        "jointpos_thumb_MCP")  # fmt: skip
+DEFAULT_PLOT_SENSORS = (
+    "touch_index_distal",
+    "touch_thumb_distal",
+    "jointpos_index_MCP",
+    "jointpos_thumb_MCP",
+)
 
 _WORKDIR = cli.workdir_flag("train_preco workdir holding the checkpoint")
 _OBJECTIVE = flags.DEFINE_enum("objective", "max_fingertip", list(OBJECTIVES), "planner objective")
@@ -63,12 +67,20 @@ def main(argv) -> None:
 
     try:
         config = mpc_run.MpcRunConfig(
-            objective=_OBJECTIVE.value, num_episodes=_NUM_EPISODES.value,
-            num_steps=_NUM_STEPS.value, horizon=_HORIZON.value, iterations=_ITERATIONS.value,
-            learning_rate=_LR.value, noise=_NOISE.value, shape_class=_SHAPE.value,
-            seed=_SEED.value, model_seed=_MODEL_SEED.value, render=_RENDER.value, compare_scripted=_SCRIPTED.value,
+            objective=_OBJECTIVE.value,
+            num_episodes=_NUM_EPISODES.value,
+            num_steps=_NUM_STEPS.value,
+            horizon=_HORIZON.value,
+            iterations=_ITERATIONS.value,
+            learning_rate=_LR.value,
+            noise=_NOISE.value,
+            shape_class=_SHAPE.value,
+            seed=_SEED.value,
+            model_seed=_MODEL_SEED.value,
+            render=_RENDER.value,
+            compare_scripted=_SCRIPTED.value,
             plot_sensors=tuple(_SENSORS.value),
-        )  # fmt: skip
+        )
     except ValueError as e:
         raise cli.UsageError(str(e)) from None
     mpc_run.run(workdir, out, config, log=lambda m: print(m, flush=True))

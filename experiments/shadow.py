@@ -36,8 +36,10 @@ def main(argv) -> None:
     log = lambda m: print(m, flush=True)  # noqa: E731
     metrics = stages.run(_SIZE.value, workdir, seeds, log, budget.Deadline.after(_BUDGET.value))
     for s in seeds:
-        log(f"seed {s}, step {metrics['per_seed'][str(s)]['polar_step']['step']}: "
-            + report.verdict(metrics["per_seed"][str(s)]["polar_step"]))  # fmt: skip
+        log(
+            f"seed {s}, step {metrics['per_seed'][str(s)]['polar_step']['step']}: "
+            + report.verdict(metrics["per_seed"][str(s)]["polar_step"])
+        )
 
 
 if __name__ == "__main__":

@@ -53,7 +53,9 @@ _OVERRIDE = flags.DEFINE_multi_string(
     "override", [], "PreCoConfig field=value, typed by the field; repeatable"
 )
 _BUDGET = cli.time_budget_flag("checkpoint")
-_REPORT = flags.DEFINE_bool("report", True, "write eval/ (figure + JSON) and report.html / report.md after training")
+_REPORT = flags.DEFINE_bool(
+    "report", True, "write eval/ (figure + JSON) and report.html / report.md after training"
+)
 _REPORT_ROLLOUT = flags.DEFINE_integer(
     "report_rollout", None, "open-loop steps in the figure (default: num_overshoot_steps)"
 )
@@ -153,8 +155,14 @@ def main(argv) -> None:
         evals, dirs = {}, {}
         for i, (s, (train_ds, test_ds)) in enumerate(zip(seeds, splits, strict=True)):
             dirs[s] = os.path.join(workdir, "eval", *([f"seed_{s}"] if len(seeds) > 1 else []))
-            evals[s] = model_eval.report(preco, result.seed_params(i), train_ds, test_ds, dirs[s],
-                                         rollout_length=_REPORT_ROLLOUT.value)  # fmt: skip
+            evals[s] = model_eval.report(
+                preco,
+                result.seed_params(i),
+                train_ds,
+                test_ds,
+                dirs[s],
+                rollout_length=_REPORT_ROLLOUT.value,
+            )
             print(_summary(evals[s], dirs[s]), flush=True)
         _, html = report.write(workdir, config, evals, dirs)
         print(f"report: {html}", flush=True)

@@ -39,9 +39,14 @@ def _block(out: Any) -> Any:
     return jax.block_until_ready(out)
 
 
-def time_calls(call: Callable[[], Any], repeats: int, warmup: int = 1,
-               sync: Callable[[Any], Any] = _block, setup: Callable[[], Any] | None = None,
-               clock: Callable[[], float] = time.perf_counter) -> Timing:  # fmt: skip
+def time_calls(
+    call: Callable[[], Any],
+    repeats: int,
+    warmup: int = 1,
+    sync: Callable[[Any], Any] = _block,
+    setup: Callable[[], Any] | None = None,
+    clock: Callable[[], float] = time.perf_counter,
+) -> Timing:
     """Times ``call()`` (module docstring): ``warmup`` calls before the timed ones, the
     first of them timed apart; ``sync(out)`` waits for a call's work to finish;
     ``setup()``, if given, runs (and is synchronised) untimed before everything."""
@@ -81,8 +86,10 @@ def device_memory_mib(device) -> dict[str, float | None]:
         stats = None
     stats = stats or {}
     peak, in_use = stats.get("peak_bytes_in_use"), stats.get("bytes_in_use")
-    return {"peak_mib": None if peak is None else peak / _MIB,
-            "in_use_mib": None if in_use is None else in_use / _MIB}  # fmt: skip
+    return {
+        "peak_mib": None if peak is None else peak / _MIB,
+        "in_use_mib": None if in_use is None else in_use / _MIB,
+    }
 
 
 def program_mib(compiled) -> float | None:
@@ -94,8 +101,12 @@ def program_mib(compiled) -> float | None:
         return None
     if m is None:
         return None
-    total = (m.argument_size_in_bytes + m.output_size_in_bytes + m.temp_size_in_bytes
-             - m.alias_size_in_bytes)  # fmt: skip
+    total = (
+        m.argument_size_in_bytes
+        + m.output_size_in_bytes
+        + m.temp_size_in_bytes
+        - m.alias_size_in_bytes
+    )
     return total / _MIB
 
 

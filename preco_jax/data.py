@@ -103,7 +103,11 @@ def validate(ds: Dataset, where: str = "dataset") -> Dataset:
     if obs.ndim != 3:
         raise DatasetError(f"{where}: observations must be [N, T, D], got shape {obs.shape}")
     n, t, d = obs.shape
-    for count, what in ((n, "no episodes"), (t, "episodes of zero time steps"), (d, "no sensor values")):
+    for count, what in (
+        (n, "no episodes"),
+        (t, "episodes of zero time steps"),
+        (d, "no sensor values"),
+    ):
         if count == 0:
             raise DatasetError(f"{where}: {what} (observations have shape {obs.shape})")
     if act.ndim != 3 or act.shape[:2] != (n, t):
@@ -225,7 +229,9 @@ def load(path: str | os.PathLike) -> Dataset:
     return validate(ds, where=path)
 
 
-def read_npz(path: str, required: tuple[str, ...] = (), what: str = "dataset") -> dict[str, np.ndarray]:
+def read_npz(
+    path: str, required: tuple[str, ...] = (), what: str = "dataset"
+) -> dict[str, np.ndarray]:
     """The arrays of the ``.npz`` at ``path`` (a ``what``: the error messages' word), each
     member's header checked before reading: no pickled objects, no forged sizes. Raises
     DatasetError (one line) for anything else, a missing ``required`` key included."""
@@ -373,8 +379,9 @@ def split(ds: Dataset, test_fraction: float, seed: int) -> tuple[Dataset, Datase
     n = ds.num_episodes
     perm = np.random.default_rng(seed).permutation(n)
     cls = np.asarray(ds.labels.get("shape_class", np.zeros(n, np.int64)))[perm]
-    test = np.concatenate([perm[cls == c][: int(round((cls == c).sum() * test_fraction))]
-                           for c in np.unique(cls)])  # fmt: skip
+    test = np.concatenate(
+        [perm[cls == c][: int(round((cls == c).sum() * test_fraction))] for c in np.unique(cls)]
+    )
     if test.size == 0:
         test = perm[:1]
     if test.size >= n:

@@ -46,14 +46,19 @@ def difference(old: Mapping[str, Any], new: Mapping[str, Any]) -> list[str]:
 
 def _with_defaults(old: dict[str, Any], defaults: dict[str, Any]) -> dict[str, Any]:
     """Flat ``old`` with each flat default whose field (or a part of it) it lacks."""
+
     def known(k: str) -> bool:
         return any(o == k or o.startswith(k + ".") or k.startswith(o + ".") for o in old)
 
     return {**{k: v for k, v in defaults.items() if not known(k)}, **old}
 
 
-def claim(path: str, identity: Mapping[str, Any], defaults: Mapping[str, Any] | None = None,
-          error: type[ValueError] = IdentityError) -> None:  # fmt: skip
+def claim(
+    path: str,
+    identity: Mapping[str, Any],
+    defaults: Mapping[str, Any] | None = None,
+    error: type[ValueError] = IdentityError,
+) -> None:
     """Writes ``identity`` to ``path`` for a new run; else raises ``error`` (one line) unless
     the file there names the same run. ``defaults``: values of fields an older file may lack
     (nested like the identity: ``{"settings": {"new_field": 3}}`` fills only that field)."""
@@ -67,19 +72,28 @@ def claim(path: str, identity: Mapping[str, Any], defaults: Mapping[str, Any] | 
         raise error(f"{path}: unreadable run description ({e})") from None
     if not isinstance(old, dict):
         raise error(f"{path}: unreadable run description (not a JSON object)")
-    diff = difference(_with_defaults(flatten(old), flatten(io.to_jsonable(defaults or {}))),
-                      flatten(identity))  # fmt: skip
+    diff = difference(
+        _with_defaults(flatten(old), flatten(io.to_jsonable(defaults or {}))), flatten(identity)
+    )
     if not diff:
         if difference(old, identity):  # an older file, complete now
             io.write_json(path, identity)
         return
     a, b = flatten(io.to_jsonable(old)), flatten(io.to_jsonable(identity))
     # an empty dict on one side (no deviations) says less than the field it lacks
-    k = min(diff, key=lambda d: (PRIMARY.index(d) if d in PRIMARY else len(PRIMARY),
-                                 {} in (a.get(d), b.get(d)), d))  # fmt: skip
+    k = min(
+        diff,
+        key=lambda d: (
+            PRIMARY.index(d) if d in PRIMARY else len(PRIMARY),
+            {} in (a.get(d), b.get(d)),
+            d,
+        ),
+    )
     more = f" and {len(diff) - 1} more field(s)" if len(diff) > 1 else ""
-    raise error(f"{workdir} holds a different run ({k}: {_show(a, k)} there, {_show(b, k)} now"
-                f"{more}); use a new --workdir or the original settings")  # fmt: skip
+    raise error(
+        f"{workdir} holds a different run ({k}: {_show(a, k)} there, {_show(b, k)} now"
+        f"{more}); use a new --workdir or the original settings"
+    )
 
 
 def _show(flat: dict[str, Any], key: str) -> str:

@@ -77,7 +77,9 @@ RECORDED_ENV = ("MUJOCO_GL", "JAX_PLATFORMS", "CUDA_VISIBLE_DEVICES", "XLA_FLAGS
 def command() -> str:
     """This process's command line, prefixed by the ``RECORDED_ENV`` variables it has."""
     env = [f"{k}={shlex.quote(os.environ[k])}" for k in RECORDED_ENV if k in os.environ]
-    return " ".join([*env, shlex.join(getattr(sys, "orig_argv", None) or [sys.executable, *sys.argv])])
+    return " ".join(
+        [*env, shlex.join(getattr(sys, "orig_argv", None) or [sys.executable, *sys.argv])]
+    )
 
 
 def run_info() -> dict:

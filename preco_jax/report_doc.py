@@ -102,8 +102,11 @@ def _md_block(b: Block) -> list[str]:
     if isinstance(b, Paragraph):
         return [b.text]
     if isinstance(b, Table):
-        return ["| " + " | ".join(b.header) + " |", "|" + "---|" * len(b.header),
-                *("| " + " | ".join(r) + " |" for r in b.rows)]  # fmt: skip
+        return [
+            "| " + " | ".join(b.header) + " |",
+            "|" + "---|" * len(b.header),
+            *("| " + " | ".join(r) + " |" for r in b.rows),
+        ]
     if isinstance(b, Figure):
         return [f"![{b.caption}]({b.path})"]
     if isinstance(b, Code):
@@ -128,8 +131,13 @@ def to_markdown(doc: Document) -> str:
 
 # ---------------------------------------------------------------------------- HTML
 
-_MIME = {".png": "image/png", ".gif": "image/gif", ".svg": "image/svg+xml",
-         ".jpg": "image/jpeg", ".jpeg": "image/jpeg"}  # fmt: skip
+_MIME = {
+    ".png": "image/png",
+    ".gif": "image/gif",
+    ".svg": "image/svg+xml",
+    ".jpg": "image/jpeg",
+    ".jpeg": "image/jpeg",
+}
 
 
 def inline(text: str) -> markupsafe.Markup:
@@ -179,8 +187,10 @@ def to_html(doc: Document, base_dir: str) -> str:
     """The document as one self-contained HTML page; figure paths are read from
     ``base_dir``."""
     taken: set[str] = set()
-    sections = [{"heading": s.heading, "id": _slug(s.heading, taken), "blocks": s.blocks}
-                for s in doc.sections]  # fmt: skip
+    sections = [
+        {"heading": s.heading, "id": _slug(s.heading, taken), "blocks": s.blocks}
+        for s in doc.sections
+    ]
     return _ENV.get_template("report.html.j2").render(
         doc=doc,
         sections=sections,

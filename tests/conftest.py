@@ -61,10 +61,17 @@ def grasp_chunk(env):
 
 
 # Headless, offline (every host name resolves to nothing), nothing started in the background.
-_CHROMIUM_FLAGS = ("--headless", "--no-sandbox", "--disable-gpu", "--disable-quic",
-                   "--no-first-run", "--disable-background-networking",
-                   "--disable-component-update", "--disable-sync",
-                   "--host-resolver-rules=MAP * ~NOTFOUND")  # fmt: skip
+_CHROMIUM_FLAGS = (
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--host-resolver-rules=MAP * ~NOTFOUND",
+)
 
 # Added to a copy of the page: the first script of <head> records every error (scripts,
 # resources that fail to load, console.error); at the load event the page's images, tables
@@ -105,8 +112,13 @@ class Chromium:
 
     def _run(self, path: str, *args: str) -> subprocess.CompletedProcess:
         profile = tempfile.mkdtemp(dir=self.tmp)
-        cmd = [self.exe, *_CHROMIUM_FLAGS, f"--user-data-dir={profile}", *args,
-               "file://" + os.path.abspath(path)]  # fmt: skip
+        cmd = [
+            self.exe,
+            *_CHROMIUM_FLAGS,
+            f"--user-data-dir={profile}",
+            *args,
+            "file://" + os.path.abspath(path),
+        ]
         r = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
         assert r.returncode == 0, r.stderr[-2000:]
         return r

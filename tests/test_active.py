@@ -22,9 +22,16 @@ from preco_jax.active import sizes
 
 
 def _buf(b=2, e=1, t=6, capacity=6, batch=64, window=6):
-    cfg = buffer_lib.BufferConfig(num_actors=b, episodes_per_add=e, episode_length=t,
-                                  capacity=capacity, batch_size=batch, window=window,
-                                  observation_size=2, action_size=1)  # fmt: skip
+    cfg = buffer_lib.BufferConfig(
+        num_actors=b,
+        episodes_per_add=e,
+        episode_length=t,
+        capacity=capacity,
+        batch_size=batch,
+        window=window,
+        observation_size=2,
+        action_size=1,
+    )
     return buffer_lib.make_buffer(cfg)
 
 
@@ -32,7 +39,10 @@ def _episodes(first_id, b, e, t):
     """Episode ids ``first_id..`` coded in every observation (channel 0: id, 1: time)."""
     ids = first_id + np.arange(b * e).reshape(b, e)
     obs = np.stack(np.broadcast_arrays(ids[..., None], np.arange(t)[None, None]), -1)
-    return buffer_lib.Episodes(jnp.asarray(obs, jnp.float32), jnp.asarray(ids[..., None, None] + 0.5 + np.zeros((b, e, t, 1)), jnp.float32))
+    return buffer_lib.Episodes(
+        jnp.asarray(obs, jnp.float32),
+        jnp.asarray(ids[..., None, None] + 0.5 + np.zeros((b, e, t, 1)), jnp.float32),
+    )
 
 
 def _written_ids(buf, state, rng, draws):
@@ -99,12 +109,19 @@ def test_buffer_refuses_bad_settings():
 
 def test_every_strategy_of_a_size_spends_the_same_budget():
     size = sizes.get_size("small")
-    infos = [run_lib.run_info(size.active_config(s), 0) for s in ("indnoise", "cornoise", "axent", "axtask")]
+    infos = [
+        run_lib.run_info(size.active_config(s), 0)
+        for s in ("indnoise", "cornoise", "axent", "axtask")
+    ]
     assert len({i["env_step_budget"] for i in infos}) == 1
     assert all(run_lib.identity(i) == run_lib.identity(infos[0]) for i in infos)
     c = size.active_config("axent")
-    assert c.env_step_budget == (1 + c.num_iterations) * c.actors.num_actors * c.actors.episode_length
-    longer = dataclasses.replace(size, num_iterations=size.num_iterations + 1).active_config("axent")
+    assert (
+        c.env_step_budget == (1 + c.num_iterations) * c.actors.num_actors * c.actors.episode_length
+    )
+    longer = dataclasses.replace(size, num_iterations=size.num_iterations + 1).active_config(
+        "axent"
+    )
     assert run_lib.identity(run_lib.run_info(longer, 0)) != run_lib.identity(infos[0])
 
 
@@ -142,7 +159,9 @@ def test_run_spends_its_budget_and_fills_the_buffer(smoke, full_run, one_device)
     assert meta["step"] == smoke.num_iterations
     assert rec["env_steps"] == smoke.env_step_budget == int(state.env_steps)
     assert int(state.learner.step) == smoke.num_iterations * smoke.learner_steps
-    assert rec["buffer_episodes"] == min(smoke.buffer_capacity, (1 + smoke.num_iterations) * smoke.actors.num_actors)
+    assert rec["buffer_episodes"] == min(
+        smoke.buffer_capacity, (1 + smoke.num_iterations) * smoke.actors.num_actors
+    )
     lines = open(os.path.join(wd, "metrics.jsonl")).read().splitlines()
     assert len(lines) == smoke.num_iterations
 
@@ -151,7 +170,9 @@ def test_resume_after_a_stop_reproduces_the_run_bitwise(smoke, full_run, one_dev
     wd_full, _ = full_run
     wd = str(tmp_path / "resumed")
     with pytest.raises(budget.BudgetExceeded):  # stops after the first iteration's save
-        run_lib.train(smoke, 0, wd, devices=one_device, log=lambda m: None, deadline=budget.Deadline(at=0.0))
+        run_lib.train(
+            smoke, 0, wd, devices=one_device, log=lambda m: None, deadline=budget.Deadline(at=0.0)
+        )
     first, meta = _final_state(smoke, wd, one_device)
     assert meta["step"] == 1
     run_lib.train(smoke, 0, wd, devices=one_device, log=lambda m: None)
@@ -159,7 +180,11 @@ def test_resume_after_a_stop_reproduces_the_run_bitwise(smoke, full_run, one_dev
     b, _ = _final_state(smoke, wd, one_device)
     for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
-    strip = lambda line: {k: v for k, v in __import__("json").loads(line).items() if k not in ("seconds", "env_steps_per_s")}  # noqa: E731
+
+    def strip(line):
+        record = __import__("json").loads(line)
+        return {k: v for k, v in record.items() if k not in ("seconds", "env_steps_per_s")}
+
     full = [strip(x) for x in open(os.path.join(wd_full, "metrics.jsonl"))]
     resumed = [strip(x) for x in open(os.path.join(wd, "metrics.jsonl"))]
     assert full == resumed
@@ -180,14 +205,20 @@ def test_actors_plan_with_the_newest_params(smoke, full_run, one_device):
     s1 = _restore_step(ckpt, prog.template(), 1)
     ckpt.close()
     exp = s1.buffer.experience
-    other = s1.replace(buffer=s1.buffer.replace(experience={**exp, "observations": exp["observations"] * 1.05}))
+    other = s1.replace(
+        buffer=s1.buffer.replace(experience={**exp, "observations": exp["observations"] * 1.05})
+    )
     mesh = sharding.data_mesh(one_device)
     # Placed as ``run.train`` places it, so the compiled iteration is reused, not retraced.
     copy = lambda s: sharding.replicate(jax.tree.map(np.array, s), mesh)  # noqa: E731
     a, _ = prog.iteration(copy(s1))
     b, _ = prog.iteration(copy(other))
     t = smoke.actors.episode_length
-    new = lambda s: np.asarray(s.buffer.experience["actions"])[:, (int(s.buffer.current_index) - t) % s.buffer.experience["actions"].shape[1]:][:, :t]  # noqa: E731
+
+    def new(s):
+        actions = np.asarray(s.buffer.experience["actions"])
+        return actions[:, (int(s.buffer.current_index) - t) % actions.shape[1] :][:, :t]
+
     assert np.max(np.abs(tree_diff(a.learner.params, b.learner.params))) > 0
     assert np.max(np.abs(new(a) - new(b))) > 1e-3
     # The passive part of the state is untouched by the params: same targets, same rng.
@@ -195,8 +226,12 @@ def test_actors_plan_with_the_newest_params(smoke, full_run, one_device):
 
 
 def tree_diff(x, y):
-    return np.concatenate([np.ravel(np.asarray(p) - np.asarray(q)) for p, q in
-                           zip(jax.tree.leaves(x), jax.tree.leaves(y), strict=True)])  # fmt: skip
+    return np.concatenate(
+        [
+            np.ravel(np.asarray(p) - np.asarray(q))
+            for p, q in zip(jax.tree.leaves(x), jax.tree.leaves(y), strict=True)
+        ]
+    )
 
 
 def _restore_step(ckpt, template, step):
@@ -250,11 +285,14 @@ def test_axent_plans_raise_the_predicted_entropy_over_cornoise(smoke, full_run, 
     params = state.learner.params
     model = run_lib.model_of(run_lib.run_info(smoke, 0))
     h_len, a = 8, smoke.model.action_size
-    planner = make_planner(PlannerConfig(horizon=h_len, action_size=a, iterations=20),
-                           model.predict, planner_cost("axent", model))  # fmt: skip
+    planner = make_planner(
+        PlannerConfig(horizon=h_len, action_size=a, iterations=20),
+        model.predict,
+        planner_cost("axent", model),
+    )
     noise = policies.make_cornoise_policy(a)
-    xs = np.asarray(state.buffer.experience["observations"])[:, :smoke.actors.episode_length]
-    us = np.asarray(state.buffer.experience["actions"])[:, :smoke.actors.episode_length]
+    xs = np.asarray(state.buffer.experience["observations"])[:, : smoke.actors.episode_length]
+    us = np.asarray(state.buffer.experience["actions"])[:, : smoke.actors.episode_length]
 
     @jax.jit
     def compare(x, u, t, key):
@@ -300,7 +338,11 @@ def test_compare_evaluates_the_finished_runs_of_a_workdir(smoke, full_run, tmp_p
     saved = io.read_json(out / "comparison.json")
     n = sizes.get_size("smoke").eval_episodes
     assert len(saved["strategies"]["AxEnt"]["per_seed"][0]["reward_per_episode"]) == n
-    assert set(result["behaviours"]["objectives"]) == {"max_entropy", "min_entropy", "max_fingertip"}
+    assert set(result["behaviours"]["objectives"]) == {
+        "max_entropy",
+        "min_entropy",
+        "max_fingertip",
+    }
 
 
 @pytest.mark.skipif(
@@ -314,8 +356,12 @@ def test_loop_over_two_devices_matches_one_and_compiles_once(smoke, tmp_path):
     other layouts than it came in would compile it again at the second call."""
     from preco_jax.active.loop import make_program
 
-    cfg = dataclasses.replace(smoke, actors=dataclasses.replace(smoke.actors, num_actors=4),
-                              buffer_capacity=16, num_iterations=3)  # fmt: skip
+    cfg = dataclasses.replace(
+        smoke,
+        actors=dataclasses.replace(smoke.actors, num_actors=4),
+        buffer_capacity=16,
+        num_iterations=3,
+    )
     runs = {}
     for n in (1, 2):
         wd = str(tmp_path / f"dev{n}")

@@ -32,8 +32,9 @@ SMOKE = AWARENESS_SIZES["smoke"]
 
 def _model(width: int, seed: int):
     overrides = {f"{k}_hidden_size": width for k in WIDTHS}
-    preco = make_preco(get_preset("active", **overrides, control_embed_size=width,
-                                  sensor_embed_size=width))  # fmt: skip
+    preco = make_preco(
+        get_preset("active", **overrides, control_embed_size=width, sensor_embed_size=width)
+    )
     return preco, preco.init(jax.random.PRNGKey(seed))
 
 
@@ -71,7 +72,9 @@ def test_identical_losses_score_one_half_and_zero():
         assert r["windows"][w]["tie"] == 1.0
     v = verdict(r, num_classes=3)
     assert v["code"] == "inconclusive" and "inconclusive" in v["sentence"]
-    assert "P(active better) includes 0.5 and the 95% band of the margin includes 0" in v["sentence"]
+    assert (
+        "P(active better) includes 0.5 and the 95% band of the margin includes 0" in v["sentence"]
+    )
 
 
 def test_planted_no_contact_advantage():

@@ -36,8 +36,10 @@ from preco_jax.control import mpc_run
 from preco_jax.diagnostics.evaluation import bootstrap_ci
 from preco_jax.model.preco import make_preco
 
-SMALL = {f"{k}_hidden_size": 16 for k in ("control_embed", "sensor_embed", "preco", "mean",
-                                          "stddev", "likelihood_mixture")}  # fmt: skip
+SMALL = {
+    f"{k}_hidden_size": 16
+    for k in ("control_embed", "sensor_embed", "preco", "mean", "stddev", "likelihood_mixture")
+}
 SMALL.update(control_embed_size=16, sensor_embed_size=16)
 CONFIG = EvalConfig(num_episodes=3, num_steps=40, horizon=3, iterations=1, num_boot=200)
 IDENTITY = {"env_steps": 1000, "learner": {"batch_size": 16}}
@@ -54,9 +56,16 @@ def setup():
 def evaluated(setup):
     env, model, a, b = setup
     # IndNoise holds the same two models as AxEnt; CorNoise is B again.
-    entries = [ModelEntry(s, seed, model, p, IDENTITY) for s, seed, p in
-               (("AxEnt", 0, a), ("AxEnt", 1, b), ("IndNoise", 0, a), ("IndNoise", 1, b),
-                ("CorNoise", 0, b))]  # fmt: skip
+    entries = [
+        ModelEntry(s, seed, model, p, IDENTITY)
+        for s, seed, p in (
+            ("AxEnt", 0, a),
+            ("AxEnt", 1, b),
+            ("IndNoise", 0, a),
+            ("IndNoise", 1, b),
+            ("CorNoise", 0, b),
+        )
+    ]
     logs = []
     return evaluate(entries, CONFIG, env, logs.append), logs
 
@@ -69,8 +78,10 @@ def behaved(setup, tmp_path_factory):
 
 
 def _per_seed(result, strategy):
-    return {s["seed"]: np.asarray(s["reward_per_episode"], float)
-            for s in result["strategies"][strategy]["per_seed"]}  # fmt: skip
+    return {
+        s["seed"]: np.asarray(s["reward_per_episode"], float)
+        for s in result["strategies"][strategy]["per_seed"]
+    }
 
 
 # ------------------------------------------------------------------ statistics, synthetic
@@ -116,8 +127,10 @@ def test_prob_better_is_a_paired_count_with_ties_half_and_dropped_pairs_left_out
 
 def _runs(means, n=12, seeds=2, sd=1.0):
     rng = np.random.default_rng(3)
-    return {k: [{"seed": s, "reward_per_episode": rng.normal(m, sd, n)} for s in range(seeds)]
-            for k, m in means.items()}  # fmt: skip
+    return {
+        k: [{"seed": s, "reward_per_episode": rng.normal(m, sd, n)} for s in range(seeds)]
+        for k, m in means.items()
+    }
 
 
 def test_summarize_drops_unstable_episodes_and_counts_them():
@@ -143,17 +156,21 @@ def test_summarize_states_how_many_seeds_the_observed_differences_need():
     small, close = p["against"]["IndNoise"]["seeds"], p["against"]["CorNoise"]["seeds"]
     assert len(small) == 3 and small == sorted(small, reverse=True)
     assert close[0] is None or close[0] > small[0]  # a smaller difference needs more seeds
-    assert summarize(_runs({"IndNoise": 1.0, "CorNoise": 2.0}), np.full(12, 1.0), 50)["power"] is None
+    assert (
+        summarize(_runs({"IndNoise": 1.0, "CorNoise": 2.0}), np.full(12, 1.0), 50)["power"] is None
+    )
 
 
 @pytest.mark.parametrize(
     "means, code, words",
-    [({"AxEnt": 9.0, "IndNoise": 1.0, "CorNoise": 2.0}, "holds", "supports"),
-     ({"AxEnt": 1.0, "IndNoise": 9.0, "CorNoise": 1.0}, "contradicted", "contradicts"),
-     ({"AxEnt": 1.0, "IndNoise": 1.0, "CorNoise": 9.0}, "contradicted", "contradicts"),
-     ({"AxEnt": 5.0, "IndNoise": 1.0, "CorNoise": 5.0}, "inconclusive", "inconclusive"),
-     ({"AxEnt": 5.0, "IndNoise": 1.0}, "untestable", "cannot test")],
-)  # fmt: skip
+    [
+        ({"AxEnt": 9.0, "IndNoise": 1.0, "CorNoise": 2.0}, "holds", "supports"),
+        ({"AxEnt": 1.0, "IndNoise": 9.0, "CorNoise": 1.0}, "contradicted", "contradicts"),
+        ({"AxEnt": 1.0, "IndNoise": 1.0, "CorNoise": 9.0}, "contradicted", "contradicts"),
+        ({"AxEnt": 5.0, "IndNoise": 1.0, "CorNoise": 5.0}, "inconclusive", "inconclusive"),
+        ({"AxEnt": 5.0, "IndNoise": 1.0}, "untestable", "cannot test"),
+    ],
+)
 def test_finding_reads_the_seed_intervals(means, code, words):
     out = summarize(_runs(means, sd=0.3), np.full(12, 1.0), 200)
     f = finding(out)
@@ -176,9 +193,15 @@ def test_finding_counts_the_spread_between_training_seeds():
 
 def test_behaviour_verdict_wants_ordered_non_overlapping_intervals():
     def result(c, r):
-        return {"objectives": {o: {"contact_rate": {"mean": c[i], "ci": [c[i] - 0.05, c[i] + 0.05]},
-                                   "reward": {"mean": r[i], "ci": [r[i] - 1, r[i] + 1]}}
-                               for i, o in enumerate(OBJECTIVES)}}  # fmt: skip
+        return {
+            "objectives": {
+                o: {
+                    "contact_rate": {"mean": c[i], "ci": [c[i] - 0.05, c[i] + 0.05]},
+                    "reward": {"mean": r[i], "ci": [r[i] - 1, r[i] + 1]},
+                }
+                for i, o in enumerate(OBJECTIVES)
+            }
+        }
 
     # OBJECTIVES order: max_entropy, min_entropy, max_fingertip
     assert verdict(result([0.5, 0.1, 0.8], [3.0, 0.0, 9.0]))["code"] == "agrees"
@@ -218,8 +241,11 @@ def test_identity_mismatch_is_refused_naming_the_key(setup):
         ModelEntry("AxEnt", 0, model, a, IDENTITY),
         ModelEntry("IndNoise", 3, model, a, other),
     ]
-    with pytest.raises(ValueError, match=r"'env_steps' differs: AxEnt seed 0 has 1000, "
-                                         r"IndNoise seed 3 has 2000"):  # fmt: skip
+    with pytest.raises(
+        ValueError,
+        match=r"'env_steps' differs: AxEnt seed 0 has 1000, "
+        r"IndNoise seed 3 has 2000",
+    ):
         evaluate(entries, CONFIG, env)
     no_learner = {"env_steps": 1000}
     with pytest.raises(ValueError, match=r"'learner' differs: .* CorNoise seed 0 has '<missing>'"):

@@ -115,12 +115,16 @@ def _crossings(graph) -> set[tuple[str, str]]:
 
 
 def test_finds_a_planted_crossing():
-    graph = {"preco_jax.shadow.stages": {"preco_jax.passive.stages", "preco_jax.data"},
-             "preco_jax.diagnostics.diagnose": {"preco_jax.passive.sizes"},
-             "preco_jax.passive.pipeline": {"preco_jax.passive.stages"},
-             "experiments.diagnose": {"preco_jax.passive.sizes"}}  # fmt: skip
-    assert _crossings(graph) == {("preco_jax.shadow.stages", "preco_jax.passive.stages"),
-                                 ("preco_jax.diagnostics.diagnose", "preco_jax.passive.sizes")}  # fmt: skip
+    graph = {
+        "preco_jax.shadow.stages": {"preco_jax.passive.stages", "preco_jax.data"},
+        "preco_jax.diagnostics.diagnose": {"preco_jax.passive.sizes"},
+        "preco_jax.passive.pipeline": {"preco_jax.passive.stages"},
+        "experiments.diagnose": {"preco_jax.passive.sizes"},
+    }
+    assert _crossings(graph) == {
+        ("preco_jax.shadow.stages", "preco_jax.passive.stages"),
+        ("preco_jax.diagnostics.diagnose", "preco_jax.passive.sizes"),
+    }
 
 
 def test_recipes_import_the_shared_layers_never_each_other():
@@ -131,6 +135,21 @@ def test_recipes_import_the_shared_layers_never_each_other():
 def test_sharding_is_a_leaf():
     deps = _graph()["preco_jax.sharding"]
     assert not deps, f"preco_jax.sharding imports {sorted(deps)}"
+
+
+def test_the_code_is_formatted_and_lint_clean():
+    """``ruff format`` and ``ruff check`` (configured in pyproject.toml) leave it as it is."""
+    import subprocess
+    import sys
+
+    for args in (["format", "--check"], ["check"]):
+        r = subprocess.run(
+            [sys.executable, "-m", "ruff", *args, "-q", *PACKAGES, "tests"],
+            cwd=ROOT,
+            capture_output=True,
+            text=True,
+        )
+        assert r.returncode == 0, f"ruff {' '.join(args)}:\n{r.stdout[-3000:]}{r.stderr[-1000:]}"
 
 
 def test_importing_the_package_starts_no_jax():

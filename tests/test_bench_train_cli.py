@@ -11,17 +11,36 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 def _run(*args: str) -> subprocess.CompletedProcess:
     # conftest.py's XLA_FLAGS (backend optimisation level 0) are inherited.
-    env = {**os.environ, "JAX_PLATFORMS": "cpu",
-           "PYTHONPATH": os.pathsep.join(filter(None, (ROOT, os.environ.get("PYTHONPATH"))))}  # fmt: skip
-    return subprocess.run([sys.executable, "-m", "experiments.bench_train", *args], cwd=ROOT,
-                          env=env, text=True, capture_output=True, timeout=300)  # fmt: skip
+    env = {
+        **os.environ,
+        "JAX_PLATFORMS": "cpu",
+        "PYTHONPATH": os.pathsep.join(filter(None, (ROOT, os.environ.get("PYTHONPATH")))),
+    }
+    return subprocess.run(
+        [sys.executable, "-m", "experiments.bench_train", *args],
+        cwd=ROOT,
+        env=env,
+        text=True,
+        capture_output=True,
+        timeout=300,
+    )
 
 
 def test_rows_for_every_variant_and_seed_count():
     # The subprocess inherits conftest's 4 CPU devices; B=4 runs on the benchmark's one.
-    p = _run("--preset=tiny", "--T=12", "--batches=4", "--num_seeds=1,2",
-             "--variants=vectorised,chunked", "--timed_steps=2", "--steps_per_call=3", "--repeats=1",
-             "--warmup=0", "--check=false", "--num_episodes=8")  # fmt: skip
+    p = _run(
+        "--preset=tiny",
+        "--T=12",
+        "--batches=4",
+        "--num_seeds=1,2",
+        "--variants=vectorised,chunked",
+        "--timed_steps=2",
+        "--steps_per_call=3",
+        "--repeats=1",
+        "--warmup=0",
+        "--check=false",
+        "--num_episodes=8",
+    )
     assert p.returncode == 0, p.stderr[-2000:]
     result = json.loads(p.stdout)
     rows = {(r["variant"], r["seeds"]): r for r in result["rows"]}

@@ -23,23 +23,29 @@ NAMES = ("pos_x", "pos_y", "vel_x", "vel_y", "touch")
 @pytest.fixture(scope="module")
 def model():
     preco = make_preco(CFG)
-    nz = {"obs_mean": np.array([0.5, -1.0, 0.0, 0.2, 1.0], np.float32),
-          "obs_std": np.array([2.0, 0.5, 1.0, 3.0, 0.7], np.float32),
-          "act_mean": np.zeros(2, np.float32), "act_std": np.ones(2, np.float32)}  # fmt: skip
+    nz = {
+        "obs_mean": np.array([0.5, -1.0, 0.0, 0.2, 1.0], np.float32),
+        "obs_std": np.array([2.0, 0.5, 1.0, 3.0, 0.7], np.float32),
+        "act_mean": np.zeros(2, np.float32),
+        "act_std": np.ones(2, np.float32),
+    }
     return preco, jax.jit(preco.init)(jax.random.PRNGKey(3), nz)
 
 
 def _dataset(xs, us):
     n, t = xs.shape[:2]
-    return data_lib.Dataset(np.asarray(xs, np.float32), np.asarray(us, np.float32),
-                            np.zeros((n, t), bool), {}, NAMES)  # fmt: skip
+    return data_lib.Dataset(
+        np.asarray(xs, np.float32), np.asarray(us, np.float32), np.zeros((n, t), bool), {}, NAMES
+    )
 
 
 def _random_mixture(seed, shape, k):
     rng = np.random.default_rng(seed)
-    return mdn.Mixture(jnp.asarray(rng.normal(0, 1.5, shape + (k,)), jnp.float32),
-                       jnp.asarray(rng.normal(0, 2.0, shape + (k,)), jnp.float32),
-                       jnp.asarray(np.exp(rng.uniform(-2, 1, shape + (k,))), jnp.float32))  # fmt: skip
+    return mdn.Mixture(
+        jnp.asarray(rng.normal(0, 1.5, shape + (k,)), jnp.float32),
+        jnp.asarray(rng.normal(0, 2.0, shape + (k,)), jnp.float32),
+        jnp.asarray(np.exp(rng.uniform(-2, 1, shape + (k,))), jnp.float32),
+    )
 
 
 def test_central_intervals_invert_the_mixture_cdf():
@@ -180,10 +186,15 @@ def test_summary_states_the_goal_per_group():
     cov = np.full((len(cal.LEVELS), h), 0.9)
     bad = cov.copy()
     bad[1, 6] = 0.84  # one horizon under 85%
-    base = {"nll": {m: np.arange(h, dtype=float) for m in ("model", "persistence", "marginal")},
-            "reliability": np.zeros((h, 19)), "pit_hist": np.zeros((h, 40))}  # fmt: skip
-    tab = {"pos": {**base, "dims": 2, "coverage": {"model": cov, "persistence": cov}},
-           "all": {**base, "dims": 5, "coverage": {"model": bad, "persistence": cov}}}  # fmt: skip
+    base = {
+        "nll": {m: np.arange(h, dtype=float) for m in ("model", "persistence", "marginal")},
+        "reliability": np.zeros((h, 19)),
+        "pit_hist": np.zeros((h, 40)),
+    }
+    tab = {
+        "pos": {**base, "dims": 2, "coverage": {"model": cov, "persistence": cov}},
+        "all": {**base, "dims": 5, "coverage": {"model": bad, "persistence": cov}},
+    }
     s = cal.summary(tab, h)
     assert s["table_horizons"] == [1, 10, 12]
     assert s["groups"]["pos"]["goal_met"] and not s["groups"]["all"]["goal_met"]

@@ -24,21 +24,52 @@ from envs.mpl_hand import sensor_names
 from preco_jax import data
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-BINARIES = ("collect", "grasp_quality", "open_phase_leak", "train_preco", "plan", "passive",
-            "compare_backends", "bench_env", "bench_train", "bench_planner", "bench_scaling",
-            "collect_shadow", "import_logs", "shadow", "active", "bench_active",
-            "compare_strategies", "diagnose")  # fmt: skip
+BINARIES = (
+    "collect",
+    "grasp_quality",
+    "open_phase_leak",
+    "train_preco",
+    "plan",
+    "passive",
+    "compare_backends",
+    "bench_env",
+    "bench_train",
+    "bench_planner",
+    "bench_scaling",
+    "collect_shadow",
+    "import_logs",
+    "shadow",
+    "active",
+    "bench_active",
+    "compare_strategies",
+    "diagnose",
+)
 BAD_FILES = ("missing", "text", "npy")
 _PARALLEL = 6  # subprocesses at a time: start-up is CPU-bound, and each holds ~200 MB
 _TIMEOUT_S = 240
 
 
-FILE_BINARIES = ("collect", "grasp_quality", "open_phase_leak", "train_preco", "plan", "passive",
-                 "active", "diagnose")  # fmt: skip
+FILE_BINARIES = (
+    "collect",
+    "grasp_quality",
+    "open_phase_leak",
+    "train_preco",
+    "plan",
+    "passive",
+    "active",
+    "diagnose",
+)
 # What the error line must name: the bad file, or the workdir holding it.
-_NAMED = {"collect": "merged.proc0of2.npz", "grasp_quality": "bad.npz", "open_phase_leak": "bad.npz",
-          "train_preco": "bad.npz", "plan": "plan_workdir", "passive": "workdir",
-          "active": "workdir", "diagnose": "bad.npz"}  # fmt: skip
+_NAMED = {
+    "collect": "merged.proc0of2.npz",
+    "grasp_quality": "bad.npz",
+    "open_phase_leak": "bad.npz",
+    "train_preco": "bad.npz",
+    "plan": "plan_workdir",
+    "passive": "workdir",
+    "active": "workdir",
+    "diagnose": "bad.npz",
+}
 
 
 def _write_bad_files(tmp) -> None:
@@ -97,10 +128,14 @@ def _grasp_dataset(path) -> None:
     n, t, names = 9, 30, sensor_names()
     phase = np.where(np.arange(t) % 10 < 5, 0, 2)[None].repeat(n, 0).astype(np.int32)
     obs = rng.normal(size=(n, t, len(names))).astype(np.float32)
-    ds = data.Dataset(observations=obs, actions=np.zeros((n, t, 13), np.float32),
-                      contact=np.zeros((n, t), bool),
-                      labels={"shape_class": (np.arange(n) % 3).astype(np.int32), "phase": phase},
-                      sensor_names=names, meta={"format_version": 1})  # fmt: skip
+    ds = data.Dataset(
+        observations=obs,
+        actions=np.zeros((n, t, 13), np.float32),
+        contact=np.zeros((n, t), bool),
+        labels={"shape_class": (np.arange(n) % 3).astype(np.int32), "phase": phase},
+        sensor_names=names,
+        meta={"format_version": 1},
+    )
     data.save(path, ds)
 
 
@@ -113,8 +148,12 @@ def _cases(tmp) -> dict[str, list[str]]:
     good = tmp / "good" / "grasp.npz"
     _grasp_dataset(good)
     cases["passive-help"] = ["passive", "--help"]
-    cases["train_preco-seeds"] = ["train_preco", f"--workdir={tmp / 'seeds'}", "--synthetic",
-                                  "--seeds=1,1"]  # fmt: skip
+    cases["train_preco-seeds"] = [
+        "train_preco",
+        f"--workdir={tmp / 'seeds'}",
+        "--synthetic",
+        "--seeds=1,1",
+    ]
     cases["passive-seeds"] = ["passive", f"--workdir={tmp / 'pseeds'}", "--seeds=0,x"]
     cases["active-seeds"] = ["active", f"--workdir={tmp / 'aseeds'}", "--seeds=0,x"]
     cases["active-strategy"] = ["active", f"--workdir={tmp / 'astrat'}", "--strategy=axent,greedy"]
@@ -124,16 +163,28 @@ def _cases(tmp) -> dict[str, list[str]]:
 
 
 def _run_all(cases: dict[str, list[str]]) -> dict[str, subprocess.CompletedProcess]:
-    env = {**os.environ, "JAX_PLATFORMS": "cpu",
-           "PYTHONPATH": os.pathsep.join(filter(None, (ROOT, os.environ.get("PYTHONPATH"))))}  # fmt: skip
+    env = {
+        **os.environ,
+        "JAX_PLATFORMS": "cpu",
+        "PYTHONPATH": os.pathsep.join(filter(None, (ROOT, os.environ.get("PYTHONPATH")))),
+    }
     pending, running, done = list(cases.items()), {}, {}
     deadline = time.monotonic() + _TIMEOUT_S
     while pending or running:
         while pending and len(running) < _PARALLEL:
             name, (binary, *args) = pending.pop(0)
             cmd = [sys.executable, "-m", f"experiments.{binary}", *args]
-            running[name] = (cmd, subprocess.Popen(cmd, cwd=ROOT, env=env, text=True,
-                                                   stdout=subprocess.PIPE, stderr=subprocess.PIPE))  # fmt: skip
+            running[name] = (
+                cmd,
+                subprocess.Popen(
+                    cmd,
+                    cwd=ROOT,
+                    env=env,
+                    text=True,
+                    stdout=subprocess.PIPE,
+                    stderr=subprocess.PIPE,
+                ),
+            )
         for name, (cmd, p) in list(running.items()):
             if p.poll() is not None or time.monotonic() > deadline:
                 if p.poll() is None:
@@ -205,16 +256,22 @@ def test_help_exits_zero_and_lists_the_flags(results):
     r = results["passive-help"]
     assert r.returncode == 0, r.stderr
     assert "--size" in r.stdout and "--workdir" in r.stdout
-    for shared in ("output directory (created; resumed if present)", "comma-separated seeds",
-                   "stop after the chunk that crosses"):  # the flags cli.py defines for it
+    for shared in (
+        "output directory (created; resumed if present)",
+        "comma-separated seeds",
+        "stop after the chunk that crosses",
+    ):  # the flags cli.py defines for it
         assert shared in r.stdout, shared
 
 
 def test_every_binary_is_covered():
     here = os.path.join(ROOT, "experiments")
     main = re.compile(r'^if __name__ == "__main__":', re.M)
-    mains = {n[:-3] for n in os.listdir(here) if n.endswith(".py")
-             and main.search(open(os.path.join(here, n)).read())}  # fmt: skip
+    mains = {
+        n[:-3]
+        for n in os.listdir(here)
+        if n.endswith(".py") and main.search(open(os.path.join(here, n)).read())
+    }
     assert mains == set(BINARIES), (
         "list new binaries in BINARIES (FILE_BINARIES if they read files)"
     )
@@ -236,15 +293,23 @@ def test_every_binary_gives_a_shared_flag_one_meaning():
     steps ``--num_steps``, an output file ``--out``."""
     import ast
 
-    shared, banned, found = {"workdir", "seeds", "time_budget_s"}, {"steps", "episodes", "output"}, []
+    shared, banned, found = (
+        {"workdir", "seeds", "time_budget_s"},
+        {"steps", "episodes", "output"},
+        [],
+    )
     folder = os.path.join(ROOT, "experiments")
     for f in sorted(os.listdir(folder)):
         if not f.endswith(".py") or f == "cli.py":
             continue
         for node in ast.walk(ast.parse(open(os.path.join(folder, f)).read())):
-            if (isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute)
-                    and node.func.attr.startswith("DEFINE_") and node.args
-                    and isinstance(node.args[0], ast.Constant)):  # fmt: skip
+            if (
+                isinstance(node, ast.Call)
+                and isinstance(node.func, ast.Attribute)
+                and node.func.attr.startswith("DEFINE_")
+                and node.args
+                and isinstance(node.args[0], ast.Constant)
+            ):
                 found.append((f, node.args[0].value))
     assert len(found) > 100  # the walk sees the binaries' flags
     bad = [(f, n) for f, n in found if n in shared | banned]

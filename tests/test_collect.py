@@ -26,8 +26,18 @@ def env():
 
 
 def _run(env, out, chunk=CHUNK, seed=SEED, log=None, **kw):
-    return collect.collect(env, "grasp", N, T, "mujoco", seed, str(out), chunk_size=chunk,
-                           log=log or (lambda s: None), **kw)  # fmt: skip
+    return collect.collect(
+        env,
+        "grasp",
+        N,
+        T,
+        "mujoco",
+        seed,
+        str(out),
+        chunk_size=chunk,
+        log=log or (lambda s: None),
+        **kw,
+    )
 
 
 @pytest.fixture(scope="module")
@@ -91,8 +101,9 @@ def test_chunks_of_other_sizes_retrace_cleanly(env):
     # The first draw of a (policy, length) traces make_policy, which caches its Policy: a
     # second size must retrace without the first trace's constants (a leaked tracer).
     t = 17  # a length no other test draws, so the first draw below is the first trace
-    head, tail = (collect.collect_chunk(env, "grasp", "mujoco", SEED, s, n, t)
-                  for s, n in ((0, 2), (2, 1)))  # fmt: skip
+    head, tail = (
+        collect.collect_chunk(env, "grasp", "mujoco", SEED, s, n, t) for s, n in ((0, 2), (2, 1))
+    )
     whole = collect.collect_chunk(env, "grasp", "mujoco", SEED, 0, 3, t)
     _assert_same(data.concatenate([head, tail]), whole)
 
@@ -104,8 +115,18 @@ def test_grasp_cycles_set_how_many_grasps_an_episode_holds(env, ref, tmp_path):
 
     t = 90
     for cycles in (2, 3, 4):
-        ds = collect.collect(env, "grasp", 2, t, "mujoco", SEED, str(tmp_path / f"c{cycles}.npz"),
-                             chunk_size=2, log=lambda s: None, num_cycles=cycles)  # fmt: skip
+        ds = collect.collect(
+            env,
+            "grasp",
+            2,
+            t,
+            "mujoco",
+            SEED,
+            str(tmp_path / f"c{cycles}.npz"),
+            chunk_size=2,
+            log=lambda s: None,
+            num_cycles=cycles,
+        )
         assert closed_runs(ds).tolist() == [cycles, cycles]
         assert data.load(tmp_path / f"c{cycles}.npz").meta.get("grasp_cycles", 3) == cycles
     assert "grasp_cycles" not in data.load(ref[2]).meta  # the default leaves older meta as it was
@@ -188,8 +209,12 @@ def test_unwritable_out_is_one_line(env, tmp_path):
 
 
 def _binary(*args):
-    return subprocess.run([sys.executable, "-m", "experiments.collect", *args],
-                          capture_output=True, text=True, cwd=ROOT)  # fmt: skip
+    return subprocess.run(
+        [sys.executable, "-m", "experiments.collect", *args],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+    )
 
 
 @pytest.mark.parametrize(
@@ -209,8 +234,13 @@ def test_collect_binary_rejects_bad_flags_in_one_line(args, message):
 
 def test_collect_binary_exits_75_at_its_budget(tmp_path):
     out = tmp_path / "z.npz"
-    r = _binary(f"--out={out}", "--num_episodes=2", "--episode_length=5", "--chunk_size=1",
-                "--time_budget_s=1e-6")  # fmt: skip
+    r = _binary(
+        f"--out={out}",
+        "--num_episodes=2",
+        "--episode_length=5",
+        "--chunk_size=1",
+        "--time_budget_s=1e-6",
+    )
     assert r.returncode == 75, r.stderr
     assert "rerun" in r.stdout and "chunk 1/2" in r.stdout
     assert sorted(os.listdir(str(out) + ".parts")) == ["chunk_00000.npz", "spec.json"]

@@ -49,9 +49,16 @@ def setup():
         ctl.run(params, jax.tree.map(lambda x: x[order], targets), noise_keys[order])
     )
     return dict(
-        env=env, model=model, params=params, planner=planner, pcfg=pcfg, targets=first,
-        noise_keys=noise_keys[:2], traj=traj, other=other,
-    )  # fmt: skip
+        env=env,
+        model=model,
+        params=params,
+        planner=planner,
+        pcfg=pcfg,
+        targets=first,
+        noise_keys=noise_keys[:2],
+        traj=traj,
+        other=other,
+    )
 
 
 def test_shapes_and_finite(setup):
@@ -181,11 +188,23 @@ def test_mpc_report_holds_each_episode_and_the_figure(tmp_path):
     from preco_jax.control import mpc_run
 
     Image.new("RGB", (40, 30), (200, 10, 10)).save(tmp_path / "planned_vs_realised.png")
-    summary = {"objective": "fingertip", "checkpoint": "runs/p", "checkpoint_step": 10,
-               "num_episodes": 2, "num_steps": 5, "horizon": 3, "iterations": 2, "noise": "none",
-               "reward": "sum of the 5 distal touch sensors", "reward_per_episode": [1.5, None],
-               "mean_reward_per_episode": 1.5, "contact_fraction": 0.25, "shape_class": [0, 2],
-               "scripted_reward_per_episode": [3.0, 2.0], "mean_mpc_over_scripted": 0.5}  # fmt: skip
+    summary = {
+        "objective": "fingertip",
+        "checkpoint": "runs/p",
+        "checkpoint_step": 10,
+        "num_episodes": 2,
+        "num_steps": 5,
+        "horizon": 3,
+        "iterations": 2,
+        "noise": "none",
+        "reward": "sum of the 5 distal touch sensors",
+        "reward_per_episode": [1.5, None],
+        "mean_reward_per_episode": 1.5,
+        "contact_fraction": 0.25,
+        "shape_class": [0, 2],
+        "scripted_reward_per_episode": [3.0, 2.0],
+        "mean_mpc_over_scripted": 0.5,
+    }
     md, html = mpc_run.write_report(str(tmp_path), summary)
     text = open(md).read()
     assert "| 0 | 1.50 | 3.00 | 0 |" in text and "| 1 | n/a | 2.00 | 2 |" in text

@@ -86,11 +86,24 @@ def test_round_trip(tmp_path):
         (lambda d: dict(meta={"format_version": "1"}), "format_version '1'"),
         (lambda d: dict(meta={"format_version": 1.0}), "format_version 1.0"),
         (lambda d: dict(meta={"format_version": True}), "format_version True"),
-        (lambda d: dict(observations=d.observations[:0], actions=d.actions[:0], contact=d.contact[:0],
-                        labels={k: v[:0] for k, v in d.labels.items()}), "no episodes"),  # fmt: skip
-        (lambda d: dict(observations=d.observations[:, :0], actions=d.actions[:, :0],
-                        contact=d.contact[:, :0], labels={"shape_class": d.labels["shape_class"]}),
-         "episodes of zero time steps"),  # fmt: skip
+        (
+            lambda d: dict(
+                observations=d.observations[:0],
+                actions=d.actions[:0],
+                contact=d.contact[:0],
+                labels={k: v[:0] for k, v in d.labels.items()},
+            ),
+            "no episodes",
+        ),
+        (
+            lambda d: dict(
+                observations=d.observations[:, :0],
+                actions=d.actions[:, :0],
+                contact=d.contact[:, :0],
+                labels={"shape_class": d.labels["shape_class"]},
+            ),
+            "episodes of zero time steps",
+        ),
         (lambda d: dict(observations=d.observations[..., :0], sensor_names=()), "no sensor values"),
     ],
 )
@@ -322,8 +335,9 @@ def test_split_is_stratified_by_shape():
     n = 60
     cls = np.repeat([0, 1, 2], [30, 12, 18]).astype(np.int32)
     ds = _dataset(n=n)
-    ds = dataclasses.replace(ds, labels={**ds.labels, "shape_class": cls,
-                                         "episode_index": np.arange(n)})  # fmt: skip
+    ds = dataclasses.replace(
+        ds, labels={**ds.labels, "shape_class": cls, "episode_index": np.arange(n)}
+    )
     for seed in range(5):
         train, test = data.split(ds, 1 / 6, seed)
         assert np.bincount(test.labels["shape_class"], minlength=3).tolist() == [5, 2, 3]

@@ -73,9 +73,15 @@ def test_diagnostic_leaves_dynamics_params_bitwise_unchanged_and_learns_head(tmp
     probe, params = _init("diagnostic", preco, preco_params)
     head_before = _bits(params["trainable"])
     stacked, losses = probe_training.train_probe(
-        probe, seeds_lib.stack([params]), _dataset(), 6, seeds=[0],
-        checkpoint_dir=str(tmp_path / "d"), chunk_steps=3, log=_quiet,
-    )  # fmt: skip
+        probe,
+        seeds_lib.stack([params]),
+        _dataset(),
+        6,
+        seeds=[0],
+        checkpoint_dir=str(tmp_path / "d"),
+        chunk_steps=3,
+        log=_quiet,
+    )
     assert np.shape(losses) == (2, 1)  # chunks x seeds
     trained = seeds_lib.unstack(stacked, 0)
     assert _bits(trained["frozen"]["preco"]) == before
@@ -94,7 +100,9 @@ def test_randlstm_keeps_lstm_weights_and_lstm_trains_them():
     probe, params = _init("randlstm")
     assert "lstm" in params["frozen"] and "lstm" not in params["trainable"]
     lstm_before = _bits(params["frozen"]["lstm"])
-    trained, _ = probe_training.train_probe(probe, seeds_lib.stack([params]), ds, 5, [0], log=_quiet)
+    trained, _ = probe_training.train_probe(
+        probe, seeds_lib.stack([params]), ds, 5, [0], log=_quiet
+    )
     trained = seeds_lib.unstack(trained, 0)
     assert _bits(trained["frozen"]["lstm"]) == lstm_before
     assert _bits(trained["trainable"]["head"]) != _bits(params["trainable"]["head"])
@@ -110,11 +118,22 @@ def test_resume_matches_uninterrupted(tmp_path):
     """Two seeds on their own datasets of unequal length, killed after a chunk."""
     data = [_dataset(0, n=12), _dataset(1, n=7)]
     probe, params = _stacked("mlp", 2)
-    straight, _ = probe_training.train_probe(probe, params, data, 6, [3, 4], chunk_steps=3, log=_quiet)
+    straight, _ = probe_training.train_probe(
+        probe, params, data, 6, [3, 4], chunk_steps=3, log=_quiet
+    )
     path = str(tmp_path / "m")
     with pytest.raises(budget.BudgetExceeded):  # stops after its first saved chunk
-        probe_training.train_probe(probe, params, data, 6, [3, 4], checkpoint_dir=path,
-                                chunk_steps=3, log=_quiet, deadline=budget.Deadline(0.0))  # fmt: skip
+        probe_training.train_probe(
+            probe,
+            params,
+            data,
+            6,
+            [3, 4],
+            checkpoint_dir=path,
+            chunk_steps=3,
+            log=_quiet,
+            deadline=budget.Deadline(0.0),
+        )
     assert probe_training.saved_step(path) == 3
     assert probe_training.saved_seeds(path) == [3, 4]
     logs = []
@@ -132,8 +151,9 @@ def test_a_corrupt_probe_checkpoint_falls_back_to_the_previous_one(tmp_path):
     data = [_dataset(0, n=12), _dataset(1, n=7)]  # as in the resume test: its compiled chunk
     probe, params = _stacked("mlp", 2)
     path = tmp_path / "m"
-    probe_training.train_probe(probe, params, data, 6, [3, 4], checkpoint_dir=str(path),
-                            chunk_steps=3, log=_quiet)  # fmt: skip
+    probe_training.train_probe(
+        probe, params, data, 6, [3, 4], checkpoint_dir=str(path), chunk_steps=3, log=_quiet
+    )
     at_3, _ = probe_training.train_probe(probe, params, data, 3, [3, 4], chunk_steps=3, log=_quiet)
     for f in (path / "6").rglob("*"):  # damage every data file of the newest checkpoint
         if f.is_file() and f.stat().st_size > 64 and "meta" not in f.parts:
@@ -180,9 +200,14 @@ def test_a_seed_trained_beside_others_is_bitwise_the_seed_trained_alone(kind, pe
         probe, params, data, 4, [0, 1, 2], chunk_steps=2, log=_quiet
     )
     alone, losses1 = probe_training.train_probe(
-        probe, seeds_lib.stack([seeds_lib.unstack(params, 1)]),
-        [data[1]] if per_seed else data, 4, [1], chunk_steps=2, log=_quiet,
-    )  # fmt: skip
+        probe,
+        seeds_lib.stack([seeds_lib.unstack(params, 1)]),
+        [data[1]] if per_seed else data,
+        4,
+        [1],
+        chunk_steps=2,
+        log=_quiet,
+    )
     paths = [jax.tree_util.keystr(p) for p, _ in jax.tree_util.tree_flatten_with_path(alone)[0]]
     pairs = zip(paths, _bits(seeds_lib.unstack(together, 1)), _bits(alone), strict=True)
     differ = [p for p, a, b in pairs if a != b]
@@ -223,8 +248,9 @@ def test_a_non_finite_loss_names_kind_seed_and_step_and_keeps_the_last_checkpoin
     bad = _dataset(1)
     bad.observations[:] = np.nan
     with pytest.raises(FloatingPointError, match=r"\[mlp\] non-finite loss for seed 6 at step 4"):
-        probe_training.train_probe(probe, params, [good[0], bad], 6, [5, 6], checkpoint_dir=path,
-                                log=_quiet)  # fmt: skip
+        probe_training.train_probe(
+            probe, params, [good[0], bad], 6, [5, 6], checkpoint_dir=path, log=_quiet
+        )
     assert probe_training.saved_step(path) == 3
 
 
@@ -236,9 +262,14 @@ def test_the_diagnostic_reads_the_chosen_part_of_the_preco_state():
     h_c, h_p = preco.filter(params, xs, us)
     hid = preco.config.preco_hidden_size
     assert np.all(np.abs(h_c[:, hid:]) < 1)  # [c, o]: the output o = gate * tanh(c) is in (-1, 1)
-    want = {"corrected": h_c, "predicted": h_p, "corrected_cell": h_c[:, :hid],
-            "corrected_output": h_c[:, hid:], "predicted_cell": h_p[:, :hid],
-            "predicted_output": h_p[:, hid:]}  # fmt: skip
+    want = {
+        "corrected": h_c,
+        "predicted": h_p,
+        "corrected_cell": h_c[:, :hid],
+        "corrected_output": h_c[:, hid:],
+        "predicted_cell": h_p[:, :hid],
+        "predicted_output": h_p[:, hid:],
+    }
     assert set(want) == set(diagnostics.PROBED_STATES)
     for state, h in want.items():
         cfg = diagnostics.ProbeConfig(hidden_size=8, batch_size=4, state=state)
@@ -266,8 +297,11 @@ def test_only_the_shape_trains_a_probe_s_features_size_and_yaw_are_readouts():
     def grads(targets):
         def loss(trainable):
             total, _ = jax.vmap(probe.loss, in_axes=(None, 0, 0, 0))(
-                {**params, "trainable": trainable}, jnp.asarray(ds.observations),
-                jnp.asarray(ds.actions), jax.tree.map(jnp.asarray, targets))  # fmt: skip
+                {**params, "trainable": trainable},
+                jnp.asarray(ds.observations),
+                jnp.asarray(ds.actions),
+                jax.tree.map(jnp.asarray, targets),
+            )
             return total.mean()
 
         return jax.grad(loss)(params["trainable"])
@@ -307,8 +341,9 @@ def test_validation_keeps_each_window_s_best_checkpoint_and_a_resume_reproduces_
     probe, params = _stacked("mlp", 2)
     fit, val = [_phased(1), _phased(2)], [_phased(3, 6), _phased(4, 6)]
     validation = probe_training.Validation(val, every=3)  # scored at 3, 6, 8; saved at 4, 8
-    straight = probe_training.train_probe_selected(probe, params, fit, validation, 8, [3, 4],
-                                                   chunk_steps=4, log=_quiet)  # fmt: skip
+    straight = probe_training.train_probe_selected(
+        probe, params, fit, validation, 8, [3, 4], chunk_steps=4, log=_quiet
+    )
     evaluate = diagnostics.make_eval_fn(probe)
     for j, name in enumerate(straight.selections):
         for i in range(2):
@@ -320,11 +355,21 @@ def test_validation_keeps_each_window_s_best_checkpoint_and_a_resume_reproduces_
             assert straight.step[i, j] in (3, 6, 8)
     path = str(tmp_path / "sel")
     with pytest.raises(budget.BudgetExceeded):
-        probe_training.train_probe_selected(probe, params, fit, validation, 8, [3, 4],
-                                            checkpoint_dir=path, chunk_steps=4, log=_quiet,
-                                            deadline=budget.Deadline(0.0))  # fmt: skip
-    resumed = probe_training.train_probe_selected(probe, params, fit, validation, 8, [3, 4],
-                                                  checkpoint_dir=path, chunk_steps=4, log=_quiet)  # fmt: skip
+        probe_training.train_probe_selected(
+            probe,
+            params,
+            fit,
+            validation,
+            8,
+            [3, 4],
+            checkpoint_dir=path,
+            chunk_steps=4,
+            log=_quiet,
+            deadline=budget.Deadline(0.0),
+        )
+    resumed = probe_training.train_probe_selected(
+        probe, params, fit, validation, 8, [3, 4], checkpoint_dir=path, chunk_steps=4, log=_quiet
+    )
     assert _bits(resumed.params) == _bits(straight.params)
     np.testing.assert_array_equal(resumed.step, straight.step)
     loaded = probe_training.load_selected(probe, path, params)
@@ -346,7 +391,8 @@ def test_per_group_standardisation_puts_a_faint_resting_trace_at_unit_scale():
     p = probe.init(jax.random.PRNGKey(0), obs_mean=mean, obs_std=std)
     features = diagnostics.probe_features("mlp", None, diagnostics.Lstm(8, 1))
     z = jax.vmap(lambda x, u, g: features(p["frozen"], p["trainable"], x, u, g))(
-        jnp.asarray(ds.observations), jnp.asarray(ds.actions), jnp.asarray(groups))
+        jnp.asarray(ds.observations), jnp.asarray(ds.actions), jnp.asarray(groups)
+    )
     np.testing.assert_allclose(np.asarray(z)[:, 5:, 1].std(), 1.0, rtol=1e-3)
     with pytest.raises(ValueError, match="group"):
         probe.apply(p, jnp.asarray(obs[0]), jnp.asarray(ds.actions[0]))

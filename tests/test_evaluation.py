@@ -33,8 +33,10 @@ def test_prob_better_equals_brute_force_count_with_ties_as_half():
     d = rng.integers(0, 4, (23, 9)).astype(float)
     brute = np.zeros(9)
     for t in range(9):
-        brute[t] = sum(1.0 if b[n, t] < d[n, t] else 0.5 if b[n, t] == d[n, t] else 0.0
-                       for n in range(23)) / 23  # fmt: skip
+        brute[t] = (
+            sum(1.0 if b[n, t] < d[n, t] else 0.5 if b[n, t] == d[n, t] else 0.0 for n in range(23))
+            / 23
+        )
     np.testing.assert_allclose(evaluation.prob_better(b, d), brute)
     p, lo, hi = evaluation.prob_better_ci(b, d, num_boot=100)
     np.testing.assert_allclose(p, brute)
@@ -78,10 +80,14 @@ def test_summary_and_figures_write_png_and_json(tmp_path):
     phase = np.tile([0, 0, 1, 2, 2, 2, 3, 0, 0], (n, 1))
     cls = np.arange(n) % 3
     results = {
-        k: {"ce": rng.exponential(s, (n, t)), "correct": rng.random((n, t)) < 0.5,
-            "size_se": rng.random((n, t)), "yaw_se": rng.random((n, t))}
+        k: {
+            "ce": rng.exponential(s, (n, t)),
+            "correct": rng.random((n, t)) < 0.5,
+            "size_se": rng.random((n, t)),
+            "yaw_se": rng.random((n, t)),
+        }
         for k, s in (("diagnostic", 0.5), ("mlp", 1.0), ("lstm", 0.3), ("randlstm", 1.0))
-    }  # fmt: skip
+    }
     s = evaluation.summarize(results, cls, phase, num_boot=50)
     s["open_phase"] = evaluation.open_phase_summary(s)
     assert s["phase"][:3] == ["open", "open", "closing"]
@@ -103,8 +109,12 @@ def test_summary_and_figures_write_png_and_json(tmp_path):
 
 def test_summarize_refuses_labels_out_of_range():
     n, t = 4, 3
-    r = {"ce": np.ones((n, t)), "correct": np.ones((n, t), bool), "size_se": np.ones((n, t)),
-         "yaw_se": np.ones((n, t))}  # fmt: skip
+    r = {
+        "ce": np.ones((n, t)),
+        "correct": np.ones((n, t), bool),
+        "size_se": np.ones((n, t)),
+        "yaw_se": np.ones((n, t)),
+    }
     phase = np.zeros((n, t), int)
     with pytest.raises(ValueError, match=r"shape_class values \[3\] outside 0..2"):
         evaluation.summarize({"mlp": r}, np.array([0, 1, 2, 3]), phase, num_boot=5)
@@ -140,8 +150,11 @@ def _entry(median, lo, hi):
 def _open(diag, mlp, rand, lstm=(0.2, 0.15, 0.25), pb=None, n=40):
     """A hand-made ``open_episode_summary``: CIs as (median, lo, hi), P(better) as (p, lo, hi)."""
     med = {"diagnostic": diag, "mlp": mlp, "randlstm": rand, "lstm": lstm}
-    out = {"num_episodes": n, "num_steps": 5 * n,
-           "median_ce": {k: _entry(*v) for k, v in med.items()}}  # fmt: skip
+    out = {
+        "num_episodes": n,
+        "num_steps": 5 * n,
+        "median_ce": {k: _entry(*v) for k, v in med.items()},
+    }
     if pb is not None:
         out["prob_better"] = {
             k: dict(zip(("p", "lo", "hi"), v, strict=True)) for k, v in pb.items()
@@ -150,20 +163,31 @@ def _open(diag, mlp, rand, lstm=(0.2, 0.15, 0.25), pb=None, n=40):
 
 
 def test_verdict_supports_when_diagnostic_clearly_below_mlp_and_randlstm():
-    o = _open((0.4, 0.35, 0.45), (0.9, 0.8, 1.0), (0.8, 0.7, 0.9),
-              pb={"mlp": (0.1, 0.05, 0.15), "randlstm": (0.2, 0.1, 0.3), "lstm": (0.7, 0.6, 0.8)})  # fmt: skip
+    o = _open(
+        (0.4, 0.35, 0.45),
+        (0.9, 0.8, 1.0),
+        (0.8, 0.7, 0.9),
+        pb={"mlp": (0.1, 0.05, 0.15), "randlstm": (0.2, 0.1, 0.3), "lstm": (0.7, 0.6, 0.8)},
+    )
     v = verdict.headline_verdict(o)
     assert v["code"] == "supports" and not v["diagnostic_at_chance"]
     assert np.isclose(v["chance"], 1.0986, atol=1e-4) and "1.099" in v["criterion"]
-    assert v["comparisons"] == {"mlp": "diagnostic_better", "randlstm": "diagnostic_better",
-                                "lstm": "baseline_better"}  # fmt: skip
+    assert v["comparisons"] == {
+        "mlp": "diagnostic_better",
+        "randlstm": "diagnostic_better",
+        "lstm": "baseline_better",
+    }
     assert "supports" in v["sentence"] and "0.400 [0.350, 0.450]" in v["sentence"]
     assert "0.100 [0.050, 0.150]" in v["sentence"] and "upper bound" in v["sentence"]
 
 
 def test_verdict_contradicts_when_a_baseline_is_clearly_better():
-    o = _open((0.9, 0.8, 1.0), (0.4, 0.35, 0.45), (0.95, 0.85, 1.05),
-              pb={"mlp": (0.8, 0.7, 0.9), "randlstm": (0.5, 0.4, 0.6)})  # fmt: skip
+    o = _open(
+        (0.9, 0.8, 1.0),
+        (0.4, 0.35, 0.45),
+        (0.95, 0.85, 1.05),
+        pb={"mlp": (0.8, 0.7, 0.9), "randlstm": (0.5, 0.4, 0.6)},
+    )
     v = verdict.headline_verdict(o)
     assert v["code"] == "contradicts" and v["comparisons"]["mlp"] == "baseline_better"
     assert "MLP" in v["sentence"] and "contradicts" in v["sentence"]
@@ -175,8 +199,12 @@ def test_verdict_inconclusive_when_cis_overlap_or_p_band_reaches_half():
     assert v["comparisons"]["randlstm"] == "diagnostic_better"
     assert "not clearly below the MLP" in v["sentence"]
     # Medians separated, but the paired P(baseline better) band reaches 0.5.
-    o = _open((0.4, 0.35, 0.45), (0.9, 0.8, 1.0), (0.8, 0.7, 0.9),
-              pb={"mlp": (0.4, 0.3, 0.55), "randlstm": (0.2, 0.1, 0.3)})  # fmt: skip
+    o = _open(
+        (0.4, 0.35, 0.45),
+        (0.9, 0.8, 1.0),
+        (0.8, 0.7, 0.9),
+        pb={"mlp": (0.4, 0.3, 0.55), "randlstm": (0.2, 0.1, 0.3)},
+    )
     assert verdict.headline_verdict(o)["code"] == "inconclusive"
 
 
@@ -210,8 +238,10 @@ def test_verdict_no_open_steps_and_bad_input():
         verdict.headline_verdict(o)
     with pytest.raises(ValueError, match="num_classes must be at least 2"):
         verdict.headline_verdict(o, num_classes=1)
-    assert np.isclose(verdict.headline_verdict(
-        {"num_episodes": 0, "median_ce": {}}, num_classes=4)["chance"], np.log(4))  # fmt: skip
+    assert np.isclose(
+        verdict.headline_verdict({"num_episodes": 0, "median_ce": {}}, num_classes=4)["chance"],
+        np.log(4),
+    )
 
 
 def test_verdict_from_summarize_of_a_run_that_keeps_the_shape():
@@ -220,13 +250,21 @@ def test_verdict_from_summarize_of_a_run_that_keeps_the_shape():
     n, t = 30, 9
     phase = np.tile([0, 0, 1, 2, 2, 3, 0, 0, 0], (n, 1))
     after = np.arange(t) >= 6
-    ce = {"diagnostic": np.where(after, 0.3, 0.2), "lstm": np.where(after, 0.2, 0.2),
-          "mlp": np.where(after, 1.1, 0.2), "randlstm": np.where(after, 1.0, 0.2)}  # fmt: skip
+    ce = {
+        "diagnostic": np.where(after, 0.3, 0.2),
+        "lstm": np.where(after, 0.2, 0.2),
+        "mlp": np.where(after, 1.1, 0.2),
+        "randlstm": np.where(after, 1.0, 0.2),
+    }
     results = {
-        k: {"ce": v * rng.uniform(0.8, 1.2, (n, t)), "correct": rng.random((n, t)) < 0.5,
-            "size_se": rng.random((n, t)), "yaw_se": rng.random((n, t))}
+        k: {
+            "ce": v * rng.uniform(0.8, 1.2, (n, t)),
+            "correct": rng.random((n, t)) < 0.5,
+            "size_se": rng.random((n, t)),
+            "yaw_se": rng.random((n, t)),
+        }
         for k, v in ce.items()
-    }  # fmt: skip
+    }
     s = evaluation.summarize(results, np.arange(n) % 3, phase, num_boot=100)
     v = verdict.headline_verdict(s["open_exact"], len(s["class_names"]))
     assert v["code"] == "supports", v["sentence"]
@@ -237,20 +275,23 @@ def test_window_masks_pick_exactly_the_release_and_rest_steps():
     from preco_jax.collection.policies import PHASES
     from preco_jax.diagnostics import windows
 
-    assert [PHASES[k] for k in (windows.OPEN, windows.CLOSING, windows.CLOSED,
-                                windows.OPENING)] == ["open", "closing", "closed", "opening"]  # fmt: skip
+    assert [
+        PHASES[k] for k in (windows.OPEN, windows.CLOSING, windows.CLOSED, windows.OPENING)
+    ] == ["open", "closing", "closed", "opening"]
     o, c, k, r = 0, 1, 2, 3  # open, closing, closed, opening
-    phase = np.array([
-        # settling from the initial pose (t=0) and the pre-grasp rest (1, 2) do not count;
-        # two cycles, each release then rest.
-        [r, o, o, c, k, k, r, r, o, o, c, k, r, o],
-        # never settles: release until the next closing, no rest step.
-        [o, c, k, r, r, c, k, r, r, r, r, r, r, r],
-        # no grasp at all: neither window.
-        [o, o, o, o, o, o, o, o, o, o, o, o, o, o],
-        # starts closing; a momentary settle (t=4) inside the release counts as rest.
-        [c, k, r, r, o, r, o, o, o, o, o, o, o, o],
-    ])  # fmt: skip
+    phase = np.array(
+        [
+            # settling from the initial pose (t=0) and the pre-grasp rest (1, 2) do not count;
+            # two cycles, each release then rest.
+            [r, o, o, c, k, k, r, r, o, o, c, k, r, o],
+            # never settles: release until the next closing, no rest step.
+            [o, c, k, r, r, c, k, r, r, r, r, r, r, r],
+            # no grasp at all: neither window.
+            [o, o, o, o, o, o, o, o, o, o, o, o, o, o],
+            # starts closing; a momentary settle (t=4) inside the release counts as rest.
+            [c, k, r, r, o, r, o, o, o, o, o, o, o, o],
+        ]
+    )
     m = windows.window_masks(phase)
     assert set(m) == set(windows.WINDOWS) == {"release", "rest", "closed"}
     assert m["release"].dtype == bool and m["release"].shape == phase.shape
@@ -277,14 +318,21 @@ def test_summary_and_verdict_per_window():
     phase = np.tile([0, 1, 2, 2, 3, 3, 3, 0, 0, 0], (n, 1))
     release, rest = np.arange(t) // 4 == 1, np.arange(t) >= 7
     release[6] = True
-    ce = {"diagnostic": np.full(t, 0.3), "lstm": np.full(t, 0.2),
-          "mlp": np.where(release, 0.05, np.where(rest, 1.1, 0.2)),
-          "randlstm": np.where(rest, 1.0, 0.6)}  # fmt: skip
+    ce = {
+        "diagnostic": np.full(t, 0.3),
+        "lstm": np.full(t, 0.2),
+        "mlp": np.where(release, 0.05, np.where(rest, 1.1, 0.2)),
+        "randlstm": np.where(rest, 1.0, 0.6),
+    }
     results = {
-        k: {"ce": v * rng.uniform(0.9, 1.1, (n, t)), "correct": rng.random((n, t)) < 0.5,
-            "size_se": rng.random((n, t)), "yaw_se": rng.random((n, t))}
+        k: {
+            "ce": v * rng.uniform(0.9, 1.1, (n, t)),
+            "correct": rng.random((n, t)) < 0.5,
+            "size_se": rng.random((n, t)),
+            "yaw_se": rng.random((n, t)),
+        }
         for k, v in ce.items()
-    }  # fmt: skip
+    }
     s = evaluation.summarize(results, np.arange(n) % 3, phase, num_boot=100)
     assert set(s["windows"]) == {"release", "rest", "closed", "all"}
     assert s["open_exact"] == s["windows"]["rest"]
@@ -306,14 +354,25 @@ def test_summary_and_verdict_per_window():
     gate = verdict.grip_gate(s["windows"]["closed"], 3)
     assert gate["code"] == "not_held" and "clearly worse than the MLP" in gate["sentence"]
     assert verdict.headline_verdict(s["windows"]["rest"], 3, gate=gate)["code"] == "supports"
-    level = {**s["windows"]["rest"], "median_ce": {**s["windows"]["rest"]["median_ce"],
-                                                   "mlp": s["windows"]["rest"]["median_ce"]["diagnostic"]}}  # fmt: skip
+    level = {
+        **s["windows"]["rest"],
+        "median_ce": {
+            **s["windows"]["rest"]["median_ce"],
+            "mlp": s["windows"]["rest"]["median_ce"]["diagnostic"],
+        },
+    }
     assert verdict.headline_verdict(level, 3)["code"] == "inconclusive"
     gated = verdict.headline_verdict(level, 3, gate=gate)
     assert gated["code"] == "not_held" and gated["sentence"].startswith(
-        "This run cannot test the paper's claim: the PreCo state does not hold the shape")
-    held = {**s["windows"]["closed"], "median_ce": {**s["windows"]["closed"]["median_ce"],
-                                                    "mlp": s["windows"]["closed"]["median_ce"]["diagnostic"]}}  # fmt: skip
+        "This run cannot test the paper's claim: the PreCo state does not hold the shape"
+    )
+    held = {
+        **s["windows"]["closed"],
+        "median_ce": {
+            **s["windows"]["closed"]["median_ce"],
+            "mlp": s["windows"]["closed"]["median_ce"]["diagnostic"],
+        },
+    }
     assert verdict.grip_gate(held, 3)["code"] == "holds"
     assert verdict.grip_gate({"num_episodes": 0}, 3)["code"] == "no_steps"
     with pytest.raises(ValueError, match="window 'grasp'"):
@@ -334,14 +393,21 @@ def test_verdict_discounts_an_ordering_already_there_before_any_contact():
     assert np.flatnonzero(before[0]).tolist() == [0, 1, 2]
     assert not (before & windows.window_masks(phase)["rest"]).any()
     grasp = (phase == 1) | (phase == 2)
-    prior = {"diagnostic": rng.uniform(1.05, 1.10, (n, 1)), "mlp": rng.uniform(1.06, 1.13, (n, 1)),
-             "randlstm": rng.uniform(1.07, 1.14, (n, 1)), "lstm": np.full((n, 1), 1.1)}  # fmt: skip
+    prior = {
+        "diagnostic": rng.uniform(1.05, 1.10, (n, 1)),
+        "mlp": rng.uniform(1.06, 1.13, (n, 1)),
+        "randlstm": rng.uniform(1.07, 1.14, (n, 1)),
+        "lstm": np.full((n, 1), 1.1),
+    }
     results = {
-        k: {"ce": np.where(grasp, 0.1, v) + 1e-4 * rng.random((n, t)),
-            "correct": rng.random((n, t)) < 0.5, "size_se": rng.random((n, t)),
-            "yaw_se": rng.random((n, t))}
+        k: {
+            "ce": np.where(grasp, 0.1, v) + 1e-4 * rng.random((n, t)),
+            "correct": rng.random((n, t)) < 0.5,
+            "size_se": rng.random((n, t)),
+            "yaw_se": rng.random((n, t)),
+        }
         for k, v in prior.items()
-    }  # fmt: skip
+    }
     s = evaluation.summarize(results, np.arange(n) % 3, phase, num_boot=200)
     rest = s["windows"]["rest"]
     assert verdict.headline_verdict(rest, 3)["code"] == "supports"  # fooled without the control

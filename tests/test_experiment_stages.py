@@ -22,8 +22,12 @@ Stages(sys.argv[1], print, clock_every_s=0.1).run("slow", lambda: time.sleep(60)
 def test_a_stage_killed_mid_chunk_counts_its_time_when_resumed(tmp_path):
     # SIGKILL runs no handler: only the running clock's file can carry the killed call's time.
     env = {**os.environ, "PYTHONPATH": ROOT, "PYTHONUNBUFFERED": "1"}
-    p = subprocess.Popen([sys.executable, "-c", _SLOW_STAGE, str(tmp_path)], env=env,
-                         stdout=subprocess.PIPE, text=True)  # fmt: skip
+    p = subprocess.Popen(
+        [sys.executable, "-c", _SLOW_STAGE, str(tmp_path)],
+        env=env,
+        stdout=subprocess.PIPE,
+        text=True,
+    )
     partial = tmp_path / "stages" / "slow.partial.json"
     try:
         t0 = time.time()

@@ -18,8 +18,10 @@ def test_a_new_run_writes_its_identity_and_the_same_run_resumes(tmp_path):
 def test_another_run_is_refused_naming_the_size_before_its_details(tmp_path):
     path = str(tmp_path / "experiment.json")
     identity.claim(path, {"size": "smoke", "seeds": [0], "steps": 10, "preco": {"hidden": 8}})
-    with pytest.raises(identity.IdentityError,
-                       match=r"holds a different run \(size: 'smoke' there, 'small' now and 2 more") as e:  # fmt: skip
+    with pytest.raises(
+        identity.IdentityError,
+        match=r"holds a different run \(size: 'smoke' there, 'small' now and 2 more",
+    ) as e:
         identity.claim(path, {"size": "small", "seeds": [0], "steps": 99, "preco": {"hidden": 32}})
     assert "\n" not in str(e.value) and isinstance(e.value, ValueError)
     with pytest.raises(identity.IdentityError, match=r"\(preco\.hidden: 8 there, 9 now\)"):
@@ -44,10 +46,14 @@ def test_nested_defaults_fill_only_the_field_an_older_file_lacks(tmp_path):
     identity.claim(path, {"seed": 0, "settings": {"steps": 10}, "deviations": {"k": 3}})
     new = {"seed": 0, "settings": {"steps": 10, "linear_steps": 500}, "deviations": {"k": 3}}
     identity.claim(path, new, defaults={"settings": {"linear_steps": 500}, "deviations": {}})
-    with pytest.raises(identity.IdentityError, match=r"\(deviations\.k: 3 there, absent now and 1 more"):
+    with pytest.raises(
+        identity.IdentityError, match=r"\(deviations\.k: 3 there, absent now and 1 more"
+    ):
         identity.claim(path, {**new, "deviations": {}}, defaults={"deviations": {}})
     with pytest.raises(identity.IdentityError, match="settings.extra: absent there, None now"):
-        identity.claim(path, {**new, "settings": {**new["settings"], "extra": None}})  # None != absent
+        identity.claim(
+            path, {**new, "settings": {**new["settings"], "extra": None}}
+        )  # None != absent
 
 
 def test_an_unreadable_identity_is_refused_with_the_callers_error(tmp_path):

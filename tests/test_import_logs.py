@@ -22,8 +22,17 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 def sim(tmp_path_factory):
     """Three scripted grasps of the rig (81 frames each), as collected for training."""
     out = tmp_path_factory.mktemp("sim") / "episodes.npz"
-    return collect.collect(envs.make("shadow_turntable"), "grasp", 3, 81, "mujoco", 0, str(out),
-                           chunk_size=3, log=lambda m: None)  # fmt: skip
+    return collect.collect(
+        envs.make("shadow_turntable"),
+        "grasp",
+        3,
+        81,
+        "mujoco",
+        0,
+        str(out),
+        chunk_size=3,
+        log=lambda m: None,
+    )
 
 
 def _assert_same(got: data_lib.Dataset, want: data_lib.Dataset) -> None:
@@ -187,13 +196,19 @@ def test_npz_errors(sim, tmp_path):
     frame = good["frame"].copy()
     frame[81:162] = np.arange(1, 82)
     raises({**good, "frame": frame}, r"episode 1's frame indices are not 0..80: frame 1 where 0")
-    raises({**good, "angle": np.stack([good["angle"]] * 2, 1)},
-           r"'angle' must hold one value per frame \(\[F\]\), got shape \(243, 2\)")  # fmt: skip
-    raises({**good, "slip_limit": np.array(["a", None] * 121 + ["b"], object)},
-           "member 'slip_limit.npy' is an object array")  # fmt: skip
+    raises(
+        {**good, "angle": np.stack([good["angle"]] * 2, 1)},
+        r"'angle' must hold one value per frame \(\[F\]\), got shape \(243, 2\)",
+    )
+    raises(
+        {**good, "slip_limit": np.array(["a", None] * 121 + ["b"], object)},
+        "member 'slip_limit.npy' is an object array",
+    )
 
 
-@pytest.mark.parametrize("ext, message", [("csv", "not a text CSV log"), ("npz", "not an .npz log")])
+@pytest.mark.parametrize(
+    "ext, message", [("csv", "not a text CSV log"), ("npz", "not an .npz log")]
+)
 def test_a_log_of_random_bytes_is_refused_in_one_line(tmp_path, ext, message):
     path = tmp_path / f"noise.{ext}"
     path.write_bytes(np.random.default_rng(0).integers(128, 256, 300, np.uint8).tobytes())
@@ -208,9 +223,20 @@ def test_binary_error_line(sim, tmp_path):
     header, rows = _rows(tmp_path / "log.csv")
     _csv_case(tmp_path / "bad.csv", header, rows, "ragged")
     env = {**os.environ, "JAX_PLATFORMS": "cpu", "PYTHONPATH": ROOT}
-    p = subprocess.run([sys.executable, "-m", "experiments.import_logs",
-                        f"--input={tmp_path / 'bad.csv'}", f"--out={tmp_path / 'out.npz'}"],
-                       cwd=ROOT, env=env, capture_output=True, text=True, timeout=120)  # fmt: skip
+    p = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "experiments.import_logs",
+            f"--input={tmp_path / 'bad.csv'}",
+            f"--out={tmp_path / 'out.npz'}",
+        ],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert p.returncode == 1, p.stderr
     lines = p.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("error: ") and "ragged episodes" in lines[0]

@@ -12,8 +12,15 @@ from preco_jax import budget, io
 
 def test_write_json_is_strict_json_with_nan_as_null(tmp_path):
     path = tmp_path / "sub" / "x.json"
-    io.write_json(path, {"a": np.float32(1.5), "b": np.array([1.0, np.nan, np.inf]),
-                         "c": (np.int64(3), math.nan), 4: np.bool_(True)})  # fmt: skip
+    io.write_json(
+        path,
+        {
+            "a": np.float32(1.5),
+            "b": np.array([1.0, np.nan, np.inf]),
+            "c": (np.int64(3), math.nan),
+            4: np.bool_(True),
+        },
+    )
     text = path.read_text()
     assert "NaN" not in text and "Infinity" not in text
     assert json.loads(text) == {"a": 1.5, "b": [1.0, None, None], "c": [3, None], "4": True}

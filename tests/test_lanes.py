@@ -20,7 +20,9 @@ KW = {"checkpoint_every": 2, "eval_every": 4, "log_every": 2, "log": lambda s: N
 @pytest.fixture(scope="module")
 def splits():
     ds = synthetic.generate(synthetic.SyntheticConfig(num_episodes=40, episode_length=16), seed=2)
-    other = synthetic.generate(synthetic.SyntheticConfig(num_episodes=30, episode_length=16), seed=5)
+    other = synthetic.generate(
+        synthetic.SyntheticConfig(num_episodes=30, episode_length=16), seed=5
+    )
     return [data.split(ds, 0.1, seed=0), data.split(other, 0.1, seed=1)]
 
 
@@ -39,11 +41,25 @@ def test_each_lane_is_the_model_trained_apart(splits, joint, tmp_path):
     the oracle trained alone on labelled actions ends; the label slots stay exactly zero."""
     _, result = joint
     assert result.lanes == ("plain/0", "plain/1", "oracle/0", "oracle/1")
-    alone = train(PLAIN, [tr for tr, _ in splits], [te for _, te in splits],
-                  str(tmp_path / "plain"), 4, seeds=SEEDS, **KW)  # fmt: skip
+    alone = train(
+        PLAIN,
+        [tr for tr, _ in splits],
+        [te for _, te in splits],
+        str(tmp_path / "plain"),
+        4,
+        seeds=SEEDS,
+        **KW,
+    )
     labelled = [tuple(oracle.with_label(d) for d in pair) for pair in splits]
-    told = train(TOLD, [tr for tr, _ in labelled], [te for _, te in labelled],
-                 str(tmp_path / "oracle"), 4, seeds=SEEDS, **KW)  # fmt: skip
+    told = train(
+        TOLD,
+        [tr for tr, _ in labelled],
+        [te for _, te in labelled],
+        str(tmp_path / "oracle"),
+        4,
+        seeds=SEEDS,
+        **KW,
+    )
     for i in range(len(SEEDS)):
         lane = result.seed_params(i)
         kernel = np.asarray(lane["net"]["control_embed"]["hidden_0"]["kernel"])
@@ -52,8 +68,9 @@ def test_each_lane_is_the_model_trained_apart(splits, joint, tmp_path):
         stripped = lanes.plain_params(lane)
         for x, y in zip(_leaves(stripped), _leaves(alone.seed_params(i)), strict=True):
             np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-6)
-        for x, y in zip(_leaves(result.seed_params(len(SEEDS) + i)), _leaves(told.seed_params(i)),
-                        strict=True):  # fmt: skip
+        for x, y in zip(
+            _leaves(result.seed_params(len(SEEDS) + i)), _leaves(told.seed_params(i)), strict=True
+        ):
             np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-6)
     # The lanes' test losses are the separately trained models' (the plain one pair by pair).
     lane_loss = [r["loss"] for r in result.test_metrics]
@@ -61,8 +78,10 @@ def test_each_lane_is_the_model_trained_apart(splits, joint, tmp_path):
     np.testing.assert_allclose(lane_loss[2:], [r["loss"] for r in told.test_metrics], rtol=1e-5)
     # Two models of one seed differ (the label is an input the oracle uses).
     other = result.seed_params(3)["net"]["corrector"]
-    assert not all(np.allclose(x, y) for x, y in zip(_leaves(stripped["net"]["corrector"]),
-                                                      _leaves(other), strict=True))  # fmt: skip
+    assert not all(
+        np.allclose(x, y)
+        for x, y in zip(_leaves(stripped["net"]["corrector"]), _leaves(other), strict=True)
+    )
 
 
 def test_a_resumed_lanes_run_is_the_uninterrupted_one_bitwise(splits, joint, tmp_path):
@@ -75,10 +94,14 @@ def test_a_resumed_lanes_run_is_the_uninterrupted_one_bitwise(splits, joint, tmp
     # Loading names the lane; the plain lane loads as params of the plain model.
     params, step = lanes.load_lane(PLAIN, workdir, "plain", 1)
     assert step == 4
-    for x, y in zip(_leaves(params), _leaves(lanes.plain_params(result.seed_params(1))), strict=True):
+    for x, y in zip(
+        _leaves(params), _leaves(lanes.plain_params(result.seed_params(1))), strict=True
+    ):
         np.testing.assert_array_equal(x, y)
-    np.testing.assert_array_equal(_leaves(lanes.load_lane(PLAIN, workdir, "oracle", 0)[0])[0],
-                                  _leaves(result.seed_params(2))[0])  # fmt: skip
+    np.testing.assert_array_equal(
+        _leaves(lanes.load_lane(PLAIN, workdir, "oracle", 0)[0])[0],
+        _leaves(result.seed_params(2))[0],
+    )
     with pytest.raises(TrainingError, match=r"trains lanes .*not 'plain/7'"):
         load_params(TOLD, workdir, lane="plain/7")
     with pytest.raises(TrainingError, match="lanes must be 2 distinct names"):

@@ -66,10 +66,14 @@ def _grasp_like(n=12, t=30, leak=0.0, seed=0):
     pos = [i for i, s in enumerate(names) if s.startswith("jointpos_")]
     obs[..., pos] += leak * cls[:, None, None]
     phase = np.where(np.arange(t) % 10 < 5, 0, 2)[None].repeat(n, 0).astype(np.int32)
-    return data.Dataset(observations=obs, actions=np.zeros((n, t, 13), np.float32),
-                        contact=np.zeros((n, t), bool),
-                        labels={"shape_class": cls.astype(np.int32), "phase": phase},
-                        sensor_names=names, meta={"format_version": 1})  # fmt: skip
+    return data.Dataset(
+        observations=obs,
+        actions=np.zeros((n, t, 13), np.float32),
+        contact=np.zeros((n, t), bool),
+        labels={"shape_class": cls.astype(np.int32), "phase": phase},
+        sensor_names=names,
+        meta={"format_version": 1},
+    )
 
 
 def test_open_phase_leak_finds_a_leaking_group_only():
@@ -109,8 +113,11 @@ def _planted(n, seed, t=20, f=4, code=1e-2, noise=1e-3, swing=3.0):
 def test_masked_probe_recovers_a_tiny_code_that_all_step_standardising_loses():
     r = linear.masked_probe(*_planted(60, 0), *_planted(30, 1), 3, steps=300)
     assert (r["dims"], r["train_steps"], r["test_steps"]) == (4, 360, 180)
-    assert r["chance"] == {"ce": pytest.approx(np.log(3)), "accuracy": pytest.approx(1 / 3),
-                           "test_split_ce": pytest.approx(np.log(3))}
+    assert r["chance"] == {
+        "ce": pytest.approx(np.log(3)),
+        "accuracy": pytest.approx(1 / 3),
+        "test_split_ce": pytest.approx(np.log(3)),
+    }
     assert r["ce"] < 0.1 and r["accuracy"] > 0.95  # far below chance
     # Standardised by the all-step spread (sd ~ 3), the code is ~0.003 sd: the probe's
     # weights cannot grow enough under the same steps and l2, so it stays near chance.
@@ -119,8 +126,10 @@ def test_masked_probe_recovers_a_tiny_code_that_all_step_standardising_loses():
 
 def test_masked_probe_is_at_chance_on_noise():
     rng = np.random.default_rng(2)
-    split = [(rng.normal(size=(60, 20, 4)), np.arange(60) % 3, rng.random((60, 20)) < 0.5)
-             for _ in range(2)]  # fmt: skip
+    split = [
+        (rng.normal(size=(60, 20, 4)), np.arange(60) % 3, rng.random((60, 20)) < 0.5)
+        for _ in range(2)
+    ]
     r = linear.masked_probe(*split[0], *split[1], 3, steps=300)
     assert r["ce"] == pytest.approx(np.log(3), abs=0.05) and abs(r["accuracy"] - 1 / 3) < 0.08
 
@@ -178,13 +187,18 @@ def test_passive_linear_probe_reads_states_and_sensors_at_rest():
         phase = np.tile([0, 0, 1, 2, 2, 3, 3, 0, 0, 0, 0, 0], (n, 1)).astype(np.int32)
         obs = rng.normal(size=(n, t, d)).astype(np.float32)
         obs[:, 7:, :3] += 4.0 * np.eye(3, dtype=np.float32)[cls][:, None]  # a leak at rest
-        return data.Dataset(observations=obs, actions=rng.normal(size=(n, t, a)).astype(np.float32),
-                            contact=np.zeros((n, t), bool),
-                            labels={"shape_class": cls.astype(np.int32), "phase": phase},
-                            sensor_names=tuple(f"{'ab'[i > 2]}_{i}" for i in range(d)), meta={"format_version": 1})  # fmt: skip
+        return data.Dataset(
+            observations=obs,
+            actions=rng.normal(size=(n, t, a)).astype(np.float32),
+            contact=np.zeros((n, t), bool),
+            labels={"shape_class": cls.astype(np.int32), "phase": phase},
+            sensor_names=tuple(f"{'ab'[i > 2]}_{i}" for i in range(d)),
+            meta={"format_version": 1},
+        )
 
-    out = linear.passive_linear_probe(preco, params, ds(24, 0), ds(12, 1), steps=200,
-                                      batch_episodes=5)  # fmt: skip
+    out = linear.passive_linear_probe(
+        preco, params, ds(24, 0), ds(12, 1), steps=200, batch_episodes=5
+    )
     assert out["window"] == "rest" and out["num_classes"] == 3
     assert (out["train_steps"], out["test_steps"]) == (24 * 5, 12 * 5)
     f = out["features"]
@@ -205,8 +219,9 @@ def test_passive_linear_probe_reads_states_and_sensors_at_rest():
     assert state_sens["detected"][-1] and state_sens["strengths"] == list(sensitivity.STRENGTHS)
     rel = linear.passive_linear_probe(preco, params, ds(24, 0), ds(12, 1), "release", steps=10)
     assert (rel["train_steps"], rel["test_steps"]) == (24 * 2, 12 * 2)
-    cell = linear.passive_linear_probe(preco, params, ds(24, 0), ds(12, 1), steps=10,
-                                       state="predicted_cell")  # fmt: skip
+    cell = linear.passive_linear_probe(
+        preco, params, ds(24, 0), ds(12, 1), steps=10, state="predicted_cell"
+    )
     assert cell["features"]["preco_state"]["dims"] == cfg.preco_hidden_size
     with pytest.raises(ValueError, match="window 'grasp'"):
         linear.passive_linear_probe(preco, params, ds(6, 0), ds(6, 1), "grasp")
@@ -225,15 +240,20 @@ def test_the_principal_component_reader_gathers_a_code_spread_over_many_units():
         cls = np.arange(n) % 3
         z = r.normal(size=(n, 6, 2)) + 0.8 * np.stack([cls - 1, (cls == 1) * 1.0], -1)[:, None]
         rows = (z @ load + r.normal(size=(n, 6, 128))).reshape(-1, 128)
-        return linear.MaskedSteps(rows, np.repeat(cls, 6), rows.mean(0), rows.std(0), np.repeat(np.arange(n), 6))
+        return linear.MaskedSteps(
+            rows, np.repeat(cls, 6), rows.mean(0), rows.std(0), np.repeat(np.arange(n), 6)
+        )
 
     train, test = split(60, 1), split(30, 2)
     p_train, p_test = linear.principal_steps(train, test, 8)
     cov = np.cov(p_train.rows.T)
     assert p_train.rows.shape == (360, 8) and p_test.rows.shape == (180, 8)
-    assert np.allclose(cov - np.diag(np.diag(cov)), 0, atol=1e-6) and np.all(np.diff(np.diag(cov)) <= 1e-9)
+    assert np.allclose(cov - np.diag(np.diag(cov)), 0, atol=1e-6) and np.all(
+        np.diff(np.diag(cov)) <= 1e-9
+    )
     dims = {f"pc{k}": list(range(k)) for k in (2, 4, 8)}
     group, _ = linear.best_group(p_train, dims, 3, steps=200)
-    r = linear.masked_probe_from_steps(*(linear.select_columns(s, dims[group]) for s in (p_train, p_test)),
-                                       3, 200, linear.L2_GRID)  # fmt: skip
+    r = linear.masked_probe_from_steps(
+        *(linear.select_columns(s, dims[group]) for s in (p_train, p_test)), 3, 200, linear.L2_GRID
+    )
     assert r["ce"] < r["chance"]["test_split_ce"] - 0.15, (group, r["ce"])

@@ -35,8 +35,16 @@ def test_layout(env):
     assert len(env.sensor_names) == 132 == len(set(env.sensor_names))
     assert env.mj_model.njnt == 23 and env.mj_model.nu == 13  # 22 hand joints + target
     sizes = {k: s.stop - s.start for k, s in env.sensor_slices.items()}
-    assert sizes == {"jointpos": 22, "jointvel": 22, "actuatorpos": 13, "actuatorvel": 13,
-                     "actuatorfrc": 13, "accelerometer": 15, "gyro": 15, "touch": 19}  # fmt: skip
+    assert sizes == {
+        "jointpos": 22,
+        "jointvel": 22,
+        "actuatorpos": 13,
+        "actuatorvel": 13,
+        "actuatorfrc": 13,
+        "accelerometer": 15,
+        "gyro": 15,
+        "touch": 19,
+    }
     assert (
         env.sensor_names[0] == "jointpos_wrist_PRO" and env.sensor_names[-1] == "touch_pinky_distal"
     )
@@ -118,8 +126,14 @@ def test_targets_cover_shapes_and_labels_match_geometry(env):
         t = jax.tree.map(lambda x, i=i: np.asarray(x[i]), targets)
         m = env.mj_model_for(t)
         gid = env.target_geoms[int(t.shape_class)]
-        assert m.geom_type[gid] == [mujoco.mjtGeom.mjGEOM_BOX, mujoco.mjtGeom.mjGEOM_CYLINDER,
-                                    mujoco.mjtGeom.mjGEOM_ELLIPSOID][int(t.shape_class)]  # fmt: skip
+        assert (
+            m.geom_type[gid]
+            == [
+                mujoco.mjtGeom.mjGEOM_BOX,
+                mujoco.mjtGeom.mjGEOM_CYLINDER,
+                mujoco.mjtGeom.mjGEOM_ELLIPSOID,
+            ][int(t.shape_class)]
+        )
         expect = t.size if t.shape_class != 1 else [t.size[0], t.size[2], 0.0]
         np.testing.assert_allclose(m.geom_size[gid], expect, rtol=1e-6)
         for k, other in env.target_geoms.items():

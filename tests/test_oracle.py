@@ -42,10 +42,13 @@ def _label_decides_the_future(n=64, t=16, seed=0):
     obs[..., 0] += np.where(contact, (cls - 1.0)[:, None], 0.0)
     obs[..., 1] += contact
     ds = data.Dataset(
-        observations=obs.astype(np.float32), actions=rng.normal(0, 1, (n, t, 1)).astype(np.float32),
-        contact=contact, labels={"shape_class": cls}, sensor_names=("level_x", "touch_x"),
+        observations=obs.astype(np.float32),
+        actions=rng.normal(0, 1, (n, t, 1)).astype(np.float32),
+        contact=contact,
+        labels={"shape_class": cls},
+        sensor_names=("level_x", "touch_x"),
         meta={"format_version": data.FORMAT_VERSION},
-    )  # fmt: skip
+    )
     return data.validate(ds)
 
 
@@ -57,8 +60,13 @@ def test_with_label_appends_a_one_hot_to_every_action():
     np.testing.assert_array_equal(out.actions[:, 3, 1:], np.eye(3)[ds.labels["shape_class"]])
     assert np.all(out.actions[..., 1:].sum(-1) == 1)
     assert oracle.oracle_config(get_preset("tiny")).action_size == 2 + 3
-    bad = data.Dataset(ds.observations, ds.actions, ds.contact,
-                       {"shape_class": ds.labels["shape_class"] + 3}, ds.sensor_names)  # fmt: skip
+    bad = data.Dataset(
+        ds.observations,
+        ds.actions,
+        ds.contact,
+        {"shape_class": ds.labels["shape_class"] + 3},
+        ds.sensor_names,
+    )
     with pytest.raises(ValueError, match="shape_class must be"):
         oracle.with_label(bad)
 
@@ -69,11 +77,14 @@ def test_the_oracle_reads_the_label_where_it_decides_the_future(tmp_path):
     plain, orc = make_preco(cfg), make_preco(oracle.oracle_config(cfg))
     kw = dict(num_steps=60, checkpoint_every=60, eval_every=60, log_every=60, log=lambda s: None)
     p = train(plain, train_ds, test_ds, str(tmp_path / "plain"), **kw).seed_params(0)
-    o = train(orc, oracle.with_label(train_ds), oracle.with_label(test_ds),
-              str(tmp_path / "oracle"), **kw).seed_params(0)  # fmt: skip
+    o = train(
+        orc, oracle.with_label(train_ds), oracle.with_label(test_ds), str(tmp_path / "oracle"), **kw
+    ).seed_params(0)
     r = oracle.compare((plain, p), (orc, o), test_ds, num_boot=200, min_gap=2)
     approach = r["windows"]["approach"]
-    assert approach["pairs"] == test_ds.num_episodes * sum(6 <= s + k <= 8 for s in range(6) for k in range(1, 5))
+    assert approach["pairs"] == test_ds.num_episodes * sum(
+        6 <= s + k <= 8 for s in range(6) for k in range(1, 5)
+    )
     # Before the first contact only the label tells the level the grasp will read.
     level = approach["groups"]["level"]
     assert level["gain"] > 0.5 and level["gain_lo"] > 0.2, level
@@ -92,12 +103,23 @@ def test_the_oracle_reads_the_label_where_it_decides_the_future(tmp_path):
         assert v["excess_lo"] <= v["excess"] <= v["excess_hi"]
     assert every["all"]["excess"] == pytest.approx(0.0, abs=1e-12)
     regrasp = r["windows"]["regrasp"]
-    assert oracle.memory_bound(r) == pytest.approx(regrasp["groups"]["all"]["excess"] * regrasp["share"])
+    assert oracle.memory_bound(r) == pytest.approx(
+        regrasp["groups"]["all"]["excess"] * regrasp["share"]
+    )
 
 
 def _record(excess, lo, hi, share=0.1):
-    group = {"dims": 1, "plain": 0.0, "oracle": 0.0, "gain": excess, "gain_lo": lo, "gain_hi": hi,
-             "excess": excess, "excess_lo": lo, "excess_hi": hi}  # fmt: skip
+    group = {
+        "dims": 1,
+        "plain": 0.0,
+        "oracle": 0.0,
+        "gain": excess,
+        "gain_lo": lo,
+        "gain_hi": hi,
+        "excess": excess,
+        "excess_lo": lo,
+        "excess_hi": hi,
+    }
     window = {"pairs": 10, "share": share, "episodes": 2, "groups": {"all": group}}
     return {"windows": {"approach": window, "regrasp": window, "all": {**window, "share": 1.0}}}
 

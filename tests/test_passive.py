@@ -19,8 +19,14 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 def _cli(*args):
     env = {**os.environ, "PYTHONPATH": ROOT, "JAX_PLATFORMS": "cpu"}
-    return subprocess.run([sys.executable, "-m", "experiments.passive", *args], cwd=ROOT, env=env,
-                          capture_output=True, text=True, timeout=600)  # fmt: skip
+    return subprocess.run(
+        [sys.executable, "-m", "experiments.passive", *args],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
 
 
 @pytest.fixture(scope="module")
@@ -41,10 +47,28 @@ def test_smoke_pipeline_writes_every_artefact(smoke_dir):
         assert len(m[k]) == t and all(isinstance(v, float) for v in m[k])
     assert len(m["phase"]) == t and set(m["phase"]) <= {"open", "closing", "closed", "opening"}
     s0 = os.path.join(d, "seed_0")
-    for name in ("fig4.png", "fig4.json", "accuracy.png", "accuracy.json", "eval/summary.json",
-                 "eval/diagnostic.npz", "data.npz", "preco_eval/eval.json", "oracle.json",
-                 *(f"preco_eval/{f}" for f in ("calibration.json", "calibration.npz", "bands.png",
-                                              "reliability.png", "pit.png", "coverage.png"))):  # fmt: skip
+    for name in (
+        "fig4.png",
+        "fig4.json",
+        "accuracy.png",
+        "accuracy.json",
+        "eval/summary.json",
+        "eval/diagnostic.npz",
+        "data.npz",
+        "preco_eval/eval.json",
+        "oracle.json",
+        *(
+            f"preco_eval/{f}"
+            for f in (
+                "calibration.json",
+                "calibration.npz",
+                "bands.png",
+                "reliability.png",
+                "pit.png",
+                "coverage.png",
+            )
+        ),
+    ):
         assert os.path.getsize(os.path.join(s0, name)) > 0, name
     for name in ("probes/randlstm/4", "preco/run.json", "stages/train_preco.json"):
         assert os.path.exists(os.path.join(d, name)), name
@@ -54,7 +78,9 @@ def test_smoke_pipeline_writes_every_artefact(smoke_dir):
     assert "seed_0/fig4.png" in report and "Stage wall times" in report
     assert "ln 3 = 1.099" in report and "**Verdict**: seed 0:" in report
     assert m["per_seed"]["0"]["verdict"]["sentence"] in report
-    assert "## Linear probe by window" in report and "Not fitted: seed 0, rest: " in report  # smoke episodes never rest
+    assert (
+        "## Linear probe by window" in report and "Not fitted: seed 0, rest: " in report
+    )  # smoke episodes never rest
     assert "## Sensitivity: the smallest shape code the diagnostic and the MLP read" in report
     assert m["per_seed"]["0"]["verdicts"]["release"]["sentence"].count("Sensitivity: ") == 1
     # The oracle is the same model with the label's one-hot in its actions, a lane of the
@@ -73,10 +99,13 @@ def test_smoke_pipeline_writes_every_artefact(smoke_dir):
     with open(os.path.join(s0, "stages", "calibrate_preco.json")) as f:
         rec = json.load(f)
     assert cal["horizons"] == list(range(1, h + 1)) and cal["starts"] == [0, 10]
-    assert {"jointpos", "touch", "all"} <= set(cal["groups"]) and cal["groups"]["all"]["dims"] == 132
+    assert {"jointpos", "touch", "all"} <= set(cal["groups"]) and cal["groups"]["all"][
+        "dims"
+    ] == 132
     assert len(cal["groups"]["touch"]["coverage"]["model"][1]) == h
-    assert rec["groups"]["all"]["coverage90"] == [cal["groups"]["all"]["coverage"]["model"][1][k - 1]
-                                                  for k in rec["table_horizons"]]  # fmt: skip
+    assert rec["groups"]["all"]["coverage90"] == [
+        cal["groups"]["all"]["coverage"]["model"][1][k - 1] for k in rec["table_horizons"]
+    ]
     assert f"## PreCo model: calibration of open-loop predictions, horizons 1..{h}" in report
     assert "**Goal: 90% intervals cover 85%-95% at every horizon**" in report
     assert "**Calibration goal, seed 0**: met for " in report
@@ -152,9 +181,11 @@ def test_deviations_parse_to_typed_fields_and_bad_ones_name_the_problem():
     ]:
         with pytest.raises(ValueError, match=why):
             sizes.parse_deviations(items)
-    for dev, why in [({"preco_steps": 0}, "preco_steps: must be >= 1"),
-                     ({"test_fraction": 1.0}, "test_fraction"),
-                     ({"num_overshoot_steps": 0}, "num_overshoot_steps must be >= 1")]:  # fmt: skip
+    for dev, why in [
+        ({"preco_steps": 0}, "preco_steps: must be >= 1"),
+        ({"test_fraction": 1.0}, "test_fraction"),
+        ({"num_overshoot_steps": 0}, "num_overshoot_steps must be >= 1"),
+    ]:
         with pytest.raises(ValueError, match=why):
             sizes.with_deviations(sizes.SIZES["small"], dev)
 
@@ -172,15 +203,21 @@ def test_a_deviation_changes_the_model_and_is_named_in_the_report(smoke_dir, tmp
     pipeline.run("smoke", str(tmp_path), [0], lambda s: None, deviations=dev)
     run = json.load(open(tmp_path / "preco" / "run.json"))
     assert run["config"]["num_overshoot_steps"] == 2
-    assert json.load(open(os.path.join(d, "preco", "run.json")))["config"]["num_overshoot_steps"] == 3
+    assert (
+        json.load(open(os.path.join(d, "preco", "run.json")))["config"]["num_overshoot_steps"] == 3
+    )
     assert data.load(tmp_path / "seed_0" / "data.npz").meta["grasp_cycles"] == 2
     assert json.load(open(tmp_path / "experiment.json"))["deviations"] == dev
     assert json.load(open(tmp_path / "metrics.json"))["deviations"] == dev
     report = open(tmp_path / "report.md").read()
-    assert "**Deviation from the paper** (an ablation): this run changes grasp_cycles = 2 (size " \
+    assert (
+        "**Deviation from the paper** (an ablation): this run changes grasp_cycles = 2 (size "
         "`smoke`: 3); num_overshoot_steps = 2 (size `smoke`: 3)" in report
+    )
     assert "Deviation from the paper" not in open(os.path.join(d, "report.md")).read()
-    with pytest.raises(ValueError, match=r"different run \(deviations\.grasp_cycles: 2 there, absent now"):
+    with pytest.raises(
+        ValueError, match=r"different run \(deviations\.grasp_cycles: 2 there, absent now"
+    ):
         pipeline.run("smoke", str(tmp_path), [0], lambda s: None)  # without the deviation
 
 
@@ -190,7 +227,9 @@ def test_workdir_of_another_size_is_refused(smoke_dir):
         pipeline.run("small", d, [0], log=lambda s: None)
     with pytest.raises(ValueError, match=r"different run \(seeds: \[0\] there, \[0, 1\] now\)"):
         pipeline.run("smoke", d, [0, 1], log=lambda s: None)
-    with pytest.raises(ValueError, match=r"different run \(deviations\.probe_steps: absent there, 5 now"):
+    with pytest.raises(
+        ValueError, match=r"different run \(deviations\.probe_steps: absent there, 5 now"
+    ):
         pipeline.run("smoke", d, [0], log=lambda s: None, deviations={"probe_steps": 5})
 
 
@@ -231,7 +270,9 @@ def test_time_budget_stops_between_chunks_and_reruns_reproduce(smoke_dir, tmp_pa
         if calls in (2, 4):  # in train_preco and in the probes
             data_path.unlink()
         try:
-            metrics = pipeline.run("smoke", str(tmp_path), [0], lambda s: None, budget.Deadline(0.0))
+            metrics = pipeline.run(
+                "smoke", str(tmp_path), [0], lambda s: None, budget.Deadline(0.0)
+            )
             break
         except budget.BudgetExceeded:
             assert calls < 40
@@ -281,9 +322,12 @@ def _old_record(rec):  # a workdir from before targets fingerprints were recorde
 
 @pytest.mark.parametrize(
     "edit, why",
-    [(_other_targets, "other targets"), (_shifted_sensor, "sensor statistics moved by 0.2"),
-     (_old_record, "no targets fingerprint")],
-)  # fmt: skip
+    [
+        (_other_targets, "other targets"),
+        (_shifted_sensor, "sensor statistics moved by 0.2"),
+        (_old_record, "no targets fingerprint"),
+    ],
+)
 def test_recollected_data_that_differ_are_refused(smoke_dir, tmp_path, edit, why):
     seed_dir = _without_data(smoke_dir, tmp_path, edit)
     with pytest.raises(ValueError, match=f"re-collected data differ.*{why}"):
@@ -325,8 +369,13 @@ def test_seeds_train_as_one_program_each_with_its_outputs(smoke_dir, tmp_path):
     d, _ = smoke_dir
     logs = []
     pipeline.run("smoke", str(tmp_path), [0, 1], logs.append)
-    assert "=== PreCo and the oracle PreCo (told the shape), seeds 0, 1: 4 lanes of one program ===" in logs
-    assert any(m.startswith("training 4 lanes (plain/0, plain/1, oracle/0, oracle/1) on ") for m in logs)
+    assert (
+        "=== PreCo and the oracle PreCo (told the shape), seeds 0, 1: 4 lanes of one program ==="
+        in logs
+    )
+    assert any(
+        m.startswith("training 4 lanes (plain/0, plain/1, oracle/0, oracle/1) on ") for m in logs
+    )
     with open(tmp_path / "preco" / "run.json") as f:
         run = json.load(f)
     assert run["seeds"] == [0, 1, 0, 1] and len(set(run["train_data"])) == 4  # each lane's own data
@@ -344,8 +393,14 @@ def test_seeds_train_as_one_program_each_with_its_outputs(smoke_dir, tmp_path):
 
 def _diagnose_cli(*args):
     env = {**os.environ, "PYTHONPATH": ROOT, "JAX_PLATFORMS": "cpu"}
-    return subprocess.run([sys.executable, "-m", "experiments.diagnose", *args], cwd=ROOT, env=env,
-                          capture_output=True, text=True, timeout=600)  # fmt: skip
+    return subprocess.run(
+        [sys.executable, "-m", "experiments.diagnose", *args],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
 
 
 def test_diagnose_is_the_pipeline_s_own_suite_on_any_dataset_and_preco(smoke_dir, tmp_path):
@@ -358,8 +413,12 @@ def test_diagnose_is_the_pipeline_s_own_suite_on_any_dataset_and_preco(smoke_dir
     d, _ = smoke_dir
     out = str(tmp_path / "diag")
     smoke = sizes.SIZES["smoke"]
-    args = (os.path.join(d, "seed_0", "data.npz"), os.path.join(d, "preco"), out,
-            smoke.probe_settings())  # fmt: skip
+    args = (
+        os.path.join(d, "seed_0", "data.npz"),
+        os.path.join(d, "preco"),
+        out,
+        smoke.probe_settings(),
+    )
     kw = {"test_fraction": smoke.test_fraction, "label": "smoke", "log": lambda s: None}
     m = diagnose.run(*args, **kw)
     with open(os.path.join(d, "seed_0", "eval", "summary.json")) as f:
@@ -370,7 +429,10 @@ def test_diagnose_is_the_pipeline_s_own_suite_on_any_dataset_and_preco(smoke_dir
             got = m["windows"][w][p]["median_ce"]
             want = (own[w].get("median_ce") or {}).get(p, {}).get("median")
             assert got == want, (w, p, got, want)
-    assert m["windows"]["closed"]["linear"]["median_ce"] > 0 and m["windows"]["rest"]["num_episodes"] == 0
+    assert (
+        m["windows"]["closed"]["linear"]["median_ce"] > 0
+        and m["windows"]["rest"]["num_episodes"] == 0
+    )
     assert m["sensitivity"]["release"]["mlp"]["strengths"][0] > 0  # measured where there are steps
     assert "skipped" in m["sensitivity"]["rest"]["diagnostic"]  # smoke episodes never rest
     with open(os.path.join(out, "metrics.json")) as f:
@@ -392,14 +454,21 @@ def test_diagnose_refuses_unusable_inputs_in_one_line(smoke_dir, tmp_path):
 
     four = ds.select(np.arange(4))
     unlabelled, narrow = str(tmp_path / "unlabelled.npz"), str(tmp_path / "narrow.npz")
-    data.save(unlabelled, dataclasses.replace(
-        four, labels={k: v for k, v in four.labels.items() if k != "phase"}))
-    data.save(narrow, dataclasses.replace(four, observations=four.observations[..., :-1],
-                                          sensor_names=four.sensor_names[:-1]))  # fmt: skip
+    data.save(
+        unlabelled,
+        dataclasses.replace(four, labels={k: v for k, v in four.labels.items() if k != "phase"}),
+    )
+    data.save(
+        narrow,
+        dataclasses.replace(
+            four, observations=four.observations[..., :-1], sensor_names=four.sensor_names[:-1]
+        ),
+    )
     preco = os.path.join(d, "preco")
     for path, why in ((unlabelled, "no 'phase' label"), (narrow, "reads 132 sensors")):
-        r = _diagnose_cli(f"--data={path}", f"--preco={preco}", f"--workdir={tmp_path / 'w'}",
-                          "--size=smoke")  # fmt: skip
+        r = _diagnose_cli(
+            f"--data={path}", f"--preco={preco}", f"--workdir={tmp_path / 'w'}", "--size=smoke"
+        )
         last = r.stderr.strip().splitlines()[-1]
         assert r.returncode == 1 and last.startswith("error: ") and why in last, r.stderr
         assert "Traceback" not in r.stderr
@@ -407,16 +476,27 @@ def test_diagnose_refuses_unusable_inputs_in_one_line(smoke_dir, tmp_path):
     assert r.returncode == 2 and "--preco=/nonexistent: no such directory" in r.stderr
 
 
-def test_the_evaluation_set_is_new_episodes_of_the_same_seed_and_is_recollected_if_deleted(tmp_path):
+def test_the_evaluation_set_is_new_episodes_of_the_same_seed_and_is_recollected_if_deleted(
+    tmp_path,
+):
     import dataclasses
 
     size = dataclasses.replace(sizes.SIZES["smoke"], eval_episodes=3)
     assert sizes.SIZES["paper"].eval_episodes == 5000 and sizes.SIZES["small"].eval_episodes == 0
     st = Stages(str(tmp_path), lambda s: None)
-    test_split = data.Dataset(np.zeros((1, 2, 1), np.float32), np.zeros((1, 2, 1), np.float32),
-                              np.zeros((1, 2), bool), {}, ("s",))  # fmt: skip
-    assert stages.probe_test_set(sizes.SIZES["smoke"], 0, str(tmp_path), test_split, st,
-                                 lambda s: None) is test_split  # fmt: skip
+    test_split = data.Dataset(
+        np.zeros((1, 2, 1), np.float32),
+        np.zeros((1, 2, 1), np.float32),
+        np.zeros((1, 2), bool),
+        {},
+        ("s",),
+    )
+    assert (
+        stages.probe_test_set(
+            sizes.SIZES["smoke"], 0, str(tmp_path), test_split, st, lambda s: None
+        )
+        is test_split
+    )
     ev = stages.probe_test_set(size, 0, str(tmp_path), test_split, st, lambda s: None)
     idx = np.asarray(ev.labels["episode_index"])
     assert ev.num_episodes == 3 and idx.min() >= size.num_episodes  # none of the PreCo's episodes

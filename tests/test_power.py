@@ -25,7 +25,10 @@ def test_seeds_needed_is_the_smallest_count_that_meets_the_power_condition():
     for e in (1, 12, 200):
         s = power.seeds_needed(a, b, 550.0, e)
         assert z * np.sqrt(power.variance_of_mean(a, s, e) + power.variance_of_mean(b, s, e)) <= 550
-        assert z * np.sqrt(power.variance_of_mean(a, s - 1, e) + power.variance_of_mean(b, s - 1, e)) > 550
+        assert (
+            z * np.sqrt(power.variance_of_mean(a, s - 1, e) + power.variance_of_mean(b, s - 1, e))
+            > 550
+        )
     counts = [power.seeds_needed(a, b, 550.0, e) for e in (1, 12, 200)]
     assert counts == sorted(counts, reverse=True)  # more episodes never need more seeds
     # equal variances, no within-seed noise: the textbook n = 2 (z_a + z_b)^2 sigma^2 / d^2
@@ -35,8 +38,10 @@ def test_seeds_needed_is_the_smallest_count_that_meets_the_power_condition():
 
 
 def test_from_seed_means_and_the_table_compare_against_the_reference():
-    comps = {"AxEnt": power.from_seed_means([10.0, 1450.0, 855.0], 12),
-             "IndNoise": power.from_seed_means([470.0, 0.0, 15.0], 12)}  # fmt: skip
+    comps = {
+        "AxEnt": power.from_seed_means([10.0, 1450.0, 855.0], 12),
+        "IndNoise": power.from_seed_means([470.0, 0.0, 15.0], 12),
+    }
     t = power.table(comps, "AxEnt", [12, 50])
     assert set(t) == {"IndNoise"} and t["IndNoise"]["difference"] == pytest.approx(610.0)
     assert t["IndNoise"]["seeds"][0] > 3  # three seeds cannot resolve this spread

@@ -207,11 +207,23 @@ def test_mlp_depth_semantics_of_fig11():
 
 def test_overrides_are_typed_by_field_and_refuse_unknown_fields():
     got = parse_overrides(
-        ["batch_size=4", "grad_clip_norm=none", "remat=False", "adam_learning_rate=1e-3",
-         "activation=tanh", "min_stddev=2"]
-    )  # fmt: skip
-    assert got == {"batch_size": 4, "grad_clip_norm": None, "remat": False,
-                   "adam_learning_rate": 1e-3, "activation": "tanh", "min_stddev": 2.0}  # fmt: skip
+        [
+            "batch_size=4",
+            "grad_clip_norm=none",
+            "remat=False",
+            "adam_learning_rate=1e-3",
+            "activation=tanh",
+            "min_stddev=2",
+        ]
+    )
+    assert got == {
+        "batch_size": 4,
+        "grad_clip_norm": None,
+        "remat": False,
+        "adam_learning_rate": 1e-3,
+        "activation": "tanh",
+        "min_stddev": 2.0,
+    }
     assert type(got["batch_size"]) is int and type(got["min_stddev"]) is float
     assert get_preset("tiny", **got).batch_size == 4
     for item, message in [

@@ -17,8 +17,13 @@ def _images(tmp_path):
     ramp = np.linspace(0, 255, 64 * 48 * 3).reshape(48, 64, 3).astype(np.uint8)
     Image.fromarray(ramp).save(tmp_path / "figs" / "ramp.png")
     frames = [Image.new("RGB", (40, 30), c) for c in ((200, 30, 30), (30, 30, 200))]
-    frames[0].save(tmp_path / "figs" / "anim.gif", save_all=True, append_images=frames[1:],
-                   duration=200, loop=0)  # fmt: skip
+    frames[0].save(
+        tmp_path / "figs" / "anim.gif",
+        save_all=True,
+        append_images=frames[1:],
+        duration=200,
+        loop=0,
+    )
     return {"figs/ramp.png": (64, 48), "figs/anim.gif": (40, 30)}
 
 
@@ -48,19 +53,40 @@ def _document():
 
 
 def test_markdown_rendering():
-    assert doc.to_markdown(_document()) == "\n".join([
-        "# Run of `size`", "",
-        "**Reduced** run <not a tag> & more", "",
-        "## Headline", "",
-        "The `rest` window; <script>alert(1)</script>", "",
-        "| seed | CE <nats> |", "|---|---|", "| 0 | 1.1 [1.0, 1.2] |", "| 1 | **0.9** |", "",
-        "- one", "- two `x`", "",
-        "## Figures", "",
-        "![a ramp](figs/ramp.png)", "", "![an animation](figs/anim.gif)", "",
-        "![never drawn](figs/missing.png)", "",
-        "## Configuration", "",
-        "```json", '{"a": 1, "b": "<c>"}', "```", "",
-    ])  # fmt: skip
+    assert doc.to_markdown(_document()) == "\n".join(
+        [
+            "# Run of `size`",
+            "",
+            "**Reduced** run <not a tag> & more",
+            "",
+            "## Headline",
+            "",
+            "The `rest` window; <script>alert(1)</script>",
+            "",
+            "| seed | CE <nats> |",
+            "|---|---|",
+            "| 0 | 1.1 [1.0, 1.2] |",
+            "| 1 | **0.9** |",
+            "",
+            "- one",
+            "- two `x`",
+            "",
+            "## Figures",
+            "",
+            "![a ramp](figs/ramp.png)",
+            "",
+            "![an animation](figs/anim.gif)",
+            "",
+            "![never drawn](figs/missing.png)",
+            "",
+            "## Configuration",
+            "",
+            "```json",
+            '{"a": 1, "b": "<c>"}',
+            "```",
+            "",
+        ]
+    )
 
 
 def test_html_is_escaped_self_contained_and_inlines_figures(tmp_path):
@@ -81,16 +107,20 @@ def test_html_is_escaped_self_contained_and_inlines_figures(tmp_path):
     for (_, b64), name in zip(srcs, ("ramp.png", "anim.gif"), strict=True):
         assert base64.b64decode(b64) == (tmp_path / "figs" / name).read_bytes()
     assert "Figure not found: <code>figs/missing.png</code>" in page
-    assert [a for a in re.findall(r'href="#([^"]+)"', page)] == ["headline", "figures",
-                                                                  "configuration"]  # fmt: skip
+    assert [a for a in re.findall(r'href="#([^"]+)"', page)] == [
+        "headline",
+        "figures",
+        "configuration",
+    ]
 
 
 def test_table_rows_must_match_the_header_and_figures_must_be_images(tmp_path):
     with pytest.raises(ValueError, match="has 1 cells for 2 columns"):
         doc.table(["a", "b"], [[1, 2], [3]])
     with pytest.raises(ValueError, match="not an image type"):
-        doc.to_html(doc.Document("t", (), (doc.section("s", doc.Figure("x.pdf", "c")),)),
-                    str(tmp_path))  # fmt: skip
+        doc.to_html(
+            doc.Document("t", (), (doc.section("s", doc.Figure("x.pdf", "c")),)), str(tmp_path)
+        )
 
 
 def test_write_gives_both_renderings_of_one_document(tmp_path):

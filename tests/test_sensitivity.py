@@ -43,10 +43,12 @@ def test_the_stated_sensitivity_holds_on_features_it_was_not_measured_on():
     assert not any(s.detected[:i]) and s.p_detect[-1] == 1.0 and s.effect[-1] >= s.mde
     # Other features, another direction: detection at the measured strength's neighbours.
     tr2, te2 = _features(60, seed=2), _features(45, seed=3)
-    strong = sensitivity.measure(fit, tr2[:2], te2, 3, strengths=(4 * s.mde_strength,),
-                                 num_boot=300, seed=7)  # fmt: skip
-    faint = sensitivity.measure(fit, tr2[:2], te2, 3, strengths=(s.mde_strength / 5,),
-                                num_boot=300, seed=7)  # fmt: skip
+    strong = sensitivity.measure(
+        fit, tr2[:2], te2, 3, strengths=(4 * s.mde_strength,), num_boot=300, seed=7
+    )
+    faint = sensitivity.measure(
+        fit, tr2[:2], te2, 3, strengths=(s.mde_strength / 5,), num_boot=300, seed=7
+    )
     assert strong.detected == [True] and strong.effect[0] > s.mde
     assert faint.detected == [False] and faint.effect[0] < s.mde
     assert sensitivity.describe(s).startswith(f"MDE {s.mde:.3f} nats")
@@ -75,13 +77,18 @@ def test_the_sensor_group_reader_finds_the_shape_left_in_the_resting_hand(collec
     from preco_jax.diagnostics.windows import window_masks
 
     tr, te = data.split(collected, 1 / 3, 0)
-    split = [linear.masked_steps(d.observations, d.labels["shape_class"],
-                                 window_masks(d.labels["phase"])["rest"]) for d in (tr, te)]  # fmt: skip
+    split = [
+        linear.masked_steps(
+            d.observations, d.labels["shape_class"], window_masks(d.labels["phase"])["rest"]
+        )
+        for d in (tr, te)
+    ]
     groups = {g: i for g, i in linear.sensor_groups(collected.sensor_names).items() if g != "all"}
     group, cv = linear.best_group(split[0], groups, 3, steps=300)
     assert group in ("actuatorpos", "actuatorfrc", "jointpos") and set(cv) == set(groups)
-    r = linear.masked_probe_from_steps(*(linear.select_columns(s, groups[group]) for s in split),
-                                       3, 300, linear.L2_GRID)  # fmt: skip
+    r = linear.masked_probe_from_steps(
+        *(linear.select_columns(s, groups[group]) for s in split), 3, 300, linear.L2_GRID
+    )
     assert r["ce"] < r["chance"]["test_split_ce"] - 0.08 and r["accuracy"] > 0.45
 
 
@@ -89,8 +96,9 @@ def _suite_settings():
     from preco_jax.diagnostics import probes, suite
 
     config = probes.ProbeConfig(hidden_size=32, batch_size=16, learning_rate=3e-3)
-    return suite.ProbeSettings(config, steps=200, chunk=200, eval_every=50, val_fraction=0.2,
-                               num_boot=300)  # fmt: skip
+    return suite.ProbeSettings(
+        config, steps=200, chunk=200, eval_every=50, val_fraction=0.2, num_boot=300
+    )
 
 
 def _half(ds, first, settings):
@@ -108,12 +116,15 @@ def test_the_mlp_baseline_standardised_at_rest_reads_the_shape_left_in_the_resti
     test split's chance in every bootstrap resample. Standardised over whole episodes, the
     trace is ~1e-3 of each input's spread and the same probe stays at chance."""
     settings = _suite_settings()
-    s = suite.measure_learned("mlp", *_half(collected, 0, settings), "rest", settings,
-                                    strengths=(1.0,), num_boot=300)  # fmt: skip
+    s = suite.measure_learned(
+        "mlp", *_half(collected, 0, settings), "rest", settings, strengths=(1.0,), num_boot=300
+    )
     assert s.base_p_detect >= 0.95 and s.base_ce < s.chance - 0.08, s
 
 
-def test_the_mlp_baseline_reads_a_planted_code_at_rest_above_its_stated_sensitivity_not_below(collected):
+def test_the_mlp_baseline_reads_a_planted_code_at_rest_above_its_stated_sensitivity_not_below(
+    collected,
+):
     """The MLP baseline's positive control at rest under the suite's budget rule (inputs
     standardised per window, the checkpoint chosen on validation episodes' rest steps). The
     labels are drawn at random, independent of the object, so the hand's own trace of the
@@ -125,12 +136,20 @@ def test_the_mlp_baseline_reads_a_planted_code_at_rest_above_its_stated_sensitiv
     settings = _suite_settings()
     labels = np.random.default_rng(11).permutation(np.arange(collected.num_episodes) % 3)
     relabelled = dataclasses.replace(
-        collected, labels={**collected.labels, "shape_class": labels.astype(np.int32)})
-    s = suite.measure_learned("mlp", *_half(relabelled, 0, settings), "rest", settings,
-                                    num_boot=300)  # fmt: skip
+        collected, labels={**collected.labels, "shape_class": labels.astype(np.int32)}
+    )
+    s = suite.measure_learned(
+        "mlp", *_half(relabelled, 0, settings), "rest", settings, num_boot=300
+    )
     assert s.base_p_detect < 0.95 and s.mde is not None and s.mde > 0, s
     assert not any(s.detected[: s.strengths.index(s.mde_strength)])
-    check = suite.measure_learned("mlp", *_half(relabelled, 45, settings), "rest", settings,
-                                        num_boot=300, seed=3,
-                                        strengths=(s.mde_strength / 5, 4 * s.mde_strength))  # fmt: skip
+    check = suite.measure_learned(
+        "mlp",
+        *_half(relabelled, 45, settings),
+        "rest",
+        settings,
+        num_boot=300,
+        seed=3,
+        strengths=(s.mde_strength / 5, 4 * s.mde_strength),
+    )
     assert check.detected == [False, True], (s, check)

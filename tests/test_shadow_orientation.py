@@ -33,8 +33,9 @@ def test_angular_error_across_the_wrap():
 
 
 def test_wrap_and_polar_rotation():
-    np.testing.assert_allclose(ori.wrap(np.array([np.pi, -np.pi, 3 * np.pi, 0.5])),
-                               [np.pi, np.pi, np.pi, 0.5])  # fmt: skip
+    np.testing.assert_allclose(
+        ori.wrap(np.array([np.pi, -np.pi, 3 * np.pi, 0.5])), [np.pi, np.pi, np.pi, 0.5]
+    )
     theta = np.array([0.05, TWO_PI - 0.05, 2.0, 4.0])
     off = np.array([-0.1, 0.1, 0.3, -0.7])  # prediction = truth + off, across the wrap for two
     pred = np.zeros((4, 3, 2))
@@ -71,11 +72,12 @@ def _angle_dataset(n: int, t: int, seed: int) -> data_lib.Dataset:
     angle = rng.uniform(0, TWO_PI, n).astype(np.float32)
     x = np.stack([np.sin(angle), np.cos(angle)], -1)[:, None] + 0.05 * rng.normal(size=(n, t, 2))
     return data_lib.Dataset(
-        observations=x.astype(np.float32), actions=np.zeros((n, t, 1), np.float32),
+        observations=x.astype(np.float32),
+        actions=np.zeros((n, t, 1), np.float32),
         contact=np.zeros((n, t), bool),
         labels={"shape_class": np.zeros(n, np.int32), "angle": angle},
         sensor_names=("a", "b"),
-    )  # fmt: skip
+    )
 
 
 def test_mlp_probe_learns_the_angle():
@@ -87,8 +89,16 @@ def test_mlp_probe_learns_the_angle():
     probe = ori.make_orientation_probe("mlp", cfg)
     init = probe.init(jax.random.PRNGKey(0), obs_mean=np.zeros(2), obs_std=np.ones(2))
     stacked = jax.tree.map(lambda a: np.asarray(a)[None], init)
-    params, losses = probe_training.train_probe(probe, stacked, train, 300, [0], chunk_steps=300,
-                                        log=lambda m: None, targets=ori.angle_targets)  # fmt: skip
+    params, losses = probe_training.train_probe(
+        probe,
+        stacked,
+        train,
+        300,
+        [0],
+        chunk_steps=300,
+        log=lambda m: None,
+        targets=ori.angle_targets,
+    )
     pred = ori.predict(probe, jax.tree.map(lambda a: a[0], params), test)
     err = ori.angular_error(ori.predicted_angle(pred), test.labels["angle"][:, None])
     assert np.median(np.rad2deg(err)) < 15, np.median(np.rad2deg(err))
@@ -100,9 +110,11 @@ def test_model_view_drops_the_commands():
     names = st.sensor_names()
     ds = data_lib.Dataset(
         observations=np.arange(2 * 3 * 69, dtype=np.float32).reshape(2, 3, 69),
-        actions=np.zeros((2, 3, 20), np.float32), contact=np.zeros((2, 3), bool),
-        labels={"shape_class": np.zeros(2, np.int32)}, sensor_names=names,
-    )  # fmt: skip
+        actions=np.zeros((2, 3, 20), np.float32),
+        contact=np.zeros((2, 3), bool),
+        labels={"shape_class": np.zeros(2, np.int32)},
+        sensor_names=names,
+    )
     v = stages.model_view(ds)
     assert v.observations.shape == (2, 3, 49) and v.sensor_names == names[20:]
     np.testing.assert_array_equal(v.observations, ds.observations[..., 20:])
@@ -124,10 +136,12 @@ def test_smoke_end_to_end(tmp_path):
     with np.load(os.path.join(workdir, "seed_0", "eval", "diagnostic.npz")) as z:
         err, pred = z["error"], z["prediction"]
     test = data_lib.load(os.path.join(workdir, "data", "test.npz"))
-    np.testing.assert_allclose(err, ori.angular_error(ori.predicted_angle(pred),
-                                                      test.labels["angle"][:, None]))  # fmt: skip
-    np.testing.assert_allclose(summary["kinds"]["diagnostic"]["median"],
-                               np.rad2deg(np.median(err, 0)))  # fmt: skip
+    np.testing.assert_allclose(
+        err, ori.angular_error(ori.predicted_angle(pred), test.labels["angle"][:, None])
+    )
+    np.testing.assert_allclose(
+        summary["kinds"]["diagnostic"]["median"], np.rad2deg(np.median(err, 0))
+    )
     report = open(os.path.join(workdir, "report.md")).read()
     assert "Step 40 (hand open after the first grasp):" in report and "P(fail)" in report
     page = open(os.path.join(workdir, "report.html")).read()

@@ -83,7 +83,9 @@ def test_layout_four_named_groups(rig):
     np.testing.assert_allclose(  # at reset the actions group holds the rest pose
         obs0[rig.sensor_slices["actions"]], rig.action_to_ctrl(np, rig.initial_action), atol=1e-6
     )
-    np.testing.assert_allclose(obs0[rig.sensor_slices["angles"]], rig.initial_qpos(np, None), atol=1e-3)
+    np.testing.assert_allclose(
+        obs0[rig.sensor_slices["angles"]], rig.initial_qpos(np, None), atol=1e-3
+    )
 
 
 def test_make_rejects_bad_config():
@@ -148,10 +150,12 @@ def test_thumb_does_not_pass_through_fingers(rig, grasps):
         return min(mujoco.mj_geomDistance(m, d, a, b, 0.05, fromto) for a in thumb for b in fingers)
 
     targets, acts = grasps
-    gaps = np.stack([
-        _simulate(rig, jax.tree.map(lambda x, i=i: np.asarray(x)[i], targets), acts[i], gap)[3]
-        for i in range(len(acts))
-    ])  # fmt: skip
+    gaps = np.stack(
+        [
+            _simulate(rig, jax.tree.map(lambda x, i=i: np.asarray(x)[i], targets), acts[i], gap)[3]
+            for i in range(len(acts))
+        ]
+    )
     assert gaps.min() > -0.004, gaps.min()
     assert (gaps < 0.002).any()  # the thumb does reach the fingers in these grasps
 
@@ -249,8 +253,16 @@ def test_model_fields_need_no_set_const():
         m = env.mj_model_for(_label(env, k))
         fresh = mujoco.MjModel.__copy__(m)
         mujoco.mj_setConst(fresh, mujoco.MjData(fresh))
-        for f in ("body_invweight0", "dof_invweight0", "dof_M0", "body_subtreemass", "tendon_invweight0"):
-            np.testing.assert_allclose(getattr(m, f), getattr(fresh, f), rtol=1e-6, atol=1e-9, err_msg=f)
+        for f in (
+            "body_invweight0",
+            "dof_invweight0",
+            "dof_M0",
+            "body_subtreemass",
+            "tendon_invweight0",
+        ):
+            np.testing.assert_allclose(
+                getattr(m, f), getattr(fresh, f), rtol=1e-6, atol=1e-9, err_msg=f
+            )
 
 
 def test_collected_splits_validate(rig, tmp_path):

@@ -101,8 +101,9 @@ def test_sharded_train_program_matches_one_device(mesh, splits):
     with the state replicated on every device."""
     train_ds = splits[0]
     state = seeds.stack([_initial_state(train_ds)])
-    data = program.TrainData(train_ds.observations, train_ds.actions,
-                             np.asarray([train_ds.num_episodes], np.int32))  # fmt: skip
+    data = program.TrainData(
+        train_ds.observations, train_ds.actions, np.asarray([train_ds.num_episodes], np.int32)
+    )
     one = sharding.data_mesh(jax.devices()[:1])
     runs = {}
     for name, m in (("one", one), ("all", mesh)):
@@ -144,8 +145,15 @@ def test_train_on_4_devices_ends_where_one_device_does(mesh, splits, tmp_path):
     runs, logs = {}, {}
     for name, devices in (("one", jax.devices()[:1]), ("all", None)):
         logs[name] = []
-        runs[name] = train.train(PRECO, train_ds, test_ds, str(tmp_path / name),
-                                 log=logs[name].append, devices=devices, **kw)  # fmt: skip
+        runs[name] = train.train(
+            PRECO,
+            train_ds,
+            test_ds,
+            str(tmp_path / name),
+            log=logs[name].append,
+            devices=devices,
+            **kw,
+        )
     assert any("on 1 device (cpu)" in s for s in logs["one"]), logs["one"]
     assert any("on 4 devices (cpu)" in s for s in logs["all"]), logs["all"]
     jax.tree.map(
@@ -157,8 +165,13 @@ def test_train_on_4_devices_ends_where_one_device_does(mesh, splits, tmp_path):
         runs["all"].test_metrics[0]["loss"], runs["one"].test_metrics[0]["loss"], rtol=1e-5
     )
     with pytest.raises(train.TrainingError) as e:
-        train.train(make_preco(get_preset("tiny", batch_size=6)), train_ds, test_ds, str(tmp_path / "bad"),
-                    num_steps=1)  # fmt: skip
+        train.train(
+            make_preco(get_preset("tiny", batch_size=6)),
+            train_ds,
+            test_ds,
+            str(tmp_path / "bad"),
+            num_steps=1,
+        )
     assert "batch_size=6" in str(e.value) and "4 devices" in str(e.value)
     assert "\n" not in str(e.value)
     assert not (tmp_path / "bad").exists()  # refused before writing
@@ -227,8 +240,9 @@ def test_process_shares_of_a_collection_merge_into_the_one_process_dataset(tmp_p
     env = envs.make("mpl_hand")
 
     def run(out, **kw):  # chunks of 1 episode: one compile of the episode draw
-        return collect.collect(env, "grasp", 3, 5, "mujoco", 2, out, chunk_size=1,
-                               log=lambda s: None, **kw)  # fmt: skip
+        return collect.collect(
+            env, "grasp", 3, 5, "mujoco", 2, out, chunk_size=1, log=lambda s: None, **kw
+        )
 
     whole = str(tmp_path / "whole.npz")
     run(whole)
@@ -265,8 +279,12 @@ def test_binaries_can_start_jax_distributed_after_their_imports():
         "assert sharding.initialize_distributed(f'localhost:{port}', 1, 0)\n"
         "import jax; assert jax.process_count() == 1; print('OK')\n"
     )
-    env = {**os.environ, "JAX_PLATFORMS": "cpu",
-           "PYTHONPATH": os.pathsep.join(filter(None, (ROOT, os.environ.get("PYTHONPATH"))))}  # fmt: skip
-    r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
-                       timeout=120)  # fmt: skip
+    env = {
+        **os.environ,
+        "JAX_PLATFORMS": "cpu",
+        "PYTHONPATH": os.pathsep.join(filter(None, (ROOT, os.environ.get("PYTHONPATH")))),
+    }
+    r = subprocess.run(
+        [sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120
+    )
     assert r.returncode == 0 and r.stdout.strip().endswith("OK"), r.stderr[-3000:]

@@ -238,9 +238,21 @@ def test_non_finite_test_evaluation_is_an_error(splits, tmp_path):
     train_ds, test_ds = splits
     huge = dataclasses.replace(test_ds, observations=test_ds.observations * np.float32(3e37))
     assert np.all(np.isfinite(huge.observations))
-    with pytest.raises(NonFiniteError, match=r"non-finite test NLL .* at step 2 \(seed 5\): the test data"):
-        train(PRECO, train_ds, huge, str(tmp_path), num_steps=4, seeds=[5], checkpoint_every=2,
-              eval_every=2, log_every=2, log=lambda s: None)  # fmt: skip
+    with pytest.raises(
+        NonFiniteError, match=r"non-finite test NLL .* at step 2 \(seed 5\): the test data"
+    ):
+        train(
+            PRECO,
+            train_ds,
+            huge,
+            str(tmp_path),
+            num_steps=4,
+            seeds=[5],
+            checkpoint_every=2,
+            eval_every=2,
+            log_every=2,
+            log=lambda s: None,
+        )
     assert not os.path.exists(tmp_path / "checkpoints" / "2")  # stopped before saving step 2
 
 
@@ -257,26 +269,59 @@ def test_seeds_trained_as_one_program_are_independent_runs(splits, uninterrupted
     any others (alone XLA compiles the unbatched program: last-bit rounding only)."""
     _, alone, _ = uninterrupted  # vmap, seeds=[5]
     train_ds, test_ds = splits
-    others = [dataclasses.replace(train_ds, **{k: getattr(train_ds, k)[:n] for k in
-                                               ("observations", "actions", "contact")},
-                                  labels={k: v[:n] for k, v in train_ds.labels.items()})
-              for n in (9, 20)]  # fmt: skip
+    others = [
+        dataclasses.replace(
+            train_ds,
+            **{k: getattr(train_ds, k)[:n] for k in ("observations", "actions", "contact")},
+            labels={k: v[:n] for k, v in train_ds.labels.items()},
+        )
+        for n in (9, 20)
+    ]
     trains, tests = [others[0], train_ds, others[1]], [test_ds] * 3
     kw = {"num_steps": 8, "log_every": 4}
     alone_mapped = _run(splits, tmp_path / "map1", seeds=[5], seed_batching="map", **kw)
-    beside = train(PRECO, trains, tests, str(tmp_path / "map3"), seeds=[4, 5, 6],
-                   seed_batching="map", checkpoint_every=2, eval_every=4, log=lambda s: None, **kw)  # fmt: skip
+    beside = train(
+        PRECO,
+        trains,
+        tests,
+        str(tmp_path / "map3"),
+        seeds=[4, 5, 6],
+        seed_batching="map",
+        checkpoint_every=2,
+        eval_every=4,
+        log=lambda s: None,
+        **kw,
+    )
     assert beside.seeds == (4, 5, 6) and [r["seed"] for r in beside.test_metrics] == [4, 5, 6]
     assert _same_bits(beside.seed_params(1), alone_mapped.seed_params(0))
     assert not _same_bits(beside.seed_params(0), beside.seed_params(1))
-    vm3 = train(PRECO, trains, tests, str(tmp_path / "vm3"), seeds=[4, 5, 6],
-                checkpoint_every=2, eval_every=4, log=lambda s: None, **kw)  # fmt: skip
-    vm2 = train(PRECO, trains[1:], tests[1:], str(tmp_path / "vm2"), seeds=[5, 6],
-                checkpoint_every=2, eval_every=4, log=lambda s: None, **kw)  # fmt: skip
+    vm3 = train(
+        PRECO,
+        trains,
+        tests,
+        str(tmp_path / "vm3"),
+        seeds=[4, 5, 6],
+        checkpoint_every=2,
+        eval_every=4,
+        log=lambda s: None,
+        **kw,
+    )
+    vm2 = train(
+        PRECO,
+        trains[1:],
+        tests[1:],
+        str(tmp_path / "vm2"),
+        seeds=[5, 6],
+        checkpoint_every=2,
+        eval_every=4,
+        log=lambda s: None,
+        **kw,
+    )
     assert _same_bits(vm3.seed_params(1), vm2.seed_params(0))
     assert _same_bits(vm3.seed_params(2), vm2.seed_params(1))
-    for x, y in zip(jax.tree.leaves(vm3.seed_params(1)), jax.tree.leaves(alone.seed_params(0)),
-                    strict=True):  # fmt: skip
+    for x, y in zip(
+        jax.tree.leaves(vm3.seed_params(1)), jax.tree.leaves(alone.seed_params(0)), strict=True
+    ):
         np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-5, atol=1e-6)
     # The workdir names each seed's data; another seed list is another run.
     with pytest.raises(TrainingError, match="holds a different run .*seeds"):

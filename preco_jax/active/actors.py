@@ -71,7 +71,9 @@ class ActorConfig:
 
     def __post_init__(self):
         if self.strategy not in STRATEGIES:
-            raise ValueError(f"strategy must be one of {', '.join(STRATEGIES)}, got {self.strategy!r}")
+            raise ValueError(
+                f"strategy must be one of {', '.join(STRATEGIES)}, got {self.strategy!r}"
+            )
         for name in ("num_actors", "episodes_per_actor", "horizon"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
@@ -120,7 +122,9 @@ def passive_policy(env: MplHand, config: ActorConfig) -> policies.Policy:
         return policies.make_cornoise_policy(env.action_size, config.noise_damping, config.noise_sd)
     if config.strategy == "grasp":
         cycles = max(1, config.episode_length // 66)
-        return policies.make_grasp_policy(policies.hand_grasp_config(env, config.episode_length, cycles))
+        return policies.make_grasp_policy(
+            policies.hand_grasp_config(env, config.episode_length, cycles)
+        )
     raise ValueError(f"strategy {config.strategy!r} plans")
 
 
@@ -132,11 +136,20 @@ def make_actors(env: MplHand, model: PreCo, config: ActorConfig) -> Actors:
     tips = jnp.asarray(fingertip_touch_indices(), jnp.int32)
 
     if config.strategy in PLANNING:
-        pcfg = PlannerConfig(horizon=config.horizon, action_size=a, iterations=config.iterations,
-                             learning_rate=config.learning_rate)  # fmt: skip
+        pcfg = PlannerConfig(
+            horizon=config.horizon,
+            action_size=a,
+            iterations=config.iterations,
+            learning_rate=config.learning_rate,
+        )
         planner = make_planner(pcfg, model.predict, planner_cost(config.strategy, model))
-        ccfg = closed_loop.ControlConfig(num_steps=t, noise=True, noise_damping=config.noise_damping,
-                                         noise_sd=config.noise_sd, record_plan_means=False)  # fmt: skip
+        ccfg = closed_loop.ControlConfig(
+            num_steps=t,
+            noise=True,
+            noise_damping=config.noise_damping,
+            noise_sd=config.noise_sd,
+            record_plan_means=False,
+        )
         controller = closed_loop.make_controller(env, model, planner, pcfg, ccfg)
 
         def one_episode(params, target, rng):
@@ -178,11 +191,20 @@ def make_actors(env: MplHand, model: PreCo, config: ActorConfig) -> Actors:
         # stop the learner: it is replaced by the call's first stable episode, and counted.
         unstable = ~jnp.all(jnp.isfinite(xs), axis=(-2, -1))
         first = jnp.argmin(unstable.reshape(-1))
-        xs, us, con = (jnp.where(unstable.reshape(b, e, *[1] * (x.ndim - 2)), x.reshape(b * e, *x.shape[2:])[first], x)
-                       for x in (xs, us, con))  # fmt: skip
-        stats = ActorStats(contact=jnp.mean(con, axis=-1),
-                           fingertip=jnp.mean(jnp.sum(xs[..., 1:, tips], -1), -1), objective=obj,
-                           unstable=unstable)  # fmt: skip
+        xs, us, con = (
+            jnp.where(
+                unstable.reshape(b, e, *[1] * (x.ndim - 2)),
+                x.reshape(b * e, *x.shape[2:])[first],
+                x,
+            )
+            for x in (xs, us, con)
+        )
+        stats = ActorStats(
+            contact=jnp.mean(con, axis=-1),
+            fingertip=jnp.mean(jnp.sum(xs[..., 1:, tips], -1), -1),
+            objective=obj,
+            unstable=unstable,
+        )
         return Episodes(xs, us), stats
 
     return Actors(collect, config)

@@ -55,8 +55,10 @@ from preco_jax.training import seeds as seeds_lib
 
 Log = Callable[[str], None]
 WINDOWS = ("contact", "no_contact", "rest")
-CLAIM = ("the paper's claim that the model trained with actively collected data outperforms "
-         "its passive counterpart where the hand is not in contact with the block")  # fmt: skip
+CLAIM = (
+    "the paper's claim that the model trained with actively collected data outperforms "
+    "its passive counterpart where the hand is not in contact with the block"
+)
 METHODS = (
     "Each model gets its own shape diagnostic (the passive experiment's MLP head on its frozen "
     "PreCo states), trained with the same seed on the same scripted-grasp episodes and tested "
@@ -95,24 +97,48 @@ class AwarenessConfig:
             raise ValueError(f"episode_length must be >= 2, got {self.episode_length}")
 
     def probe_config(self) -> probes_lib.ProbeConfig:
-        return probes_lib.ProbeConfig(hidden_size=self.probe_hidden, batch_size=self.probe_batch,
-                                      learning_rate=self.probe_lr)  # fmt: skip
+        return probes_lib.ProbeConfig(
+            hidden_size=self.probe_hidden, batch_size=self.probe_batch, learning_rate=self.probe_lr
+        )
 
 
 AWARENESS_SIZES: dict[str, AwarenessConfig] = {
     # seconds: a pipeline check; its numbers say nothing
-    "smoke": AwarenessConfig(train_episodes=12, test_episodes=6, episode_length=30,
-                             probe_hidden=16, probe_steps=4, probe_batch=4, probe_lr=1e-3,
-                             num_boot=50, probe_chunk=4),
+    "smoke": AwarenessConfig(
+        train_episodes=12,
+        test_episodes=6,
+        episode_length=30,
+        probe_hidden=16,
+        probe_steps=4,
+        probe_batch=4,
+        probe_lr=1e-3,
+        num_boot=50,
+        probe_chunk=4,
+    ),
     # minutes on a 2-core CPU (most of it simulating the 180 episodes)
-    "small": AwarenessConfig(train_episodes=120, test_episodes=60, episode_length=200,
-                             probe_hidden=32, probe_steps=400, probe_batch=16, probe_lr=3e-3,
-                             num_boot=500, probe_chunk=200),
+    "small": AwarenessConfig(
+        train_episodes=120,
+        test_episodes=60,
+        episode_length=200,
+        probe_hidden=32,
+        probe_steps=400,
+        probe_batch=16,
+        probe_lr=3e-3,
+        num_boot=500,
+        probe_chunk=200,
+    ),
     # the passive experiment's paper-size diagnostic: 5000 / 1000 episodes of 200 steps
-    "paper": AwarenessConfig(train_episodes=5000, test_episodes=1000, episode_length=200,
-                             probe_hidden=128, probe_steps=5000, probe_batch=32, probe_lr=1e-3,
-                             num_boot=1000),
-}  # fmt: skip
+    "paper": AwarenessConfig(
+        train_episodes=5000,
+        test_episodes=1000,
+        episode_length=200,
+        probe_hidden=128,
+        probe_steps=5000,
+        probe_batch=32,
+        probe_lr=1e-3,
+        num_boot=1000,
+    ),
+}
 
 
 def collect_episodes(env, config: AwarenessConfig, log: Log = print):
@@ -124,34 +150,55 @@ def collect_episodes(env, config: AwarenessConfig, log: Log = print):
         parts = []
         for s in range(start, start + count, config.collect_chunk):
             n = min(config.collect_chunk, start + count - s)
-            parts.append(collect.collect_chunk(env, "grasp", "mujoco", config.data_seed, s, n,
-                                               config.episode_length))  # fmt: skip
+            parts.append(
+                collect.collect_chunk(
+                    env, "grasp", "mujoco", config.data_seed, s, n, config.episode_length
+                )
+            )
         if not sum(p.num_episodes for p in parts):
             raise ValueError(f"awareness: all {count} episodes from {start} went unstable")
         ds = data.concatenate(parts)
         dropped = sum(p.meta.get("num_unstable_dropped", 0) for p in parts)
         return dataclasses.replace(ds, meta={**ds.meta, "num_unstable_dropped": dropped})
 
-    log(f"awareness: {config.train_episodes} + {config.test_episodes} scripted grasps of "
-        f"{config.episode_length} steps on C MuJoCo (seed {config.data_seed})")  # fmt: skip
+    log(
+        f"awareness: {config.train_episodes} + {config.test_episodes} scripted grasps of "
+        f"{config.episode_length} steps on C MuJoCo (seed {config.data_seed})"
+    )
     return episodes(0, config.train_episodes), episodes(config.train_episodes, config.test_episodes)
 
 
-def diagnostic_losses(preco, params, train: data.Dataset, test: data.Dataset,
-                      config: AwarenessConfig, log: Log = print) -> dict:  # fmt: skip
+def diagnostic_losses(
+    preco,
+    params,
+    train: data.Dataset,
+    test: data.Dataset,
+    config: AwarenessConfig,
+    log: Log = print,
+) -> dict:
     """Trains the shape diagnostic on ``preco``'s frozen states of ``train``; its per-step
     test losses ``{ce, total, size_se, yaw_se, correct}``, each ``[N_test, T]``, and
     ``train_loss_per_chunk``."""
     state_mean, state_std = probes_lib.state_statistics(preco, params, train)
     size = np.asarray(train.labels["size"], np.float64)
     probe = probes_lib.make_probe("diagnostic", config.probe_config(), preco)
-    init = probe.init(jax.random.PRNGKey(config.probe_seed), preco_params=params,
-                      size_mean=size.mean(0), size_std=np.maximum(size.std(0), 1e-6),
-                      feat_mean=state_mean, feat_std=state_std)  # fmt: skip
+    init = probe.init(
+        jax.random.PRNGKey(config.probe_seed),
+        preco_params=params,
+        size_mean=size.mean(0),
+        size_std=np.maximum(size.std(0), 1e-6),
+        feat_mean=state_mean,
+        feat_std=state_std,
+    )
     trained, losses = probe_training.train_probe(
-        probe, seeds_lib.stack([init]), train, config.probe_steps, [config.probe_seed],
-        chunk_steps=config.probe_chunk, log=log,
-    )  # fmt: skip
+        probe,
+        seeds_lib.stack([init]),
+        train,
+        config.probe_steps,
+        [config.probe_seed],
+        chunk_steps=config.probe_chunk,
+        log=log,
+    )
     out = probes_lib.make_eval_fn(probe)(seeds_lib.unstack(trained, 0), test)
     for name, v in out.items():
         if not np.all(np.isfinite(v)):
@@ -165,16 +212,20 @@ def window_masks(contact: np.ndarray, phase: np.ndarray) -> dict[str, np.ndarray
     chex.assert_equal_shape([con, np.asarray(phase)])
     t = np.arange(con.shape[1])[None]
     first_touch = np.where(con.any(1), np.argmax(con, 1), con.shape[1])[:, None]
-    return {"contact": con, "no_contact": ~con & (t > first_touch),
-            "rest": windows.window_masks(phase)["rest"]}  # fmt: skip
+    return {
+        "contact": con,
+        "no_contact": ~con & (t > first_touch),
+        "rest": windows.window_masks(phase)["rest"],
+    }
 
 
 def _band(est, lo, hi) -> dict:
     return {"value": est, "lo": lo, "hi": hi}
 
 
-def _window(active: np.ndarray, passive: np.ndarray, mask: np.ndarray, num_boot: int,
-            seed: int) -> dict:  # fmt: skip
+def _window(
+    active: np.ndarray, passive: np.ndarray, mask: np.ndarray, num_boot: int, seed: int
+) -> dict:
     """A window's statistics over episodes' mean CE on their own masked steps."""
     has = mask.any(1)
     out = {"num_episodes": int(has.sum()), "num_steps": int(mask.sum())}
@@ -192,8 +243,14 @@ def _window(active: np.ndarray, passive: np.ndarray, mask: np.ndarray, num_boot:
     return out
 
 
-def compare_losses(active: np.ndarray, passive: np.ndarray, contact: np.ndarray,
-                   phase: np.ndarray, num_boot: int, seed: int = 0) -> dict:  # fmt: skip
+def compare_losses(
+    active: np.ndarray,
+    passive: np.ndarray,
+    contact: np.ndarray,
+    phase: np.ndarray,
+    num_boot: int,
+    seed: int = 0,
+) -> dict:
     """The Fig. 6 statistics of two diagnostics' CE on the same episodes; pure.
 
     Args:
@@ -217,11 +274,15 @@ def compare_losses(active: np.ndarray, passive: np.ndarray, contact: np.ndarray,
     }
     modal = evaluation.modal_phase(phase)
     masks = window_masks(contact, phase)
-    return io.to_jsonable({
-        "num_episodes": a.shape[0], "per_timestep": per_t,
-        "windows": {w: _window(a, p, masks[w], num_boot, seed) for w in WINDOWS},
-        "phase": [PHASES[int(k)] for k in modal], "markers": evaluation.phase_markers(modal),
-    })  # fmt: skip
+    return io.to_jsonable(
+        {
+            "num_episodes": a.shape[0],
+            "per_timestep": per_t,
+            "windows": {w: _window(a, p, masks[w], num_boot, seed) for w in WINDOWS},
+            "phase": [PHASES[int(k)] for k in modal],
+            "markers": evaluation.phase_markers(modal),
+        }
+    )
 
 
 def _fmt(band: dict, digits: int = 3) -> str:
@@ -235,31 +296,47 @@ def verdict(result: dict, num_classes: int) -> dict:
     ``sentence`` with the numbers."""
     w, c = result["windows"]["no_contact"], result["windows"]["contact"]
     if num_classes < 2:
-        return {"code": "untestable", "sentence": f"This comparison cannot test {CLAIM}: the "
-                "test episodes hold a single target shape, so the shape is no hidden state."}  # fmt: skip
+        return {
+            "code": "untestable",
+            "sentence": f"This comparison cannot test {CLAIM}: the "
+            "test episodes hold a single target shape, so the shape is no hidden state.",
+        }
     if not w["num_episodes"]:
-        return {"code": "untestable", "sentence": f"This comparison cannot test {CLAIM}: no "
-                "test episode has a step out of contact after its first touch."}  # fmt: skip
+        return {
+            "code": "untestable",
+            "sentence": f"This comparison cannot test {CLAIM}: no "
+            "test episode has a step out of contact after its first touch.",
+        }
     pb, mg = w["p_active_better"], w["margin"]
     if pb["lo"] > 0.5 and mg["lo"] > 0:
         code, lead = "supports", f"This comparison supports {CLAIM}"
     elif pb["hi"] < 0.5 and mg["hi"] < 0:
         code, lead = "contradicts", f"This comparison contradicts {CLAIM}"
     else:
-        crossing = [f"the 95% band of {what} includes {null:g}"
-                    for what, band, null in (("P(active better)", pb, 0.5), ("the margin", mg, 0))
-                    if band["lo"] <= null <= band["hi"]]  # fmt: skip
-        why = (" and ".join(crossing) if crossing
-               else "P(active better) and the margin point in opposite directions")  # fmt: skip
+        crossing = [
+            f"the 95% band of {what} includes {null:g}"
+            for what, band, null in (("P(active better)", pb, 0.5), ("the margin", mg, 0))
+            if band["lo"] <= null <= band["hi"]
+        ]
+        why = (
+            " and ".join(crossing)
+            if crossing
+            else "P(active better) and the margin point in opposite directions"
+        )
         code, lead = "inconclusive", f"This comparison is inconclusive about {CLAIM} ({why})"
-    sentence = (f"{lead}: over the {w['num_episodes']} test episodes' {w['num_steps']} steps out "
-                f"of contact after the first touch, P(active better) is {_fmt(pb)} and the mean "
-                f"loss margin (passive - active CE) {_fmt(mg)} nats")  # fmt: skip
+    sentence = (
+        f"{lead}: over the {w['num_episodes']} test episodes' {w['num_steps']} steps out "
+        f"of contact after the first touch, P(active better) is {_fmt(pb)} and the mean "
+        f"loss margin (passive - active CE) {_fmt(mg)} nats"
+    )
     if c["num_episodes"]:
-        sentence += (f"; in contact they are {_fmt(c['p_active_better'])} and "
-                     f"{_fmt(c['margin'])} nats")  # fmt: skip
-    sentence += (". One model of each: the bands cover the choice of test episodes, not the "
-                 "spread between training runs.")  # fmt: skip
+        sentence += (
+            f"; in contact they are {_fmt(c['p_active_better'])} and {_fmt(c['margin'])} nats"
+        )
+    sentence += (
+        ". One model of each: the bands cover the choice of test episodes, not the "
+        "spread between training runs."
+    )
     return {"code": code, "sentence": sentence}
 
 
@@ -274,14 +351,24 @@ def plot_fig6(result: dict, path: str) -> None:
 
     per_t, markers = result["per_timestep"], result["markers"]
     fig, axes = plt.subplots(2, 1, figsize=(9, 5.5), sharex=True)
-    panels = (("p_active_better", 0.5, "#d02e33", "P(active better)"),
-              ("margin", 0.0, "#2115a0", "mean loss margin (nats)\npassive CE - active CE"))  # fmt: skip
+    panels = (
+        ("p_active_better", 0.5, "#d02e33", "P(active better)"),
+        ("margin", 0.0, "#2115a0", "mean loss margin (nats)\npassive CE - active CE"),
+    )
     in_contact = np.asarray(per_t["contact_fraction"], float) > 0.5
     for ax, (key, null, color, label) in zip(axes, panels, strict=True):
         v, lo, hi = (np.asarray(per_t[key][q], float) for q in ("value", "lo", "hi"))
         t = np.arange(v.size)
-        ax.fill_between(t, 0, 1, where=in_contact, transform=ax.get_xaxis_transform(),
-                        color="0.9", lw=0, label="most episodes in contact")  # fmt: skip
+        ax.fill_between(
+            t,
+            0,
+            1,
+            where=in_contact,
+            transform=ax.get_xaxis_transform(),
+            color="0.9",
+            lw=0,
+            label="most episodes in contact",
+        )
         ax.plot(t, v, color=color, label=label.split("\n")[0])
         ax.fill_between(t, lo, hi, color=color, alpha=0.25, lw=0, label="95% band (episodes)")
         ax.axhline(null, color="gray", lw=1.2, ls=":", label=f"{null:g}: no difference")
@@ -292,13 +379,17 @@ def plot_fig6(result: dict, path: str) -> None:
         ax.legend(fontsize=7, ncol=4, loc="lower center", bbox_to_anchor=(0.5, 1.0), frameon=False)
     axes[0].set_ylim(0, 1)
     axes[1].set_xlabel("timestep")
-    fig.suptitle(f"Active vs passive shape diagnostic, {result['num_episodes']} test "
-                      "episodes (lines: hand fully open solid, fully closed dashed)", fontsize=9)  # fmt: skip
+    fig.suptitle(
+        f"Active vs passive shape diagnostic, {result['num_episodes']} test "
+        "episodes (lines: hand fully open solid, fully closed dashed)",
+        fontsize=9,
+    )
     save_figure(fig, path)
 
 
-def compare_awareness(active: tuple, passive: tuple, config: AwarenessConfig, env, out: str,
-                      log: Log = print) -> dict:  # fmt: skip
+def compare_awareness(
+    active: tuple, passive: tuple, config: AwarenessConfig, env, out: str, log: Log = print
+) -> dict:
     """The Fig. 6 comparison of two trained models; writes ``awareness.json`` and
     ``fig6.png`` into ``out`` (atomically).
 
@@ -318,19 +409,36 @@ def compare_awareness(active: tuple, passive: tuple, config: AwarenessConfig, en
     losses = {}
     for name, (preco, params) in (("active", active), ("passive", passive)):
         log(f"awareness: training the {name} model's shape diagnostic ({config.probe_steps} steps)")
-        losses[name] = diagnostic_losses(preco, params, train, test, config,
-                                         lambda s, name=name: log(f"{name}: {s}"))  # fmt: skip
-    result = compare_losses(losses["active"]["ce"], losses["passive"]["ce"], test.contact,
-                            test.labels["phase"], config.num_boot)  # fmt: skip
-    result.update(io.to_jsonable({
-        "config": dataclasses.asdict(config), "num_train_episodes": train.num_episodes,
-        "num_dropped": {"train": train.meta["num_unstable_dropped"],
-                        "test": test.meta["num_unstable_dropped"]},
-        "models": {name: {"state_size": pair[0].config.state_size,
-                          "train_loss_per_chunk": losses[name]["train_loss_per_chunk"]}
-                   for name, pair in (("active", active), ("passive", passive))},
-        "figure": "fig6.png",
-    }))  # fmt: skip
+        losses[name] = diagnostic_losses(
+            preco, params, train, test, config, lambda s, name=name: log(f"{name}: {s}")
+        )
+    result = compare_losses(
+        losses["active"]["ce"],
+        losses["passive"]["ce"],
+        test.contact,
+        test.labels["phase"],
+        config.num_boot,
+    )
+    result.update(
+        io.to_jsonable(
+            {
+                "config": dataclasses.asdict(config),
+                "num_train_episodes": train.num_episodes,
+                "num_dropped": {
+                    "train": train.meta["num_unstable_dropped"],
+                    "test": test.meta["num_unstable_dropped"],
+                },
+                "models": {
+                    name: {
+                        "state_size": pair[0].config.state_size,
+                        "train_loss_per_chunk": losses[name]["train_loss_per_chunk"],
+                    }
+                    for name, pair in (("active", active), ("passive", passive))
+                },
+                "figure": "fig6.png",
+            }
+        )
+    )
     result["verdict"] = verdict(result, len(np.unique(test.labels["shape_class"])))
     plot_fig6(result, os.path.join(out, result["figure"]))
     io.write_json(os.path.join(out, "awareness.json"), result)
@@ -338,11 +446,20 @@ def compare_awareness(active: tuple, passive: tuple, config: AwarenessConfig, en
     return result
 
 
-_TABLE_HEADER = ("window", "episodes", "steps", "median CE active [95% CI]",
-                 "median CE passive [95% CI]", "P(active better) [95% CI]",
-                 "margin, nats [95% CI]")  # fmt: skip
-_WINDOW_NAMES = {"contact": "in contact", "no_contact": "out of contact after the first touch",
-                 "rest": "hand at rest after the first grasp"}  # fmt: skip
+_TABLE_HEADER = (
+    "window",
+    "episodes",
+    "steps",
+    "median CE active [95% CI]",
+    "median CE passive [95% CI]",
+    "P(active better) [95% CI]",
+    "margin, nats [95% CI]",
+)
+_WINDOW_NAMES = {
+    "contact": "in contact",
+    "no_contact": "out of contact after the first touch",
+    "rest": "hand at rest after the first grasp",
+}
 
 
 def awareness_section(result: dict) -> doc.Section:
@@ -352,16 +469,29 @@ def awareness_section(result: dict) -> doc.Section:
     def cell(w: dict, key: str, digits: int = 3) -> str:
         return _fmt(w[key], digits) if key in w else "-"
 
-    rows = [[_WINDOW_NAMES[name], w["num_episodes"], w["num_steps"], cell(w, "median_ce_active"),
-             cell(w, "median_ce_passive"), cell(w, "p_active_better"), cell(w, "margin")]
-            for name, w in result["windows"].items()]  # fmt: skip
+    rows = [
+        [
+            _WINDOW_NAMES[name],
+            w["num_episodes"],
+            w["num_steps"],
+            cell(w, "median_ce_active"),
+            cell(w, "median_ce_passive"),
+            cell(w, "p_active_better"),
+            cell(w, "margin"),
+        ]
+        for name, w in result["windows"].items()
+    ]
     cfg = result["config"]
-    intro = (f"The shape diagnostic of Section 6.2 on each model, trained for {cfg['probe_steps']} "
-             f"steps on {result['num_train_episodes']} scripted grasps of {cfg['episode_length']} "
-             f"steps and tested on {result['num_episodes']} others (data seed "
-             f"{cfg['data_seed']}). {METHODS}")  # fmt: skip
-    caption = ("P(active better) and the mean loss margin per timestep, with 95% bands over "
-               "test episodes; grey: most episodes in contact")  # fmt: skip
+    intro = (
+        f"The shape diagnostic of Section 6.2 on each model, trained for {cfg['probe_steps']} "
+        f"steps on {result['num_train_episodes']} scripted grasps of {cfg['episode_length']} "
+        f"steps and tested on {result['num_episodes']} others (data seed "
+        f"{cfg['data_seed']}). {METHODS}"
+    )
+    caption = (
+        "P(active better) and the mean loss margin per timestep, with 95% bands over "
+        "test episodes; grey: most episodes in contact"
+    )
     return doc.section(
         "Awareness: active vs passive data collection (paper Fig. 6)",
         doc.Paragraph(intro),

@@ -66,8 +66,10 @@ def plot_rates(result: dict, path: str) -> None:
 
     names = list(result["objectives"])
     fig, axes = plt.subplots(1, 2, figsize=(9, 3.5))
-    for ax, key, label in ((axes[0], "contact_rate", "contact rate (fraction of steps)"),
-                           (axes[1], "reward", "fingertip reward per episode")):  # fmt: skip
+    for ax, key, label in (
+        (axes[0], "contact_rate", "contact rate (fraction of steps)"),
+        (axes[1], "reward", "fingertip reward per episode"),
+    ):
         m = [result["objectives"][o][key] for o in names]
         mean = np.array([np.nan if v["mean"] is None else v["mean"] for v in m])
         lo = np.array([np.nan if v["mean"] is None else v["ci"][0] for v in m])
@@ -77,8 +79,11 @@ def plot_rates(result: dict, path: str) -> None:
         ax.set_xticks(range(len(names)), names)
         ax.set_ylabel(label)
     axes[0].set_ylim(0, 1)
-    fig.suptitle(f"One model, three objectives, {result['config']['num_episodes']} targets "
-                 "(95% CI over episodes)", fontsize=10)  # fmt: skip
+    fig.suptitle(
+        f"One model, three objectives, {result['config']['num_episodes']} targets "
+        "(95% CI over episodes)",
+        fontsize=10,
+    )
     save_figure(fig, path)
 
 
@@ -93,21 +98,26 @@ def verdict(result: dict) -> dict:
         checks.append({"what": key, "a": a, "b": b, "relation": rel})
         word = {"above": "lies above", "below": "lies below (reversed)", "overlap": "overlaps"}[rel]
         what = "contact rate" if key == "contact_rate" else "fingertip reward"
-        parts.append(f"{what} of {a} {stats.fmt_ci(ca['mean'], *ca['ci'])} {word} "
-                     f"{b}'s {stats.fmt_ci(cb['mean'], *cb['ci'])}")  # fmt: skip
+        parts.append(
+            f"{what} of {a} {stats.fmt_ci(ca['mean'], *ca['ci'])} {word} "
+            f"{b}'s {stats.fmt_ci(cb['mean'], *cb['ci'])}"
+        )
     rels = [c["relation"] for c in checks]
     if all(r == "above" for r in rels):
         code, lead = "agrees", "The measured intervals agree with the paper's expectation"
     elif any(r == "below" for r in rels):
         code, lead = "disagrees", "The measured intervals disagree with the paper's expectation"
     else:
-        code, lead = "inconclusive", ("The measurement is inconclusive about the paper's "
-                                      "expectation (intervals overlap)")  # fmt: skip
+        code, lead = (
+            "inconclusive",
+            ("The measurement is inconclusive about the paper's expectation (intervals overlap)"),
+        )
     return {"code": code, "checks": checks, "sentence": f"{lead}: " + "; ".join(parts) + "."}
 
 
-def behaviours(preco: PreCo, params, env, config: EvalConfig, out: str,
-               log: Callable[[str], None] = print) -> dict:  # fmt: skip
+def behaviours(
+    preco: PreCo, params, env, config: EvalConfig, out: str, log: Callable[[str], None] = print
+) -> dict:
     """Plans every objective of ``OBJECTIVES`` with one model on the same targets.
 
     Args:
@@ -129,26 +139,38 @@ def behaviours(preco: PreCo, params, env, config: EvalConfig, out: str,
     gl_ok, gl_reason = render.gl_available()
     if not gl_ok:
         log(f"skipping the GIFs: {gl_reason}")
-    result = {"config": dataclasses.asdict(config), "objectives": {},
-              "gif_skipped": None if gl_ok else gl_reason}  # fmt: skip
+    result = {
+        "config": dataclasses.asdict(config),
+        "objectives": {},
+        "gif_skipped": None if gl_ok else gl_reason,
+    }
     for name in OBJECTIVES:
         targets, traj = plan_episodes(preco, params, env, name, config)
         ep = episode_stats(traj)
-        entry = {"num_episodes": int(ep.kept.sum()), "num_dropped": int((~ep.kept).sum()),
-                 "figures": [f"planned_vs_realised_{name}.png"]}  # fmt: skip
+        entry = {
+            "num_episodes": int(ep.kept.sum()),
+            "num_dropped": int((~ep.kept).sum()),
+            "figures": [f"planned_vs_realised_{name}.png"],
+        }
         for key, values in (("contact_rate", ep.contact_rate), ("reward", ep.reward)):
             m = stats.mean_ci(values, config.num_boot)
             entry[key] = {"mean": m[0], "ci": m[1:], "per_episode": values}
-        mpc_run.plot_planned_vs_realised(traj, list(env.sensor_names),
-                                         list(mpc_run.DEFAULT_PLOT_SENSORS),
-                                         os.path.join(out, entry["figures"][0]), env.dt)  # fmt: skip
+        mpc_run.plot_planned_vs_realised(
+            traj,
+            list(env.sensor_names),
+            list(mpc_run.DEFAULT_PLOT_SENSORS),
+            os.path.join(out, entry["figures"][0]),
+            env.dt,
+        )
         if gl_ok:
             entry["figures"].append(f"episode0_{name}.gif")
             _gif(env, targets, traj, os.path.join(out, entry["figures"][1]))
         result["objectives"][name] = entry
         c, r = entry["contact_rate"], entry["reward"]
-        log(f"{name}: contact rate {stats.fmt_ci(c['mean'], *c['ci'])}, fingertip reward "
-            f"{stats.fmt_ci(r['mean'], *r['ci'])} ({entry['num_dropped']} dropped)")  # fmt: skip
+        log(
+            f"{name}: contact rate {stats.fmt_ci(c['mean'], *c['ci'])}, fingertip reward "
+            f"{stats.fmt_ci(r['mean'], *r['ci'])} ({entry['num_dropped']} dropped)"
+        )
     result = io.to_jsonable(result)
     result["verdict"] = verdict(result)
     plot_rates(result, os.path.join(out, "behaviour_rates.png"))
@@ -160,14 +182,24 @@ def behaviours(preco: PreCo, params, env, config: EvalConfig, out: str,
 def behaviours_section(result: dict) -> doc.Section:
     """The report section of ``behaviours``' result; figure paths are relative to the folder
     it wrote, so the report must be written there too."""
-    rows = [[name, f"{o['num_episodes']} ({o['num_dropped']} dropped)",
-             stats.fmt_ci(o["contact_rate"]["mean"], *o["contact_rate"]["ci"], 3),
-             stats.fmt_ci(o["reward"]["mean"], *o["reward"]["ci"])]
-            for name, o in result["objectives"].items()]  # fmt: skip
+    rows = [
+        [
+            name,
+            f"{o['num_episodes']} ({o['num_dropped']} dropped)",
+            stats.fmt_ci(o["contact_rate"]["mean"], *o["contact_rate"]["ci"], 3),
+            stats.fmt_ci(o["reward"]["mean"], *o["reward"]["ci"]),
+        ]
+        for name, o in result["objectives"].items()
+    ]
     figures = [doc.Figure("behaviour_rates.png", "Contact rate and fingertip reward per objective")]
     for name, o in result["objectives"].items():
-        figures.append(doc.Figure(o["figures"][0], f"{name}, episode 0: realised sensors, plans "
-                                  "from t = 0 and t = T/2, one-step predictions"))  # fmt: skip
+        figures.append(
+            doc.Figure(
+                o["figures"][0],
+                f"{name}, episode 0: realised sensors, plans "
+                "from t = 0 and t = T/2, one-step predictions",
+            )
+        )
         if len(o["figures"]) > 1:
             figures.append(doc.Figure(o["figures"][1], f"{name}, episode 0 replayed on C MuJoCo"))
     skipped = result.get("gif_skipped")
@@ -179,7 +211,7 @@ def behaviours_section(result: dict) -> doc.Section:
             ["objective", "episodes", "contact rate [95% CI]", "fingertip reward [95% CI]"],
             rows,
             id="behaviours",
-        ),  # fmt: skip
+        ),
         *figures,
         doc.Paragraph(f"No episode GIFs: {skipped}.") if skipped else None,
     )

@@ -60,8 +60,10 @@ class BufferConfig:
                 raise ValueError(f"buffer {f.name} must be an int >= 1, got {v!r}")
         b, e = self.num_actors, self.episodes_per_add
         if self.capacity % b or self.capacity // b < e:
-            raise ValueError(f"buffer capacity={self.capacity} must be a multiple of "
-                             f"num_actors={b} holding at least {e} episodes per actor")  # fmt: skip
+            raise ValueError(
+                f"buffer capacity={self.capacity} must be a multiple of "
+                f"num_actors={b} holding at least {e} episodes per actor"
+            )
         if self.window > self.episode_length:
             raise ValueError(f"window={self.window} exceeds episode_length={self.episode_length}")
 
@@ -99,9 +101,13 @@ def make_buffer(config: BufferConfig) -> EpisodeBuffer:
     d, a = config.observation_size, config.action_size
     per_row = config.capacity // b
     fbx = flashbax.make_trajectory_buffer(
-        add_batch_size=b, sample_batch_size=config.batch_size, sample_sequence_length=t,
-        period=t, min_length_time_axis=t, max_length_time_axis=per_row * t,
-    )  # fmt: skip
+        add_batch_size=b,
+        sample_batch_size=config.batch_size,
+        sample_sequence_length=t,
+        period=t,
+        min_length_time_axis=t,
+        max_length_time_axis=per_row * t,
+    )
 
     def init():
         return fbx.init({"observations": jnp.zeros((d,)), "actions": jnp.zeros((a,))})
@@ -109,8 +115,10 @@ def make_buffer(config: BufferConfig) -> EpisodeBuffer:
     def add(state, episodes: Episodes):
         chex.assert_shape(episodes.observations, (b, e, t, d))
         chex.assert_shape(episodes.actions, (b, e, t, a))
-        flat = {"observations": episodes.observations.reshape(b, e * t, d),
-                "actions": episodes.actions.reshape(b, e * t, a)}  # fmt: skip
+        flat = {
+            "observations": episodes.observations.reshape(b, e * t, d),
+            "actions": episodes.actions.reshape(b, e * t, a),
+        }
         return fbx.add(state, jax.tree.map(lambda x: x.astype(jnp.float32), flat))
 
     def sample(state, rng):

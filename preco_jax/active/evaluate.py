@@ -40,8 +40,16 @@ from preco_jax.active.planning import EvalConfig, episode_stats, plan_episodes, 
 from preco_jax.control import mpc_run
 from preco_jax.model.preco import PreCo
 
-__all__ = ["EvalConfig", "ModelEntry", "check_identity", "evaluate", "finding", "plot_boxplot",
-           "summarize", "write_report"]  # fmt: skip
+__all__ = [
+    "EvalConfig",
+    "ModelEntry",
+    "check_identity",
+    "evaluate",
+    "finding",
+    "plot_boxplot",
+    "summarize",
+    "write_report",
+]
 
 AXENT = "AxEnt"
 BASELINES = ("IndNoise", "CorNoise")  # the paper's finding: AxEnt earns more than these
@@ -92,9 +100,11 @@ def check_identity(entries: Sequence[ModelEntry]) -> dict:
         cur = io.to_jsonable(e.identity)
         for k in sorted(set(ref) | set(cur), key=str):
             if ref.get(k, "<missing>") != cur.get(k, "<missing>"):
-                raise ValueError(f"evaluate: identity key {k!r} differs: {_name(first)} has "
-                                 f"{ref.get(k, '<missing>')!r}, {_name(e)} has "
-                                 f"{cur.get(k, '<missing>')!r}")  # fmt: skip
+                raise ValueError(
+                    f"evaluate: identity key {k!r} differs: {_name(first)} has "
+                    f"{ref.get(k, '<missing>')!r}, {_name(e)} has "
+                    f"{cur.get(k, '<missing>')!r}"
+                )
     return ref
 
 
@@ -117,27 +127,46 @@ def summarize(runs: dict[str, list[dict]], scripted: np.ndarray, num_boot: int) 
     """
     scripted = np.asarray(scripted, np.float64)
     s_mean = stats.mean_ci(scripted, num_boot)
-    out = {"strategies": {}, "prob_axent_better": {},
-           "scripted": {"reward_per_episode": scripted, "mean": s_mean[0],
-                        "ci_episodes": s_mean[1:], "num_episodes": int(np.isfinite(scripted).sum()),
-                        "num_dropped": int((~np.isfinite(scripted)).sum())}}  # fmt: skip
+    out = {
+        "strategies": {},
+        "prob_axent_better": {},
+        "scripted": {
+            "reward_per_episode": scripted,
+            "mean": s_mean[0],
+            "ci_episodes": s_mean[1:],
+            "num_episodes": int(np.isfinite(scripted).sum()),
+            "num_dropped": int((~np.isfinite(scripted)).sum()),
+        },
+    }
     rewards = {}
     for name in _order(runs):
         r = np.stack([np.asarray(run["reward_per_episode"], np.float64) for run in runs[name]])
         rewards[name] = r  # [S, N]
         kept = np.isfinite(r)
-        per_seed = [{**run, "reward_per_episode": row, "mean": stats.kept_mean(row),
-                     "num_dropped": int((~np.isfinite(row)).sum())}
-                    for run, row in zip(runs[name], r, strict=True)]  # fmt: skip
+        per_seed = [
+            {
+                **run,
+                "reward_per_episode": row,
+                "mean": stats.kept_mean(row),
+                "num_dropped": int((~np.isfinite(row)).sum()),
+            }
+            for run, row in zip(runs[name], r, strict=True)
+        ]
         m = stats.mean_ci(r[kept], num_boot)
-        h = stats.hierarchical_ci([row[np.isfinite(row)] for row in r if np.isfinite(row).any()],
-                                  num_boot)  # fmt: skip
+        h = stats.hierarchical_ci(
+            [row[np.isfinite(row)] for row in r if np.isfinite(row).any()], num_boot
+        )
         ratio = m[0] / s_mean[0] if np.isfinite(m[0]) and s_mean[0] > 0 else float("nan")
         out["strategies"][name] = {
-            "seeds": [run["seed"] for run in runs[name]], "per_seed": per_seed,
-            "num_episodes": int(kept.sum()), "num_dropped": int((~kept).sum()),
-            "mean": m[0], "ci_episodes": m[1:], "ci_seeds": h[1:], "mean_over_scripted": ratio,
-        }  # fmt: skip
+            "seeds": [run["seed"] for run in runs[name]],
+            "per_seed": per_seed,
+            "num_episodes": int(kept.sum()),
+            "num_dropped": int((~kept).sum()),
+            "mean": m[0],
+            "ci_episodes": m[1:],
+            "ci_seeds": h[1:],
+            "mean_over_scripted": ratio,
+        }
     if AXENT in rewards:
         others = {k: v for k, v in rewards.items() if k != AXENT}
         for name, r in {**others, "scripted": scripted[None]}.items():
@@ -163,25 +192,42 @@ def power_analysis(rewards: dict[str, np.ndarray]) -> dict | None:
     if AXENT not in comps or len(comps) < 2:
         return None
     episodes = sorted({*POWER_EPISODES, int(rewards[AXENT].shape[1])})
-    return {"alpha": 0.05, "power": 0.8, "episodes": episodes,
-            "components": {k: c._asdict() for k, c in comps.items()},
-            "against": power.table(comps, AXENT, episodes)}  # fmt: skip
+    return {
+        "alpha": 0.05,
+        "power": 0.8,
+        "episodes": episodes,
+        "components": {k: c._asdict() for k, c in comps.items()},
+        "against": power.table(comps, AXENT, episodes),
+    }
 
 
 def _power_section(result: dict) -> doc.Section | None:
     p = result.get("power")
     if not p:
         return None
-    rows = [[name, f"{t['difference']:.1f}", *("> 10000" if s is None else s for s in t["seeds"])]
-            for name, t in p["against"].items()]  # fmt: skip
-    text = ("Seeds per strategy needed to tell AxEnt from each strategy by the difference "
-            f"observed here, with power {p['power']:.0%} at a two-sided level {p['alpha']} "
-            "(normal approximation), from each strategy's between-seed and within-seed "
-            "variance of the reward (`preco_jax/active/power.py`); with few seeds the "
-            "between-seed variance is itself uncertain: read it as an order of magnitude.")  # fmt: skip
-    return doc.section("Power: how many seeds this comparison needs", doc.Paragraph(text),
-                       doc.table(["against", "AxEnt minus it (seeds with every episode kept)",
-                                  *(f"seeds at {e} episodes" for e in p["episodes"])], rows))
+    rows = [
+        [name, f"{t['difference']:.1f}", *("> 10000" if s is None else s for s in t["seeds"])]
+        for name, t in p["against"].items()
+    ]
+    text = (
+        "Seeds per strategy needed to tell AxEnt from each strategy by the difference "
+        f"observed here, with power {p['power']:.0%} at a two-sided level {p['alpha']} "
+        "(normal approximation), from each strategy's between-seed and within-seed "
+        "variance of the reward (`preco_jax/active/power.py`); with few seeds the "
+        "between-seed variance is itself uncertain: read it as an order of magnitude."
+    )
+    return doc.section(
+        "Power: how many seeds this comparison needs",
+        doc.Paragraph(text),
+        doc.table(
+            [
+                "against",
+                "AxEnt minus it (seeds with every episode kept)",
+                *(f"seeds at {e} episodes" for e in p["episodes"]),
+            ],
+            rows,
+        ),
+    )
 
 
 def finding(result: dict) -> dict:
@@ -192,9 +238,12 @@ def finding(result: dict) -> dict:
     claim = "the paper's finding that AxEnt earns more reward than IndNoise and CorNoise"
     missing = [k for k in (AXENT, *BASELINES) if k not in strat or strat[k]["num_episodes"] == 0]
     if missing:
-        return {"code": "untestable", "comparisons": {},
-                "sentence": f"This comparison cannot test {claim}: no kept episodes of "
-                            f"{', '.join(missing)}."}  # fmt: skip
+        return {
+            "code": "untestable",
+            "comparisons": {},
+            "sentence": f"This comparison cannot test {claim}: no kept episodes of "
+            f"{', '.join(missing)}.",
+        }
     ax = strat[AXENT]
     comps = {b: stats.compare(ax["ci_seeds"], strat[b]["ci_seeds"]) for b in BASELINES}
     if all(c == "above" for c in comps.values()):
@@ -204,18 +253,27 @@ def finding(result: dict) -> dict:
     else:
         code, verb = "inconclusive", f"This comparison is inconclusive about {claim}"
     words = {"above": "lies above", "below": "lies below", "overlap": "overlaps"}
-    parts = [f"AxEnt's 95% interval over seeds {words[comps[b]]} {b}'s "
-             f"({stats.fmt_ci(strat[b]['mean'], *strat[b]['ci_seeds'])})" for b in BASELINES]  # fmt: skip
-    sentence = (f"{verb}: AxEnt's mean reward is {stats.fmt_ci(ax['mean'], *ax['ci_seeds'])}; "
-                + "; ".join(parts) + ".")  # fmt: skip
+    parts = [
+        f"AxEnt's 95% interval over seeds {words[comps[b]]} {b}'s "
+        f"({stats.fmt_ci(strat[b]['mean'], *strat[b]['ci_seeds'])})"
+        for b in BASELINES
+    ]
+    sentence = (
+        f"{verb}: AxEnt's mean reward is {stats.fmt_ci(ax['mean'], *ax['ci_seeds'])}; "
+        + "; ".join(parts)
+        + "."
+    )
     if min(len(strat[k]["seeds"]) for k in (AXENT, *BASELINES)) < 2:
-        sentence += (" A strategy here has a single training seed, so its interval covers the "
-                     "targets only, not the variation between training runs.")  # fmt: skip
+        sentence += (
+            " A strategy here has a single training seed, so its interval covers the "
+            "targets only, not the variation between training runs."
+        )
     return {"code": code, "comparisons": comps, "sentence": sentence}
 
 
-def evaluate(entries: Sequence[ModelEntry], config: EvalConfig, env,
-             log: Callable[[str], None] = print) -> dict:  # fmt: skip
+def evaluate(
+    entries: Sequence[ModelEntry], config: EvalConfig, env, log: Callable[[str], None] = print
+) -> dict:
     """Plans max fingertip pressure with every entry on the same targets; the Fig. 5 numbers.
 
     Args:
@@ -236,21 +294,32 @@ def evaluate(entries: Sequence[ModelEntry], config: EvalConfig, env,
         t0 = time.perf_counter()
         targets, traj = plan_episodes(e.preco, e.params, env, "max_fingertip", config)
         ep = episode_stats(traj)
-        runs.setdefault(e.strategy, []).append({
-            "seed": e.seed, "reward_per_episode": ep.reward,
-            "contact_rate": stats.kept_mean(ep.contact_rate),
-        })  # fmt: skip
-        log(f"{_name(e)}: mean reward {stats.kept_mean(ep.reward):.3f} over "
-            f"{ep.kept.sum()}/{ep.kept.size} kept episodes ({time.perf_counter() - t0:.1f} s)")  # fmt: skip
+        runs.setdefault(e.strategy, []).append(
+            {
+                "seed": e.seed,
+                "reward_per_episode": ep.reward,
+                "contact_rate": stats.kept_mean(ep.contact_rate),
+            }
+        )
+        log(
+            f"{_name(e)}: mean reward {stats.kept_mean(ep.reward):.3f} over "
+            f"{ep.kept.sum()}/{ep.kept.size} kept episodes ({time.perf_counter() - t0:.1f} s)"
+        )
     n, t = config.num_episodes, config.num_steps
     # Only the scripted half of this reference is used: the MPC half is per entry above.
     ref = mpc_run.scripted_reference(env, np.zeros((n, t)), np.ones(n, bool), config.seed)
     out = summarize(runs, ref["scripted_reward_per_episode"], config.num_boot)
     log(out["finding"]["sentence"])
-    return io.to_jsonable({
-        **out, "config": dataclasses.asdict(config), "identity": identity, "reward": REWARD,
-        "reference": ref["reference"], "targets": env.target_labels(targets),
-    })  # fmt: skip
+    return io.to_jsonable(
+        {
+            **out,
+            "config": dataclasses.asdict(config),
+            "identity": identity,
+            "reward": REWARD,
+            "reference": ref["reference"],
+            "targets": env.target_labels(targets),
+        }
+    )
 
 
 def plot_boxplot(result: dict, path: str) -> None:
@@ -275,17 +344,25 @@ def plot_boxplot(result: dict, path: str) -> None:
         )
         data.append(r[np.isfinite(r)])
         means = [s["mean"] for s in result["strategies"][name]["per_seed"] if s["mean"] is not None]
-        ax.scatter(i + np.linspace(-0.15, 0.15, len(means)) if len(means) > 1 else [i] * len(means),
-                   means, marker="D", color="tab:red", zorder=3,
-                   label="a seed's mean" if i == 1 else None)  # fmt: skip
+        ax.scatter(
+            i + np.linspace(-0.15, 0.15, len(means)) if len(means) > 1 else [i] * len(means),
+            means,
+            marker="D",
+            color="tab:red",
+            zorder=3,
+            label="a seed's mean" if i == 1 else None,
+        )
     ax.boxplot(data, positions=range(1, len(names) + 1), widths=0.5)
     seeds = [len(result["strategies"][k]["seeds"]) for k in names]
     ax.set_xticks(
         range(1, len(names) + 1), [f"{k}\n({s} seeds)" for k, s in zip(names, seeds, strict=True)]
     )
     ax.set_ylabel("episode reward (fingertip touch)")
-    ax.set_title(f"Max fingertip pressure by MPC, {len(result['scripted']['reward_per_episode'])} "
-                 "held-out targets", fontsize=10)  # fmt: skip
+    ax.set_title(
+        f"Max fingertip pressure by MPC, {len(result['scripted']['reward_per_episode'])} "
+        "held-out targets",
+        fontsize=10,
+    )
     ax.legend(fontsize=8, loc="best")
     save_figure(fig, path)
 
@@ -297,15 +374,36 @@ def _table(result: dict) -> doc.Table:
         p = pab.get(name)
         return stats.fmt_ci(p["p"], p["lo"], p["hi"], 3) if p else "-"
 
-    rows = [[name, len(s["seeds"]), f"{s['num_episodes']} ({s['num_dropped']} dropped)",
-             stats.fmt_ci(s["mean"], *s["ci_episodes"]), stats.fmt_ci(s["mean"], *s["ci_seeds"]),
-             p_cell(name)] for name, s in result["strategies"].items()]  # fmt: skip
+    rows = [
+        [
+            name,
+            len(s["seeds"]),
+            f"{s['num_episodes']} ({s['num_dropped']} dropped)",
+            stats.fmt_ci(s["mean"], *s["ci_episodes"]),
+            stats.fmt_ci(s["mean"], *s["ci_seeds"]),
+            p_cell(name),
+        ]
+        for name, s in result["strategies"].items()
+    ]
     sc = result["scripted"]
-    rows.append(["scripted grasp (reference)", "-",
-                 f"{sc['num_episodes']} ({sc['num_dropped']} dropped)",
-                 stats.fmt_ci(sc["mean"], *sc["ci_episodes"]), "-", p_cell("scripted")])  # fmt: skip
-    header = ["strategy", "seeds", "episodes", "mean reward [95% CI over episodes]",
-              "[95% CI over seeds]", "P(AxEnt better) [95% CI]"]  # fmt: skip
+    rows.append(
+        [
+            "scripted grasp (reference)",
+            "-",
+            f"{sc['num_episodes']} ({sc['num_dropped']} dropped)",
+            stats.fmt_ci(sc["mean"], *sc["ci_episodes"]),
+            "-",
+            p_cell("scripted"),
+        ]
+    )
+    header = [
+        "strategy",
+        "seeds",
+        "episodes",
+        "mean reward [95% CI over episodes]",
+        "[95% CI over seeds]",
+        "P(AxEnt better) [95% CI]",
+    ]
     return doc.table(header, rows, id="comparison")
 
 
@@ -321,26 +419,46 @@ def write_report(out: str, result: dict, sections: Sequence[doc.Section] = ()) -
         f"Every model plans maximum fingertip pressure by MPC (horizon {cfg['horizon']}, "
         f"{cfg['iterations']} Adam iterations, no added noise) for {cfg['num_steps']} steps on "
         f"the same {cfg['num_episodes']} held-out targets (seed {cfg['seed']}). Reward: "
-        f"{result['reward']}. Reference: {result['reference']}.")  # fmt: skip
+        f"{result['reward']}. Reference: {result['reference']}."
+    )
 
     def f(v, spec=".2f"):
         return "n/a" if v is None else format(v, spec)
 
-    per_seed = [[name, s["seed"], f(s["mean"]), s["num_dropped"], f(s.get("contact_rate"), ".1%")]
-                for name, st in result["strategies"].items() for s in st["per_seed"]]  # fmt: skip
+    per_seed = [
+        [name, s["seed"], f(s["mean"]), s["num_dropped"], f(s.get("contact_rate"), ".1%")]
+        for name, st in result["strategies"].items()
+        for s in st["per_seed"]
+    ]
     body = (
-        doc.section("Reward by data collection strategy (paper Fig. 5)",
-                    doc.Paragraph(result["finding"]["sentence"]), _table(result),
-                    doc.Paragraph(METHODS),
-                    doc.Figure("rewards_boxplot.png", "Episode rewards per strategy (seeds "
-                               "pooled); diamonds: each seed's mean; grey: the scripted grasp")),
+        doc.section(
+            "Reward by data collection strategy (paper Fig. 5)",
+            doc.Paragraph(result["finding"]["sentence"]),
+            _table(result),
+            doc.Paragraph(METHODS),
+            doc.Figure(
+                "rewards_boxplot.png",
+                "Episode rewards per strategy (seeds "
+                "pooled); diamonds: each seed's mean; grey: the scripted grasp",
+            ),
+        ),
         *((s,) if (s := _power_section(result)) else ()),
-        doc.section("Per model", doc.table(["strategy", "seed", "mean reward", "dropped",
-                                            "steps in contact"], per_seed)),
-        doc.section("What the models share (identity)",
-                    doc.table(["key", "value"], sorted((k, f"`{v}`") for k, v in
-                                                       result["identity"].items()))),
-    )  # fmt: skip
-    return doc.write(doc.Document("Data collection strategies: max fingertip pressure", (intro,),
-                                  (*body, *sections, provenance.run_section(provenance.run_info()))),
-                     out)  # fmt: skip
+        doc.section(
+            "Per model",
+            doc.table(["strategy", "seed", "mean reward", "dropped", "steps in contact"], per_seed),
+        ),
+        doc.section(
+            "What the models share (identity)",
+            doc.table(
+                ["key", "value"], sorted((k, f"`{v}`") for k, v in result["identity"].items())
+            ),
+        ),
+    )
+    return doc.write(
+        doc.Document(
+            "Data collection strategies: max fingertip pressure",
+            (intro,),
+            (*body, *sections, provenance.run_section(provenance.run_info())),
+        ),
+        out,
+    )

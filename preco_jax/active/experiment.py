@@ -28,9 +28,15 @@ def run_dir(workdir: str, strategy: str, seed: int) -> str:
     return os.path.join(workdir, strategy, f"seed_{seed}")
 
 
-def run_all(size_name: str, workdir: str, strategies: Sequence[str], seeds: Sequence[int],
-            log: Log = print, deadline: budget.Deadline = budget.NO_DEADLINE,
-            devices=None) -> dict:  # fmt: skip
+def run_all(
+    size_name: str,
+    workdir: str,
+    strategies: Sequence[str],
+    seeds: Sequence[int],
+    log: Log = print,
+    deadline: budget.Deadline = budget.NO_DEADLINE,
+    devices=None,
+) -> dict:
     """Trains every (strategy, seed) of ``size_name`` not yet finished; returns
     ``{(strategy, seed): last metrics record}``."""
     size = sizes.get_size(size_name)
@@ -45,13 +51,22 @@ def run_all(size_name: str, workdir: str, strategies: Sequence[str], seeds: Sequ
                 out[strategy, seed] = io.read_json(done)
                 log(f"{strategy} seed {seed}: finished earlier ({wd})")
                 continue
-            log(f"{strategy} seed {seed}: {config.num_iterations} iterations of "
+            log(
+                f"{strategy} seed {seed}: {config.num_iterations} iterations of "
                 f"{config.actors.num_actors}x{config.actors.episodes_per_actor} episodes of "
                 f"{config.actors.episode_length} steps, {config.learner_steps} learner steps each "
                 f"({config.actor_learner_ratio:.1f} env steps per learner step); budget "
-                f"{config.env_step_budget} env steps")  # fmt: skip
-            rec = run_lib.train(config, seed, wd, checkpoint_every=size.checkpoint_every,
-                                log=log, deadline=deadline, devices=devices)  # fmt: skip
+                f"{config.env_step_budget} env steps"
+            )
+            rec = run_lib.train(
+                config,
+                seed,
+                wd,
+                checkpoint_every=size.checkpoint_every,
+                log=log,
+                deadline=deadline,
+                devices=devices,
+            )
             io.write_json(done, rec)
             out[strategy, seed] = rec
             deadline.check()
@@ -67,7 +82,11 @@ def finished_runs(workdir: str) -> list[tuple[str, int, str]]:
             continue
         for name in sorted(os.listdir(root)):
             wd = os.path.join(root, name)
-            if name.startswith("seed_") and name[5:].isdigit() and os.path.exists(os.path.join(wd, "done.json")):
+            if (
+                name.startswith("seed_")
+                and name[5:].isdigit()
+                and os.path.exists(os.path.join(wd, "done.json"))
+            ):
                 found.append((strategy, int(name[5:]), wd))
     return found
 
@@ -90,19 +109,30 @@ def compare(size_name: str, workdir: str, log: Log = print) -> dict:
         params, info, _ = run_lib.load_params(wd)
         expected = run_lib.identity(run_lib.run_info(size.active_config(strategy), seed))
         if run_lib.identity(info) != expected:
-            raise ValueError(f"{wd} was not run at size {size_name!r} (its run.json differs); "
-                             "pass the size it was made at")  # fmt: skip
-        entries.append(evaluate.ModelEntry(DISPLAY[strategy], seed, run_lib.model_of(info), params,
-                                           run_lib.identity(info)))  # fmt: skip
+            raise ValueError(
+                f"{wd} was not run at size {size_name!r} (its run.json differs); "
+                "pass the size it was made at"
+            )
+        entries.append(
+            evaluate.ModelEntry(
+                DISPLAY[strategy], seed, run_lib.model_of(info), params, run_lib.identity(info)
+            )
+        )
     env = size.active_config(runs[0][0]).make_env()
-    config = evaluate.EvalConfig(num_episodes=size.eval_episodes, num_steps=size.eval_steps,
-                                 horizon=size.eval_horizon, iterations=size.eval_iterations,
-                                 num_boot=size.num_boot)  # fmt: skip
+    config = evaluate.EvalConfig(
+        num_episodes=size.eval_episodes,
+        num_steps=size.eval_steps,
+        horizon=size.eval_horizon,
+        iterations=size.eval_iterations,
+        num_boot=size.num_boot,
+    )
     out = os.path.join(workdir, "comparison")
     os.makedirs(out, exist_ok=True)
-    log(f"comparing {len(entries)} runs by MPC on max fingertip pressure: {config.num_episodes} "
+    log(
+        f"comparing {len(entries)} runs by MPC on max fingertip pressure: {config.num_episodes} "
         f"held-out targets x {config.num_steps} steps, horizon {config.horizon}, "
-        f"{config.iterations} iterations (compiles once per target shape first)")  # fmt: skip
+        f"{config.iterations} iterations (compiles once per target shape first)"
+    )
     result = evaluate.evaluate(entries, config, env, log)
     sections = (runs_section(size_name, runs),)
     axent = [e for e in entries if e.strategy == "AxEnt"]
@@ -114,12 +144,18 @@ def compare(size_name: str, workdir: str, log: Log = print) -> dict:
     grasp = [e for e in entries if e.strategy == "Grasp"]
     if axent and grasp:
         # Every class: the diagnostic reads the shape, so its test targets must vary in it.
-        log(f"awareness (Fig. 6): the shape diagnostic on AxEnt seed {axent[0].seed} and Grasp "
-            f"seed {grasp[0].seed}, on the same scripted-grasp episodes")  # fmt: skip
-        aw = awareness.compare_awareness((axent[0].preco, axent[0].params),
-                                         (grasp[0].preco, grasp[0].params),
-                                         awareness.AWARENESS_SIZES[size_name], envs.make("mpl_hand"),
-                                         out, log)  # fmt: skip
+        log(
+            f"awareness (Fig. 6): the shape diagnostic on AxEnt seed {axent[0].seed} and Grasp "
+            f"seed {grasp[0].seed}, on the same scripted-grasp episodes"
+        )
+        aw = awareness.compare_awareness(
+            (axent[0].preco, axent[0].params),
+            (grasp[0].preco, grasp[0].params),
+            awareness.AWARENESS_SIZES[size_name],
+            envs.make("mpl_hand"),
+            out,
+            log,
+        )
         result["awareness"] = aw
         sections = (*sections, awareness.awareness_section(aw))
     _, html = evaluate.write_report(out, result, sections)
@@ -130,10 +166,10 @@ def compare(size_name: str, workdir: str, log: Log = print) -> dict:
 SIZE_NOTES = {
     "smoke": "Size `smoke`: the tests' pipeline check; its numbers mean nothing.",
     "small": "Size `small`: a pipeline check on a 2-core CPU (a 32-unit PreCo, horizon 8, "
-             "3,900 env steps per run); its numbers say nothing about the paper's finding.",
+    "3,900 env steps per run); its numbers say nothing about the paper's finding.",
     "paper": "Size `paper`: the paper's planner (horizon 100, 20 iterations) and `active` "
-             "preset; actor count, buffer and run length are this project's choices.",
-}  # fmt: skip
+    "preset; actor count, buffer and run length are this project's choices.",
+}
 
 
 def runs_section(size_name: str, runs: list[tuple[str, int, str]]):
@@ -145,9 +181,26 @@ def runs_section(size_name: str, runs: list[tuple[str, int, str]]):
         with open(os.path.join(wd, "metrics.jsonl")) as f:
             recs = [json.loads(line) for line in f if line.strip()]
         last = recs[-1]
-        rows.append([DISPLAY[strategy], seed, last["env_steps"], last["learner_step"],
-                     f"{last['learner_nll']:.3f}", f"{np.mean([r['contact'] for r in recs]):.1%}",
-                     sum(r.get("unstable_episodes", 0) for r in recs)])  # fmt: skip
-    header = ["strategy", "seed", "env steps", "learner steps", "last learner NLL (nats/sensor)",
-              "collection steps in contact", "unstable episodes"]  # fmt: skip
-    return doc.section("Collection runs", doc.Paragraph(SIZE_NOTES[size_name]), doc.table(header, rows))
+        rows.append(
+            [
+                DISPLAY[strategy],
+                seed,
+                last["env_steps"],
+                last["learner_step"],
+                f"{last['learner_nll']:.3f}",
+                f"{np.mean([r['contact'] for r in recs]):.1%}",
+                sum(r.get("unstable_episodes", 0) for r in recs),
+            ]
+        )
+    header = [
+        "strategy",
+        "seed",
+        "env steps",
+        "learner steps",
+        "last learner NLL (nats/sensor)",
+        "collection steps in contact",
+        "unstable episodes",
+    ]
+    return doc.section(
+        "Collection runs", doc.Paragraph(SIZE_NOTES[size_name]), doc.table(header, rows)
+    )

@@ -107,10 +107,16 @@ class ActiveConfig:
 
     def buffer_config(self) -> BufferConfig:
         a, m = self.actors, self.model
-        return BufferConfig(num_actors=a.num_actors, episodes_per_add=a.episodes_per_actor,
-                            episode_length=a.episode_length, capacity=self.buffer_capacity,
-                            batch_size=m.batch_size, window=self.window,
-                            observation_size=m.observation_size, action_size=m.action_size)  # fmt: skip
+        return BufferConfig(
+            num_actors=a.num_actors,
+            episodes_per_add=a.episodes_per_actor,
+            episode_length=a.episode_length,
+            capacity=self.buffer_capacity,
+            batch_size=m.batch_size,
+            window=self.window,
+            observation_size=m.observation_size,
+            action_size=m.action_size,
+        )
 
 
 @flax.struct.dataclass
@@ -145,8 +151,10 @@ def make_program(env: MplHand, config: ActiveConfig, mesh: Mesh) -> Program:
     n_dev = mesh.devices.size
     a = config.actors
     if a.num_actors % n_dev or config.model.batch_size % n_dev:
-        raise ValueError(f"num_actors={a.num_actors} and batch_size={config.model.batch_size} "
-                         f"must be multiples of the {n_dev} devices")  # fmt: skip
+        raise ValueError(
+            f"num_actors={a.num_actors} and batch_size={config.model.batch_size} "
+            f"must be multiples of the {n_dev} devices"
+        )
     model = make_preco(config.model)
     buffer = make_buffer(config.buffer_config())
     actors = actors_lib.make_actors(env, model, a)
@@ -160,9 +168,13 @@ def make_program(env: MplHand, config: ActiveConfig, mesh: Mesh) -> Program:
         obs, act = (x.reshape(-1, *x.shape[2:]) for x in episodes)
         params = program.jitted_init(model)(k_init, compute_normalizer(obs, act))
         buf = jax.jit(buffer.add)(buffer.init(), Episodes(*map(jnp.asarray, episodes)))
-        return ActiveState(learner=learner.init(params), buffer=buf, rng=k_run,
-                           iteration=jnp.zeros((), jnp.int32),
-                           env_steps=jnp.asarray(per_iter, jnp.int32))  # fmt: skip
+        return ActiveState(
+            learner=learner.init(params),
+            buffer=buf,
+            rng=k_run,
+            iteration=jnp.zeros((), jnp.int32),
+            env_steps=jnp.asarray(per_iter, jnp.int32),
+        )
 
     def iteration(state: ActiveState):
         rng, k_learn, k_act = jax.random.split(state.rng, 3)
@@ -171,27 +183,42 @@ def make_program(env: MplHand, config: ActiveConfig, mesh: Mesh) -> Program:
         episodes, stats = actors.collect(params, k_act)
         episodes = jax.lax.with_sharding_constraint(episodes, split)
         buf = buffer.add(state.buffer, episodes)
-        new = ActiveState(learner=lstate, buffer=buf, rng=rng, iteration=state.iteration + 1,
-                          env_steps=state.env_steps + per_iter)  # fmt: skip
+        new = ActiveState(
+            learner=lstate,
+            buffer=buf,
+            rng=rng,
+            iteration=state.iteration + 1,
+            env_steps=state.env_steps + per_iter,
+        )
         # The state comes in replicated (``sharding.replicate``) and must leave so: with the
         # output layouts the partitioner chooses on several devices, the next call saw new
         # input shardings and compiled the iteration a second time.
         new = jax.lax.with_sharding_constraint(new, rep)
-        metrics = {**lmetrics, "contact": stats.contact, "fingertip": stats.fingertip,
-                   "objective": stats.objective, "unstable": stats.unstable,
-                   "buffer_size": buffer.size(buf)}  # fmt: skip
+        metrics = {
+            **lmetrics,
+            "contact": stats.contact,
+            "fingertip": stats.fingertip,
+            "objective": stats.objective,
+            "unstable": stats.unstable,
+            "buffer_size": buffer.size(buf),
+        }
         return new, metrics
 
     def template() -> ActiveState:
         def shapes():
-            return ActiveState(learner=learner.init(model.init(jax.random.PRNGKey(0))),
-                               buffer=buffer.init(), rng=jax.random.PRNGKey(0),
-                               iteration=jnp.zeros((), jnp.int32),
-                               env_steps=jnp.zeros((), jnp.int32))  # fmt: skip
+            return ActiveState(
+                learner=learner.init(model.init(jax.random.PRNGKey(0))),
+                buffer=buffer.init(),
+                rng=jax.random.PRNGKey(0),
+                iteration=jnp.zeros((), jnp.int32),
+                env_steps=jnp.zeros((), jnp.int32),
+            )
 
         return jax.eval_shape(shapes)
 
-    return Program(init, jax.jit(iteration, donate_argnums=program.donate_state()), template, config)
+    return Program(
+        init, jax.jit(iteration, donate_argnums=program.donate_state()), template, config
+    )
 
 
 def warmup_episodes(env: MplHand, config: ActiveConfig, seed: int) -> Episodes:
@@ -213,11 +240,16 @@ def warmup_episodes(env: MplHand, config: ActiveConfig, seed: int) -> Episodes:
         return targets, jax.vmap(lambda k: policies.actions(policy, k, t))(jax.random.split(k_a, b))
 
     backend, base = MujocoBackend(env), jax.random.fold_in(jax.random.PRNGKey(seed), 1)
-    obs, act = np.zeros((b, e, t, env.observation_size), np.float32), np.zeros((b, e, t, env.action_size), np.float32)
+    obs, act = (
+        np.zeros((b, e, t, env.observation_size), np.float32),
+        np.zeros((b, e, t, env.action_size), np.float32),
+    )
     todo, attempt = np.ones((b, e), bool), 0
     while todo.any():
         if attempt > 10:
-            raise RuntimeError(f"warm-up: {int(todo.sum())} episodes unstable after {attempt} draws")
+            raise RuntimeError(
+                f"warm-up: {int(todo.sum())} episodes unstable after {attempt} draws"
+            )
         for j in range(e):
             if not todo[:, j].any():
                 continue

@@ -5,7 +5,12 @@ from them before anything heavy loads): its strategies and its sizes."""
 # (AxEnt) and task (AxTask) planners, and the scripted grasp.
 STRATEGIES = ("indnoise", "cornoise", "axent", "axtask", "grasp")
 PLANNING = ("axent", "axtask")
-DISPLAY = {"indnoise": "IndNoise", "cornoise": "CorNoise", "axent": "AxEnt", "axtask": "AxTask",
-           "grasp": "Grasp"}  # fmt: skip
+DISPLAY = {
+    "indnoise": "IndNoise",
+    "cornoise": "CorNoise",
+    "axent": "AxEnt",
+    "axtask": "AxTask",
+    "grasp": "Grasp",
+}
 # The rows of ``sizes.SIZES``, which checks that it defines exactly these.
 SIZE_NAMES = ("smoke", "small", "paper")

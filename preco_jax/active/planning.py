@@ -67,8 +67,11 @@ class EvalConfig:
 
 # The one planning cost of every objective, C = w_H sum_i H_2(f_i) - w_tip sum_tips E[f]:
 # (w_H, w_tip) per objective, carried in the params (see the module docstring).
-OBJECTIVE_WEIGHTS = {"max_entropy": (-1.0, 0.0), "min_entropy": (1.0, 0.0),
-                     "max_fingertip": (0.0, 1.0)}  # fmt: skip
+OBJECTIVE_WEIGHTS = {
+    "max_entropy": (-1.0, 0.0),
+    "min_entropy": (1.0, 0.0),
+    "max_fingertip": (0.0, 1.0),
+}
 WEIGHTS_KEY = "objective_weights"
 
 
@@ -102,16 +105,23 @@ class ClosedLoopSetup(NamedTuple):
 
 
 @functools.lru_cache(maxsize=16)
-def closed_loop_setup(model: PreCo, action_size: int, horizon: int, iterations: int,
-                      learning_rate: float, num_steps: int) -> ClosedLoopSetup:  # fmt: skip
+def closed_loop_setup(
+    model: PreCo,
+    action_size: int,
+    horizon: int,
+    iterations: int,
+    learning_rate: float,
+    num_steps: int,
+) -> ClosedLoopSetup:
     """The planner (``switchable_cost``) and configs of one closed-loop program.
 
     Cached: the same planner object for the same model and settings keeps
     ``closed_loop.run_episodes``' compiled controller (cached per planner), so every model
     of one architecture and every objective run one program per target shape.
     """
-    pcfg = PlannerConfig(horizon=horizon, action_size=action_size, iterations=iterations,
-                         learning_rate=learning_rate)  # fmt: skip
+    pcfg = PlannerConfig(
+        horizon=horizon, action_size=action_size, iterations=iterations, learning_rate=learning_rate
+    )
     # Plan means feed behaviours' planned-vs-realised figures; recorded always, since a
     # second setting would be a second program. They cost N*T*H*D floats.
     ccfg = closed_loop.ControlConfig(num_steps=num_steps, noise=False, record_plan_means=True)
@@ -124,11 +134,24 @@ def plan_episodes(model: PreCo, params, env, objective: str, config: EvalConfig)
     Returns:
       (targets [N], ``closed_loop.Trajectory`` [N, T, ...] as numpy).
     """
-    s = closed_loop_setup(model, env.action_size, config.horizon, config.iterations,
-                          config.learning_rate, config.num_steps)  # fmt: skip
-    return closed_loop.run_episodes(env, model, s.planner, s.planner_config, s.control_config,
-                                    objective_params(params, objective), config.seed,
-                                    config.num_episodes)  # fmt: skip
+    s = closed_loop_setup(
+        model,
+        env.action_size,
+        config.horizon,
+        config.iterations,
+        config.learning_rate,
+        config.num_steps,
+    )
+    return closed_loop.run_episodes(
+        env,
+        model,
+        s.planner,
+        s.planner_config,
+        s.control_config,
+        objective_params(params, objective),
+        config.seed,
+        config.num_episodes,
+    )
 
 
 class EpisodeStats(NamedTuple):
@@ -150,13 +173,17 @@ def episode_stats(traj) -> EpisodeStats:
     n, t = rewards.shape
     chex.assert_shape(traj.contact, (n, t))
     chex.assert_shape(traj.final_observation, (n, obs.shape[-1]))
-    kept = (np.isfinite(obs).all((1, 2)) & np.isfinite(traj.final_observation).all(-1)
-            & np.isfinite(rewards).all(1))  # fmt: skip
+    kept = (
+        np.isfinite(obs).all((1, 2))
+        & np.isfinite(traj.final_observation).all(-1)
+        & np.isfinite(rewards).all(1)
+    )
     # rewards[:, t] is the fingertip touch of x_{t+1}, so the first T-1 are x_1..x_{T-1};
     # x_0 is the reset state, the same whatever the model plans.
     contact = np.asarray(traj.contact, np.float64)[:, 1:].mean(1)
-    return EpisodeStats(np.where(kept, rewards[:, : t - 1].sum(1), np.nan),
-                        np.where(kept, contact, np.nan), kept)  # fmt: skip
+    return EpisodeStats(
+        np.where(kept, rewards[:, : t - 1].sum(1), np.nan), np.where(kept, contact, np.nan), kept
+    )
 
 
 def save_figure(fig, path: str) -> None:

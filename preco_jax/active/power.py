@@ -68,8 +68,15 @@ def variance_of_mean(c: Components, seeds: int, episodes: int) -> float:
     return c.between / seeds + c.within / (seeds * episodes)
 
 
-def seeds_needed(a: Components, b: Components, difference: float, episodes: int,
-                 alpha: float = 0.05, power: float = 0.8, max_seeds: int = 10_000) -> int | None:  # fmt: skip
+def seeds_needed(
+    a: Components,
+    b: Components,
+    difference: float,
+    episodes: int,
+    alpha: float = 0.05,
+    power: float = 0.8,
+    max_seeds: int = 10_000,
+) -> int | None:
     """The fewest seeds per strategy (at ``episodes`` each) that tell ``a`` from ``b`` by
     ``difference`` (module docstring); None if more than ``max_seeds`` would be needed."""
     if not 0 < alpha < 1 or not 0 < power < 1:
@@ -84,8 +91,13 @@ def seeds_needed(a: Components, b: Components, difference: float, episodes: int,
     return s if s <= max_seeds else None
 
 
-def table(comps: dict[str, Components], reference: str, episodes: Sequence[int],
-          alpha: float = 0.05, power: float = 0.8) -> dict:  # fmt: skip
+def table(
+    comps: dict[str, Components],
+    reference: str,
+    episodes: Sequence[int],
+    alpha: float = 0.05,
+    power: float = 0.8,
+) -> dict:
     """Seeds needed to tell ``reference`` from each other strategy by their observed mean
     difference, at each episode count: ``{name: {"difference", "seeds": [S or None per
     entry of episodes]}}``."""
@@ -95,6 +107,8 @@ def table(comps: dict[str, Components], reference: str, episodes: Sequence[int],
         if name == reference:
             continue
         d = ref.mean - c.mean
-        out[name] = {"difference": d,
-                     "seeds": [seeds_needed(ref, c, d, int(e), alpha, power) for e in episodes]}  # fmt: skip
+        out[name] = {
+            "difference": d,
+            "seeds": [seeds_needed(ref, c, d, int(e), alpha, power) for e in episodes],
+        }
     return out

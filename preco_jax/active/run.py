@@ -35,11 +35,15 @@ from preco_jax.training.workdir import check_run_file, truncate_jsonl
 
 def run_info(config: ActiveConfig, seed: int) -> dict:
     """What identifies a run, as written to ``run.json``."""
-    return io.to_jsonable({
-        "strategy": config.actors.strategy, "seed": int(seed),
-        "config": dataclasses.asdict(config), "env_step_budget": config.env_step_budget,
-        "actor_learner_ratio": config.actor_learner_ratio,
-    })  # fmt: skip
+    return io.to_jsonable(
+        {
+            "strategy": config.actors.strategy,
+            "seed": int(seed),
+            "config": dataclasses.asdict(config),
+            "env_step_budget": config.env_step_budget,
+            "actor_learner_ratio": config.actor_learner_ratio,
+        }
+    )
 
 
 def identity(info: dict) -> dict:
@@ -85,8 +89,10 @@ def train(
     try:
         restored = ckpt.restore_latest(prog.template())
         if restored is None:
-            log(f"new {a.strategy} run in {workdir}: warm-up of {a.num_actors}x"
-                f"{a.episodes_per_actor} {config.warmup_strategy} episodes (compiles first)")  # fmt: skip
+            log(
+                f"new {a.strategy} run in {workdir}: warm-up of {a.num_actors}x"
+                f"{a.episodes_per_actor} {config.warmup_strategy} episodes (compiles first)"
+            )
             state = prog.init(seed)
             last_good = ckpt.save(0, state, {"iteration": 0})
         else:
@@ -112,22 +118,31 @@ def train(
             if it > 1 or restored is not None:  # the first call of a process compiles
                 t_run, n_run = t_run + secs, n_run + 1
             sps = config.env_steps_per_iteration / secs
-            record = io.to_jsonable({
-                "iteration": it, "env_steps": int(np.asarray(state.env_steps)), "buffer_episodes": out["buffer_size"],
-                "learner_step": it * config.learner_steps, "learner_nll": float(np.mean(out["loss"])),
-                "nll_per_horizon": np.mean(out["nll_per_horizon"], 0),
-                "contact": float(np.mean(out["contact"])), "fingertip": float(np.mean(out["fingertip"])),
-                "planner_objective": float(np.mean(out["objective"])),
-                "unstable_episodes": int(np.sum(out["unstable"])),
-                "env_steps_per_s": sps, "seconds": secs,
-            })  # fmt: skip
+            record = io.to_jsonable(
+                {
+                    "iteration": it,
+                    "env_steps": int(np.asarray(state.env_steps)),
+                    "buffer_episodes": out["buffer_size"],
+                    "learner_step": it * config.learner_steps,
+                    "learner_nll": float(np.mean(out["loss"])),
+                    "nll_per_horizon": np.mean(out["nll_per_horizon"], 0),
+                    "contact": float(np.mean(out["contact"])),
+                    "fingertip": float(np.mean(out["fingertip"])),
+                    "planner_objective": float(np.mean(out["objective"])),
+                    "unstable_episodes": int(np.sum(out["unstable"])),
+                    "env_steps_per_s": sps,
+                    "seconds": secs,
+                }
+            )
             io.append_jsonl(metrics_path, record)
             eta = (n_iter - it) * (t_run / n_run if n_run else secs)
-            log(f"{a.strategy} seed {seed} | iteration {it}/{n_iter} | env steps "
+            log(
+                f"{a.strategy} seed {seed} | iteration {it}/{n_iter} | env steps "
                 f"{record['env_steps']}/{config.env_step_budget} | buffer "
                 f"{record['buffer_episodes']}/{config.buffer_capacity} episodes | learner nll "
                 f"{record['learner_nll']:.3f} | contact {record['contact']:.2f} | {sps:.0f} "
-                f"planned steps/s | ETA {budget.format_duration(eta)}")  # fmt: skip
+                f"planned steps/s | ETA {budget.format_duration(eta)}"
+            )
             if it % checkpoint_every == 0 or it == n_iter:
                 last_good = ckpt.save(it, state, {"iteration": it})
                 if it < n_iter and deadline.expired():
@@ -169,10 +184,14 @@ def config_from_info(info: dict) -> ActiveConfig:
 
     try:
         c = info["config"]
-        rest = {k: tuple(v) if isinstance(v, list) else v for k, v in c.items()
-                if k not in ("model", "actors")}  # JSON lists back to the config's tuples
-        return ActiveConfig(model=PreCoConfig.from_dict(c["model"]),
-                            actors=ActorConfig(**c["actors"]), **rest)  # fmt: skip
+        rest = {
+            k: tuple(v) if isinstance(v, list) else v
+            for k, v in c.items()
+            if k not in ("model", "actors")
+        }  # JSON lists back to the config's tuples
+        return ActiveConfig(
+            model=PreCoConfig.from_dict(c["model"]), actors=ActorConfig(**c["actors"]), **rest
+        )
     except (KeyError, TypeError) as e:
         raise ValueError(f"unreadable active run description ({e})") from None
 

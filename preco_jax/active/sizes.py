@@ -48,44 +48,109 @@ class ActiveSize:
     shape_classes: tuple[int, ...] = (0, 1, 2)
 
     def active_config(self, strategy: str) -> ActiveConfig:
-        actors = ActorConfig(strategy=strategy, num_actors=self.num_actors,
-                             episodes_per_actor=self.episodes_per_actor,
-                             episode_length=self.episode_length, horizon=self.horizon,
-                             iterations=self.planner_iterations)  # fmt: skip
-        return ActiveConfig(model=get_preset("active", **self.preco), actors=actors,
-                            learner_steps=self.learner_steps, num_iterations=self.num_iterations,
-                            buffer_capacity=self.buffer_capacity, window=self.window,
-                            shape_classes=self.shape_classes)  # fmt: skip
+        actors = ActorConfig(
+            strategy=strategy,
+            num_actors=self.num_actors,
+            episodes_per_actor=self.episodes_per_actor,
+            episode_length=self.episode_length,
+            horizon=self.horizon,
+            iterations=self.planner_iterations,
+        )
+        return ActiveConfig(
+            model=get_preset("active", **self.preco),
+            actors=actors,
+            learner_steps=self.learner_steps,
+            num_iterations=self.num_iterations,
+            buffer_capacity=self.buffer_capacity,
+            window=self.window,
+            shape_classes=self.shape_classes,
+        )
 
 
 _TINY = dict(
-    control_embed_hidden_size=16, control_embed_size=16, sensor_embed_hidden_size=16,
-    sensor_embed_size=16, preco_hidden_size=16, mean_hidden_size=16, stddev_depth=0,
-    stddev_hidden_size=16, likelihood_mixture_hidden_size=16, num_overshoot_steps=3,
-    batch_size=4, adam_learning_rate=3e-3,
-)  # fmt: skip
+    control_embed_hidden_size=16,
+    control_embed_size=16,
+    sensor_embed_hidden_size=16,
+    sensor_embed_size=16,
+    preco_hidden_size=16,
+    mean_hidden_size=16,
+    stddev_depth=0,
+    stddev_hidden_size=16,
+    likelihood_mixture_hidden_size=16,
+    num_overshoot_steps=3,
+    batch_size=4,
+    adam_learning_rate=3e-3,
+)
 _SMALL = dict(
-    control_embed_hidden_size=32, control_embed_size=16, sensor_embed_hidden_size=64,
-    sensor_embed_size=32, preco_hidden_size=32, mean_hidden_size=64, stddev_depth=0,
-    stddev_hidden_size=16, likelihood_mixture_hidden_size=32, num_overshoot_steps=6,
-    batch_size=8, adam_learning_rate=2e-3,
-)  # fmt: skip
+    control_embed_hidden_size=32,
+    control_embed_size=16,
+    sensor_embed_hidden_size=64,
+    sensor_embed_size=32,
+    preco_hidden_size=32,
+    mean_hidden_size=64,
+    stddev_depth=0,
+    stddev_hidden_size=16,
+    likelihood_mixture_hidden_size=32,
+    num_overshoot_steps=6,
+    batch_size=8,
+    adam_learning_rate=2e-3,
+)
 
 SIZES: dict[str, ActiveSize] = {
-    "smoke": ActiveSize(preco=_TINY, num_actors=3, episodes_per_actor=1, episode_length=12,
-                        horizon=3, planner_iterations=1, learner_steps=2, num_iterations=2,
-                        buffer_capacity=9, window=10, checkpoint_every=1, eval_episodes=3,
-                        eval_steps=10, eval_horizon=3, eval_iterations=1, num_boot=200,
-                        shape_classes=(0,)),
-    "small": ActiveSize(preco=_SMALL, num_actors=6, episodes_per_actor=1, episode_length=50,
-                        horizon=8, planner_iterations=4, learner_steps=25, num_iterations=12,
-                        buffer_capacity=78, window=50, checkpoint_every=4, eval_episodes=12,
-                        eval_steps=50, eval_horizon=8, eval_iterations=4),
-    "paper": ActiveSize(preco={}, num_actors=256, episodes_per_actor=1, episode_length=150,
-                        horizon=100, planner_iterations=20, learner_steps=50, num_iterations=200,
-                        buffer_capacity=256 * 40, window=150, checkpoint_every=10,
-                        eval_episodes=60, eval_steps=150, eval_horizon=100, eval_iterations=20),
-}  # fmt: skip
+    "smoke": ActiveSize(
+        preco=_TINY,
+        num_actors=3,
+        episodes_per_actor=1,
+        episode_length=12,
+        horizon=3,
+        planner_iterations=1,
+        learner_steps=2,
+        num_iterations=2,
+        buffer_capacity=9,
+        window=10,
+        checkpoint_every=1,
+        eval_episodes=3,
+        eval_steps=10,
+        eval_horizon=3,
+        eval_iterations=1,
+        num_boot=200,
+        shape_classes=(0,),
+    ),
+    "small": ActiveSize(
+        preco=_SMALL,
+        num_actors=6,
+        episodes_per_actor=1,
+        episode_length=50,
+        horizon=8,
+        planner_iterations=4,
+        learner_steps=25,
+        num_iterations=12,
+        buffer_capacity=78,
+        window=50,
+        checkpoint_every=4,
+        eval_episodes=12,
+        eval_steps=50,
+        eval_horizon=8,
+        eval_iterations=4,
+    ),
+    "paper": ActiveSize(
+        preco={},
+        num_actors=256,
+        episodes_per_actor=1,
+        episode_length=150,
+        horizon=100,
+        planner_iterations=20,
+        learner_steps=50,
+        num_iterations=200,
+        buffer_capacity=256 * 40,
+        window=150,
+        checkpoint_every=10,
+        eval_episodes=60,
+        eval_steps=150,
+        eval_horizon=100,
+        eval_iterations=20,
+    ),
+}
 if tuple(SIZES) != SIZE_NAMES:  # the binaries offer SIZE_NAMES before this module loads
     raise ImportError(f"active sizes {tuple(SIZES)} are not names.SIZE_NAMES {SIZE_NAMES}")
 

@@ -66,8 +66,9 @@ _draw = jax.jit(_draw_unjitted, static_argnums=(0, 1, 4))
 
 
 @functools.partial(jax.jit, static_argnums=(0, 1, 4, 5))
-def _draw_named(env: MplHand, policy_name: str, keys, shape_classes, episode_length: int,
-                num_cycles: int = 3):  # fmt: skip
+def _draw_named(
+    env: MplHand, policy_name: str, keys, shape_classes, episode_length: int, num_cycles: int = 3
+):
     # A Policy holds fresh closures each time it is made, so as a static argument it would
     # miss jit's cache on every chunk; the policy's name does not. ``make_policy`` caches
     # the Policy it makes here, so its constants must be concrete, not this trace's
@@ -152,10 +153,13 @@ def collect_chunk(
         labels["phase"] = grasp_phases(env, keys[1], episode_length, obs, num_cycles)
     ok = np.all(np.isfinite(obs), axis=(1, 2))
     ds = data_lib.Dataset(
-        observations=np.asarray(obs, np.float32), actions=np.asarray(acts, np.float32),
-        contact=np.asarray(con, bool), labels=labels, sensor_names=env.sensor_names,
+        observations=np.asarray(obs, np.float32),
+        actions=np.asarray(acts, np.float32),
+        contact=np.asarray(con, bool),
+        labels=labels,
+        sensor_names=env.sensor_names,
         meta={"num_unstable_dropped": int((~ok).sum())},
-    )  # fmt: skip
+    )
     return ds.select(np.flatnonzero(ok))
 
 
@@ -204,10 +208,16 @@ def collect(
             f"collect: episodes {episodes} is not a non-empty range of 0..{num_episodes}"
         )
     meta = {
-        "env": env.name, "env_config": repr(env.config), "policy": policy, "seed": seed,
-        "backend": backend, "episode_length": episode_length, "num_episodes": num_episodes,
-        "chunk_size": chunk_size, "control_period_s": env.dt,
-    }  # fmt: skip
+        "env": env.name,
+        "env_config": repr(env.config),
+        "policy": policy,
+        "seed": seed,
+        "backend": backend,
+        "episode_length": episode_length,
+        "num_episodes": num_episodes,
+        "chunk_size": chunk_size,
+        "control_period_s": env.dt,
+    }
     if (first, stop) != (0, num_episodes):
         meta["episode_range"] = [first, stop]
     if num_cycles != 3:  # absent at the default, so older collections' parts still resume
@@ -229,22 +239,29 @@ def collect(
             chunks[i] = _load_chunk(path, env, episode_length, start, count(i))
         except data_lib.DatasetError as e:
             aside = _move_aside(path)
-            log(f"[collect] chunk {i + 1}/{n} is damaged ({_first_line(e)}); moved it to "
-                f"{os.path.basename(aside)}, collecting it again")  # fmt: skip
+            log(
+                f"[collect] chunk {i + 1}/{n} is damaged ({_first_line(e)}); moved it to "
+                f"{os.path.basename(aside)}, collecting it again"
+            )
     done = sum(count(i) for i in chunks)
     if chunks:
-        log(f"[collect] resuming: {len(chunks)}/{n} chunks ({done}/{total} episodes) already "
-            f"in {parts_dir}")  # fmt: skip
+        log(
+            f"[collect] resuming: {len(chunks)}/{n} chunks ({done}/{total} episodes) already "
+            f"in {parts_dir}"
+        )
     todo = [i for i in range(n) if i not in chunks]
     if todo:
-        log(f"[collect] collecting {total - done} {policy} episodes of {episode_length} steps "
-            f"on {backend} in {len(todo)} chunk(s) (the first includes compilation)")  # fmt: skip
+        log(
+            f"[collect] collecting {total - done} {policy} episodes of {episode_length} steps "
+            f"on {backend} in {len(todo)} chunk(s) (the first includes compilation)"
+        )
     # The rate leaves out the first chunk of the run once there are others: it includes
     # the compilation, and an ETA from it would overstate the rest many times.
     t0, fresh = time.time(), 0
     for j, i in enumerate(todo):
-        ds = collect_chunk(env, policy, backend, seed, starts[i], count(i), episode_length,
-                           num_cycles)  # fmt: skip
+        ds = collect_chunk(
+            env, policy, backend, seed, starts[i], count(i), episode_length, num_cycles
+        )
         data_lib.save(_chunk_path(parts_dir, i), ds)
         chunks[i] = ds
         done, now = done + count(i), time.time()
@@ -253,8 +270,10 @@ def collect(
         else:
             fresh += count(i)
             rate = fresh / max(now - t0, 1e-6)
-        log(f"[collect] chunk {i + 1}/{n}: {done}/{total} episodes, {rate:.1f} episodes/s, "
-            f"ETA {budget.format_duration((total - done) / rate)}")  # fmt: skip
+        log(
+            f"[collect] chunk {i + 1}/{n}: {done}/{total} episodes, {rate:.1f} episodes/s, "
+            f"ETA {budget.format_duration((total - done) / rate)}"
+        )
         sys.stdout.flush()
         if j + 1 < len(todo):
             deadline.check()

@@ -34,11 +34,16 @@ def grasp_quality(ds: Dataset, min_digits: int = 4, num_cycles: int = 3) -> dict
             -1,
         )
         ok = digits.sum(-1) >= min_digits
-        out["cycles"].append({
-            "cycle": c, "fraction_ok": float(ok.mean()),
-            "by_shape": {SHAPE_NAMES[int(k)]: float(ok[cls == k].mean()) for k in np.unique(cls)},
-            "per_digit": dict(zip(DIGITS, map(float, digits.mean(0)), strict=True)),
-        })  # fmt: skip
+        out["cycles"].append(
+            {
+                "cycle": c,
+                "fraction_ok": float(ok.mean()),
+                "by_shape": {
+                    SHAPE_NAMES[int(k)]: float(ok[cls == k].mean()) for k in np.unique(cls)
+                },
+                "per_digit": dict(zip(DIGITS, map(float, digits.mean(0)), strict=True)),
+            }
+        )
     touch = obs[..., [i for i, n in enumerate(names) if n.startswith("touch_")]]
     open_ = phase == 0
     out["open_steps"] = int(open_.sum())

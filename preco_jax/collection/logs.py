@@ -91,16 +91,22 @@ def read_log(path: str | os.PathLike, fmt: str = "auto") -> data_lib.Dataset:
     if fmt == "auto":
         fmt = os.path.splitext(path)[1].lower().lstrip(".")
         if fmt not in ("csv", "npz"):
-            raise Error(f"{path}: cannot tell the log format from the extension; name it .csv "
-                        "or .npz, or pass the format")  # fmt: skip
+            raise Error(
+                f"{path}: cannot tell the log format from the extension; name it .csv "
+                "or .npz, or pass the format"
+            )
     if fmt not in ("csv", "npz"):
         raise Error(f"unknown log format {fmt!r}; expected csv or npz")
     if not os.path.isfile(path):
         raise Error(f"{path}: no such log file")
     frames, ignored = (_read_csv if fmt == "csv" else _read_npz)(path)
     ds = frames_to_dataset(frames, path)
-    meta = {**ds.meta, "source": os.path.abspath(path), "log_format": fmt,
-            "ignored_columns": ignored}  # fmt: skip
+    meta = {
+        **ds.meta,
+        "source": os.path.abspath(path),
+        "log_format": fmt,
+        "ignored_columns": ignored,
+    }
     return data_lib.validate(dataclasses.replace(ds, meta=meta), where=path)
 
 
@@ -127,13 +133,16 @@ def frames_to_dataset(frames: Mapping[str, np.ndarray], where: str = "log") -> d
         raise Error(f"{where}: missing the label: an 'orientation' or 'angle' column")
     for k in (*INDEX_COLUMNS, *LABEL_COLUMNS, *OPTIONAL_COLUMNS):
         if k in frames and frames[k].ndim != 1:
-            raise Error(f"{where}: '{k}' must hold one value per frame ([F]), got shape "
-                        f"{frames[k].shape}")  # fmt: skip
+            raise Error(
+                f"{where}: '{k}' must hold one value per frame ([F]), got shape {frames[k].shape}"
+            )
     num_frames = frames["episode"].shape[0]
     for k, v in frames.items():
         if v.shape[:1] != (num_frames,):
-            raise Error(f"{where}: '{k}' has {v.shape[0] if v.ndim else 0} frames, "
-                        f"'episode' has {num_frames}")  # fmt: skip
+            raise Error(
+                f"{where}: '{k}' has {v.shape[0] if v.ndim else 0} frames, "
+                f"'episode' has {num_frames}"
+            )
         _check_finite(v, k, frames, where)
     if num_frames == 0:
         raise Error(f"{where}: no frames")
@@ -152,8 +161,10 @@ def frames_to_dataset(frames: Mapping[str, np.ndarray], where: str = "log") -> d
         if changed.any():
             i = int(np.argmax(changed))
             t = int(np.argmax(v[i] != v[i, 0]))
-            raise Error(f"{where}: label '{k}' changes inside episode {ids[i]} ({v[i, 0]:g} at "
-                        f"frame 0, {v[i, t]:g} at frame {t})")  # fmt: skip
+            raise Error(
+                f"{where}: label '{k}' changes inside episode {ids[i]} ({v[i, 0]:g} at "
+                f"frame 0, {v[i, t]:g} at frame {t})"
+            )
     labels = {k: v[:, 0] for k, v in labels.items()}
     orientation, angle = _orientation(labels, ids, where)
     if "contact" in frames:
@@ -163,16 +174,23 @@ def frames_to_dataset(frames: Mapping[str, np.ndarray], where: str = "log") -> d
         contact = c.astype(bool)
     else:
         contact = np.any(obs[..., -GROUPS[-1][1] :] > 0, axis=-1)
-    return data_lib.validate(data_lib.Dataset(
-        observations=obs,
-        actions=_actions(obs[..., : GROUPS[0][1]], ids, where),
-        contact=contact,
-        labels={"shape_class": np.zeros(n, np.int32), "orientation": orientation,
-                "angle": angle, "slip_limit": labels.get("slip_limit", np.zeros(n)).astype(np.float32),
-                "episode_index": ids},
-        sensor_names=SENSOR_COLUMNS,
-        meta={"env": "shadow_turntable", "episode_length": length, "num_episodes": n},
-    ), where=where)  # fmt: skip
+    return data_lib.validate(
+        data_lib.Dataset(
+            observations=obs,
+            actions=_actions(obs[..., : GROUPS[0][1]], ids, where),
+            contact=contact,
+            labels={
+                "shape_class": np.zeros(n, np.int32),
+                "orientation": orientation,
+                "angle": angle,
+                "slip_limit": labels.get("slip_limit", np.zeros(n)).astype(np.float32),
+                "episode_index": ids,
+            },
+            sensor_names=SENSOR_COLUMNS,
+            meta={"env": "shadow_turntable", "episode_length": length, "num_episodes": n},
+        ),
+        where=where,
+    )
 
 
 def _check_finite(v: np.ndarray, name: str, frames, where: str) -> None:
@@ -215,8 +233,10 @@ def _episode_order(episode, frame, where: str):
     ids, counts = np.unique(episode, return_counts=True)
     if len(set(counts.tolist())) > 1:
         short = ids[np.argmin(counts)]
-        raise Error(f"{where}: ragged episodes: episode {short} has {counts.min()} frames, "
-                    f"episode {ids[np.argmax(counts)]} {counts.max()}")  # fmt: skip
+        raise Error(
+            f"{where}: ragged episodes: episode {short} has {counts.min()} frames, "
+            f"episode {ids[np.argmax(counts)]} {counts.max()}"
+        )
     length = int(counts[0])
     if length < 2:
         raise Error(f"{where}: episodes of {length} frame; at least 2 needed")
@@ -229,8 +249,10 @@ def _episode_order(episode, frame, where: str):
         if bad.any():
             i = int(np.argmax(bad))
             t = int(np.argmax(got[i] != np.arange(length)))
-            raise Error(f"{where}: episode {ids[i]}'s frame indices are not 0..{length - 1}: "
-                        f"frame {got[i, t]} where {t} belongs (a gap or a repeat)")  # fmt: skip
+            raise Error(
+                f"{where}: episode {ids[i]}'s frame indices are not 0..{length - 1}: "
+                f"frame {got[i, t]} where {t} belongs (a gap or a repeat)"
+            )
     return order, ids.astype(np.int64), length
 
 
@@ -245,16 +267,19 @@ def _orientation(labels, ids, where: str):
         k = _as_int(labels["orientation"], "orientation", where)
         if np.any((k < 0) | (k >= st.NUM_ORIENTATIONS)):
             i = int(np.argmax((k < 0) | (k >= st.NUM_ORIENTATIONS)))
-            raise Error(f"{where}: episode {ids[i]}: orientation {k[i]} outside "
-                        f"0..{st.NUM_ORIENTATIONS - 1}")  # fmt: skip
+            raise Error(
+                f"{where}: episode {ids[i]}: orientation {k[i]} outside "
+                f"0..{st.NUM_ORIENTATIONS - 1}"
+            )
         k = k.astype(np.int32)
         if "angle" not in labels:
             return k, st.orientation_angle(np, k)
         off = np.abs(np.angle(np.exp(1j * (angle.astype(np.float64) - k * _STEP))))
         if np.any(off > _STEP / 2):
             i = int(np.argmax(off))
-            raise Error(f"{where}: episode {ids[i]}: orientation {k[i]} and angle {angle[i]} "
-                        "disagree")  # fmt: skip
+            raise Error(
+                f"{where}: episode {ids[i]}: orientation {k[i]} and angle {angle[i]} disagree"
+            )
         return k, angle
     k = np.round(angle.astype(np.float64) / _STEP).astype(np.int32) % st.NUM_ORIENTATIONS
     return k, angle
@@ -267,8 +292,10 @@ def _actions(commands: np.ndarray, ids, where: str) -> np.ndarray:
     out = (commands < lo - RANGE_TOL) | (commands > hi + RANGE_TOL)
     if out.any():
         i, t, a = np.argwhere(out)[0]
-        raise Error(f"{where}: episode {ids[i]}, frame {t}: command actions_{hm.ACTUATORS[a]} = "
-                    f"{commands[i, t, a]:.4g} rad outside its range [{lo[a]:.4g}, {hi[a]:.4g}]")  # fmt: skip
+        raise Error(
+            f"{where}: episode {ids[i]}, frame {t}: command actions_{hm.ACTUATORS[a]} = "
+            f"{commands[i, t, a]:.4g} rad outside its range [{lo[a]:.4g}, {hi[a]:.4g}]"
+        )
     u = np.clip(2.0 * (commands.astype(np.float64) - lo) / (hi - lo) - 1.0, -1.0, 1.0)
     return np.concatenate([u[:, 1:], u[:, -1:]], 1).astype(np.float32)
 
@@ -315,8 +342,9 @@ def _read_csv(path: str) -> tuple[dict[str, np.ndarray], list[str]]:
                 try:
                     float(s)
                 except ValueError:
-                    raise Error(f"{path}: line {r + 2}, column '{name}': {str(s)!r} is not a "
-                                "number") from None  # fmt: skip
+                    raise Error(
+                        f"{path}: line {r + 2}, column '{name}': {str(s)!r} is not a number"
+                    ) from None
             raise
 
     frames = {
@@ -332,8 +360,9 @@ def _check_group_columns(header, where: str) -> None:
         extra = [h for h in header if h.startswith(f"{g}_") and h not in GROUP_COLUMNS[g]]
         if extra:
             got = sum(h.startswith(f"{g}_") for h in header)
-            raise Error(f"{where}: group '{g}' has {got} columns, expected {n}: unknown "
-                        f"column '{extra[0]}'")  # fmt: skip
+            raise Error(
+                f"{where}: group '{g}' has {got} columns, expected {n}: unknown column '{extra[0]}'"
+            )
 
 
 def _read_npz(path: str) -> tuple[dict[str, np.ndarray], list[str]]:

@@ -177,14 +177,30 @@ def hand_grasp_config(
     lo, hi = np.asarray(env._ctrl_lo), np.asarray(env._ctrl_hi)
     open_ctrl = np.zeros_like(lo)
     closed_ctrl = np.array(
-        [0.0, 0.0, wrist_flex,  # wrist: pronation, deviation, slight flexion towards the table
-         1.45, 0.55, 0.55, 0.5,  # thumb: abduct under the palm, then flex
-         0.05, mcp, mcp, mcp, 0.1, mcp],  # index abd, index, middle, ring MCP, pinky abd, pinky MCP
+        [
+            0.0,
+            0.0,
+            wrist_flex,  # wrist: pronation, deviation, slight flexion towards the table
+            1.45,
+            0.55,
+            0.55,
+            0.5,  # thumb: abduct under the palm, then flex
+            0.05,
+            mcp,
+            mcp,
+            mcp,
+            0.1,
+            mcp,
+        ],  # index abd, index, middle, ring MCP, pinky abd, pinky MCP
         np.float32,
-    )  # fmt: skip
+    )
     to_u = lambda c: tuple(float(v) for v in np.clip(2 * (c - lo) / (hi - lo) - 1, -1, 1))  # noqa: E731
-    return GraspConfig(episode_length=episode_length, num_cycles=num_cycles, open_action=to_u(open_ctrl),
-                       closed_action=to_u(closed_ctrl))  # fmt: skip
+    return GraspConfig(
+        episode_length=episode_length,
+        num_cycles=num_cycles,
+        open_action=to_u(open_ctrl),
+        closed_action=to_u(closed_ctrl),
+    )
 
 
 @functools.lru_cache(maxsize=32)
@@ -209,15 +225,33 @@ def make_policy(name: str, env, episode_length: int, num_cycles: int = 3) -> Pol
 _FINGER_GRASPED = {"J3": (0.85, 1.35), "J0": (1.1, 2.3)}
 _FINGER_RELEASED = {"J3": (0.0, 0.4), "J0": (0.0, 0.6)}
 GRASPED = {
-    "WRJ2": (-0.1, 0.1), "WRJ1": (0.0, 0.3),
-    "THJ5": (0.3, 0.7), "THJ4": (0.8, 1.2), "THJ3": (-0.1, 0.1), "THJ2": (0.2, 0.6), "THJ1": (0.4, 0.9),
-    "FFJ4": (0.0, 0.15), "MFJ4": (-0.02, 0.02), "RFJ4": (-0.08, 0.0), "LFJ5": (0.0, 0.12), "LFJ4": (-0.12, -0.06),
-}  # fmt: skip
+    "WRJ2": (-0.1, 0.1),
+    "WRJ1": (0.0, 0.3),
+    "THJ5": (0.3, 0.7),
+    "THJ4": (0.8, 1.2),
+    "THJ3": (-0.1, 0.1),
+    "THJ2": (0.2, 0.6),
+    "THJ1": (0.4, 0.9),
+    "FFJ4": (0.0, 0.15),
+    "MFJ4": (-0.02, 0.02),
+    "RFJ4": (-0.08, 0.0),
+    "LFJ5": (0.0, 0.12),
+    "LFJ4": (-0.12, -0.06),
+}
 RELEASED = {
-    "WRJ2": (-0.1, 0.1), "WRJ1": (-0.1, 0.1),
-    "THJ5": (-0.3, 0.1), "THJ4": (0.0, 0.3), "THJ3": (-0.1, 0.1), "THJ2": (-0.2, 0.2), "THJ1": (0.0, 0.3),
-    "FFJ4": (0.0, 0.15), "MFJ4": (-0.02, 0.02), "RFJ4": (-0.08, 0.0), "LFJ5": (0.0, 0.06), "LFJ4": (-0.12, -0.06),
-}  # fmt: skip
+    "WRJ2": (-0.1, 0.1),
+    "WRJ1": (-0.1, 0.1),
+    "THJ5": (-0.3, 0.1),
+    "THJ4": (0.0, 0.3),
+    "THJ3": (-0.1, 0.1),
+    "THJ2": (-0.2, 0.2),
+    "THJ1": (0.0, 0.3),
+    "FFJ4": (0.0, 0.15),
+    "MFJ4": (-0.02, 0.02),
+    "RFJ4": (-0.08, 0.0),
+    "LFJ5": (0.0, 0.06),
+    "LFJ4": (-0.12, -0.06),
+}
 for _f in ("FF", "MF", "RF", "LF"):
     for _j in ("J3", "J0"):
         GRASPED[_f + _j] = _FINGER_GRASPED[_j]

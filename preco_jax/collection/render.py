@@ -16,8 +16,15 @@ _EVERY = 2  # simulated steps per GIF frame
 _SHEET_TILES = 24
 
 
-def render_episode(env: MplHand, policy_name: str, seed: int, episode_index: int,
-                   episode_length: int, path: str, num_cycles: int = 3) -> str:  # fmt: skip
+def render_episode(
+    env: MplHand,
+    policy_name: str,
+    seed: int,
+    episode_index: int,
+    episode_length: int,
+    path: str,
+    num_cycles: int = 3,
+) -> str:
     """Renders collected episode ``episode_index`` to ``path`` (.gif) plus a ``_sheet.png``
     contact sheet whose tiles carry their timestep, grasp phase and the target's shape;
     returns the sheet's path. Needs OpenGL (``MUJOCO_GL=egl`` headless); raises
@@ -37,7 +44,9 @@ def render_episode(env: MplHand, policy_name: str, seed: int, episode_index: int
     if policy_name == "grasp":  # the measured phase, as the dataset labels it
         obs, _ = MujocoBackend(env).rollout(targets, np.asarray(actions))
         keys = episode_keys(seed, episode_index, 1)[1]
-        phases = [policies.PHASES[k] for k in grasp_phases(env, keys, episode_length, obs, num_cycles)[0]]
+        phases = [
+            policies.PHASES[k] for k in grasp_phases(env, keys, episode_length, obs, num_cycles)[0]
+        ]
     steps = render.frame_timesteps(episode_length, _EVERY)
     labels = render.frame_labels(steps, phases, SHAPE_NAMES[int(target.shape_class)])
     pick = slice(None, None, max(1, len(frames) // _SHEET_TILES))

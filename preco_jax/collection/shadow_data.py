@@ -71,15 +71,24 @@ def collect_splits(
       ValueError: ``env`` is not the turntable rig, or bad sizes (from ``collect``).
     """
     if getattr(env, "name", None) != "shadow_turntable":
-        raise ValueError(f"collect_splits: needs the shadow_turntable env, got {type(env).__name__}")
+        raise ValueError(
+            f"collect_splits: needs the shadow_turntable env, got {type(env).__name__}"
+        )
     if size.num_train < 1 or size.num_test < 1:
         raise ValueError(f"collect_splits: num_train and num_test must be >= 1, got {size}")
     os.makedirs(workdir, exist_ok=True)
     full = collect.collect(
-        env, "grasp", size.num_train + size.num_test, EPISODE_LENGTH, backend, seed,
-        os.path.join(workdir, "episodes.npz"), chunk_size=size.chunk_size, log=log,
+        env,
+        "grasp",
+        size.num_train + size.num_test,
+        EPISODE_LENGTH,
+        backend,
+        seed,
+        os.path.join(workdir, "episodes.npz"),
+        chunk_size=size.chunk_size,
+        log=log,
         deadline=deadline,
-    )  # fmt: skip
+    )
     is_test = full.labels["episode_index"] < size.num_test
     splits = []
     for name, mask in (("train", ~is_test), ("test", is_test)):
@@ -87,6 +96,8 @@ def collect_splits(
         part = dataclasses.replace(part, meta={**part.meta, "split": name})
         data_lib.save(os.path.join(workdir, f"{name}.npz"), part)
         splits.append(part)
-    log(f"[shadow] wrote {workdir}/train.npz ({splits[0].num_episodes} episodes) and "
-        f"test.npz ({splits[1].num_episodes})")  # fmt: skip
+    log(
+        f"[shadow] wrote {workdir}/train.npz ({splits[0].num_episodes} episodes) and "
+        f"test.npz ({splits[1].num_episodes})"
+    )
     return splits[0], splits[1]

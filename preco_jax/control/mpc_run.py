@@ -33,8 +33,12 @@ from preco_jax.model.preco import make_preco
 from preco_jax.training import train as train_lib
 
 OBJECTIVES = ("max_entropy", "min_entropy", "max_fingertip")
-DEFAULT_PLOT_SENSORS = ("touch_index_distal", "touch_thumb_distal", "jointpos_index_MCP",
-                        "jointpos_thumb_MCP")  # fmt: skip
+DEFAULT_PLOT_SENSORS = (
+    "touch_index_distal",
+    "touch_thumb_distal",
+    "jointpos_index_MCP",
+    "jointpos_thumb_MCP",
+)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -94,15 +98,23 @@ def run(workdir: str, out: str, config: MpcRunConfig, log: Callable[[str], None]
     unknown = [s for s in list(config.plot_sensors) if s not in env.sensor_names]
     if unknown:
         raise ValueError(f"plot_sensors: unknown sensor(s) {', '.join(unknown)}")
-    pcfg = PlannerConfig(horizon=config.horizon, action_size=env.action_size,
-                         iterations=config.iterations, learning_rate=config.learning_rate)  # fmt: skip
+    pcfg = PlannerConfig(
+        horizon=config.horizon,
+        action_size=env.action_size,
+        iterations=config.iterations,
+        learning_rate=config.learning_rate,
+    )
     ccfg = closed_loop.ControlConfig(num_steps=config.num_steps, noise=config.noise)
     planner = make_planner(pcfg, model.predict, _objective(config.objective, model))
-    log(f"checkpoint step {step} of {workdir}; objective {config.objective}; "
-          f"{config.num_episodes} episodes x {config.num_steps} steps, H={pcfg.horizon}, "
-          f"{pcfg.iterations} iterations")  # fmt: skip
-    log("compiling the closed loop (one program per target shape; about a minute each on a "
-        "2-core CPU), then planning")  # fmt: skip
+    log(
+        f"checkpoint step {step} of {workdir}; objective {config.objective}; "
+        f"{config.num_episodes} episodes x {config.num_steps} steps, H={pcfg.horizon}, "
+        f"{pcfg.iterations} iterations"
+    )
+    log(
+        "compiling the closed loop (one program per target shape; about a minute each on a "
+        "2-core CPU), then planning"
+    )
 
     t0 = time.perf_counter()
     targets, traj = closed_loop.run_episodes(
@@ -111,21 +123,33 @@ def run(workdir: str, out: str, config: MpcRunConfig, log: Callable[[str], None]
     wall = time.perf_counter() - t0
     os.makedirs(out, exist_ok=True)
     meta = {
-        "env": "mpl_hand", "env_config": repr(env.config), "policy": f"mpc:{config.objective}",
-        "seed": config.seed, "backend": "mjx", "episode_length": config.num_steps,
-        "num_episodes": config.num_episodes, "control_period_s": env.dt,
-        "checkpoint": os.path.abspath(workdir), "checkpoint_step": step,
-        "planner_config": dataclasses.asdict(pcfg), "control_config": dataclasses.asdict(ccfg),
-    }  # fmt: skip
+        "env": "mpl_hand",
+        "env_config": repr(env.config),
+        "policy": f"mpc:{config.objective}",
+        "seed": config.seed,
+        "backend": "mjx",
+        "episode_length": config.num_steps,
+        "num_episodes": config.num_episodes,
+        "control_period_s": env.dt,
+        "checkpoint": os.path.abspath(workdir),
+        "checkpoint_step": step,
+        "planner_config": dataclasses.asdict(pcfg),
+        "control_config": dataclasses.asdict(ccfg),
+    }
     ds = closed_loop.to_dataset(env, traj, targets, np.arange(config.num_episodes), meta)
     data_lib.save(os.path.join(out, "trajectories.npz"), ds)
 
     rewards = np.asarray(traj.rewards, np.float64)  # [N, T]
     finite = np.all(np.isfinite(rewards), axis=1)
     summary = {
-        "objective": config.objective, "checkpoint": meta["checkpoint"], "checkpoint_step": step,
-        "num_episodes": config.num_episodes, "num_steps": config.num_steps,
-        "horizon": pcfg.horizon, "iterations": pcfg.iterations, "noise": config.noise,
+        "objective": config.objective,
+        "checkpoint": meta["checkpoint"],
+        "checkpoint_step": step,
+        "num_episodes": config.num_episodes,
+        "num_steps": config.num_steps,
+        "horizon": pcfg.horizon,
+        "iterations": pcfg.iterations,
+        "noise": config.noise,
         "reward": "sum of the 5 distal touch sensors of x_{t+1}, summed over t (per episode)",
         "reward_per_episode": np.where(finite, rewards.sum(1), np.nan),
         "mean_reward_per_episode": float(rewards[finite].sum(1).mean()) if finite.any() else None,
@@ -135,18 +159,23 @@ def run(workdir: str, out: str, config: MpcRunConfig, log: Callable[[str], None]
         "planner_objective_mean_returned": float(np.nanmean(traj.objective[..., -1])),
         "num_unstable_dropped": ds.meta["num_unstable_dropped"],
         "steps_with_non_finite_planner_input": int((~traj.plan_input_finite).sum()),
-        "shape_class": np.asarray(targets.shape_class).tolist(), "wall_s_incl_compile": wall,
-    }  # fmt: skip
+        "shape_class": np.asarray(targets.shape_class).tolist(),
+        "wall_s_incl_compile": wall,
+    }
     if config.compare_scripted:
         summary.update(scripted_reference(env, rewards, finite, config.seed))
     summary = io.to_jsonable(summary)  # NaN (an unstable episode) -> null
     io.write_json(os.path.join(out, "reward.json"), summary)
-    log(f"fingertip reward per episode {_fmt(summary['reward_per_episode'])} (mean per step "
+    log(
+        f"fingertip reward per episode {_fmt(summary['reward_per_episode'])} (mean per step "
         f"{_fmt(summary['mean_reward_per_step'])}); contact in {summary['contact_fraction']:.1%} "
-        f"of steps; {wall:.1f} s incl. compile -> {out}")  # fmt: skip
+        f"of steps; {wall:.1f} s incl. compile -> {out}"
+    )
     if config.compare_scripted:
-        log(f"scripted grasp on the same targets: {_fmt(summary['scripted_reward_per_episode'])}; "
-            f"mean MPC / scripted (x_1..x_T-1) {_fmt(summary['mean_mpc_over_scripted'])}")  # fmt: skip
+        log(
+            f"scripted grasp on the same targets: {_fmt(summary['scripted_reward_per_episode'])}; "
+            f"mean MPC / scripted (x_1..x_T-1) {_fmt(summary['mean_mpc_over_scripted'])}"
+        )
 
     png = os.path.join(out, "planned_vs_realised.png")
     plot_planned_vs_realised(traj, list(env.sensor_names), list(config.plot_sensors), png, env.dt)
@@ -176,8 +205,10 @@ def write_report(out: str, summary: dict) -> tuple[str, str]:
         return "n/a" if v is None else f"{v:.2f}"
 
     scripted = summary.get("scripted_reward_per_episode")
-    rows = [[i, f(r), f(scripted[i]) if scripted else "-", summary["shape_class"][i]]
-            for i, r in enumerate(summary["reward_per_episode"])]  # fmt: skip
+    rows = [
+        [i, f(r), f(scripted[i]) if scripted else "-", summary["shape_class"][i]]
+        for i, r in enumerate(summary["reward_per_episode"])
+    ]
     ratio = summary.get("mean_mpc_over_scripted")
     intro = doc.Paragraph(
         f"{summary['num_episodes']} closed-loop episodes of {summary['num_steps']} steps planning "
@@ -185,14 +216,24 @@ def write_report(out: str, summary: dict) -> tuple[str, str]:
         f"iterations, noise {summary['noise']}) with the PreCo of `{summary['checkpoint']}` at step "
         f"{summary['checkpoint_step']}. Reward: {summary['reward']}; mean per episode "
         f"{f(summary['mean_reward_per_episode'])}, contact in {summary['contact_fraction']:.1%} of "
-        "steps" + (f"; MPC / scripted grasp on the same targets: {f(ratio)}." if ratio else "."))  # fmt: skip
-    blocks = [doc.Figure("planned_vs_realised.png", "Episode 0: realised sensors, the plans "
-                         "from t = 0 and t = T/2, and the one-step predictions")]  # fmt: skip
+        "steps" + (f"; MPC / scripted grasp on the same targets: {f(ratio)}." if ratio else ".")
+    )
+    blocks = [
+        doc.Figure(
+            "planned_vs_realised.png",
+            "Episode 0: realised sensors, the plans "
+            "from t = 0 and t = T/2, and the one-step predictions",
+        )
+    ]
     if os.path.exists(os.path.join(out, "episode0.gif")):
         blocks.append(doc.Figure("episode0.gif", "Episode 0 replayed on C MuJoCo"))
     sections = (
-        doc.section("Reward per episode", doc.table(
-            ["episode", "MPC reward", "scripted grasp", "shape class"], rows, id="headline")),  # fmt: skip
+        doc.section(
+            "Reward per episode",
+            doc.table(
+                ["episode", "MPC reward", "scripted grasp", "shape class"], rows, id="headline"
+            ),
+        ),
         doc.section("Figures", *blocks),
         provenance.run_section(provenance.run_info()),
     )
@@ -244,8 +285,13 @@ def plot_planned_vs_realised(
             ax.plot(
                 ts, traj.plan_means[0, s, :, i], "--", color=c, label=f"plan at t={s * dt:.2f}s"
             )
-        ax.plot(np.arange(t_len) * dt, traj.predicted_means[0, :, i], ":", color="tab:green",
-                label="one-step prediction")  # fmt: skip
+        ax.plot(
+            np.arange(t_len) * dt,
+            traj.predicted_means[0, :, i],
+            ":",
+            color="tab:green",
+            label="one-step prediction",
+        )
         ax.set_ylabel(name, fontsize=8)
     np.atleast_1d(axes)[0].legend(fontsize=7, loc="best")
     np.atleast_1d(axes)[-1].set_xlabel("time (s)")

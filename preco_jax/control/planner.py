@@ -289,9 +289,14 @@ def make_planner(config: PlannerConfig, dynamics: Dynamics, cost: Cost) -> Plann
         objective = jnp.concatenate([objective, jnp.sum(costs)[None]])
         new_state = PlannerState(controls, opt_state, u_prev)
         result = PlanResult(
-            controls, hidden_states, costs, objective, repaired=bad_controls + bad_prev,
-            finite_state=finite_state, skipped=jnp.sum(skipped).astype(jnp.int32),
-        )  # fmt: skip
+            controls,
+            hidden_states,
+            costs,
+            objective,
+            repaired=bad_controls + bad_prev,
+            finite_state=finite_state,
+            skipped=jnp.sum(skipped).astype(jnp.int32),
+        )
         return new_state, result
 
     plan_batch = jax.vmap(plan, in_axes=(None, 0, 0))

@@ -42,8 +42,10 @@ def load_dataset(path: str) -> data.Dataset:
     ds = data.load(path)
     missing = [k for k in ("shape_class", "phase") if k not in ds.labels]
     if missing:
-        raise InputError(f"{path}: the dataset has no {' or '.join(repr(k) for k in missing)} "
-                         "label (the suite reads the shape class and the grasp phases)")  # fmt: skip
+        raise InputError(
+            f"{path}: the dataset has no {' or '.join(repr(k) for k in missing)} "
+            "label (the suite reads the shape class and the grasp phases)"
+        )
     return ds
 
 
@@ -58,8 +60,12 @@ def load_preco(preco_dir: str, seed: int, ds: data.Dataset):
 
     config = read_run_config(preco_dir)
     named = train_lib.read_run_lanes(preco_dir)
-    if named is not None:  # the lanes are oracle-shaped: the plain model has the label slots removed
-        config = dataclasses.replace(config, action_size=config.action_size - data.NUM_SHAPE_CLASSES)
+    if (
+        named is not None
+    ):  # the lanes are oracle-shaped: the plain model has the label slots removed
+        config = dataclasses.replace(
+            config, action_size=config.action_size - data.NUM_SHAPE_CLASSES
+        )
     preco = make_preco(config)
     if named is not None:
         if f"plain/{seed}" not in named:
@@ -68,27 +74,56 @@ def load_preco(preco_dir: str, seed: int, ds: data.Dataset):
         what = f"lane plain/{seed}"
     else:
         run_seeds = train_lib.read_run_seeds(preco_dir)
-        params, step = train_lib.load_params(preco, preco_dir, None if len(run_seeds) == 1 else seed)
+        params, step = train_lib.load_params(
+            preco, preco_dir, None if len(run_seeds) == 1 else seed
+        )
         what = f"seed {run_seeds[0] if len(run_seeds) == 1 else seed}"
     d, a = ds.observations.shape[-1], ds.actions.shape[-1]
     if (config.observation_size, config.action_size) != (d, a):
-        raise InputError(f"{preco_dir}: the PreCo reads {config.observation_size} sensors and "
-                         f"{config.action_size} actions, the dataset has {d} and {a}")  # fmt: skip
+        raise InputError(
+            f"{preco_dir}: the PreCo reads {config.observation_size} sensors and "
+            f"{config.action_size} actions, the dataset has {d} and {a}"
+        )
     return preco, params, step, what
 
 
-def _identity(data_path: str, ds, preco_dir: str, what: str, step: int, seed: int,
-              label: str, test_fraction: float, settings) -> dict:  # fmt: skip
-    return {"data": os.path.abspath(data_path), "data_fingerprint": data.fingerprint(ds),
-            "preco": os.path.abspath(preco_dir), "preco_model": what, "preco_step": int(step),
-            "seed": int(seed), "size": label, "test_fraction": float(test_fraction),
-            "probe_settings": io.to_jsonable({**dataclasses.asdict(settings),
-                                              "config": dataclasses.asdict(settings.config)})}  # fmt: skip
+def _identity(
+    data_path: str,
+    ds,
+    preco_dir: str,
+    what: str,
+    step: int,
+    seed: int,
+    label: str,
+    test_fraction: float,
+    settings,
+) -> dict:
+    return {
+        "data": os.path.abspath(data_path),
+        "data_fingerprint": data.fingerprint(ds),
+        "preco": os.path.abspath(preco_dir),
+        "preco_model": what,
+        "preco_step": int(step),
+        "seed": int(seed),
+        "size": label,
+        "test_fraction": float(test_fraction),
+        "probe_settings": io.to_jsonable(
+            {**dataclasses.asdict(settings), "config": dataclasses.asdict(settings.config)}
+        ),
+    }
 
 
-def run(data_path: str, preco_dir: str, workdir: str, settings: suite.ProbeSettings,
-        seed: int = 0, test_fraction: float = 0.2, label: str = "", log: Log = print,
-        deadline: budget.Deadline = budget.NO_DEADLINE) -> dict:  # fmt: skip
+def run(
+    data_path: str,
+    preco_dir: str,
+    workdir: str,
+    settings: suite.ProbeSettings,
+    seed: int = 0,
+    test_fraction: float = 0.2,
+    label: str = "",
+    log: Log = print,
+    deadline: budget.Deadline = budget.NO_DEADLINE,
+) -> dict:
     """Diagnoses ``preco_dir``'s PreCo on ``data_path`` into ``workdir`` (module docstring);
     the probes train under ``settings`` (``label`` names them, e.g. a passive size), the
     test split is ``test_fraction``. Returns the metrics written."""
@@ -98,37 +133,82 @@ def run(data_path: str, preco_dir: str, workdir: str, settings: suite.ProbeSetti
     preco, params, step, what = load_preco(preco_dir, seed, ds)
     os.makedirs(workdir, exist_ok=True)
     ident = _identity(data_path, ds, preco_dir, what, step, seed, label, test_fraction, settings)
-    identity.claim(os.path.join(workdir, "diagnose.json"), ident, error=InputError,  # before linear_steps
-                   defaults={"probe_settings": {"linear_steps": settings.linear_steps}})  # fmt: skip
+    identity.claim(
+        os.path.join(workdir, "diagnose.json"),
+        ident,
+        error=InputError,  # before linear_steps
+        defaults={"probe_settings": {"linear_steps": settings.linear_steps}},
+    )
     try:
         train_ds, test_ds = data.split(ds, test_fraction, seed)
         fit_ds, val_ds = suite.fit_val_split(train_ds, settings, seed)
     except data.DatasetError as e:
         raise InputError(f"{data_path}: {e}") from None
-    log(f"diagnosing {what} (step {step}) of {preco_dir} on {ds.num_episodes} episodes: "
-        f"{fit_ds.num_episodes} fit, {val_ds.num_episodes} validation, {test_ds.num_episodes} test")  # fmt: skip
+    log(
+        f"diagnosing {what} (step {step}) of {preco_dir} on {ds.num_episodes} episodes: "
+        f"{fit_ds.num_episodes} fit, {val_ds.num_episodes} validation, {test_ds.num_episodes} test"
+    )
     stages = Stages(workdir, log)
     records = {}
     for w in REPORT_WINDOWS:
-        records[f"linear_{w}"] = stages.run(f"linear_{w}", lambda w=w: linear.passive_linear_probe(
-            preco, params, train_ds, test_ds, w, settings.linear_steps, state=settings.config.state,
-            sensitivity_rows=None if w == "all" else 20_000))  # fmt: skip
+        records[f"linear_{w}"] = stages.run(
+            f"linear_{w}",
+            lambda w=w: linear.passive_linear_probe(
+                preco,
+                params,
+                train_ds,
+                test_ds,
+                w,
+                settings.linear_steps,
+                state=settings.config.state,
+                sensitivity_rows=None if w == "all" else 20_000,
+            ),
+        )
     inputs = {seed: suite.probe_inputs(preco, params, fit_ds, settings)}
     for kind in probes_lib.KINDS:
-        records[f"probe_{kind}"] = stages.run(f"probe_{kind}", lambda kind=kind: suite.train_probes(
-            kind, inputs, [(fit_ds, val_ds)], os.path.join(workdir, "probes", kind), settings,
-            [seed], log, deadline))  # fmt: skip
-    records["evaluate"] = stages.run("evaluate", lambda: suite.evaluate_probes(
-        suite.load_probes(inputs, os.path.join(workdir, "probes"), settings, [seed]), 0, test_ds,
-        os.path.join(workdir, "eval"), settings, seed))  # fmt: skip
+        records[f"probe_{kind}"] = stages.run(
+            f"probe_{kind}",
+            lambda kind=kind: suite.train_probes(
+                kind,
+                inputs,
+                [(fit_ds, val_ds)],
+                os.path.join(workdir, "probes", kind),
+                settings,
+                [seed],
+                log,
+                deadline,
+            ),
+        )
+    records["evaluate"] = stages.run(
+        "evaluate",
+        lambda: suite.evaluate_probes(
+            suite.load_probes(inputs, os.path.join(workdir, "probes"), settings, [seed]),
+            0,
+            test_ds,
+            os.path.join(workdir, "eval"),
+            settings,
+            seed,
+        ),
+    )
     window_inputs = suite.window_inputs(inputs[seed], preco, params, fit_ds, settings)
     for kind in suite.SENSITIVITY_KINDS:
         for w in WINDOWS:
             records[f"sensitivity_{kind}_{w}"] = stages.run(
                 f"sensitivity_{kind}_{w}",
                 lambda kind=kind, w=w: suite.learned_sensitivity(
-                    kind, window_inputs, fit_ds, val_ds, test_ds, w, settings, seed, log,
-                    os.path.join(workdir, "sensitivity", f"{kind}_{w}"), deadline))  # fmt: skip
+                    kind,
+                    window_inputs,
+                    fit_ds,
+                    val_ds,
+                    test_ds,
+                    w,
+                    settings,
+                    seed,
+                    log,
+                    os.path.join(workdir, "sensitivity", f"{kind}_{w}"),
+                    deadline,
+                ),
+            )
             deadline.check()
     summary = io.read_json(os.path.join(workdir, "eval", "summary.json"))
     return diagnose_report.write(workdir, ident, summary, records, settings)

@@ -26,8 +26,12 @@ from preco_jax.diagnostics.windows import WINDOW_DESCRIPTIONS, WINDOWS
 REPORT_WINDOWS = (*WINDOWS, "all")
 PROBES = (*KINDS, "linear")
 
-_LINEAR = {"linear": "preco_state", "linear_state_pcs": "preco_state_pca", "linear_sensors": "sensors",
-           "linear_sensor_group": "sensor_group"}  # fmt: skip
+_LINEAR = {
+    "linear": "preco_state",
+    "linear_state_pcs": "preco_state_pca",
+    "linear_sensors": "sensors",
+    "linear_sensor_group": "sensor_group",
+}
 
 
 def _fmt(v, p: int = 3) -> str:
@@ -38,17 +42,25 @@ def _windows(summary: dict, records: dict) -> dict:
     out = {}
     for w in REPORT_WINDOWS:
         o = summary["windows"].get(w) or {}
-        row = {k: {"median_ce": v["median"], "lo": v["lo"], "hi": v["hi"]}
-               for k, v in (o.get("median_ce") or {}).items()}  # fmt: skip
+        row = {
+            k: {"median_ce": v["median"], "lo": v["lo"], "hi": v["hi"]}
+            for k, v in (o.get("median_ce") or {}).items()
+        }
         feats = (records.get(f"linear_{w}") or {}).get("features", {})
         for name, key in _LINEAR.items():
             if key in feats:
-                row[name] = {"median_ce": feats[key].get("median_episode_ce"),
-                             "mean_step_ce": feats[key].get("ce")}  # fmt: skip
+                row[name] = {
+                    "median_ce": feats[key].get("median_episode_ce"),
+                    "mean_step_ce": feats[key].get("ce"),
+                }
         for p in PROBES:  # a window without steps still names every probe
             row.setdefault(p, {"median_ce": None})
-        out[w] = {**row, "num_episodes": o.get("num_episodes", 0), "num_steps": o.get("num_steps", 0),
-                  "prob_better": o.get("prob_better", {})}  # fmt: skip
+        out[w] = {
+            **row,
+            "num_episodes": o.get("num_episodes", 0),
+            "num_steps": o.get("num_steps", 0),
+            "prob_better": o.get("prob_better", {}),
+        }
     return out
 
 
@@ -72,8 +84,14 @@ def _verdicts(summary: dict, sens: dict, num_classes: int) -> tuple[dict, dict]:
     gate = verdict.grip_gate(summary["windows"].get("closed"), num_classes, chance)
     out = {}
     for w in verdict.VERDICT_WINDOWS:
-        v = verdict.headline_verdict(summary["windows"][w], num_classes, window=w,
-                                     control=summary.get("control"), gate=gate, chance=chance)  # fmt: skip
+        v = verdict.headline_verdict(
+            summary["windows"][w],
+            num_classes,
+            window=w,
+            control=summary.get("control"),
+            gate=gate,
+            chance=chance,
+        )
         d = sens.get(w, {}).get("diagnostic", {})
         if "mde" in d:
             v = verdict.with_sensitivity(v, d)
@@ -85,16 +103,21 @@ def metrics_of(ident: dict, summary: dict, records: dict, chance_split: float) -
     sens = _sensitivity(records)
     c = len(summary.get("class_names", evaluation.SHAPE_NAMES))
     gate, verdicts = _verdicts(summary, sens, c)
-    return io.to_jsonable({
-        "identity": ident, "num_test_episodes": summary["num_episodes"],
-        "chance": {"ce": float(np.log(c)), "test_split_ce": chance_split},
-        "loss": "shape-class cross-entropy (nats): median over test episodes of each episode's "
-                "mean over its steps of the window",
-        "window_descriptions": {**WINDOW_DESCRIPTIONS, "all": "all: every step of the episode"},
-        "windows": _windows(summary, records), "sensitivity": sens, "gate": gate,
-        "verdicts": verdicts,
-        "selected": {k: records[f"probe_{k}"].get("selected") for k in KINDS},
-    })  # fmt: skip
+    return io.to_jsonable(
+        {
+            "identity": ident,
+            "num_test_episodes": summary["num_episodes"],
+            "chance": {"ce": float(np.log(c)), "test_split_ce": chance_split},
+            "loss": "shape-class cross-entropy (nats): median over test episodes of each episode's "
+            "mean over its steps of the window",
+            "window_descriptions": {**WINDOW_DESCRIPTIONS, "all": "all: every step of the episode"},
+            "windows": _windows(summary, records),
+            "sensitivity": sens,
+            "gate": gate,
+            "verdicts": verdicts,
+            "selected": {k: records[f"probe_{k}"].get("selected") for k in KINDS},
+        }
+    )
 
 
 def _cell(v: dict | None) -> str:
@@ -107,54 +130,93 @@ def _cell(v: dict | None) -> str:
 
 def document(m: dict) -> doc.Document:
     ident = m["identity"]
-    intro = (doc.Paragraph(
-        f"Data `{ident['data']}` ({m['num_test_episodes']} test episodes, split by seed "
-        f"{ident['seed']}, test fraction {ident['test_fraction']:.3g}); PreCo `{ident['preco']}` "
-        f"({ident['preco_model']}, step {ident['preco_step']}); probes under the `{ident['size']}` "
-        f"size's settings. Loss: {m['loss']}. Chance: ln 3 = {m['chance']['ce']:.3f}; the test "
-        f"split's class frequencies give {m['chance']['test_split_ce']:.4f}."),)  # fmt: skip
+    intro = (
+        doc.Paragraph(
+            f"Data `{ident['data']}` ({m['num_test_episodes']} test episodes, split by seed "
+            f"{ident['seed']}, test fraction {ident['test_fraction']:.3g}); PreCo `{ident['preco']}` "
+            f"({ident['preco_model']}, step {ident['preco_step']}); probes under the `{ident['size']}` "
+            f"size's settings. Loss: {m['loss']}. Chance: ln 3 = {m['chance']['ce']:.3f}; the test "
+            f"split's class frequencies give {m['chance']['test_split_ce']:.4f}."
+        ),
+    )
     headline = doc.section(
         "Shape cross-entropy by window",
-        doc.Paragraph("; ".join(m["window_descriptions"][w] for w in REPORT_WINDOWS) + ". "
-                      "Median over test episodes [95% bootstrap CI of the median]; the linear "
-                      "readers (logistic regression fitted at the window's steps) without a CI."),  # fmt: skip
-        doc.table(["window", "episodes", *PROBES, "linear (state PCs)", "linear (sensors)",
-                   "linear (best sensor group)"],
-                  [[w, m["windows"][w]["num_episodes"],
+        doc.Paragraph(
+            "; ".join(m["window_descriptions"][w] for w in REPORT_WINDOWS) + ". "
+            "Median over test episodes [95% bootstrap CI of the median]; the linear "
+            "readers (logistic regression fitted at the window's steps) without a CI."
+        ),
+        doc.table(
+            [
+                "window",
+                "episodes",
+                *PROBES,
+                "linear (state PCs)",
+                "linear (sensors)",
+                "linear (best sensor group)",
+            ],
+            [
+                [
+                    w,
+                    m["windows"][w]["num_episodes"],
                     *(_cell(m["windows"][w].get(p)) for p in PROBES),
                     _cell(m["windows"][w].get("linear_state_pcs")),
                     _cell(m["windows"][w].get("linear_sensors")),
-                    _cell(m["windows"][w].get("linear_sensor_group"))] for w in REPORT_WINDOWS],
-                  id="windows"),  # fmt: skip
+                    _cell(m["windows"][w].get("linear_sensor_group")),
+                ]
+                for w in REPORT_WINDOWS
+            ],
+            id="windows",
+        ),
     )
     rows = []
     for w in WINDOWS:
         for name, s in m["sensitivity"][w].items():
-            rows.append([w, name, s.get("skipped") or describe(s),
-                         _fmt(s.get("base_ce")), _fmt(s.get("chance"))])  # fmt: skip
+            rows.append(
+                [
+                    w,
+                    name,
+                    s.get("skipped") or describe(s),
+                    _fmt(s.get("base_ce")),
+                    _fmt(s.get("chance")),
+                ]
+            )
     sens = doc.section(
         "Sensitivity: the smallest shape code each probe reads",
-        doc.Paragraph("A class code of known strength (in standard deviations of the probe's "
-                      "input at the window's steps, along one random direction) planted into "
-                      "what the probe reads at those steps, the probe retrained on it under the "
-                      "same budget rule; detected when its test CE lies below the test split's "
-                      "chance in 95% of bootstrap resamples. MDE: chance minus the CE at the "
-                      "smallest detected strength, in nats. A probe at chance can claim no code "
-                      "larger than its MDE."),  # fmt: skip
-        doc.table(["window", "probe", "sensitivity", "unplanted CE", "chance"], rows, id="sensitivity"),
+        doc.Paragraph(
+            "A class code of known strength (in standard deviations of the probe's "
+            "input at the window's steps, along one random direction) planted into "
+            "what the probe reads at those steps, the probe retrained on it under the "
+            "same budget rule; detected when its test CE lies below the test split's "
+            "chance in 95% of bootstrap resamples. MDE: chance minus the CE at the "
+            "smallest detected strength, in nats. A probe at chance can claim no code "
+            "larger than its MDE."
+        ),
+        doc.table(
+            ["window", "probe", "sensitivity", "unplanted CE", "chance"], rows, id="sensitivity"
+        ),
     )
     verdict_sec = doc.section(
         "Gate and verdict",
         doc.Paragraph(f"**Gate** (closed steps): {m['gate']['sentence']}"),
-        *(doc.Paragraph(f"**Verdict, {w} window**: {v['sentence']}") for w, v in m["verdicts"].items()),
+        *(
+            doc.Paragraph(f"**Verdict, {w} window**: {v['sentence']}")
+            for w, v in m["verdicts"].items()
+        ),
     )
-    sel_rows = [[k, sel, ", ".join(map(str, r["step"])), ", ".join(_fmt(v) for v in r["val_ce"])]
-                for k, s in m["selected"].items() if s for sel, r in s.items()]  # fmt: skip
+    sel_rows = [
+        [k, sel, ", ".join(map(str, r["step"])), ", ".join(_fmt(v) for v in r["val_ce"])]
+        for k, s in m["selected"].items()
+        if s
+        for sel, r in s.items()
+    ]
     selection = doc.section(
         "Budget rule: the checkpoint each window reads",
-        doc.Paragraph("Each probe is scored on validation episodes (held out of the training "
-                      "split) during training; the window's numbers above use the checkpoint "
-                      "of best validation CE on that window's steps."),  # fmt: skip
+        doc.Paragraph(
+            "Each probe is scored on validation episodes (held out of the training "
+            "split) during training; the window's numbers above use the checkpoint "
+            "of best validation CE on that window's steps."
+        ),
         doc.table(["probe", "selection", "step", "validation CE"], sel_rows, id="selection"),
     )
     return doc.Document("Diagnostic suite", intro, (verdict_sec, headline, sens, selection))

@@ -180,12 +180,16 @@ def summarize(
     """
     cls, ph = np.asarray(shape_class), np.asarray(phase)
     if cls.ndim != 1 or ph.ndim != 2 or cls.shape[0] != ph.shape[0] or cls.shape[0] == 0:
-        raise ValueError(f"summarize: shape_class {cls.shape} and phase {ph.shape} must be [N], "
-                         "[N, T] with N > 0")  # fmt: skip
+        raise ValueError(
+            f"summarize: shape_class {cls.shape} and phase {ph.shape} must be [N], "
+            "[N, T] with N > 0"
+        )
     bad = (cls < 0) | (cls >= len(class_names))
     if bad.any():
-        raise ValueError(f"summarize: shape_class values {sorted(set(cls[bad].tolist()))} outside "
-                         f"0..{len(class_names) - 1} ({', '.join(class_names)})")  # fmt: skip
+        raise ValueError(
+            f"summarize: shape_class values {sorted(set(cls[bad].tolist()))} outside "
+            f"0..{len(class_names) - 1} ({', '.join(class_names)})"
+        )
     for kind, r in results.items():
         for key in ("ce", "correct", "size_se", "yaw_se"):
             if np.shape(r[key]) != ph.shape:
@@ -195,8 +199,10 @@ def summarize(
     out = {
         "num_episodes": int(cls.shape[0]),
         "class_names": list(class_names),
-        "chance": {**chance_levels(len(class_names)),
-                   "test_split_ce": chance_ce(cls, len(class_names))},
+        "chance": {
+            **chance_levels(len(class_names)),
+            "test_split_ce": chance_ce(cls, len(class_names)),
+        },
         "phase": [PHASES[int(k)] for k in modal],
         "markers": markers,
         "models": {},
@@ -320,9 +326,11 @@ def window_summary(
                 b, d = per_ep[k][:, None], per_ep["diagnostic"][:, None]
                 p, lo, hi = prob_better_ci(b, d, num_boot, seed)
                 out.setdefault("prob_better", {})[k] = {
-                    "p": float(p[0]), "lo": float(lo[0]), "hi": float(hi[0]),
+                    "p": float(p[0]),
+                    "lo": float(lo[0]),
+                    "hi": float(hi[0]),
                     "tie": float(np.mean(b == d)),
-                }  # fmt: skip
+                }
     return out
 
 

@@ -65,10 +65,21 @@ def plot_fig4(summary: dict, path: str, title: str = "") -> None:
         med = np.asarray(m["ce"]["median"], float)
         t = np.arange(med.size)
         ax.plot(t, med, color=COLORS.get(k), label=LABELS.get(k, k))
-        ax.fill_between(t, np.asarray(m["ce"]["lo"], float), np.asarray(m["ce"]["hi"], float),
-                        color=COLORS.get(k), alpha=0.25, lw=0)  # fmt: skip
-    ax.axhline(chance["ce"], color="gray", lw=1.2, ls=":",
-               label=f"chance (ln {num_classes} = {chance['ce']:.3f})")  # fmt: skip
+        ax.fill_between(
+            t,
+            np.asarray(m["ce"]["lo"], float),
+            np.asarray(m["ce"]["hi"], float),
+            color=COLORS.get(k),
+            alpha=0.25,
+            lw=0,
+        )
+    ax.axhline(
+        chance["ce"],
+        color="gray",
+        lw=1.2,
+        ls=":",
+        label=f"chance (ln {num_classes} = {chance['ce']:.3f})",
+    )
     _mark(ax, markers)
     ax.set_ylim(bottom=0)
     ax.set_ylabel("shape CE (nats), median over episodes")
@@ -77,8 +88,12 @@ def plot_fig4(summary: dict, path: str, title: str = "") -> None:
     for i, ts in enumerate(cdf_t):
         a = fig.add_subplot(gs[1, i])
         for k, c in summary["cdf"][ts].items():
-            a.step(np.asarray(c["x"], float), np.asarray(c["F"], float), where="post",
-                   color=COLORS.get(k))  # fmt: skip
+            a.step(
+                np.asarray(c["x"], float),
+                np.asarray(c["F"], float),
+                where="post",
+                color=COLORS.get(k),
+            )
         a.axvline(chance["ce"], color="gray", lw=1.2, ls=":")
         phase = summary["phase"][int(ts)]
         a.set_title(f"t={ts} ({phase})", fontsize=9)
@@ -92,15 +107,24 @@ def plot_fig4(summary: dict, path: str, title: str = "") -> None:
         pv = np.asarray(p["p"], float)
         t = np.arange(pv.size)
         ax3.plot(t, pv, color=COLORS.get(k), label=LABELS.get(k, k))
-        ax3.fill_between(t, np.asarray(p["lo"], float), np.asarray(p["hi"], float),
-                         color=COLORS.get(k), alpha=0.25, lw=0)  # fmt: skip
+        ax3.fill_between(
+            t,
+            np.asarray(p["lo"], float),
+            np.asarray(p["hi"], float),
+            color=COLORS.get(k),
+            alpha=0.25,
+            lw=0,
+        )
     ax3.axhline(0.5, color="gray", lw=1.2, ls=":", label="0.5: no difference")
     _mark(ax3, markers)
     ax3.set_ylim(0, 1)
     ax3.set_ylabel(P_BETTER)
     ax3.set_xlabel("timestep")
-    ax3.set_title("fraction of episodes where the baseline's CE is lower than the diagnostic's "
-                  "(ties count ½)", fontsize=9)  # fmt: skip
+    ax3.set_title(
+        "fraction of episodes where the baseline's CE is lower than the diagnostic's "
+        "(ties count ½)",
+        fontsize=9,
+    )
     _legend(ax3, markers, ncol=6, loc="upper center", bbox_to_anchor=(0.5, -0.2), frameon=False)
     if title:
         fig.suptitle(title)
@@ -110,10 +134,14 @@ def plot_fig4(summary: dict, path: str, title: str = "") -> None:
     keys = ("phase", "markers", "cdf", "prob_better", "num_episodes", "class_names")
     write_json(
         os.path.splitext(path)[0] + ".json",
-        {**{k: summary[k] for k in keys if k in summary}, "title": title, "chance": chance,
-         "prob_better_definition": P_BETTER_DEFINITION,
-         "ce": {k: m["ce"] for k, m in models.items()}},
-    )  # fmt: skip
+        {
+            **{k: summary[k] for k in keys if k in summary},
+            "title": title,
+            "chance": chance,
+            "prob_better_definition": P_BETTER_DEFINITION,
+            "ce": {k: m["ce"] for k, m in models.items()},
+        },
+    )
 
 
 def plot_accuracy(summary: dict, path: str, title: str = "") -> None:
@@ -136,8 +164,14 @@ def plot_accuracy(summary: dict, path: str, title: str = "") -> None:
         a = np.asarray(m["accuracy"]["mean"], float)
         t = np.arange(a.size)
         axes[0].plot(t, a, color=COLORS.get(k), label=LABELS.get(k, k))
-        axes[0].fill_between(t, np.asarray(m["accuracy"]["lo"], float),
-                             np.asarray(m["accuracy"]["hi"], float), color=COLORS.get(k), alpha=0.2, lw=0)  # fmt: skip
+        axes[0].fill_between(
+            t,
+            np.asarray(m["accuracy"]["lo"], float),
+            np.asarray(m["accuracy"]["hi"], float),
+            color=COLORS.get(k),
+            alpha=0.2,
+            lw=0,
+        )
         axes[1].plot(t, np.asarray(m["size_se"]["median"], float), color=COLORS.get(k))
         axes[2].plot(t, np.asarray(m["yaw_se"]["median"], float), color=COLORS.get(k))
         for i, s in enumerate(shapes):
@@ -146,8 +180,13 @@ def plot_accuracy(summary: dict, path: str, title: str = "") -> None:
                     t, np.asarray(m["by_shape"][s]["accuracy"], float), color=COLORS.get(k)
                 )
     for i, a in enumerate([axes[0], *axes[3:]]):
-        a.axhline(chance["accuracy"], color="gray", lw=1.2, ls=":",
-                  label=f"chance (1/{num_classes})" if i == 0 else None)  # fmt: skip
+        a.axhline(
+            chance["accuracy"],
+            color="gray",
+            lw=1.2,
+            ls=":",
+            label=f"chance (1/{num_classes})" if i == 0 else None,
+        )
         a.set_ylim(-0.02, 1.02)
     axes[0].set_ylabel("accuracy")
     axes[1].set_ylabel("size SE\n(median, std units)")
@@ -166,8 +205,15 @@ def plot_accuracy(summary: dict, path: str, title: str = "") -> None:
     plt.close(fig)
     write_json(
         os.path.splitext(path)[0] + ".json",
-        {"phase": summary["phase"], "markers": markers, "title": title, "chance": chance,
-         "class_names": shapes,
-         "models": {k: {q: m[q] for q in ("accuracy", "size_se", "yaw_se", "by_shape")}
-                    for k, m in models.items()}},
-    )  # fmt: skip
+        {
+            "phase": summary["phase"],
+            "markers": markers,
+            "title": title,
+            "chance": chance,
+            "class_names": shapes,
+            "models": {
+                k: {q: m[q] for q in ("accuracy", "size_se", "yaw_se", "by_shape")}
+                for k, m in models.items()
+            },
+        },
+    )

@@ -80,8 +80,10 @@ def fit_logistic(
     else:
         mean, scale = np.asarray(mean, np.float64), np.asarray(scale, np.float64) + 1e-6
         if mean.shape != x.shape[1:] or scale.shape != x.shape[1:]:
-            raise ValueError(f"fit_logistic: mean {mean.shape} and scale {scale.shape} must be "
-                             f"[D] = {x.shape[1:]}")  # fmt: skip
+            raise ValueError(
+                f"fit_logistic: mean {mean.shape} and scale {scale.shape} must be "
+                f"[D] = {x.shape[1:]}"
+            )
     z = (x - mean) / scale
     w, b = np.zeros((x.shape[1], num_classes)), np.zeros(num_classes)
     onehot = np.eye(num_classes)[y]
@@ -205,16 +207,19 @@ def masked_steps(features, classes: np.ndarray, mask: np.ndarray, batch: int = 2
     mask, classes = np.asarray(mask, bool), np.asarray(classes)
     n = mask.shape[0]
     if mask.ndim != 2 or classes.shape != (n,):
-        raise ValueError(f"masked_steps: mask {mask.shape} and classes {classes.shape} must be "
-                         "[N, T] and [N]")  # fmt: skip
+        raise ValueError(
+            f"masked_steps: mask {mask.shape} and classes {classes.shape} must be [N, T] and [N]"
+        )
     get = features if callable(features) else (lambda a, b: features[a:b])
     rows, labels, episodes, total, total_sq, count = [], [], [], 0.0, 0.0, 0
     for a in range(0, n, batch):
         b = min(a + batch, n)
         f = np.asarray(get(a, b), np.float64)
         if f.ndim != 3 or f.shape[:2] != mask[a:b].shape:
-            raise ValueError(f"masked_steps: features of episodes {a}..{b - 1} are {f.shape}, "
-                             f"mask {mask[a:b].shape}")  # fmt: skip
+            raise ValueError(
+                f"masked_steps: features of episodes {a}..{b - 1} are {f.shape}, "
+                f"mask {mask[a:b].shape}"
+            )
         rows.append(f[mask[a:b]])
         labels.append(np.broadcast_to(classes[a:b, None], mask[a:b].shape)[mask[a:b]])
         episodes.append(np.broadcast_to(np.arange(a, b)[:, None], mask[a:b].shape)[mask[a:b]])
@@ -222,8 +227,9 @@ def masked_steps(features, classes: np.ndarray, mask: np.ndarray, batch: int = 2
         total, total_sq, count = total + flat.sum(0), total_sq + (flat**2).sum(0), count + len(flat)
     mean = total / count
     std = np.sqrt(np.maximum(total_sq / count - mean**2, 0.0))
-    return MaskedSteps(np.concatenate(rows), np.concatenate(labels), mean, std,
-                       np.concatenate(episodes))  # fmt: skip
+    return MaskedSteps(
+        np.concatenate(rows), np.concatenate(labels), mean, std, np.concatenate(episodes)
+    )
 
 
 # Candidate l2 strengths; ``choose_l2`` picks one by cross-validation over episodes. A
@@ -236,9 +242,17 @@ _CV_ROWS = 10_000  # rows the choice of l2 is made on (21 fits per feature set)
 
 
 def choose_l2(
-    x: np.ndarray, y: np.ndarray, episodes: np.ndarray, num_classes: int, grid=L2_GRID,
-    steps: int = 500, folds: int = 3, seed: int = 0, mean=None, scale=None,
-) -> tuple[float, dict[str, float]]:  # fmt: skip
+    x: np.ndarray,
+    y: np.ndarray,
+    episodes: np.ndarray,
+    num_classes: int,
+    grid=L2_GRID,
+    steps: int = 500,
+    folds: int = 3,
+    seed: int = 0,
+    mean=None,
+    scale=None,
+) -> tuple[float, dict[str, float]]:
     """The l2 of ``grid`` with the lowest cross-validated CE, folds made of whole episodes
     (steps of one episode are near copies: a row-wise split would reward memorising them).
 
@@ -253,8 +267,9 @@ def choose_l2(
     ids = np.unique(episodes)
     if len(grid) == 1 or len(ids) < folds:
         return grid[0], {}
-    fold_of = dict(zip(np.random.default_rng(seed).permutation(ids), np.arange(len(ids)) % folds,
-                       strict=True))  # fmt: skip
+    fold_of = dict(
+        zip(np.random.default_rng(seed).permutation(ids), np.arange(len(ids)) % folds, strict=True)
+    )
     fold = np.vectorize(fold_of.get)(episodes)
     cv = {}
     for l2 in grid:
@@ -284,8 +299,10 @@ def masked_probe_from_steps(
     chosen l2, standardised on the masked steps), fitted on at most that many training
     rows, as ``sensitivity``; None: not measured."""
     if len(train.rows) == 0 or len(test.rows) == 0:
-        raise ValueError(f"masked probe: {len(train.rows)} training and {len(test.rows)} test "
-                         "steps in the mask; need both")  # fmt: skip
+        raise ValueError(
+            f"masked probe: {len(train.rows)} training and {len(test.rows)} test "
+            "steps in the mask; need both"
+        )
     x, y, ep = train.rows, np.asarray(train.labels, np.int64), train.episodes
     if len(x) > max_rows:  # full-batch descent costs M x F per step: fit a fixed subsample
         keep = np.sort(np.random.default_rng(seed).choice(len(x), max_rows, replace=False))
@@ -293,30 +310,51 @@ def masked_probe_from_steps(
     y_test = np.asarray(test.labels, np.int64)
     grid = l2 if isinstance(l2, tuple) else (l2,)
     _, first_row = np.unique(test.episodes, return_index=True)
-    out = {"dims": int(x.shape[1]), "train_steps": int(len(train.rows)), "fit_steps": int(len(x)),
-           "test_steps": int(len(test.rows)),
-           "chance": {"ce": float(np.log(num_classes)), "accuracy": 1.0 / num_classes,
-                      "test_split_ce": sensitivity.chance_ce(y_test[first_row], num_classes)}}  # fmt: skip
+    out = {
+        "dims": int(x.shape[1]),
+        "train_steps": int(len(train.rows)),
+        "fit_steps": int(len(x)),
+        "test_steps": int(len(test.rows)),
+        "chance": {
+            "ce": float(np.log(num_classes)),
+            "accuracy": 1.0 / num_classes,
+            "test_split_ce": sensitivity.chance_ce(y_test[first_row], num_classes),
+        },
+    }
     cv_rows = np.sort(np.random.default_rng(seed + 1).permutation(len(x))[:_CV_ROWS])
     for suffix, stats in (("", {}), ("_all_std", {"mean": train.all_mean, "scale": train.all_std})):
-        best, cv = choose_l2(x[cv_rows], y[cv_rows], ep[cv_rows], num_classes, grid, steps,
-                             seed=seed, **stats)  # fmt: skip
+        best, cv = choose_l2(
+            x[cv_rows], y[cv_rows], ep[cv_rows], num_classes, grid, steps, seed=seed, **stats
+        )
         probe = fit_logistic(x, y, num_classes, steps, best, **stats)
         out[f"ce{suffix}"], out[f"accuracy{suffix}"] = evaluate(probe, test.rows, y_test)
-        row_ce = -np.log(np.maximum(predict_proba(probe, test.rows)[np.arange(len(y_test)), y_test], 1e-12))
-        out[f"median_episode_ce{suffix}"] = float(np.median(sensitivity.episode_means(row_ce, test.episodes)))
+        row_ce = -np.log(
+            np.maximum(predict_proba(probe, test.rows)[np.arange(len(y_test)), y_test], 1e-12)
+        )
+        out[f"median_episode_ce{suffix}"] = float(
+            np.median(sensitivity.episode_means(row_ce, test.episodes))
+        )
         out[f"l2{suffix}"], out[f"cv_ce{suffix}"] = best, cv
         if suffix == "" and sensitivity_rows:
             sub = np.sort(np.random.default_rng(seed + 2).permutation(len(x))[:sensitivity_rows])
             out["sensitivity"] = sensitivity.measure(
-                linear_fitter(num_classes, best, steps), (x[sub], y[sub]),
-                (test.rows, y_test, test.episodes), num_classes, seed=seed,
+                linear_fitter(num_classes, best, steps),
+                (x[sub], y[sub]),
+                (test.rows, y_test, test.episodes),
+                num_classes,
+                seed=seed,
             ).to_json()
     return out
 
 
-def best_group(train: MaskedSteps, groups: dict[str, list[int]], num_classes: int,
-               steps: int = 500, grid=L2_GRID, seed: int = 0) -> tuple[str, dict[str, float]]:
+def best_group(
+    train: MaskedSteps,
+    groups: dict[str, list[int]],
+    num_classes: int,
+    steps: int = 500,
+    grid=L2_GRID,
+    seed: int = 0,
+) -> tuple[str, dict[str, float]]:
     """The feature group (``{name: column indices}``) whose probe has the lowest
     cross-validated CE on the training steps (each at its own best l2, folds of whole
     episodes): chosen on the training split, so the test split still scores it fairly.
@@ -325,7 +363,9 @@ def best_group(train: MaskedSteps, groups: dict[str, list[int]], num_classes: in
     rows = np.sort(np.random.default_rng(seed + 1).permutation(len(x))[:_CV_ROWS])
     cv = {}
     for name, idx in groups.items():
-        best, ces = choose_l2(x[rows][:, idx], y[rows], ep[rows], num_classes, grid, steps, seed=seed)
+        best, ces = choose_l2(
+            x[rows][:, idx], y[rows], ep[rows], num_classes, grid, steps, seed=seed
+        )
         cv[name] = ces[str(best)] if ces else float("nan")
     return min(cv, key=lambda g: (np.isnan(cv[g]), cv[g])), cv
 
@@ -334,7 +374,9 @@ def best_group(train: MaskedSteps, groups: dict[str, list[int]], num_classes: in
 PCA_DIMS = (2, 4, 8, 16, 32)
 
 
-def principal_steps(train: MaskedSteps, test: MaskedSteps, dims: int) -> tuple[MaskedSteps, MaskedSteps]:
+def principal_steps(
+    train: MaskedSteps, test: MaskedSteps, dims: int
+) -> tuple[MaskedSteps, MaskedSteps]:
     """Both splits' rows projected on the first ``dims`` principal components of the
     training rows (standardised on them): a faint code spread over many state units is
     gathered into few features, where 256 raw ones would need a decay that hides it.
@@ -350,14 +392,17 @@ def principal_steps(train: MaskedSteps, test: MaskedSteps, dims: int) -> tuple[M
 
     p_train, p_test = project(train), project(test)
     m, sd = p_train.mean(0), p_train.std(0)
-    return (MaskedSteps(p_train, train.labels, m, sd, train.episodes),
-            MaskedSteps(p_test, test.labels, m, sd, test.episodes))  # fmt: skip
+    return (
+        MaskedSteps(p_train, train.labels, m, sd, train.episodes),
+        MaskedSteps(p_test, test.labels, m, sd, test.episodes),
+    )
 
 
 def select_columns(steps: MaskedSteps, idx: list[int]) -> MaskedSteps:
     """``steps`` with the feature columns ``idx`` only (a feature group)."""
-    return MaskedSteps(steps.rows[:, idx], steps.labels, steps.all_mean[idx], steps.all_std[idx],
-                       steps.episodes)  # fmt: skip
+    return MaskedSteps(
+        steps.rows[:, idx], steps.labels, steps.all_mean[idx], steps.all_std[idx], steps.episodes
+    )
 
 
 def masked_probe(
@@ -449,7 +494,9 @@ def passive_linear_probe(
     from preco_jax.diagnostics.probes import select_state
 
     if window not in (*WINDOWS, "all"):
-        raise ValueError(f"passive_linear_probe: window {window!r} is not one of {WINDOWS} or 'all'")
+        raise ValueError(
+            f"passive_linear_probe: window {window!r} is not one of {WINDOWS} or 'all'"
+        )
     for ds in (train_ds, test_ds):
         if "phase" not in ds.labels:
             raise DatasetError("dataset has no 'phase' label: collect it with --policy=grasp")
@@ -461,32 +508,57 @@ def passive_linear_probe(
 
     def states(ds):
         def get(a, b):
-            h_c, h_p = filt(preco_params, jnp.asarray(ds.observations[a:b]),
-                            jnp.asarray(ds.actions[a:b]))  # fmt: skip
+            h_c, h_p = filt(
+                preco_params, jnp.asarray(ds.observations[a:b]), jnp.asarray(ds.actions[a:b])
+            )
             return np.asarray(select_state(h_c, h_p, state))
 
         return get
 
-    keys = ("dims", "ce", "accuracy", "ce_all_std", "accuracy_all_std", "l2", "l2_all_std",
-            "sensitivity", "median_episode_ce")  # fmt: skip
+    keys = (
+        "dims",
+        "ce",
+        "accuracy",
+        "ce_all_std",
+        "accuracy_all_std",
+        "l2",
+        "l2_all_std",
+        "sensitivity",
+        "median_episode_ce",
+    )
 
     def group_reader(split, groups):
         """The reader of the column group chosen on the training split, and the choice."""
-        group, cv = best_group(split[0], groups, num_classes, steps,
-                               l2 if isinstance(l2, tuple) else (l2,))  # fmt: skip
-        r = masked_probe_from_steps(*(select_columns(sp, groups[group]) for sp in split), num_classes,
-                                    steps, l2, max_rows, sensitivity_rows=sensitivity_rows)  # fmt: skip
+        group, cv = best_group(
+            split[0], groups, num_classes, steps, l2 if isinstance(l2, tuple) else (l2,)
+        )
+        r = masked_probe_from_steps(
+            *(select_columns(sp, groups[group]) for sp in split),
+            num_classes,
+            steps,
+            l2,
+            max_rows,
+            sensitivity_rows=sensitivity_rows,
+        )
         return {**{k: r[k] for k in keys if k in r}, "group": group, "group_cv_ce": cv}
 
-    out = {"window": window, "num_classes": num_classes,
-           "chance": {"ce": float(np.log(num_classes)), "accuracy": 1.0 / num_classes},
-           "features": {}}  # fmt: skip
+    out = {
+        "window": window,
+        "num_classes": num_classes,
+        "chance": {"ce": float(np.log(num_classes)), "accuracy": 1.0 / num_classes},
+        "features": {},
+    }
     feats = {"preco_state": states, "sensors": lambda ds: ds.observations}
     for name, feat in feats.items():
-        split = [masked_steps(feat(ds), ds.labels["shape_class"], _window_mask(ds, window),
-                              batch_episodes) for ds in (train_ds, test_ds)]  # fmt: skip
-        r = masked_probe_from_steps(*split, num_classes, steps, l2, max_rows,
-                                    sensitivity_rows=sensitivity_rows)  # fmt: skip
+        split = [
+            masked_steps(
+                feat(ds), ds.labels["shape_class"], _window_mask(ds, window), batch_episodes
+            )
+            for ds in (train_ds, test_ds)
+        ]
+        r = masked_probe_from_steps(
+            *split, num_classes, steps, l2, max_rows, sensitivity_rows=sensitivity_rows
+        )
         out["train_steps"], out["test_steps"] = r["train_steps"], r["test_steps"]
         out["chance"] = r["chance"]
         out["features"][name] = {k: r[k] for k in keys if k in r}

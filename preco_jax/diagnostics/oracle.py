@@ -45,15 +45,23 @@ from preco_jax.model.preco import Params, PreCo
 WINDOWS = ("approach", "regrasp", "all")
 
 
-def oracle_config(config: PreCoConfig, num_classes: int = data_lib.NUM_SHAPE_CLASSES) -> PreCoConfig:
+def oracle_config(
+    config: PreCoConfig, num_classes: int = data_lib.NUM_SHAPE_CLASSES
+) -> PreCoConfig:
     """``config`` with room for the label in the actions."""
     return dataclasses.replace(config, action_size=config.action_size + num_classes)
 
 
-def with_label(ds: data_lib.Dataset, num_classes: int = data_lib.NUM_SHAPE_CLASSES) -> data_lib.Dataset:
+def with_label(
+    ds: data_lib.Dataset, num_classes: int = data_lib.NUM_SHAPE_CLASSES
+) -> data_lib.Dataset:
     """``ds`` with ``one_hot(shape_class)`` appended to every action: ``[N, T, A + C]``."""
     cls = np.asarray(ds.labels["shape_class"])
-    if cls.shape != (ds.num_episodes,) or cls.min(initial=0) < 0 or cls.max(initial=0) >= num_classes:
+    if (
+        cls.shape != (ds.num_episodes,)
+        or cls.min(initial=0) < 0
+        or cls.max(initial=0) >= num_classes
+    ):
         raise ValueError(f"with_label: shape_class must be [N] in 0..{num_classes - 1}")
     one_hot = np.eye(num_classes, dtype=ds.actions.dtype)[cls]
     tiled = np.broadcast_to(one_hot[:, None], (*ds.actions.shape[:2], num_classes))
@@ -148,9 +156,13 @@ def _cached_pair_nll(preco: PreCo, num_steps: int):
 
 
 def episode_window_nll(
-    preco: PreCo, params: Params, ds: data_lib.Dataset, masks: dict[str, np.ndarray],
-    num_steps: int, batch_size: int = 16,
-) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    preco: PreCo,
+    params: Params,
+    ds: data_lib.Dataset,
+    masks: dict[str, np.ndarray],
+    num_steps: int,
+    batch_size: int = 16,
+) -> tuple[np.ndarray, np.ndarray]:
     """Per-episode sums of ``make_pair_nll`` over all of ``ds`` in fixed-size chunks (one
     compile): ``(sums [N, W, D], counts [N, W])`` in float64, W = the masks' order."""
     fn = _cached_pair_nll(preco, num_steps)
@@ -183,10 +195,14 @@ def _ratio_ci(num: np.ndarray, den: np.ndarray, num_boot: int, seed: int, ref=No
 
 
 def compare(
-    plain: tuple[PreCo, Params], oracle: tuple[PreCo, Params], ds: data_lib.Dataset,
-    num_boot: int = 1000, seed: int = 0, groups: tuple[str, ...] | None = None,
+    plain: tuple[PreCo, Params],
+    oracle: tuple[PreCo, Params],
+    ds: data_lib.Dataset,
+    num_boot: int = 1000,
+    seed: int = 0,
+    groups: tuple[str, ...] | None = None,
     min_gap: int = 5,
-) -> dict:  # fmt: skip
+) -> dict:
     """Held-out NLL of the plain and the oracle model on each window, per sensor group.
 
     Args:
@@ -212,14 +228,21 @@ def compare(
         raise ValueError("compare: the plain and oracle models overshoot different K")
     names = groups or tuple(sensor_group(s) for s in ds.sensor_names)
     if len(names) != ds.observations.shape[-1]:
-        raise ValueError(f"compare: {len(names)} group names for {ds.observations.shape[-1]} sensors")
+        raise ValueError(
+            f"compare: {len(names)} group names for {ds.observations.shape[-1]} sensors"
+        )
     masks = pair_windows(ds.contact, k, min_gap)
     p_sums, counts = episode_window_nll(*plain, ds, masks, k)
     o_sums, _ = episode_window_nll(*oracle, with_label(ds), masks, k)
     names_arr = np.asarray(names)
     all_pairs = counts[:, WINDOWS.index("all")].sum()
-    out = {"num_steps": k, "min_gap": min_gap, "num_episodes": ds.num_episodes,
-           "loss_pairs": int(all_pairs), "windows": {}}  # fmt: skip
+    out = {
+        "num_steps": k,
+        "min_gap": min_gap,
+        "num_episodes": ds.num_episodes,
+        "loss_pairs": int(all_pairs),
+        "windows": {},
+    }
     # Per group, the all-pairs gain's terms: two separately trained models differ
     # everywhere by their training noise, so a window's gain is read against it (excess).
     wa = WINDOWS.index("all")
@@ -229,8 +252,12 @@ def compare(
         all_gain[g] = ((p_sums[:, wa, sel] - o_sums[:, wa, sel]).sum(1), counts[:, wa] * sel.sum())
     for wi, w in enumerate(masks):
         c = counts[:, wi]
-        entry = {"pairs": int(c.sum()), "share": float(c.sum() / max(all_pairs, 1)),
-                 "episodes": int((c > 0).sum()), "groups": {}}  # fmt: skip
+        entry = {
+            "pairs": int(c.sum()),
+            "share": float(c.sum() / max(all_pairs, 1)),
+            "episodes": int((c > 0).sum()),
+            "groups": {},
+        }
         if c.sum() > 0:
             for g in [*dict.fromkeys(names), "all"]:
                 sel = names_arr == g if g != "all" else np.ones(len(names), bool)
@@ -240,10 +267,17 @@ def compare(
                 gain, lo, hi = _ratio_ci(p - o, c * dims, num_boot, seed)
                 ref = all_gain[g]
                 ex, ex_lo, ex_hi = _ratio_ci(p - o, c * dims, num_boot, seed, ref)
-                entry["groups"][g] = {"dims": dims, "plain": float(p.sum() / (c.sum() * dims)),
-                                      "oracle": float(o.sum() / (c.sum() * dims)),
-                                      "gain": gain, "gain_lo": lo, "gain_hi": hi,
-                                      "excess": ex, "excess_lo": ex_lo, "excess_hi": ex_hi}  # fmt: skip
+                entry["groups"][g] = {
+                    "dims": dims,
+                    "plain": float(p.sum() / (c.sum() * dims)),
+                    "oracle": float(o.sum() / (c.sum() * dims)),
+                    "gain": gain,
+                    "gain_lo": lo,
+                    "gain_hi": hi,
+                    "excess": ex,
+                    "excess_lo": ex_lo,
+                    "excess_hi": ex_hi,
+                }
         out["windows"][w] = entry
     return out
 

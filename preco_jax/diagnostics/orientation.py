@@ -129,15 +129,25 @@ def predict(probe: Probe, params, ds: data_lib.Dataset, batch_size: int = 64) ->
     """(sin, cos) predictions ``[N, T, 2]`` of one seed's ``params`` on ``ds``."""
     fn = _predict_fn(probe)
     out = [
-        np.asarray(fn(params, jnp.asarray(ds.observations[s : s + batch_size]),
-                      jnp.asarray(ds.actions[s : s + batch_size])))
+        np.asarray(
+            fn(
+                params,
+                jnp.asarray(ds.observations[s : s + batch_size]),
+                jnp.asarray(ds.actions[s : s + batch_size]),
+            )
+        )
         for s in range(0, ds.num_episodes, batch_size)
-    ]  # fmt: skip
+    ]
     return np.concatenate(out)
 
 
-def summarize(errors: dict[str, np.ndarray], num_boot: int, seed: int = 0,
-              baseline: str = "mlp", model: str = "diagnostic") -> dict:  # fmt: skip
+def summarize(
+    errors: dict[str, np.ndarray],
+    num_boot: int,
+    seed: int = 0,
+    baseline: str = "mlp",
+    model: str = "diagnostic",
+) -> dict:
     """Per-timestep statistics of angular errors ``errors[kind] [N, T]`` (radians).
 
     Returns (JSON-ready): per kind the median error in degrees with its 95% bootstrap band
@@ -167,5 +177,8 @@ def polar_cones(pred: np.ndarray, theta: np.ndarray, step: int) -> dict:
     (``wrap(thetahat - theta)``, radians), and the 50th and 75th percentile error cones."""
     rel = wrap(predicted_angle(pred[:, step]) - np.asarray(theta, np.float64))
     err = np.abs(rel)
-    return {"relative": rel.tolist(), "cone50": float(np.percentile(err, 50)),
-            "cone75": float(np.percentile(err, 75))}  # fmt: skip
+    return {
+        "relative": rel.tolist(),
+        "cone50": float(np.percentile(err, 50)),
+        "cone75": float(np.percentile(err, 75)),
+    }

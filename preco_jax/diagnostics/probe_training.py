@@ -239,31 +239,70 @@ def _check_saved(checkpoint_dir: str, seeds: list[int], selecting: bool) -> None
         )
     if meta.get("selections") != (list(SELECTIONS) if selecting else None):
         have = "with" if "selections" in meta else "without"
-        raise ValueError(f"{checkpoint_dir} holds probe training {have} validation selection "
-                         f"(selections {meta.get('selections')}); this run "
-                         f"{'selects on' if selecting else 'has no'} validation, remove it to retrain")  # fmt: skip
+        raise ValueError(
+            f"{checkpoint_dir} holds probe training {have} validation selection "
+            f"(selections {meta.get('selections')}); this run "
+            f"{'selects on' if selecting else 'has no'} validation, remove it to retrain"
+        )
 
 
-def train_probe(probe: Probe, params: Any, train_data, num_steps: int, seeds: Sequence[int],
-                checkpoint_dir: str | None = None, chunk_steps: int = 100,
-                log: Callable[[str], None] = print, deadline: budget.Deadline = budget.NO_DEADLINE,
-                targets: Callable[[data_lib.Dataset], dict[str, np.ndarray]] = episode_targets,
-                ) -> tuple[Any, list[list[float]]]:  # fmt: skip
+def train_probe(
+    probe: Probe,
+    params: Any,
+    train_data,
+    num_steps: int,
+    seeds: Sequence[int],
+    checkpoint_dir: str | None = None,
+    chunk_steps: int = 100,
+    log: Callable[[str], None] = print,
+    deadline: budget.Deadline = budget.NO_DEADLINE,
+    targets: Callable[[data_lib.Dataset], dict[str, np.ndarray]] = episode_targets,
+) -> tuple[Any, list[list[float]]]:
     """``_train`` without validation: the params after ``num_steps`` (see ``_train``)."""
-    params, losses, _ = _train(probe, params, train_data, num_steps, seeds, checkpoint_dir,
-                               chunk_steps, log, deadline, targets, None)  # fmt: skip
+    params, losses, _ = _train(
+        probe,
+        params,
+        train_data,
+        num_steps,
+        seeds,
+        checkpoint_dir,
+        chunk_steps,
+        log,
+        deadline,
+        targets,
+        None,
+    )
     return params, losses
 
 
-def train_probe_selected(probe: Probe, params: Any, train_data, validation: Validation,
-                         num_steps: int, seeds: Sequence[int], checkpoint_dir: str | None = None,
-                         chunk_steps: int = 100, log: Callable[[str], None] = print,
-                         deadline: budget.Deadline = budget.NO_DEADLINE) -> Selected:  # fmt: skip
+def train_probe_selected(
+    probe: Probe,
+    params: Any,
+    train_data,
+    validation: Validation,
+    num_steps: int,
+    seeds: Sequence[int],
+    checkpoint_dir: str | None = None,
+    chunk_steps: int = 100,
+    log: Callable[[str], None] = print,
+    deadline: budget.Deadline = budget.NO_DEADLINE,
+) -> Selected:
     """``_train`` scoring ``validation`` every ``validation.every`` steps (module docstring):
     for each selection, each seed's params at its best validation score (a selection no
     validation episode has steps in keeps the final params)."""
-    final, losses, best = _train(probe, params, train_data, num_steps, seeds, checkpoint_dir,
-                                 chunk_steps, log, deadline, episode_targets, validation)  # fmt: skip
+    final, losses, best = _train(
+        probe,
+        params,
+        train_data,
+        num_steps,
+        seeds,
+        checkpoint_dir,
+        chunk_steps,
+        log,
+        deadline,
+        episode_targets,
+        validation,
+    )
     return _selected(final, best, losses)
 
 
@@ -273,7 +312,9 @@ def _selected(final: Any, best: dict, losses) -> Selected:
         never = ~np.isfinite(best["val"][:, j])
         trainable = jax.tree.map(
             lambda b, f, never=never: np.where(never.reshape((-1,) + (1,) * (f.ndim - 1)), f, b),
-            best["trainable"][sel], final["trainable"])  # fmt: skip
+            best["trainable"][sel],
+            final["trainable"],
+        )
         chosen[sel] = {**final, "trainable": trainable}
     return Selected(chosen, np.asarray(best["val"]), np.asarray(best["step"]), SELECTIONS, losses)
 
@@ -319,16 +360,23 @@ def _update_best(best: dict, params: Any, scores: np.ndarray, step: int) -> dict
         b = better[:, j]
         trainable[sel] = jax.tree.map(
             lambda old, new, b=b: np.where(b.reshape((-1,) + (1,) * (old.ndim - 1)), new, old),
-            best["trainable"][sel], jax.device_get(params["trainable"]))  # fmt: skip
-    return {"trainable": trainable, "val": np.where(better, scores, best["val"]).astype(np.float32),
-            "step": np.where(better, step, best["step"]).astype(np.int32)}  # fmt: skip
+            best["trainable"][sel],
+            jax.device_get(params["trainable"]),
+        )
+    return {
+        "trainable": trainable,
+        "val": np.where(better, scores, best["val"]).astype(np.float32),
+        "step": np.where(better, step, best["step"]).astype(np.int32),
+    }
 
 
 def _initial_best(params: Any, num_seeds: int) -> dict:
     host = jax.device_get(params["trainable"])
-    return {"trainable": {sel: jax.tree.map(np.array, host) for sel in SELECTIONS},
-            "val": np.full((num_seeds, len(SELECTIONS)), np.inf, np.float32),
-            "step": np.zeros((num_seeds, len(SELECTIONS)), np.int32)}  # fmt: skip
+    return {
+        "trainable": {sel: jax.tree.map(np.array, host) for sel in SELECTIONS},
+        "val": np.full((num_seeds, len(SELECTIONS)), np.inf, np.float32),
+        "step": np.zeros((num_seeds, len(SELECTIONS)), np.int32),
+    }
 
 
 def _train(
@@ -381,8 +429,10 @@ def _train(
     if not seeds or len(set(seeds)) != len(seeds):
         raise ValueError(f"seeds must be distinct and at least one, got {seeds}")
     if seeds_lib.num_seeds(params) != len(seeds):
-        raise ValueError(f"params are stacked for {seeds_lib.num_seeds(params)} seeds, "
-                         f"got {len(seeds)} seeds {seeds}")  # fmt: skip
+        raise ValueError(
+            f"params are stacked for {seeds_lib.num_seeds(params)} seeds, "
+            f"got {len(seeds)} seeds {seeds}"
+        )
     shared, xs, us, y, num_episodes = _device_data(train_data, len(seeds), targets)
     state = _initial_state(probe, params, seeds)
     chex.assert_shape(state.rng, (len(seeds), 2))
@@ -440,8 +490,11 @@ def _train(
                 val_note = " val CE " + "/".join(f"{v:.4f}" for v in scores[:, 0])
             if not first:  # the first chunk's time is mostly compilation
                 timed_steps, timed_s = timed_steps + n, timed_s + time.perf_counter() - t0
-            eta = (f", ETA {budget.format_duration((num_steps - step) * timed_s / timed_steps)}"
-                   if timed_steps else "")  # fmt: skip
+            eta = (
+                f", ETA {budget.format_duration((num_steps - step) * timed_s / timed_steps)}"
+                if timed_steps
+                else ""
+            )
             per_seed = "/".join(f"{v:.4f}" for v in losses[-1])
             log(f"[{probe.kind}] step {step}/{num_steps} loss {per_seed}{val_note}{eta}")
             first = False
@@ -508,10 +561,14 @@ def load_selected(probe: Probe, checkpoint_dir: str, template: Any) -> Selected:
     if meta is None or "selections" not in meta:
         raise CheckpointError(f"{checkpoint_dir}: no probe checkpoint with validation selection")
     if len(meta["seeds"]) != seeds_lib.num_seeds(template):
-        raise ValueError(f"{checkpoint_dir} holds probe params of seeds {meta['seeds']}; the "
-                         f"template is stacked for S={seeds_lib.num_seeds(template)}")  # fmt: skip
-    tree = {"train": _initial_state(probe, template, meta["seeds"]),
-            "best": _initial_best(template, len(meta["seeds"]))}  # fmt: skip
+        raise ValueError(
+            f"{checkpoint_dir} holds probe params of seeds {meta['seeds']}; the "
+            f"template is stacked for S={seeds_lib.num_seeds(template)}"
+        )
+    tree = {
+        "train": _initial_state(probe, template, meta["seeds"]),
+        "best": _initial_best(template, len(meta["seeds"])),
+    }
     ckpt = make_checkpointer(checkpoint_dir)
     try:
         restored = ckpt.restore_latest(tree)
@@ -520,7 +577,9 @@ def load_selected(probe: Probe, checkpoint_dir: str, template: Any) -> Selected:
     if restored is None:
         raise CheckpointError(f"{checkpoint_dir}: no probe checkpoint")
     (tree, meta) = restored
-    final = jax.tree.map(np.asarray, {**template, "trainable": ProbeState(*tree["train"]).params["trainable"]})
+    final = jax.tree.map(
+        np.asarray, {**template, "trainable": ProbeState(*tree["train"]).params["trainable"]}
+    )
     return _selected(final, tree["best"], [[float(v) for v in row] for row in meta["losses"]])
 
 
@@ -534,8 +593,10 @@ def load_params(probe: Probe, checkpoint_dir: str, template: Any) -> Any:
     if meta is None:
         raise CheckpointError(f"{checkpoint_dir}: no probe checkpoint")
     if "selections" in meta:
-        raise ValueError(f"{checkpoint_dir} holds probe training with validation selection; "
-                         "read it with load_selected")  # fmt: skip
+        raise ValueError(
+            f"{checkpoint_dir} holds probe training with validation selection; "
+            "read it with load_selected"
+        )
     saved = [int(s) for s in meta["seeds"]]
     if len(saved) != seeds_lib.num_seeds(template):
         raise ValueError(

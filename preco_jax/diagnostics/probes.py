@@ -57,8 +57,14 @@ from preco_jax.model.preco import PreCo
 KINDS = ("diagnostic", "mlp", "lstm", "randlstm")
 # Which PreCo state the diagnostic reads: the corrected h^c_t (the paper's) or the predicted
 # h^p_t (before x_t is seen), whole ``[c, o]`` or only the LSTM cell c or output o.
-PROBED_STATES = ("corrected", "predicted", "corrected_cell", "corrected_output",
-                 "predicted_cell", "predicted_output")  # fmt: skip
+PROBED_STATES = (
+    "corrected",
+    "predicted",
+    "corrected_cell",
+    "corrected_output",
+    "predicted_cell",
+    "predicted_output",
+)
 
 
 def state_dim(state_size: int, state: str) -> int:
@@ -187,13 +193,15 @@ def group_statistics(values, groups, num_groups: int, chunk: int = 256):
     becomes 1."""
     n, t, f = np.shape(values)
     if np.shape(groups) != (n, t):
-        raise ValueError(f"group_statistics: values {np.shape(values)} and groups "
-                         f"{np.shape(groups)} must be [N, T, F] and [N, T]")  # fmt: skip
+        raise ValueError(
+            f"group_statistics: values {np.shape(values)} and groups "
+            f"{np.shape(groups)} must be [N, T, F] and [N, T]"
+        )
     count = np.zeros(num_groups)
     s1, s2 = np.zeros((num_groups, f)), np.zeros((num_groups, f))
     for i in range(0, n, chunk):
-        v = np.asarray(values[i:i + chunk], np.float64).reshape(-1, f)
-        g = np.asarray(groups[i:i + chunk]).reshape(-1)
+        v = np.asarray(values[i : i + chunk], np.float64).reshape(-1, f)
+        g = np.asarray(groups[i : i + chunk]).reshape(-1)
         count += np.bincount(g, minlength=num_groups)[:num_groups]
         for k in np.unique(g):
             s1[k] += v[g == k].sum(0)
@@ -221,8 +229,9 @@ def probe_features(kind: str, preco, lstm: Lstm, state: str = "corrected"):
             h = select_state(*preco.filter(frozen["preco"], xs, us), state)
             h = planted(jax.lax.stop_gradient(h), frozen, group, shape_class)
             return standardise(h, frozen["feat_mean"], frozen["feat_std"], group)
-        z = standardise(planted(xs, frozen, group, shape_class), frozen["obs_mean"],
-                        frozen["obs_std"], group)  # fmt: skip
+        z = standardise(
+            planted(xs, frozen, group, shape_class), frozen["obs_mean"], frozen["obs_std"], group
+        )
         if kind == "mlp":
             return z
         lstm_params = trainable["lstm"] if kind == "lstm" else frozen["lstm"]
@@ -279,8 +288,10 @@ def make_probe(kind: str, config: ProbeConfig, preco: PreCo | None = None) -> Pr
             frozen["obs_mean"] = jnp.asarray(obs_mean, jnp.float32)
             frozen["obs_std"] = jnp.asarray(obs_std, jnp.float32)
             if frozen["obs_mean"].shape != frozen["obs_std"].shape or frozen["obs_mean"].ndim > 2:
-                raise ValueError(f"obs_mean {frozen['obs_mean'].shape} and obs_std "
-                                 f"{frozen['obs_std'].shape} must both be [D] or [G, D]")  # fmt: skip
+                raise ValueError(
+                    f"obs_mean {frozen['obs_mean'].shape} and obs_std "
+                    f"{frozen['obs_std'].shape} must both be [D] or [G, D]"
+                )
             feat = int(frozen["obs_mean"].shape[-1])
             if kind in ("lstm", "randlstm"):
                 p = lstm.init(k_lstm, jnp.zeros((2, feat)))["params"]
@@ -319,8 +330,14 @@ def make_probe(kind: str, config: ProbeConfig, preco: PreCo | None = None) -> Pr
     return Probe(init, apply, loss, kind, config)
 
 
-def state_statistics(preco: PreCo, preco_params, ds: data_lib.Dataset, max_episodes: int = 256,
-                     state: str = "corrected", per_group: bool = False):  # fmt: skip
+def state_statistics(
+    preco: PreCo,
+    preco_params,
+    ds: data_lib.Dataset,
+    max_episodes: int = 256,
+    state: str = "corrected",
+    per_group: bool = False,
+):
     """Per-dimension mean and std ``[F]`` of the probed ``state`` (the corrector states h^c_t
     by default) over ``ds``'s first ``max_episodes`` episodes (std below 1e-6 becomes 1);
     ``[G, F]``, one row per step group (``group_statistics``), with ``per_group``."""

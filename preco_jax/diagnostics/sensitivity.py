@@ -46,14 +46,22 @@ def direction(dims: int, seed: int) -> np.ndarray:
     return u / np.linalg.norm(u)
 
 
-def plant(rows: np.ndarray, labels: np.ndarray, strength: float, scale: np.ndarray,
-          u: np.ndarray, num_classes: int) -> np.ndarray:  # fmt: skip
+def plant(
+    rows: np.ndarray,
+    labels: np.ndarray,
+    strength: float,
+    scale: np.ndarray,
+    u: np.ndarray,
+    num_classes: int,
+) -> np.ndarray:
     """``rows [M, F]`` with the code of each row's class ``labels [M]`` added: ``strength *
     a_c * u * scale`` (``scale [F]``: the features' spread at these steps)."""
     rows = np.asarray(rows, np.float64)
     if rows.ndim != 2 or labels.shape != rows.shape[:1] or u.shape != rows.shape[1:]:
-        raise ValueError(f"plant: rows {rows.shape}, labels {labels.shape} and direction "
-                         f"{u.shape} must be [M, F], [M] and [F]")  # fmt: skip
+        raise ValueError(
+            f"plant: rows {rows.shape}, labels {labels.shape} and direction "
+            f"{u.shape} must be [M, F], [M] and [F]"
+        )
     a = class_codes(num_classes)[np.asarray(labels)]
     return rows + strength * a[:, None] * (u * np.asarray(scale, np.float64))[None]
 
@@ -136,13 +144,20 @@ def measure(
     for s in strengths:
         row_ce = fit(plant(x_tr, y_tr, s, scale, u, num_classes), y_tr)
         planted.append(episode_means(row_ce(plant(x_te, y_te, s, scale, u, num_classes), y_te), ep))
-    return assemble(strengths, chance_ce(y_te[first_row], num_classes), base, planted,
-                    num_boot, alpha, seed)  # fmt: skip
+    return assemble(
+        strengths, chance_ce(y_te[first_row], num_classes), base, planted, num_boot, alpha, seed
+    )
 
 
-def assemble(strengths: Sequence[float], chance: float, base: np.ndarray,
-             planted: Sequence[np.ndarray], num_boot: int = 500, alpha: float = 0.05,
-             seed: int = 0) -> Sensitivity:  # fmt: skip
+def assemble(
+    strengths: Sequence[float],
+    chance: float,
+    base: np.ndarray,
+    planted: Sequence[np.ndarray],
+    num_boot: int = 500,
+    alpha: float = 0.05,
+    seed: int = 0,
+) -> Sensitivity:
     """A ``Sensitivity`` from per-test-episode mean CEs: ``base [N]`` of the unplanted probe
     and ``planted[i] [N]`` at ``strengths[i]`` (the same episodes, in the same order)."""
     n = len(base)
@@ -157,14 +172,22 @@ def assemble(strengths: Sequence[float], chance: float, base: np.ndarray,
     out = {"ce": [], "ce_lo": [], "ce_hi": [], "p_detect": [], "detected": []}
     for per_episode in planted:
         ce, lo, hi, p = score(per_episode)
-        for k, v in zip(("ce", "ce_lo", "ce_hi", "p_detect", "detected"),
-                        (ce, lo, hi, p, bool(p >= 1 - alpha)), strict=True):  # fmt: skip
+        for k, v in zip(
+            ("ce", "ce_lo", "ce_hi", "p_detect", "detected"),
+            (ce, lo, hi, p, bool(p >= 1 - alpha)),
+            strict=True,
+        ):
             out[k].append(v)
     first = next((i for i, d in enumerate(out["detected"]) if d), None)
-    return Sensitivity(tuple(float(s) for s in strengths), chance, **out, base_ce=base_ce,
-                       base_p_detect=base_p,
-                       mde=None if first is None else chance - out["ce"][first],
-                       mde_strength=None if first is None else float(strengths[first]))  # fmt: skip
+    return Sensitivity(
+        tuple(float(s) for s in strengths),
+        chance,
+        **out,
+        base_ce=base_ce,
+        base_p_detect=base_p,
+        mde=None if first is None else chance - out["ce"][first],
+        mde_strength=None if first is None else float(strengths[first]),
+    )
 
 
 def offsets(strength: float, scale: np.ndarray, u: np.ndarray, num_classes: int) -> np.ndarray:

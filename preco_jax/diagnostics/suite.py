@@ -51,7 +51,9 @@ class ProbeSettings:
 
     def __post_init__(self):
         if self.standardise not in STANDARDISE:
-            raise ValueError(f"standardise {self.standardise!r} is not one of {', '.join(STANDARDISE)}")
+            raise ValueError(
+                f"standardise {self.standardise!r} is not one of {', '.join(STANDARDISE)}"
+            )
         if not 0 < self.val_fraction < 1:
             raise ValueError(f"val_fraction must lie in (0, 1), got {self.val_fraction}")
         for name in ("steps", "chunk", "eval_every", "num_boot", "linear_steps"):
@@ -84,16 +86,26 @@ def probe_inputs(preco, preco_params, fit_ds: data.Dataset, settings: ProbeSetti
     groups = probes_lib.step_groups_of(fit_ds)
     num_groups = len(probes_lib.GROUPS) if per_group else 1
     obs_mean, obs_std = probes_lib.group_statistics(
-        fit_ds.observations, groups if per_group else np.zeros_like(groups), num_groups)
+        fit_ds.observations, groups if per_group else np.zeros_like(groups), num_groups
+    )
     if not per_group:
         obs_mean, obs_std = obs_mean[0], obs_std[0]
     target_size = np.asarray(fit_ds.labels["size"], np.float64)
     state_mean = state_std = None  # without a PreCo: the sensors' baselines only
     if preco is not None:
         state_mean, state_std = probes_lib.state_statistics(
-            preco, preco_params, fit_ds, state=settings.config.state, per_group=per_group)
-    return ProbeInputs(preco, preco_params, obs_mean, obs_std, target_size.mean(0),
-                       np.maximum(target_size.std(0), 1e-6), state_mean, state_std)  # fmt: skip
+            preco, preco_params, fit_ds, state=settings.config.state, per_group=per_group
+        )
+    return ProbeInputs(
+        preco,
+        preco_params,
+        obs_mean,
+        obs_std,
+        target_size.mean(0),
+        np.maximum(target_size.std(0), 1e-6),
+        state_mean,
+        state_std,
+    )
 
 
 def make_probe(kind: str, inputs: ProbeInputs, settings: ProbeSettings, seed: int):
@@ -101,8 +113,9 @@ def make_probe(kind: str, inputs: ProbeInputs, settings: ProbeSettings, seed: in
     probe = probes_lib.make_probe(kind, settings.config, inputs.preco)
     kw = {"size_mean": inputs.size_mean, "size_std": inputs.size_std}
     if kind == "diagnostic":
-        kw.update(preco_params=inputs.preco_params, feat_mean=inputs.state_mean,
-                  feat_std=inputs.state_std)  # fmt: skip
+        kw.update(
+            preco_params=inputs.preco_params, feat_mean=inputs.state_mean, feat_std=inputs.state_std
+        )
     else:
         kw.update(obs_mean=inputs.obs_mean, obs_std=inputs.obs_std)
     k = probes_lib.KINDS.index(kind)
@@ -116,8 +129,16 @@ def _stacked(kind: str, inputs: dict, settings: ProbeSettings, seeds):
     return made[0][0], seeds_lib.stack([p for _, p in made])
 
 
-def train_probes(kind: str, inputs: dict, fit_val: list, directory: str, settings: ProbeSettings,
-                 seeds, log: Log, deadline: budget.Deadline = budget.NO_DEADLINE) -> dict:  # fmt: skip
+def train_probes(
+    kind: str,
+    inputs: dict,
+    fit_val: list,
+    directory: str,
+    settings: ProbeSettings,
+    seeds,
+    log: Log,
+    deadline: budget.Deadline = budget.NO_DEADLINE,
+) -> dict:
     """Trains (or resumes) probe ``kind`` of every seed as one program in ``directory``;
     ``inputs[s]``: seed s's ``ProbeInputs``; ``fit_val[i]``: seed ``seeds[i]``'s ``(fit,
     validation)`` datasets. Returns the record: the budget, and per selection each seed's
@@ -125,21 +146,36 @@ def train_probes(kind: str, inputs: dict, fit_val: list, directory: str, setting
     probe, stacked = _stacked(kind, inputs, settings, seeds)
     k = probes_lib.KINDS.index(kind)
     sel = probe_training.train_probe_selected(
-        probe, stacked, [f for f, _ in fit_val],
+        probe,
+        stacked,
+        [f for f, _ in fit_val],
         probe_training.Validation([v for _, v in fit_val], settings.eval_every),
-        settings.steps, [probe_training.train_seed(s, k) for s in seeds], checkpoint_dir=directory,
-        chunk_steps=settings.chunk, log=log, deadline=deadline,
-    )  # fmt: skip
-    return {"steps": settings.steps, "eval_every": settings.eval_every,
-            "train_loss_per_call": sel.losses, **selection_record(sel)}  # fmt: skip
+        settings.steps,
+        [probe_training.train_seed(s, k) for s in seeds],
+        checkpoint_dir=directory,
+        chunk_steps=settings.chunk,
+        log=log,
+        deadline=deadline,
+    )
+    return {
+        "steps": settings.steps,
+        "eval_every": settings.eval_every,
+        "train_loss_per_call": sel.losses,
+        **selection_record(sel),
+    }
 
 
 def selection_record(sel: probe_training.Selected) -> dict:
     """``{"selected": {selection: {"step": [S], "val_ce": [S]}}}`` (val_ce None: never scored)."""
-    return {"selected": {
-        name: {"step": sel.step[:, j].tolist(),
-               "val_ce": [float(v) if np.isfinite(v) else None for v in sel.val_ce[:, j]]}
-        for j, name in enumerate(sel.selections)}}  # fmt: skip
+    return {
+        "selected": {
+            name: {
+                "step": sel.step[:, j].tolist(),
+                "val_ce": [float(v) if np.isfinite(v) else None for v in sel.val_ce[:, j]],
+            }
+            for j, name in enumerate(sel.selections)
+        }
+    }
 
 
 def load_probes(inputs: dict, probes_dir: str, settings: ProbeSettings, seeds) -> dict:
@@ -147,8 +183,10 @@ def load_probes(inputs: dict, probes_dir: str, settings: ProbeSettings, seeds) -
     out = {}
     for kind in probes_lib.KINDS:
         probe, template = _stacked(kind, inputs, settings, seeds)
-        out[kind] = probe, probe_training.load_selected(
-            probe, os.path.join(probes_dir, kind), template)
+        out[kind] = (
+            probe,
+            probe_training.load_selected(probe, os.path.join(probes_dir, kind), template),
+        )
     return out
 
 
@@ -165,14 +203,17 @@ def test_losses(probes: dict, i: int, test_ds: data.Dataset, seed: int) -> dict:
             r = evaluate(seeds_lib.unstack(sel.params[name], i), test_ds)
             for key, v in r.items():
                 if not np.all(np.isfinite(v)):
-                    raise FloatingPointError(f"probe {kind} ({name}), seed {seed}: non-finite "
-                                             f"test {key} on {test_ds.num_episodes} episodes")  # fmt: skip
+                    raise FloatingPointError(
+                        f"probe {kind} ({name}), seed {seed}: non-finite "
+                        f"test {key} on {test_ds.num_episodes} episodes"
+                    )
             out.setdefault(name, {})[kind] = r
     return out
 
 
-def evaluate_probes(probes: dict, i: int, test_ds: data.Dataset, eval_dir: str,
-                    settings: ProbeSettings, seed: int) -> dict:  # fmt: skip
+def evaluate_probes(
+    probes: dict, i: int, test_ds: data.Dataset, eval_dir: str, settings: ProbeSettings, seed: int
+) -> dict:
     """Seed index ``i``: test losses (``eval/<kind>.npz``: the all-steps selection's, and
     ``<key>@<window>`` under each window's selection) and their statistics
     (``eval/summary.json``: per-timestep curves of the all-steps selection; each window's
@@ -187,48 +228,96 @@ def evaluate_probes(probes: dict, i: int, test_ds: data.Dataset, eval_dir: str,
             if name != "all":
                 arrays.update({f"{k}@{name}": v for k, v in results[kind].items()})
         np.savez(os.path.join(eval_dir, f"{kind}.npz"), **arrays)
-    summary = evaluation.summarize(by_sel["all"], test_ds.labels["shape_class"],
-                                   test_ds.labels["phase"], settings.num_boot, seed,
-                                   window_results=by_sel)  # fmt: skip
+    summary = evaluation.summarize(
+        by_sel["all"],
+        test_ds.labels["shape_class"],
+        test_ds.labels["phase"],
+        settings.num_boot,
+        seed,
+        window_results=by_sel,
+    )
     io.write_json(os.path.join(eval_dir, "summary.json"), summary)
     return {"num_test_episodes": test_ds.num_episodes}
 
 
-def window_inputs(inputs: ProbeInputs, preco, preco_params, fit_ds: data.Dataset,
-                  settings: ProbeSettings) -> ProbeInputs:  # fmt: skip
+def window_inputs(
+    inputs: ProbeInputs, preco, preco_params, fit_ds: data.Dataset, settings: ProbeSettings
+) -> ProbeInputs:
     """``inputs`` with per-group statistics (computed when ``settings`` standardise
     globally): the positive controls plant in units of the input's spread at the window."""
     if settings.standardise == "window":
         return inputs
-    return probe_inputs(preco, preco_params, fit_ds, dataclasses.replace(settings, standardise="window"))
+    return probe_inputs(
+        preco, preco_params, fit_ds, dataclasses.replace(settings, standardise="window")
+    )
 
 
-def learned_sensitivity(kind: str, inputs: ProbeInputs, fit_ds, val_ds, test_ds, window: str,
-                        settings: ProbeSettings, seed: int, log: Log, directory: str | None = None,
-                        deadline: budget.Deadline = budget.NO_DEADLINE) -> dict:  # fmt: skip
+def learned_sensitivity(
+    kind: str,
+    inputs: ProbeInputs,
+    fit_ds,
+    val_ds,
+    test_ds,
+    window: str,
+    settings: ProbeSettings,
+    seed: int,
+    log: Log,
+    directory: str | None = None,
+    deadline: budget.Deadline = budget.NO_DEADLINE,
+) -> dict:
     """The record of probe ``kind``'s positive control on ``window``
     (``measure_learned`` at ``LEARNED_STRENGTHS``; ``inputs`` from ``window_inputs``;
     checkpointed in ``directory``), or why it was skipped (no steps of the window in a
     split)."""
     from preco_jax.diagnostics.windows import window_masks
 
-    have = [int(window_masks(np.asarray(d.labels["phase"]))[window].sum()) for d in (fit_ds, val_ds, test_ds)]
+    have = [
+        int(window_masks(np.asarray(d.labels["phase"]))[window].sum())
+        for d in (fit_ds, val_ds, test_ds)
+    ]
     if min(have) == 0:
-        return {"skipped": f"{have[0]} fitting, {have[1]} validation and {have[2]} test steps "
-                           f"in the {window} window"}  # fmt: skip
-    log(f"[sensitivity] {kind}, {window} window: {len(LEARNED_STRENGTHS)} planted codes + the "
-        "unplanted probe as lanes of one program")  # fmt: skip
-    s = measure_learned(kind, inputs, fit_ds, val_ds, test_ds, window, settings, LEARNED_STRENGTHS,
-                        settings.num_boot, seed=seed, log=log, checkpoint_dir=directory,
-                        deadline=deadline)  # fmt: skip
+        return {
+            "skipped": f"{have[0]} fitting, {have[1]} validation and {have[2]} test steps "
+            f"in the {window} window"
+        }
+    log(
+        f"[sensitivity] {kind}, {window} window: {len(LEARNED_STRENGTHS)} planted codes + the "
+        "unplanted probe as lanes of one program"
+    )
+    s = measure_learned(
+        kind,
+        inputs,
+        fit_ds,
+        val_ds,
+        test_ds,
+        window,
+        settings,
+        LEARNED_STRENGTHS,
+        settings.num_boot,
+        seed=seed,
+        log=log,
+        checkpoint_dir=directory,
+        deadline=deadline,
+    )
     return {"sensitivity": s.to_json(), "described": sensitivity.describe(s)}
 
 
-def measure_learned(kind: str, inputs, fit_ds, val_ds, test_ds, window: str, settings,
-                    strengths: Sequence[float] = LEARNED_STRENGTHS, num_boot: int = 500,
-                    alpha: float = 0.05, seed: int = 0, log: Callable[[str], None] = lambda _: None,
-                    checkpoint_dir: str | None = None,
-                    deadline: budget.Deadline = budget.NO_DEADLINE) -> sensitivity.Sensitivity:  # fmt: skip
+def measure_learned(
+    kind: str,
+    inputs,
+    fit_ds,
+    val_ds,
+    test_ds,
+    window: str,
+    settings,
+    strengths: Sequence[float] = LEARNED_STRENGTHS,
+    num_boot: int = 500,
+    alpha: float = 0.05,
+    seed: int = 0,
+    log: Callable[[str], None] = lambda _: None,
+    checkpoint_dir: str | None = None,
+    deadline: budget.Deadline = budget.NO_DEADLINE,
+) -> sensitivity.Sensitivity:
     """The positive control of a learned probe ``kind`` (``probes.KINDS``) on window
     ``window`` (``windows.WINDOWS``), under the suite's budget rule (module docstring).
 
@@ -250,7 +339,9 @@ def measure_learned(kind: str, inputs, fit_ds, val_ds, test_ds, window: str, set
         raise ValueError(f"sensitivity: strengths must be positive and increasing, got {strengths}")
     masks = [window_masks(np.asarray(d.labels["phase"]))[window] for d in (fit_ds, val_ds, test_ds)]
     if not all(m.any() for m in masks):
-        raise ValueError(f"sensitivity: no fitting, validation or test steps in the {window} window")
+        raise ValueError(
+            f"sensitivity: no fitting, validation or test steps in the {window} window"
+        )
     group = GROUPS.index(window)
     std = inputs.state_std if kind == "diagnostic" else inputs.obs_std
     if np.ndim(std) != 2:
@@ -259,13 +350,22 @@ def measure_learned(kind: str, inputs, fit_ds, val_ds, test_ds, window: str, set
     u = sensitivity.direction(scale.shape[0], seed)
     num_classes = settings.config.num_classes
     probe, params = make_probe(kind, inputs, settings, seed)
-    lanes = [probes_lib.with_plant(params, sensitivity.offsets(s, scale, u, num_classes), group)
-             for s in (0.0, *strengths)]  # fmt: skip
+    lanes = [
+        probes_lib.with_plant(params, sensitivity.offsets(s, scale, u, num_classes), group)
+        for s in (0.0, *strengths)
+    ]
     sel = probe_training.train_probe_selected(
-        probe, seeds_lib.stack(lanes), fit_ds, probe_training.Validation(val_ds, settings.eval_every),
-        settings.steps, [seed * 1000 + i for i in range(len(lanes))], checkpoint_dir=checkpoint_dir,
-        chunk_steps=settings.chunk, log=log, deadline=deadline,
-    )  # fmt: skip
+        probe,
+        seeds_lib.stack(lanes),
+        fit_ds,
+        probe_training.Validation(val_ds, settings.eval_every),
+        settings.steps,
+        [seed * 1000 + i for i in range(len(lanes))],
+        checkpoint_dir=checkpoint_dir,
+        chunk_steps=settings.chunk,
+        log=log,
+        deadline=deadline,
+    )
     evaluate = probes_lib.make_eval_fn(probe)
     per_episode = []
     for i in range(len(lanes)):
@@ -273,4 +373,6 @@ def measure_learned(kind: str, inputs, fit_ds, val_ds, test_ds, window: str, set
         per_episode.append(probe_training.masked_episode_mean(ce, masks[2]))
     cls = np.asarray(test_ds.labels["shape_class"])[masks[2].any(1)]
     chance = sensitivity.chance_ce(cls, num_classes)
-    return sensitivity.assemble(strengths, chance, per_episode[0], per_episode[1:], num_boot, alpha, seed)
+    return sensitivity.assemble(
+        strengths, chance, per_episode[0], per_episode[1:], num_boot, alpha, seed
+    )

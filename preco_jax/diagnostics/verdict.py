@@ -64,8 +64,10 @@ def grip_gate(closed: Mapping | None, num_classes: int = 3, chance: float | None
     ``sentence`` with the numbers.
     """
     if not closed or not closed.get("num_episodes") or not closed.get("median_ce"):
-        return {"code": "no_steps", "sentence": "No test episode has closed steps: the grip "
-                                                "gate is not measured."}  # fmt: skip
+        return {
+            "code": "no_steps",
+            "sentence": "No test episode has closed steps: the grip gate is not measured.",
+        }
     med = closed["median_ce"]
     d = _ci(med["diagnostic"], "median", "closed-window diagnostic median CE")
     m = _ci(med["mlp"], "median", "closed-window MLP median CE")
@@ -73,21 +75,33 @@ def grip_gate(closed: Mapping | None, num_classes: int = 3, chance: float | None
     at_chance = d[2] >= chance - _CHANCE_TOL
     below_mlp = m[2] < d[1]
     code = "not_held" if at_chance or below_mlp else "holds"
-    nums = (f"median episode CE at closed steps over {closed['num_episodes']} test episodes, "
-            f"diagnostic {_fmt_ci(d)} vs MLP {_fmt_ci(m)} nats, chance {chance:.3f}")  # fmt: skip
+    nums = (
+        f"median episode CE at closed steps over {closed['num_episodes']} test episodes, "
+        f"diagnostic {_fmt_ci(d)} vs MLP {_fmt_ci(m)} nats, chance {chance:.3f}"
+    )
     if code == "holds":
         sentence = f"The PreCo state holds the shape while the hand grips it ({nums})."
     else:
-        why = "is at chance" if at_chance else "reads it clearly worse than the MLP on the raw sensors"
-        sentence = (f"The PreCo state does not hold the shape while the hand grips it: the "
-                    f"diagnostic {why} ({nums}).")  # fmt: skip
+        why = (
+            "is at chance"
+            if at_chance
+            else "reads it clearly worse than the MLP on the raw sensors"
+        )
+        sentence = (
+            f"The PreCo state does not hold the shape while the hand grips it: the "
+            f"diagnostic {why} ({nums})."
+        )
     return {"code": code, "diagnostic": d, "mlp": m, "sentence": sentence}
 
 
 def headline_verdict(
-    open_exact: Mapping, num_classes: int = 3, window: str = "rest", control: Mapping | None = None,
-    gate: Mapping | None = None, chance: float | None = None,
-) -> dict:  # fmt: skip
+    open_exact: Mapping,
+    num_classes: int = 3,
+    window: str = "rest",
+    control: Mapping | None = None,
+    gate: Mapping | None = None,
+    chance: float | None = None,
+) -> dict:
     """Whether a run's steps of one window support the paper's Fig. 4 claim, in words.
 
     The claim: once the hand is open again after a grasp (no touch), the diagnostic reading
@@ -144,9 +158,13 @@ def headline_verdict(
     n_ep = int(open_exact.get("num_episodes", 0))
     med = open_exact.get("median_ce", {})
     if n_ep == 0 or not med:
-        return {**out, "code": "no_open_steps", "diagnostic_at_chance": None,
-                "sentence": f"No test episode has {steps_noun} after a grasp, so this run "
-                            "cannot test the claim there."}  # fmt: skip
+        return {
+            **out,
+            "code": "no_open_steps",
+            "diagnostic_at_chance": None,
+            "sentence": f"No test episode has {steps_noun} after a grasp, so this run "
+            "cannot test the claim there.",
+        }
     missing = [k for k in ("diagnostic", *VERDICT_BASELINES) if k not in med]
     if missing:
         raise ValueError(f"headline_verdict: no open-phase CE for {', '.join(missing)}")
@@ -166,15 +184,21 @@ def headline_verdict(
         else:
             out["comparisons"][k] = "unclear"
         cp = _control_p(control, k) if k in VERDICT_BASELINES else None  # LSTM: reported only
-        if p is not None and cp is not None and (
-            (out["comparisons"][k] == "diagnostic_better" and not p[2] < cp)
-            or (out["comparisons"][k] == "baseline_better" and not p[1] > cp)
+        if (
+            p is not None
+            and cp is not None
+            and (
+                (out["comparisons"][k] == "diagnostic_better" and not p[2] < cp)
+                or (out["comparisons"][k] == "baseline_better" and not p[1] > cp)
+            )
         ):
             out["comparisons"][k] = "prior"
             priors.append(f"{SHORT_NAMES.get(k, k)} {cp:.3f}")
         role = " (upper bound)" if k == "lstm" else ""
-        parts.append(f"{SHORT_NAMES.get(k, k)}{role} {_fmt_ci(b)}"
-                     + (f", {P_BETTER} {_fmt_ci(p)}" if p is not None else ""))  # fmt: skip
+        parts.append(
+            f"{SHORT_NAMES.get(k, k)}{role} {_fmt_ci(b)}"
+            + (f", {P_BETTER} {_fmt_ci(p)}" if p is not None else "")
+        )
     comp = [out["comparisons"][k] for k in VERDICT_BASELINES]
     if any(c == "baseline_better" for c in comp):
         code = "contradicts"
@@ -197,20 +221,28 @@ def headline_verdict(
         prior = [k for k in VERDICT_BASELINES if out["comparisons"][k] == "prior"]
         reasons = []
         if unclear:
-            reasons.append(f"the diagnostic is not clearly below the {names(unclear)} (the CIs "
-                           f"overlap or the band of {P_BETTER} reaches 0.5)")  # fmt: skip
+            reasons.append(
+                f"the diagnostic is not clearly below the {names(unclear)} (the CIs "
+                f"overlap or the band of {P_BETTER} reaches 0.5)"
+            )
         if prior:
-            reasons.append(f"its difference from the {names(prior)} is no larger than before "
-                           "any contact")  # fmt: skip
+            reasons.append(
+                f"its difference from the {names(prior)} is no larger than before any contact"
+            )
         why = "; ".join(reasons) or (
-            f"the diagnostic is below the {names(VERDICT_BASELINES)} but not below chance")  # fmt: skip
+            f"the diagnostic is below the {names(VERDICT_BASELINES)} but not below chance"
+        )
     if priors:
-        why += (f" (before any contact, where no probe can know the shape, {P_BETTER} is "
-                f"already {', '.join(priors)}: the probes' priors give that ordering, not a "
-                "memory)")  # fmt: skip
+        why += (
+            f" (before any contact, where no probe can know the shape, {P_BETTER} is "
+            f"already {', '.join(priors)}: the probes' priors give that ordering, not a "
+            "memory)"
+        )
     if at_chance:
-        why += (f"; the diagnostic is at chance (its CI reaches {c_txt}): it carries no shape "
-                "information in these steps")  # fmt: skip
+        why += (
+            f"; the diagnostic is at chance (its CI reaches {c_txt}): it carries no shape "
+            "information in these steps"
+        )
     if code == "inconclusive" and gate is not None and gate.get("code") == "not_held":
         code = "not_held"
         held = gate["sentence"][0].lower() + gate["sentence"][1:-1]
@@ -223,8 +255,13 @@ def headline_verdict(
         + "; ".join(parts)
         + "."
     )
-    return {**out, "code": code, "diagnostic_at_chance": bool(at_chance), "sentence": sentence,
-            **({"gate": gate} if gate is not None else {})}  # fmt: skip
+    return {
+        **out,
+        "code": code,
+        "diagnostic_at_chance": bool(at_chance),
+        "sentence": sentence,
+        **({"gate": gate} if gate is not None else {}),
+    }
 
 
 def with_sensitivity(v: dict, sens: Mapping, alpha: float = 0.05) -> dict:
@@ -233,9 +270,15 @@ def with_sensitivity(v: dict, sens: Mapping, alpha: float = 0.05) -> dict:
     than MDE nats"; else what the control found. Adds ``sensitivity`` (the phrase)."""
     from preco_jax.diagnostics.sensitivity import describe
 
-    if v.get("diagnostic_at_chance") and sens.get("mde") is not None and sens["base_p_detect"] < 1 - alpha:
-        phrase = (f"no memory code larger than {sens['mde']:.3f} nats is in the PreCo state "
-                  f"here (the weakest planted code the diagnostic read: {sens['mde_strength']:g} sd)")  # fmt: skip
+    if (
+        v.get("diagnostic_at_chance")
+        and sens.get("mde") is not None
+        and sens["base_p_detect"] < 1 - alpha
+    ):
+        phrase = (
+            f"no memory code larger than {sens['mde']:.3f} nats is in the PreCo state "
+            f"here (the weakest planted code the diagnostic read: {sens['mde_strength']:g} sd)"
+        )
     else:
         phrase = f"the diagnostic's positive control: {describe(sens, alpha)}"
     return {**v, "sensitivity": phrase, "sentence": f"{v['sentence']} Sensitivity: {phrase}."}

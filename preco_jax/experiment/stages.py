@@ -74,8 +74,12 @@ class Stages:
             return rec
         partial = os.path.join(self.dir, f"{name}.partial.json")
         spent = io.read_json(partial)["wall_s"] if os.path.exists(partial) else 0.0
-        clock = _WallClock(partial, spent, self.clock_every_s,
-                           lambda s: self.log(f"[{name}] running, {s:.0f} s so far"))  # fmt: skip
+        clock = _WallClock(
+            partial,
+            spent,
+            self.clock_every_s,
+            lambda s: self.log(f"[{name}] running, {s:.0f} s so far"),
+        )
         try:
             info = fn() or {}
         except BaseException:

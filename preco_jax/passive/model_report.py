@@ -43,31 +43,60 @@ def calibration_section(r: Inputs) -> doc.Section | None:
     lo, hi = first["goal_range"]
 
     def groups(s):  # the JSON record's keys are sorted: "all" goes last again
-        return sorted(records[s]["calibrate_preco"]["groups"].items(), key=lambda gv: gv[0] == "all")
+        return sorted(
+            records[s]["calibrate_preco"]["groups"].items(), key=lambda gv: gv[0] == "all"
+        )
 
     rows = []
     for s in have:
         for g, v in groups(s):
-            cells = [" / ".join(fmt(x, p) for x in xs) for xs, p in (
-                (v["coverage90"], 3), (v["persistence_coverage90"], 3), (v["nll"]["model"], 2),
-                (v["nll"]["persistence"], 2), (v["nll"]["marginal"], 2))]  # fmt: skip
-            rows.append([s, g, v["dims"], cells[0], f"{fmt(v['coverage90_min'])}-"
-                         f"{fmt(v['coverage90_max'])} ({v['worst_horizon']})", *cells[1:],
-                         "yes" if v["goal_met"] else "no"])  # fmt: skip
+            cells = [
+                " / ".join(fmt(x, p) for x in xs)
+                for xs, p in (
+                    (v["coverage90"], 3),
+                    (v["persistence_coverage90"], 3),
+                    (v["nll"]["model"], 2),
+                    (v["nll"]["persistence"], 2),
+                    (v["nll"]["marginal"], 2),
+                )
+            ]
+            rows.append(
+                [
+                    s,
+                    g,
+                    v["dims"],
+                    cells[0],
+                    f"{fmt(v['coverage90_min'])}-{fmt(v['coverage90_max'])} ({v['worst_horizon']})",
+                    *cells[1:],
+                    "yes" if v["goal_met"] else "no",
+                ]
+            )
     goals = []
     for s in have:
         met = [g for g, v in groups(s) if v["goal_met"]]
-        missed = [f"{g} ({fmt(v['coverage90_min'])}-{fmt(v['coverage90_max'])}, worst at "
-                  f"k={v['worst_horizon']})" for g, v in groups(s) if not v["goal_met"]]  # fmt: skip
-        goals.append(doc.Paragraph(f"**Calibration goal, seed {s}**: met for "
-                                   f"{', '.join(met) or 'no group'}; not met for "
-                                   f"{', '.join(missed) or 'no group'}."))  # fmt: skip
-    figures = [doc.Figure(f"seed_{s}/preco_eval/{name}.png", f"{caption}, seed {s}")
-               for s in have for name, caption in (
-                   ("coverage", "Coverage of the 50/90/95% intervals per horizon and group"),
-                   ("reliability", "Reliability: nominal vs observed coverage"),
-                   ("pit", "PIT histograms (flat when calibrated)"),
-                   ("bands", "Predicted bands against the truth over the horizon"))]  # fmt: skip
+        missed = [
+            f"{g} ({fmt(v['coverage90_min'])}-{fmt(v['coverage90_max'])}, worst at "
+            f"k={v['worst_horizon']})"
+            for g, v in groups(s)
+            if not v["goal_met"]
+        ]
+        goals.append(
+            doc.Paragraph(
+                f"**Calibration goal, seed {s}**: met for "
+                f"{', '.join(met) or 'no group'}; not met for "
+                f"{', '.join(missed) or 'no group'}."
+            )
+        )
+    figures = [
+        doc.Figure(f"seed_{s}/preco_eval/{name}.png", f"{caption}, seed {s}")
+        for s in have
+        for name, caption in (
+            ("coverage", "Coverage of the 50/90/95% intervals per horizon and group"),
+            ("reliability", "Reliability: nominal vs observed coverage"),
+            ("pit", "PIT histograms (flat when calibrated)"),
+            ("bands", "Predicted bands against the truth over the horizon"),
+        )
+    ]
     return doc.section(
         f"PreCo model: calibration of open-loop predictions, horizons 1..{first['horizon']}",
         doc.Paragraph(
@@ -78,10 +107,23 @@ def calibration_section(r: Inputs) -> doc.Section | None:
             "CDF) should hold the recorded value 90% of the time. "
             f"**Goal: 90% intervals cover {lo:.0%}-{hi:.0%} at every horizon**, in each "
             "sensor group. Persistence's 90% Gaussian interval for comparison; NLL in "
-            f"nats/dim. Cells list horizons k = {ks}."),
-        doc.table(["seed", "group", "dims", "90% coverage", "range over all k (worst k)",
-                   "persistence coverage", "NLL PreCo", "NLL persistence", "NLL marginal",
-                   "goal met"], rows),  # fmt: skip
+            f"nats/dim. Cells list horizons k = {ks}."
+        ),
+        doc.table(
+            [
+                "seed",
+                "group",
+                "dims",
+                "90% coverage",
+                "range over all k (worst k)",
+                "persistence coverage",
+                "NLL PreCo",
+                "NLL persistence",
+                "NLL marginal",
+                "goal met",
+            ],
+            rows,
+        ),
         *goals,
         *figures,
         doc.Paragraph("Tables at every horizon and level: `seed_<s>/preco_eval/calibration.json`."),
@@ -100,15 +142,19 @@ def oracle_reading(rec: dict) -> str:
     if not w["regrasp"]["pairs"]:
         return "no test pair runs from a gap into a regrasp, so the check is not possible here."
     rg, every = w["regrasp"]["groups"]["all"], w["all"]["groups"]["all"]
-    text = (f"told the shape, the model's NLL on the gap-to-regrasp pairs drops by "
-            f"{gain_cell(rg)} nats/sensor, {gain_cell(rg, 'excess')} beyond its drop on all "
-            f"pairs ({every['gain']:+.3f}); those pairs are {100 * w['regrasp']['share']:.1f}% of "
-            f"the loss's pairs, so a perfect shape memory would lower the training loss by about "
-            f"{memory_bound(rec):+.4f} nats/sensor")  # fmt: skip
+    text = (
+        f"told the shape, the model's NLL on the gap-to-regrasp pairs drops by "
+        f"{gain_cell(rg)} nats/sensor, {gain_cell(rg, 'excess')} beyond its drop on all "
+        f"pairs ({every['gain']:+.3f}); those pairs are {100 * w['regrasp']['share']:.1f}% of "
+        f"the loss's pairs, so a perfect shape memory would lower the training loss by about "
+        f"{memory_bound(rec):+.4f} nats/sensor"
+    )
     if rg["excess_lo"] > 0:
         return text + " (CI over test episodes: positive)."
     if rg["excess_hi"] < 0:
-        return text + " (CI over test episodes: negative, the label helps less there than elsewhere)."
+        return (
+            text + " (CI over test episodes: negative, the label helps less there than elsewhere)."
+        )
     return text + " (CI over test episodes: includes zero)."
 
 
@@ -117,19 +163,25 @@ def oracle_across_seeds(recs: list[dict]) -> str:
     episodes only, and two separately trained models also differ by training noise."""
     from preco_jax.diagnostics.oracle import memory_bound
 
-    ex = [r["windows"]["regrasp"]["groups"]["all"] for r in recs if r["windows"]["regrasp"]["pairs"]]
+    ex = [
+        r["windows"]["regrasp"]["groups"]["all"] for r in recs if r["windows"]["regrasp"]["pairs"]
+    ]
     if len(ex) < 2:
         return ""
     bound = spread([memory_bound(r) for r in recs])
-    head = (f"Across {len(ex)} seeds, the regrasp excess is {spread_cell(spread([e['excess'] for e in ex]))} "
-            f"nats/sensor and the memory estimate {spread_cell(bound, 4)} nats/sensor of the "
-            "training loss: ")  # fmt: skip
+    head = (
+        f"Across {len(ex)} seeds, the regrasp excess is {spread_cell(spread([e['excess'] for e in ex]))} "
+        f"nats/sensor and the memory estimate {spread_cell(bound, 4)} nats/sensor of the "
+        "training loss: "
+    )
     if all(e["excess_lo"] > 0 for e in ex):
         return head + "positive in every seed, so the loss does reward remembering the shape."
     if all(e["excess_hi"] < 0 for e in ex):
         return head + "negative in every seed: no sign that remembering the shape pays."
-    return (head + "the seeds disagree, so training noise between two models outweighs what "
-            "the shape is worth on these pairs: the loss gives no consistent reason to remember.")
+    return (
+        head + "the seeds disagree, so training noise between two models outweighs what "
+        "the shape is worth on these pairs: the loss gives no consistent reason to remember."
+    )
 
 
 def oracle_section(r: Inputs) -> doc.Section | None:
@@ -140,10 +192,23 @@ def oracle_section(r: Inputs) -> doc.Section | None:
     if not have:
         return None
     first = records[have[0]]["oracle_check"]
-    rows = [[s, w, e["pairs"], f"{e['share']:.3f}", g, v["dims"], fmt(v["plain"]),
-             fmt(v["oracle"]), gain_cell(v), gain_cell(v, "excess") if w != "all" else "-"]
-            for s in have for w, e in records[s]["oracle_check"]["windows"].items()
-            for g, v in e["groups"].items()]  # fmt: skip
+    rows = [
+        [
+            s,
+            w,
+            e["pairs"],
+            f"{e['share']:.3f}",
+            g,
+            v["dims"],
+            fmt(v["plain"]),
+            fmt(v["oracle"]),
+            gain_cell(v),
+            gain_cell(v, "excess") if w != "all" else "-",
+        ]
+        for s in have
+        for w, e in records[s]["oracle_check"]["windows"].items()
+        for g, v in e["groups"].items()
+    ]
     across = oracle_across_seeds([records[s]["oracle_check"] for s in have])
     across = doc.Paragraph(f"**Across seeds**: {across}") if across else None
     return doc.section(
@@ -160,10 +225,26 @@ def oracle_section(r: Inputs) -> doc.Section | None:
             "training noise, so `excess` = the window's gain minus the all-pairs gain "
             "(bootstrapped jointly) is what the label is worth there; `share`: the window's "
             "fraction of all pairs. The CIs cover test episodes, not training seeds: read "
-            "them beside the spread over seeds."),
-        doc.table(["seed", "window", "pairs", "share", "group", "dims", "plain", "oracle", "gain",
-                   "excess"], rows),  # fmt: skip
-        *(doc.Paragraph(f"**Seed {s}**: {oracle_reading(records[s]['oracle_check'])}")
-          for s in have),
+            "them beside the spread over seeds."
+        ),
+        doc.table(
+            [
+                "seed",
+                "window",
+                "pairs",
+                "share",
+                "group",
+                "dims",
+                "plain",
+                "oracle",
+                "gain",
+                "excess",
+            ],
+            rows,
+        ),
+        *(
+            doc.Paragraph(f"**Seed {s}**: {oracle_reading(records[s]['oracle_check'])}")
+            for s in have
+        ),
         across,
     )

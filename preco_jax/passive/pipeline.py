@@ -45,22 +45,44 @@ from preco_jax.passive.stages import (
 
 JOINT_STAGES = ("train_preco", *(f"probe_{k}" for k in probes_lib.KINDS))
 # after collect
-SEED_STAGES = ("eval_preco", "calibrate_preco", "oracle_check", *LINEAR_STAGES, "evaluate",
-               *SENSITIVITY_STAGES, "figures")  # fmt: skip
+SEED_STAGES = (
+    "eval_preco",
+    "calibrate_preco",
+    "oracle_check",
+    *LINEAR_STAGES,
+    "evaluate",
+    *SENSITIVITY_STAGES,
+    "figures",
+)
 # Size fields added after workdirs were first written: an experiment.json without one takes
 # the size's value (they only shape stages that such a workdir has not run).
-LATER_FIELDS = ("calibration_horizon", "calibration_stride", "probe_state", "grasp_cycles",
-                "probe_eval_every", "probe_val_fraction", "probe_standardise", "linear_steps",
-                "eval_episodes")
+LATER_FIELDS = (
+    "calibration_horizon",
+    "calibration_stride",
+    "probe_state",
+    "grasp_cycles",
+    "probe_eval_every",
+    "probe_val_fraction",
+    "probe_standardise",
+    "linear_steps",
+    "eval_episodes",
+)
 
 
 def _seed_root(workdir: str, seed: int) -> str:
     return os.path.join(workdir, f"seed_{seed}")
 
 
-def run_stages(size: PassiveSize, label: str, workdir: str, seeds: list[int], log: Log = print,
-               deadline: budget.Deadline = budget.NO_DEADLINE, scan_unroll: int = 1,
-               seed_batching: str = "vmap") -> tuple[dict, dict]:  # fmt: skip
+def run_stages(
+    size: PassiveSize,
+    label: str,
+    workdir: str,
+    seeds: list[int],
+    log: Log = print,
+    deadline: budget.Deadline = budget.NO_DEADLINE,
+    scan_unroll: int = 1,
+    seed_batching: str = "vmap",
+) -> tuple[dict, dict]:
     """Runs (or resumes) every stage of ``size`` (``label`` names it in the figures);
     returns ``(per-seed records, joint records)``."""
     from preco_jax.model.preco import make_preco
@@ -94,10 +116,18 @@ def run_stages(size: PassiveSize, label: str, workdir: str, seeds: list[int], lo
     oracle_preco = make_preco(oracle.oracle_config(preco.config))
 
     names = ", ".join(map(str, seeds))
-    log(f"=== PreCo and the oracle PreCo (told the shape), seeds {names}: "
-        f"{2 * len(seeds)} lanes of one program ===")  # fmt: skip
-    jrec = {"train_preco": joint.run("train_preco", lambda: preco_record(
-        train_preco(preco, splits, workdir, size, seeds, log, deadline, seed_batching)))}  # fmt: skip
+    log(
+        f"=== PreCo and the oracle PreCo (told the shape), seeds {names}: "
+        f"{2 * len(seeds)} lanes of one program ==="
+    )
+    jrec = {
+        "train_preco": joint.run(
+            "train_preco",
+            lambda: preco_record(
+                train_preco(preco, splits, workdir, size, seeds, log, deadline, seed_batching)
+            ),
+        )
+    }
     lanes_dir = os.path.join(workdir, "preco")
     params = {s: load_lane(preco, lanes_dir, "plain", s)[0] for s in seeds}
     oracle_params = {s: load_lane(preco, lanes_dir, "oracle", s)[0] for s in seeds}
@@ -106,22 +136,49 @@ def run_stages(size: PassiveSize, label: str, workdir: str, seeds: list[int], lo
         root = _seed_root(workdir, s)
         probe_tests.append(probe_test_set(size, s, root, test_ds, per[s], log, deadline))
         records[s]["eval_preco"] = per[s].run(
-            "eval_preco", functools.partial(evaluate_preco, preco, params[s], train_ds, test_ds, root)
+            "eval_preco",
+            functools.partial(evaluate_preco, preco, params[s], train_ds, test_ds, root),
         )
-        records[s]["calibrate_preco"] = per[s].run("calibrate_preco", functools.partial(
-            calibrate_preco, preco, params[s], train_ds, test_ds, root, size))  # fmt: skip
-        records[s]["oracle_check"] = per[s].run("oracle_check", functools.partial(
-            oracle_check, (preco, params[s]), (oracle_preco, oracle_params[s]), test_ds, root, size, s))  # fmt: skip
+        records[s]["calibrate_preco"] = per[s].run(
+            "calibrate_preco",
+            functools.partial(calibrate_preco, preco, params[s], train_ds, test_ds, root, size),
+        )
+        records[s]["oracle_check"] = per[s].run(
+            "oracle_check",
+            functools.partial(
+                oracle_check,
+                (preco, params[s]),
+                (oracle_preco, oracle_params[s]),
+                test_ds,
+                root,
+                size,
+                s,
+            ),
+        )
         for name, w in LINEAR_STAGES.items():
-            records[s][name] = per[s].run(name, functools.partial(
-                linear.passive_linear_probe, preco, params[s], train_ds, probe_tests[-1], w,
-                size.linear_steps, state=size.probe_state))  # fmt: skip
+            records[s][name] = per[s].run(
+                name,
+                functools.partial(
+                    linear.passive_linear_probe,
+                    preco,
+                    params[s],
+                    train_ds,
+                    probe_tests[-1],
+                    w,
+                    size.linear_steps,
+                    state=size.probe_state,
+                ),
+            )
         fit_val.append(suite.fit_val_split(train_ds, size.probe_settings(), s))
         inputs[s] = probe_inputs(preco, params[s], fit_val[-1][0], size)
     for kind in probes_lib.KINDS:
         fresh = not joint.done(f"probe_{kind}")
-        jrec[f"probe_{kind}"] = joint.run(f"probe_{kind}", lambda kind=kind: train_probes(
-            kind, inputs, fit_val, workdir, size, seeds, log, deadline, scan_unroll))  # fmt: skip
+        jrec[f"probe_{kind}"] = joint.run(
+            f"probe_{kind}",
+            lambda kind=kind: train_probes(
+                kind, inputs, fit_val, workdir, size, seeds, log, deadline, scan_unroll
+            ),
+        )
         if fresh:  # a skipped stage spent nothing: checking there would stop every rerun
             deadline.check()
     probes = None
@@ -134,9 +191,22 @@ def run_stages(size: PassiveSize, label: str, workdir: str, seeds: list[int], lo
         )
         for name, (kind, w) in SENSITIVITY_STAGES.items():
             fresh = not per[s].done(name)
-            records[s][name] = per[s].run(name, functools.partial(
-                learned_sensitivity, kind, inputs[s], fit_val[i], test_ds, w, size, s, root, log,
-                deadline))  # fmt: skip
+            records[s][name] = per[s].run(
+                name,
+                functools.partial(
+                    learned_sensitivity,
+                    kind,
+                    inputs[s],
+                    fit_val[i],
+                    test_ds,
+                    w,
+                    size,
+                    s,
+                    root,
+                    log,
+                    deadline,
+                ),
+            )
             if fresh:
                 deadline.check()
         records[s]["figures"] = per[s].run(
@@ -145,10 +215,17 @@ def run_stages(size: PassiveSize, label: str, workdir: str, seeds: list[int], lo
     return records, jrec
 
 
-def run(size_name: str, workdir: str, seeds: list[int], log: Log = print,
-        deadline: budget.Deadline = budget.NO_DEADLINE, scan_unroll: int = 1,
-        seed_batching: str = "vmap", render: bool = False,
-        deviations: dict | None = None) -> dict:  # fmt: skip
+def run(
+    size_name: str,
+    workdir: str,
+    seeds: list[int],
+    log: Log = print,
+    deadline: budget.Deadline = budget.NO_DEADLINE,
+    scan_unroll: int = 1,
+    seed_batching: str = "vmap",
+    render: bool = False,
+    deviations: dict | None = None,
+) -> dict:
     """The whole experiment; returns the metrics written to ``workdir/metrics.json``.
 
     ``deviations``: ``{field: value}`` (``sizes.parse_deviations``) replacing fields of the
@@ -165,13 +242,26 @@ def run(size_name: str, workdir: str, seeds: list[int], log: Log = print,
     size = with_deviations(get_size(size_name), deviations)
     label = size_name + "".join(f", {k}={v}" for k, v in sorted(deviations.items()))
     os.makedirs(workdir, exist_ok=True)
-    spec = json.loads(json.dumps({"size": size_name, "seeds": list(seeds),
-                                  "deviations": deviations, **dataclasses.asdict(size)}))  # fmt: skip
+    spec = json.loads(
+        json.dumps(
+            {
+                "size": size_name,
+                "seeds": list(seeds),
+                "deviations": deviations,
+                **dataclasses.asdict(size),
+            }
+        )
+    )
     # a workdir written before deviations existed has none
-    identity.claim(os.path.join(workdir, "experiment.json"), spec,
-                   defaults={**{k: spec[k] for k in LATER_FIELDS}, "deviations": {}})  # fmt: skip
+    identity.claim(
+        os.path.join(workdir, "experiment.json"),
+        spec,
+        defaults={**{k: spec[k] for k in LATER_FIELDS}, "deviations": {}},
+    )
     t0 = time.time()
-    records, joint = run_stages(size, label, workdir, seeds, log, deadline, scan_unroll, seed_batching)
+    records, joint = run_stages(
+        size, label, workdir, seeds, log, deadline, scan_unroll, seed_batching
+    )
     render_error = None
     if render:
         try:
@@ -179,8 +269,10 @@ def run(size_name: str, workdir: str, seeds: list[int], log: Log = print,
         except ValueError as e:
             render_error = e
     metrics = report.write_outputs(workdir, size_name, size, seeds, records, joint, deviations)
-    log(f"total {time.time() - t0:.1f} s; report: {os.path.join(workdir, 'report.html')} "
-        "(and report.md)")  # fmt: skip
+    log(
+        f"total {time.time() - t0:.1f} s; report: {os.path.join(workdir, 'report.html')} "
+        "(and report.md)"
+    )
     if render_error is not None:
         raise render_error
     return metrics
@@ -205,11 +297,14 @@ def render_first_test_episode(size: PassiveSize, workdir: str, seed: int, log: L
             return path
     t0 = time.time()
     try:
-        sheet = render_episode(envs.make("mpl_hand"), "grasp", seed, i, size.episode_length, path,
-                               size.grasp_cycles)  # fmt: skip
+        sheet = render_episode(
+            envs.make("mpl_hand"), "grasp", seed, i, size.episode_length, path, size.grasp_cycles
+        )
     except RuntimeError as e:  # no OpenGL: the results are complete without the animation
         raise ValueError(f"rendering needs OpenGL: {e}") from None
     shape = SHAPE_NAMES[int(test_ds.labels["shape_class"][0])]
-    io.write_json(info, {"seed": seed, "episode_index": i, "shape": shape, "wall_s": time.time() - t0})  # fmt: skip
+    io.write_json(
+        info, {"seed": seed, "episode_index": i, "shape": shape, "wall_s": time.time() - t0}
+    )
     log(f"rendered test episode {i} (a {shape}) to {path} and {sheet}")
     return path

@@ -51,22 +51,30 @@ def _across_seeds(seeds, sums) -> dict:
     for w in WINDOWS:
         per = [_windows(sums[s]).get(w) or {} for s in seeds]
         out[w] = {
-            "median_ce": {k: spread([(o.get("median_ce", {}).get(k) or {}).get("median")
-                                      for o in per]) for k in KINDS},
-            "prob_better": {k: spread([(o.get("prob_better", {}).get(k) or {}).get("p")
-                                        for o in per]) for k in _ORDER},
-        }  # fmt: skip
+            "median_ce": {
+                k: spread([(o.get("median_ce", {}).get(k) or {}).get("median") for o in per])
+                for k in KINDS
+            },
+            "prob_better": {
+                k: spread([(o.get("prob_better", {}).get(k) or {}).get("p") for o in per])
+                for k in _ORDER
+            },
+        }
     return out
 
 
 def _metrics(size_name: str, seeds, sums, records) -> dict:
-    metrics = {"size": size_name, "seeds": list(seeds), "phase": sums[seeds[0]]["phase"],
-               "chance_ce": math.log(3),
-               "loss": "shape-class cross-entropy (nats), median over test episodes per timestep; "
-                       "top-level curves are the mean over seeds of the per-seed medians",
-               "windows": {w: WINDOW_DESCRIPTIONS[w] for w in WINDOWS},
-               "headline": _across_seeds(seeds, sums),
-               "per_seed": {}}  # fmt: skip
+    metrics = {
+        "size": size_name,
+        "seeds": list(seeds),
+        "phase": sums[seeds[0]]["phase"],
+        "chance_ce": math.log(3),
+        "loss": "shape-class cross-entropy (nats), median over test episodes per timestep; "
+        "top-level curves are the mean over seeds of the per-seed medians",
+        "windows": {w: WINDOW_DESCRIPTIONS[w] for w in WINDOWS},
+        "headline": _across_seeds(seeds, sums),
+        "per_seed": {},
+    }
     for kind in KINDS:
         curves = np.array([sums[s]["models"][kind]["ce"]["median"] for s in seeds], float)
         metrics[kind] = curves.mean(0)
@@ -74,11 +82,13 @@ def _metrics(size_name: str, seeds, sums, records) -> dict:
         metrics.setdefault("accuracy", {})[kind] = np.mean(np.array(acc, float), 0)
     for s in seeds:
         metrics["per_seed"][str(s)] = {
-            "open_phase": sums[s]["open_phase"], "open_exact": sums[s].get("open_exact"),
-            "windows": _windows(sums[s]), "verdict": sums[s]["verdict"],
+            "open_phase": sums[s]["open_phase"],
+            "open_exact": sums[s].get("open_exact"),
+            "windows": _windows(sums[s]),
+            "verdict": sums[s]["verdict"],
             "verdicts": sums[s]["verdicts"],
             **{k: sums[s]["models"][k]["ce"]["median"] for k in KINDS},
-        }  # fmt: skip
+        }
         from preco_jax.passive.stages import LINEAR_STAGES, SENSITIVITY_STAGES
 
         for stage in (*LINEAR_STAGES, "oracle_check", *SENSITIVITY_STAGES):
@@ -130,7 +140,9 @@ def _headline(r: Inputs) -> doc.Section:
         doc.Paragraph(
             "**Gate** (closed steps): "
             + " ".join(f"seed {s}: {sums[s]['verdict']['gate']['sentence']}" for s in seeds)
-        ) if all("gate" in sums[s]["verdict"] for s in seeds) else None,
+        )
+        if all("gate" in sums[s]["verdict"] for s in seeds)
+        else None,
         doc.Paragraph(
             "The **Verdict** is the rest window's, where the paper makes its claim; "
             "the release window's follows for comparison."
@@ -181,8 +193,11 @@ def _linear_probe(r: Inputs) -> doc.Section | None:
     seeds, records = r.seeds, r.records
     recs = {(s, st): records.get(s, {}).get(st) for s in seeds for st in LINEAR_STAGES}
     have = [k for k, v in recs.items() if v and "features" in v]
-    skipped = [f"seed {s}, {LINEAR_STAGES[st]}: {v['skipped']}" for (s, st), v in recs.items()
-               if v and "skipped" in v]  # fmt: skip
+    skipped = [
+        f"seed {s}, {LINEAR_STAGES[st]}: {v['skipped']}"
+        for (s, st), v in recs.items()
+        if v and "skipped" in v
+    ]
     not_fitted = doc.Paragraph("Not fitted: " + "; ".join(skipped)) if skipped else None
     if not have:
         return doc.section("Linear probe by window", not_fitted) if skipped else None
@@ -195,11 +210,22 @@ def _linear_probe(r: Inputs) -> doc.Section | None:
         for name, f in p["features"].items():
             sens = f.get("sensitivity")
             label = f"{name} ({f['group']})" if "group" in f else name
-            rows.append([s, LINEAR_STAGES[st], label, f["dims"], p["train_steps"], p["test_steps"], fmt(f["ce"]),
-                         fmt(f["accuracy"]), fmt(f.get("ce_all_std")),
-                         fmt(f.get("accuracy_all_std")),
-                         f"{f.get('l2', 'n/a')} / {f.get('l2_all_std', 'n/a')}",
-                         sensitivity.describe(sens) if sens else "not measured"])  # fmt: skip
+            rows.append(
+                [
+                    s,
+                    LINEAR_STAGES[st],
+                    label,
+                    f["dims"],
+                    p["train_steps"],
+                    p["test_steps"],
+                    fmt(f["ce"]),
+                    fmt(f["accuracy"]),
+                    fmt(f.get("ce_all_std")),
+                    fmt(f.get("accuracy_all_std")),
+                    f"{f.get('l2', 'n/a')} / {f.get('l2_all_std', 'n/a')}",
+                    sensitivity.describe(sens) if sens else "not measured",
+                ]
+            )
     across = None
     rest = [s for s, st in have if st == "linear_probe"]
     if len(rest) > 1:
@@ -267,9 +293,16 @@ def _sensitivity(r: Inputs) -> doc.Section | None:
             rec = r.records.get(s, {}).get(name)
             if rec:
                 sens = rec.get("sensitivity")
-                rows.append([s, w, kind, sensitivity.describe(sens) if sens else rec["skipped"],
-                             fmt(sens["base_ce"]) if sens else "n/a",
-                             fmt(sens["chance"]) if sens else "n/a"])  # fmt: skip
+                rows.append(
+                    [
+                        s,
+                        w,
+                        kind,
+                        sensitivity.describe(sens) if sens else rec["skipped"],
+                        fmt(sens["base_ce"]) if sens else "n/a",
+                        fmt(sens["chance"]) if sens else "n/a",
+                    ]
+                )
     if not rows:
         return None
     return doc.section(
@@ -285,8 +318,11 @@ def _sensitivity(r: Inputs) -> doc.Section | None:
             "nats; a probe at chance rules out a code larger than its MDE, no more. The "
             "linear probes' controls are in the table above."
         ),
-        doc.table(["seed", "window", "probe", "sensitivity", "unplanted CE", "chance"], rows,
-                  id="sensitivity"),  # fmt: skip
+        doc.table(
+            ["seed", "window", "probe", "sensitivity", "unplanted CE", "chance"],
+            rows,
+            id="sensitivity",
+        ),
     )
 
 
@@ -420,9 +456,12 @@ def build_document(r: Inputs) -> doc.Document:
     intro = []
     if r.deviations:
         changes = "; ".join(describe_deviations(r.size_name, r.deviations))
-        intro.append(doc.Paragraph(
-            f"**Deviation from the paper** (an ablation): this run changes {changes}. "
-            "Everything else is the size's setting."))  # fmt: skip
+        intro.append(
+            doc.Paragraph(
+                f"**Deviation from the paper** (an ablation): this run changes {changes}. "
+                "Everything else is the size's setting."
+            )
+        )
     if r.size_name != "paper":
         intro.append(
             doc.Paragraph(
@@ -444,8 +483,9 @@ def build_document(r: Inputs) -> doc.Document:
     )
 
 
-def write_outputs(workdir: str, size_name: str, size, seeds, records, joint=None,
-                  deviations: dict | None = None) -> dict:  # fmt: skip
+def write_outputs(
+    workdir: str, size_name: str, size, seeds, records, joint=None, deviations: dict | None = None
+) -> dict:
     """Writes ``metrics.json``, ``report.md`` and ``report.html`` from the per-seed summaries;
     ``size`` is the ``PassiveSize`` of the run (printed in the report), ``size_name`` with
     ``deviations`` replaced; ``records[s]`` and ``joint`` are the stage records of each
@@ -457,11 +497,17 @@ def write_outputs(workdir: str, size_name: str, size, seeds, records, joint=None
         summary["open_phase"] = evaluation.open_phase_summary(summary)
         c = len(summary.get("class_names", evaluation.SHAPE_NAMES))
         chance = summary.get("chance", {}).get("test_split_ce")
-        gate = verdict.grip_gate(_windows(summary).get("closed"), c, chance) if "closed" in _windows(summary) else None
+        gate = (
+            verdict.grip_gate(_windows(summary).get("closed"), c, chance)
+            if "closed" in _windows(summary)
+            else None
+        )
         summary["verdicts"] = {
-            w: verdict.headline_verdict(o, c, window=w, control=summary.get("control"), gate=gate,
-                                        chance=chance)
-            for w, o in _windows(summary).items() if w in verdict.VERDICT_WINDOWS
+            w: verdict.headline_verdict(
+                o, c, window=w, control=summary.get("control"), gate=gate, chance=chance
+            )
+            for w, o in _windows(summary).items()
+            if w in verdict.VERDICT_WINDOWS
         }
         summary["verdict"] = summary["verdicts"]["rest"]
     for s, summary in sums.items():
@@ -470,11 +516,19 @@ def write_outputs(workdir: str, size_name: str, size, seeds, records, joint=None
             if rec:
                 summary["verdicts"][w] = verdict.with_sensitivity(v, rec)
         summary["verdict"] = summary["verdicts"]["rest"]
-    metrics = io.to_jsonable({**_metrics(size_name, seeds, sums, records),
-                              "deviations": dict(deviations or {})})  # fmt: skip
+    metrics = io.to_jsonable(
+        {**_metrics(size_name, seeds, sums, records), "deviations": dict(deviations or {})}
+    )
     io.write_json(os.path.join(workdir, "metrics.json"), metrics)
     inputs = Inputs(
-        workdir, size_name, size, list(seeds), sums, records, joint, provenance.run_info(),
+        workdir,
+        size_name,
+        size,
+        list(seeds),
+        sums,
+        records,
+        joint,
+        provenance.run_info(),
         dict(deviations or {}),
     )
     doc.write(build_document(inputs), workdir)

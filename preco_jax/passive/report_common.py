@@ -21,8 +21,13 @@ def spread(values) -> dict | None:
     v = v[np.isfinite(v)]
     if not v.size:
         return None
-    return {"mean": float(v.mean()), "sd": float(v.std()), "min": float(v.min()),
-            "max": float(v.max()), "num_seeds": int(v.size)}  # fmt: skip
+    return {
+        "mean": float(v.mean()),
+        "sd": float(v.std()),
+        "min": float(v.min()),
+        "max": float(v.max()),
+        "num_seeds": int(v.size),
+    }
 
 
 def spread_cell(v, p: int = 3) -> str:

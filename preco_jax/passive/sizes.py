@@ -69,62 +69,143 @@ class PassiveSize:
         """The ``probes.ProbeConfig`` shared by the diagnostic and its baselines."""
         from preco_jax.diagnostics.probes import ProbeConfig  # jax and flax: on first use
 
-        return ProbeConfig(hidden_size=self.probe_hidden, batch_size=self.probe_batch,
-                           learning_rate=self.probe_lr, scan_unroll=scan_unroll,
-                           state=self.probe_state)  # fmt: skip
+        return ProbeConfig(
+            hidden_size=self.probe_hidden,
+            batch_size=self.probe_batch,
+            learning_rate=self.probe_lr,
+            scan_unroll=scan_unroll,
+            state=self.probe_state,
+        )
 
     def probe_settings(self, scan_unroll: int = 1):
         """The ``suite.ProbeSettings`` every probe of the run trains under."""
         from preco_jax.diagnostics.suite import ProbeSettings
 
-        return ProbeSettings(self.probe_config(scan_unroll), self.probe_steps, self.probe_chunk,
-                             min(self.probe_eval_every, self.probe_steps), self.probe_val_fraction,
-                             self.probe_standardise, self.num_boot, self.linear_steps)  # fmt: skip
+        return ProbeSettings(
+            self.probe_config(scan_unroll),
+            self.probe_steps,
+            self.probe_chunk,
+            min(self.probe_eval_every, self.probe_steps),
+            self.probe_val_fraction,
+            self.probe_standardise,
+            self.num_boot,
+            self.linear_steps,
+        )
 
 
 _SMALL_WIDTHS = dict(
-    control_embed_hidden_size=32, control_embed_size=16, sensor_embed_hidden_size=64,
-    sensor_embed_size=32, preco_hidden_size=32, mean_hidden_size=64,
-    likelihood_mixture_hidden_size=32, stddev_depth=0, stddev_hidden_size=16,
-)  # fmt: skip
+    control_embed_hidden_size=32,
+    control_embed_size=16,
+    sensor_embed_hidden_size=64,
+    sensor_embed_size=32,
+    preco_hidden_size=32,
+    mean_hidden_size=64,
+    likelihood_mixture_hidden_size=32,
+    stddev_depth=0,
+    stddev_hidden_size=16,
+)
 _WIDTHS = (
-    "control_embed_hidden_size", "control_embed_size", "sensor_embed_hidden_size",
-    "sensor_embed_size", "preco_hidden_size", "mean_hidden_size", "stddev_hidden_size",
+    "control_embed_hidden_size",
+    "control_embed_size",
+    "sensor_embed_hidden_size",
+    "sensor_embed_size",
+    "preco_hidden_size",
+    "mean_hidden_size",
+    "stddev_hidden_size",
     "likelihood_mixture_hidden_size",
-)  # fmt: skip
+)
 
 SIZES: dict[str, PassiveSize] = {
     "smoke": PassiveSize(
-        num_episodes=12, episode_length=30, test_fraction=0.25,
-        preco={**_SMALL_WIDTHS, "num_overshoot_steps": 3, "batch_size": 4, "remat": False,
-               "adam_learning_rate": 3e-3, "eval_batch_size": 8},
-        preco_steps=3, preco_chunk=2, probe_hidden=16, probe_steps=4, probe_chunk=2,
-        probe_batch=4, probe_lr=1e-3, num_boot=50, collect_chunk=12, calibration_horizon=10,
-        probe_eval_every=2, linear_steps=50,
+        num_episodes=12,
+        episode_length=30,
+        test_fraction=0.25,
+        preco={
+            **_SMALL_WIDTHS,
+            "num_overshoot_steps": 3,
+            "batch_size": 4,
+            "remat": False,
+            "adam_learning_rate": 3e-3,
+            "eval_batch_size": 8,
+        },
+        preco_steps=3,
+        preco_chunk=2,
+        probe_hidden=16,
+        probe_steps=4,
+        probe_chunk=2,
+        probe_batch=4,
+        probe_lr=1e-3,
+        num_boot=50,
+        collect_chunk=12,
+        calibration_horizon=10,
+        probe_eval_every=2,
+        linear_steps=50,
     ),
     "small": PassiveSize(
-        num_episodes=200, episode_length=200, test_fraction=0.25,
-        preco={**_SMALL_WIDTHS, "num_overshoot_steps": 4, "batch_size": 8, "remat": False,
-               "adam_learning_rate": 3e-3, "eval_batch_size": 50},
-        preco_steps=450, preco_chunk=150, probe_hidden=32, probe_steps=600, probe_chunk=300,
-        probe_batch=16, probe_lr=3e-3, num_boot=500, collect_chunk=200,
+        num_episodes=200,
+        episode_length=200,
+        test_fraction=0.25,
+        preco={
+            **_SMALL_WIDTHS,
+            "num_overshoot_steps": 4,
+            "batch_size": 8,
+            "remat": False,
+            "adam_learning_rate": 3e-3,
+            "eval_batch_size": 50,
+        },
+        preco_steps=450,
+        preco_chunk=150,
+        probe_hidden=32,
+        probe_steps=600,
+        probe_chunk=300,
+        probe_batch=16,
+        probe_lr=3e-3,
+        num_boot=500,
+        collect_chunk=200,
     ),
     # Not a paper setting: the paper's layer layout at 64 units, K = 10, sized for a CPU.
     "medium": PassiveSize(
-        num_episodes=900, episode_length=200, test_fraction=1 / 6,
-        preco={**{k: 64 for k in _WIDTHS}, "num_overshoot_steps": 10, "batch_size": 16,
-               "remat": False, "adam_learning_rate": 1e-3, "eval_batch_size": 50},
-        preco_steps=3000, preco_chunk=500, probe_hidden=64, probe_steps=2000, probe_chunk=500,
-        probe_batch=32, probe_lr=1e-3, num_boot=500, collect_chunk=300, probe_eval_every=250,
+        num_episodes=900,
+        episode_length=200,
+        test_fraction=1 / 6,
+        preco={
+            **{k: 64 for k in _WIDTHS},
+            "num_overshoot_steps": 10,
+            "batch_size": 16,
+            "remat": False,
+            "adam_learning_rate": 1e-3,
+            "eval_batch_size": 50,
+        },
+        preco_steps=3000,
+        preco_chunk=500,
+        probe_hidden=64,
+        probe_steps=2000,
+        probe_chunk=500,
+        probe_batch=32,
+        probe_lr=1e-3,
+        num_boot=500,
+        collect_chunk=300,
+        probe_eval_every=250,
     ),
     # Paper Table 2, passive: 132 sensors, 13 actions, 128 units, K = 30, lr 2.5e-4.
     "paper": PassiveSize(
-        num_episodes=6000, episode_length=200, test_fraction=1 / 6, preco={"batch_size": 16},
-        preco_steps=20000, preco_chunk=1000, probe_hidden=128, probe_steps=5000,
-        probe_chunk=1000, probe_batch=32, probe_lr=1e-3, num_boot=1000, collect_chunk=500,
-        probe_eval_every=250, eval_episodes=5000,
+        num_episodes=6000,
+        episode_length=200,
+        test_fraction=1 / 6,
+        preco={"batch_size": 16},
+        preco_steps=20000,
+        preco_chunk=1000,
+        probe_hidden=128,
+        probe_steps=5000,
+        probe_chunk=1000,
+        probe_batch=32,
+        probe_lr=1e-3,
+        num_boot=1000,
+        collect_chunk=500,
+        probe_eval_every=250,
+        eval_episodes=5000,
     ),
-}  # fmt: skip
+}
 
 
 def get_size(name: str) -> PassiveSize:
@@ -171,11 +252,16 @@ def with_deviations(size: PassiveSize, deviations: dict[str, Any]) -> PassiveSiz
     for a ``probe_state`` the probes do not know."""
     own = {f.name for f in dataclasses.fields(PassiveSize)}
     preco = {k: v for k, v in deviations.items() if k not in own}
-    out = dataclasses.replace(size, **{k: v for k, v in deviations.items() if k in own},
-                              preco={**size.preco, **preco})  # fmt: skip
+    out = dataclasses.replace(
+        size, **{k: v for k, v in deviations.items() if k in own}, preco={**size.preco, **preco}
+    )
     for f in dataclasses.fields(PassiveSize):
         v = getattr(out, f.name)
-        if isinstance(v, int) and not isinstance(v, bool) and v < (0 if f.name == "eval_episodes" else 1):
+        if (
+            isinstance(v, int)
+            and not isinstance(v, bool)
+            and v < (0 if f.name == "eval_episodes" else 1)
+        ):
             raise ConfigError(f"deviation {f.name}: must be >= 1, got {v}")
     if not 0 < out.test_fraction < 1:
         raise ConfigError(f"deviation test_fraction: must lie in (0, 1), got {out.test_fraction}")

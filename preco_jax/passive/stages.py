@@ -42,27 +42,49 @@ from preco_jax.experiment.stages import Log, Stages
 from preco_jax.passive.sizes import PassiveSize
 
 # The per-seed linear probes' stages and their windows; the learned probes' positive controls.
-LINEAR_STAGES = {"linear_probe": "rest", "linear_probe_release": "release",
-                 "linear_probe_closed": "closed"}  # fmt: skip
+LINEAR_STAGES = {
+    "linear_probe": "rest",
+    "linear_probe_release": "release",
+    "linear_probe_closed": "closed",
+}
 SENSITIVITY_STAGES = {f"sensitivity_{k}_{w}": (k, w) for k in SENSITIVITY_KINDS for w in WINDOWS}
 
 
 # ---------------------------------------------------------------------------- collect
 
 
-def collect_data(size: PassiveSize, seed: int, path: str, log: Log,
-                 deadline: budget.Deadline = budget.NO_DEADLINE) -> dict:  # fmt: skip
+def collect_data(
+    size: PassiveSize,
+    seed: int,
+    path: str,
+    log: Log,
+    deadline: budget.Deadline = budget.NO_DEADLINE,
+) -> dict:
     """Collects the seed's grasp dataset into ``path``; returns its record (fingerprints and
     sensor statistics, to recognise the same data if it is ever re-collected)."""
     import envs
     from preco_jax.collection import collect
 
-    ds = collect.collect(envs.make("mpl_hand"), "grasp", size.num_episodes, size.episode_length,
-                         "mujoco", seed, path, chunk_size=size.collect_chunk, log=log, deadline=deadline,
-                         num_cycles=size.grasp_cycles)  # fmt: skip
-    return {"num_episodes": ds.num_episodes, "contact_fraction": float(ds.contact.mean()),
-            "fingerprint": data.fingerprint(ds), "targets_fingerprint": data.targets_fingerprint(ds),
-            "sensor_stats": data.sensor_statistics(ds)}  # fmt: skip
+    ds = collect.collect(
+        envs.make("mpl_hand"),
+        "grasp",
+        size.num_episodes,
+        size.episode_length,
+        "mujoco",
+        seed,
+        path,
+        chunk_size=size.collect_chunk,
+        log=log,
+        deadline=deadline,
+        num_cycles=size.grasp_cycles,
+    )
+    return {
+        "num_episodes": ds.num_episodes,
+        "contact_fraction": float(ds.contact.mean()),
+        "fingerprint": data.fingerprint(ds),
+        "targets_fingerprint": data.targets_fingerprint(ds),
+        "sensor_stats": data.sensor_statistics(ds),
+    }
 
 
 # How far re-collected per-sensor means and stds may move, in units of the original std,
@@ -82,8 +104,10 @@ def recollection_mismatch(original: dict, again: dict) -> str:
     if len(a["mean"]) != len(b["mean"]):
         return "another number of sensors"
     std = np.maximum(np.asarray(a["std"]), 1e-6)
-    dev = max(np.max(np.abs(np.subtract(b["mean"], a["mean"])) / std),
-              np.max(np.abs(np.subtract(b["std"], a["std"])) / std))  # fmt: skip
+    dev = max(
+        np.max(np.abs(np.subtract(b["mean"], a["mean"])) / std),
+        np.max(np.abs(np.subtract(b["std"], a["std"])) / std),
+    )
     if not dev <= STATS_TOL:
         return f"sensor statistics moved by {dev:.3g} std (> {STATS_TOL})"
     return ""
@@ -106,21 +130,33 @@ def recollect_missing(
     why = recollection_mismatch(record, again)
     if why:
         os.replace(path, path + ".mismatch")
-        raise ValueError(f"{path}: re-collected data differ from the original (fingerprint "
-                         f"{again['fingerprint']} vs {record.get('fingerprint')}: {why}); moved to "
-                         "data.npz.mismatch, the workdir's models were trained on other data")  # fmt: skip
-    log(f"[collect] re-collected data differ from the original in the last bits (same "
-        f"targets, sensor statistics within {STATS_TOL} std): continuing on them")  # fmt: skip
-    note = {"time": time.time(), "fingerprint": again["fingerprint"],
-            "original": record["fingerprint"]}  # fmt: skip
+        raise ValueError(
+            f"{path}: re-collected data differ from the original (fingerprint "
+            f"{again['fingerprint']} vs {record.get('fingerprint')}: {why}); moved to "
+            "data.npz.mismatch, the workdir's models were trained on other data"
+        )
+    log(
+        f"[collect] re-collected data differ from the original in the last bits (same "
+        f"targets, sensor statistics within {STATS_TOL} std): continuing on them"
+    )
+    note = {
+        "time": time.time(),
+        "fingerprint": again["fingerprint"],
+        "original": record["fingerprint"],
+    }
     notes_path = os.path.join(root, "stages", "recollections.json")
     notes = io.read_json(notes_path) if os.path.exists(notes_path) else []
     io.write_json(notes_path, [*notes, note])
     return note
 
 
-def collect_eval(size: PassiveSize, seed: int, path: str, log: Log,
-                 deadline: budget.Deadline = budget.NO_DEADLINE) -> dict:  # fmt: skip
+def collect_eval(
+    size: PassiveSize,
+    seed: int,
+    path: str,
+    log: Log,
+    deadline: budget.Deadline = budget.NO_DEADLINE,
+) -> dict:
     """Collects the seed's ``size.eval_episodes`` evaluation episodes into ``path``: episode
     indices after the training episodes' (same seed, same policy), so none is one the
     PreCo saw."""
@@ -128,14 +164,32 @@ def collect_eval(size: PassiveSize, seed: int, path: str, log: Log,
     from preco_jax.collection import collect
 
     n, m = size.num_episodes, size.eval_episodes
-    ds = collect.collect(envs.make("mpl_hand"), "grasp", n + m, size.episode_length, "mujoco", seed,
-                         path, chunk_size=size.collect_chunk, log=log, episodes=slice(n, n + m),
-                         deadline=deadline, num_cycles=size.grasp_cycles)  # fmt: skip
+    ds = collect.collect(
+        envs.make("mpl_hand"),
+        "grasp",
+        n + m,
+        size.episode_length,
+        "mujoco",
+        seed,
+        path,
+        chunk_size=size.collect_chunk,
+        log=log,
+        episodes=slice(n, n + m),
+        deadline=deadline,
+        num_cycles=size.grasp_cycles,
+    )
     return {"num_episodes": ds.num_episodes, "targets_fingerprint": data.targets_fingerprint(ds)}
 
 
-def probe_test_set(size: PassiveSize, seed: int, root: str, test_ds: data.Dataset,
-                   stages: Stages, log: Log, deadline: budget.Deadline = budget.NO_DEADLINE):  # fmt: skip
+def probe_test_set(
+    size: PassiveSize,
+    seed: int,
+    root: str,
+    test_ds: data.Dataset,
+    stages: Stages,
+    log: Log,
+    deadline: budget.Deadline = budget.NO_DEADLINE,
+):
     """The episodes the probes are evaluated on: the test split, or with
     ``size.eval_episodes`` the separate evaluation set ``root/eval_data.npz`` (stage
     ``collect_eval``; re-collected, and checked to be the same targets, if deleted)."""
@@ -166,25 +220,45 @@ def preco_log_every(size: PassiveSize) -> int:
     return max([d for d in range(1, chunk // 3 + 1) if chunk % d == 0], default=chunk)
 
 
-def train_preco(preco, splits, workdir: str, size: PassiveSize, seeds, log: Log,
-                deadline: budget.Deadline = budget.NO_DEADLINE, seed_batching: str = "vmap"):  # fmt: skip
+def train_preco(
+    preco,
+    splits,
+    workdir: str,
+    size: PassiveSize,
+    seeds,
+    log: Log,
+    deadline: budget.Deadline = budget.NO_DEADLINE,
+    seed_batching: str = "vmap",
+):
     """Trains (or resumes, or just loads when finished) every seed's plain and oracle PreCo
     in ``workdir/preco`` as lanes of one program (``lanes.py``); ``splits``: per seed
     ``(train, test)`` of the plain data."""
     from preco_jax.training import lanes
 
     return lanes.train_plain_and_oracle(
-        preco, seeds, splits, os.path.join(workdir, "preco"), size.preco_steps,
-        checkpoint_every=size.preco_chunk, eval_every=size.preco_chunk,
-        log_every=preco_log_every(size), seed_batching=seed_batching, log=log, deadline=deadline,
-    )  # fmt: skip
+        preco,
+        seeds,
+        splits,
+        os.path.join(workdir, "preco"),
+        size.preco_steps,
+        checkpoint_every=size.preco_chunk,
+        eval_every=size.preco_chunk,
+        log_every=preco_log_every(size),
+        seed_batching=seed_batching,
+        log=log,
+        deadline=deadline,
+    )
 
 
 def preco_record(result) -> dict:
     """The joint PreCo stage's record: steps, seeds, lanes and each lane's test loss."""
     named = {} if result.lanes is None else {"lanes": list(result.lanes)}
-    return {"steps": result.step, "seeds": list(result.seeds), **named,
-            "test_loss": [m.get("loss") for m in result.test_metrics]}  # fmt: skip
+    return {
+        "steps": result.step,
+        "seeds": list(result.seeds),
+        **named,
+        "test_loss": [m.get("loss") for m in result.test_metrics],
+    }
 
 
 def check_preco_layout(workdir: str) -> None:
@@ -193,8 +267,10 @@ def check_preco_layout(workdir: str) -> None:
     old = os.path.exists(os.path.join(workdir, "oracle", "run.json"))
     run = os.path.join(workdir, "preco", "run.json")
     if old or (os.path.exists(run) and "lanes" not in io.read_json(run)):
-        raise ValueError(f"{workdir} holds a plain and an oracle PreCo trained as two programs "
-                         "(an older layout, now one program of lanes); use a new --workdir")  # fmt: skip
+        raise ValueError(
+            f"{workdir} holds a plain and an oracle PreCo trained as two programs "
+            "(an older layout, now one program of lanes); use a new --workdir"
+        )
 
 
 def repoint_preco_run(workdir: str, seeds, i: int, train_ds, test_ds, note: dict) -> None:
@@ -208,8 +284,10 @@ def repoint_preco_run(workdir: str, seeds, i: int, train_ds, test_ds, note: dict
     if os.path.exists(run_path):
         info = io.read_json(run_path)
         plain, told = lanes.lane_data([(train_ds, test_ds)])
-        for key, lane, pair in (("run_data_before", i, plain),
-                                ("oracle_run_data_before", len(seeds) + i, told)):  # fmt: skip
+        for key, lane, pair in (
+            ("run_data_before", i, plain),
+            ("oracle_run_data_before", len(seeds) + i, told),
+        ):
             note[key] = {k: info[k][lane] for k in ("train_data", "test_data")}
             for k, v in data_ids(*pair).items():
                 info[k][lane] = v
@@ -223,9 +301,11 @@ def evaluate_preco(preco, params, train_ds, test_ds, root: str) -> dict:
     from preco_jax.training import model_eval
 
     r = model_eval.report(preco, params, train_ds, test_ds, os.path.join(root, "preco_eval"))
-    return {"nll_h1": r["model_nll_per_horizon"][0],
-            "persistence_h1": r["persistence_nll_per_horizon"][0],
-            "one_step_by_group": r["one_step_by_group"]}  # fmt: skip
+    return {
+        "nll_h1": r["model_nll_per_horizon"][0],
+        "persistence_h1": r["persistence_nll_per_horizon"][0],
+        "one_step_by_group": r["one_step_by_group"],
+    }
 
 
 def oracle_check(plain, oracle_model, test_ds, root: str, size: PassiveSize, seed: int) -> dict:
@@ -241,13 +321,29 @@ def calibrate_preco(preco, params, train_ds, test_ds, root: str, size: PassiveSi
     ``calibration.npz`` and four figures in ``preco_eval/``; the record is its summary."""
     from preco_jax.training import calibration
 
-    return calibration.report(preco, params, train_ds, test_ds, os.path.join(root, "preco_eval"),
-                              size.calibration_horizon, size.calibration_stride)  # fmt: skip
+    return calibration.report(
+        preco,
+        params,
+        train_ds,
+        test_ds,
+        os.path.join(root, "preco_eval"),
+        size.calibration_horizon,
+        size.calibration_stride,
+    )
 
 
-def learned_sensitivity(kind: str, inputs, fit_val, test_ds, window: str, size: PassiveSize,
-                        seed: int, root: str, log: Log,
-                        deadline: budget.Deadline = budget.NO_DEADLINE) -> dict:  # fmt: skip
+def learned_sensitivity(
+    kind: str,
+    inputs,
+    fit_val,
+    test_ds,
+    window: str,
+    size: PassiveSize,
+    seed: int,
+    root: str,
+    log: Log,
+    deadline: budget.Deadline = budget.NO_DEADLINE,
+) -> dict:
     """``suite.learned_sensitivity`` of one seed (``inputs``: its ``ProbeInputs``),
     checkpointed in ``root/sensitivity/<kind>_<window>``."""
     from preco_jax.diagnostics import suite
@@ -255,8 +351,19 @@ def learned_sensitivity(kind: str, inputs, fit_val, test_ds, window: str, size: 
     settings = size.probe_settings()
     fit_ds, val_ds = fit_val
     inputs = suite.window_inputs(inputs, inputs.preco, inputs.preco_params, fit_ds, settings)
-    return suite.learned_sensitivity(kind, inputs, fit_ds, val_ds, test_ds, window, settings, seed, log,
-                                     os.path.join(root, "sensitivity", f"{kind}_{window}"), deadline)  # fmt: skip
+    return suite.learned_sensitivity(
+        kind,
+        inputs,
+        fit_ds,
+        val_ds,
+        test_ds,
+        window,
+        settings,
+        seed,
+        log,
+        os.path.join(root, "sensitivity", f"{kind}_{window}"),
+        deadline,
+    )
 
 
 # ---------------------------------------------------------------------------- probes
@@ -270,30 +377,49 @@ def probe_inputs(preco, preco_params, fit_ds: data.Dataset, size: PassiveSize):
     return suite.probe_inputs(preco, preco_params, fit_ds, size.probe_settings())
 
 
-def train_probes(kind: str, inputs: dict, fit_val, workdir: str, size: PassiveSize, seeds,
-                 log: Log, deadline: budget.Deadline = budget.NO_DEADLINE, scan_unroll: int = 1) -> dict:  # fmt: skip
+def train_probes(
+    kind: str,
+    inputs: dict,
+    fit_val,
+    workdir: str,
+    size: PassiveSize,
+    seeds,
+    log: Log,
+    deadline: budget.Deadline = budget.NO_DEADLINE,
+    scan_unroll: int = 1,
+) -> dict:
     """Probe ``kind`` of every seed as one program in ``workdir/probes/<kind>``
     (``suite.train_probes``); ``fit_val[i]``: seed ``seeds[i]``'s (fit, validation) split."""
     from preco_jax.diagnostics import suite
 
-    return suite.train_probes(kind, inputs, fit_val, os.path.join(workdir, "probes", kind),
-                              size.probe_settings(scan_unroll), seeds, log, deadline)  # fmt: skip
+    return suite.train_probes(
+        kind,
+        inputs,
+        fit_val,
+        os.path.join(workdir, "probes", kind),
+        size.probe_settings(scan_unroll),
+        seeds,
+        log,
+        deadline,
+    )
 
 
 def load_probes(inputs: dict, workdir: str, size: PassiveSize, seeds, scan_unroll: int = 1):
     """``{kind: (probe, Selected)}`` from ``workdir/probes/``."""
     from preco_jax.diagnostics import suite
 
-    return suite.load_probes(inputs, os.path.join(workdir, "probes"),
-                             size.probe_settings(scan_unroll), seeds)  # fmt: skip
+    return suite.load_probes(
+        inputs, os.path.join(workdir, "probes"), size.probe_settings(scan_unroll), seeds
+    )
 
 
 def evaluate_probes(probes: dict, i: int, test_ds, root: str, size: PassiveSize, seed: int) -> dict:
     """``suite.evaluate_probes`` of seed ``seed`` (index ``i``) into ``root/eval``."""
     from preco_jax.diagnostics import suite
 
-    return suite.evaluate_probes(probes, i, test_ds, os.path.join(root, "eval"),
-                                 size.probe_settings(), seed)  # fmt: skip
+    return suite.evaluate_probes(
+        probes, i, test_ds, os.path.join(root, "eval"), size.probe_settings(), seed
+    )
 
 
 def draw_figures(root: str, label: str, seed: int) -> dict:

@@ -57,8 +57,9 @@ def draw_figure(root: str, size_name: str, seed: int) -> dict:
             for sign in (1, -1):
                 ax.plot([sign * c, sign * c], [0, 1.05], color="red", ls=ls)
         ax.set(yticks=[], title=f"{_LABELS[kind]}, step {s['polar_step']}")
-    fig.suptitle(f"shadow orientation, size {size_name}, seed {seed} "
-                 f"(n={s['num_episodes']} test episodes)")  # fmt: skip
+    fig.suptitle(
+        f"shadow orientation, size {size_name}, seed {seed} (n={s['num_episodes']} test episodes)"
+    )
     fig.tight_layout()
     fig.savefig(os.path.join(root, "fig10.png"), dpi=90)
     plt.close(fig)
@@ -67,17 +68,22 @@ def draw_figure(root: str, size_name: str, seed: int) -> dict:
 
 def _at(summary: dict, t: int) -> dict:
     out = {k: {q: v[q][t] for q in ("median", "lo", "hi")} for k, v in summary["kinds"].items()}
-    return {"errors_deg": out, "p_fail": summary["p_fail"][t],
-            "p_fail_band": [summary["p_fail_lo"][t], summary["p_fail_hi"][t]]}  # fmt: skip
+    return {
+        "errors_deg": out,
+        "p_fail": summary["p_fail"][t],
+        "p_fail_band": [summary["p_fail_lo"][t], summary["p_fail_hi"][t]],
+    }
 
 
 def verdict(at: dict) -> str:
     """One sentence: do the PreCo states beat the sensors here?"""
     e = at["errors_deg"]
     d, m = e["diagnostic"], e["mlp"]
-    nums = (f"median error {d['median']:.1f} deg [{d['lo']:.1f}, {d['hi']:.1f}] from the PreCo "
-            f"states vs {m['median']:.1f} [{m['lo']:.1f}, {m['hi']:.1f}] from the sensors, "
-            f"P(fail) {at['p_fail']:.2f}")  # fmt: skip
+    nums = (
+        f"median error {d['median']:.1f} deg [{d['lo']:.1f}, {d['hi']:.1f}] from the PreCo "
+        f"states vs {m['median']:.1f} [{m['lo']:.1f}, {m['hi']:.1f}] from the sensors, "
+        f"P(fail) {at['p_fail']:.2f}"
+    )
     if at["p_fail"] < 0.05:
         return f"the PreCo states know the orientation better than the sensors ({nums})"
     if at["p_fail"] > 0.95:
@@ -98,37 +104,60 @@ def write_outputs(workdir: str, size_name: str, seeds, records: dict, joint: dic
             for k, p in summary["polar"].items()
         }
         per[str(s)]["num_test_episodes"] = summary["num_episodes"]
-    metrics = {"size": size_name, "seeds": list(seeds), "per_seed": per,
-               "preco_test_loss": joint["train_preco"].get("test_loss"),
-               "wall_s": {k: v["wall_s"] for k, v in joint.items()}}  # fmt: skip
+    metrics = {
+        "size": size_name,
+        "seeds": list(seeds),
+        "per_seed": per,
+        "preco_test_loss": joint["train_preco"].get("test_loss"),
+        "wall_s": {k: v["wall_s"] for k, v in joint.items()},
+    }
     io.write_json(os.path.join(workdir, "metrics.json"), metrics)
-    intro = [doc.Paragraph(
-        "Question: after a grasp of the wedge, do the frozen PreCo states know the turntable's "
-        "orientation better than the raw sensors of the same frame? Errors are the median "
-        f"|angle error| over the test episodes (a guess: {CHANCE_DEG:.0f} deg); brackets are "
-        "95% bootstrap bands; P(fail) is the bootstrap probability that the PreCo states' "
-        "median error is not below the sensors'. The LSTM on the sensors is the upper bound.")]  # fmt: skip
+    intro = [
+        doc.Paragraph(
+            "Question: after a grasp of the wedge, do the frozen PreCo states know the turntable's "
+            "orientation better than the raw sensors of the same frame? Errors are the median "
+            f"|angle error| over the test episodes (a guess: {CHANCE_DEG:.0f} deg); brackets are "
+            "95% bootstrap bands; P(fail) is the bootstrap probability that the PreCo states' "
+            "median error is not below the sensors'. The LSTM on the sensors is the upper bound."
+        )
+    ]
     if size_name == "smoke":
-        intro.append(doc.Paragraph("Smoke size: a pipeline check on a handful of episodes and "
-                                   "training steps; its numbers say nothing about awareness."))  # fmt: skip
+        intro.append(
+            doc.Paragraph(
+                "Smoke size: a pipeline check on a handful of episodes and "
+                "training steps; its numbers say nothing about awareness."
+            )
+        )
     sections = []
     for s in seeds:
         o = per[str(s)]
         items = []
-        for name, what in (("polar_step", "hand open after the first grasp"),
-                           ("last_step", "the last frame")):  # fmt: skip
+        for name, what in (
+            ("polar_step", "hand open after the first grasp"),
+            ("last_step", "the last frame"),
+        ):
             at = o[name]
             lstm = at["errors_deg"]["lstm"]
-            items.append(f"Step {at['step']} ({what}): {verdict(at)}; LSTM "
-                         f"{lstm['median']:.1f} deg [{lstm['lo']:.1f}, {lstm['hi']:.1f}].")  # fmt: skip
-        cones = ", ".join(f"{_LABELS[k]} {a:.0f} / {b:.0f} deg"
-                          for k, (a, b) in o["polar_cones_deg"].items())  # fmt: skip
+            items.append(
+                f"Step {at['step']} ({what}): {verdict(at)}; LSTM "
+                f"{lstm['median']:.1f} deg [{lstm['lo']:.1f}, {lstm['hi']:.1f}]."
+            )
+        cones = ", ".join(
+            f"{_LABELS[k]} {a:.0f} / {b:.0f} deg" for k, (a, b) in o["polar_cones_deg"].items()
+        )
         items.append(f"50 / 75 percentile error cones at step {o['polar_step']['step']}: {cones}.")
-        sections.append(doc.section(
-            f"Seed {s} ({o['num_test_episodes']} test episodes)", doc.Bullets(tuple(items)),
-            doc.Figure(f"seed_{s}/fig10.png", f"Fig. 10, seed {s}: median angular error per "
-                       "step with 95% bands, and the predicted angles at the polar step rotated "
-                       "so that the truth points up, with the 50 and 75 percentile cones")))  # fmt: skip
+        sections.append(
+            doc.section(
+                f"Seed {s} ({o['num_test_episodes']} test episodes)",
+                doc.Bullets(tuple(items)),
+                doc.Figure(
+                    f"seed_{s}/fig10.png",
+                    f"Fig. 10, seed {s}: median angular error per "
+                    "step with 95% bands, and the predicted angles at the polar step rotated "
+                    "so that the truth points up, with the 50 and 75 percentile cones",
+                ),
+            )
+        )
     sections.append(provenance.run_section(provenance.run_info()))
     title = f"Turntable orientation (paper Sec. 7, Fig. 10), size {size_name}"
     doc.write(doc.Document(title, tuple(intro), tuple(sections)), workdir)

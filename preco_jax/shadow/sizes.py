@@ -38,36 +38,73 @@ class ShadowSize:
     def probe_config(self):
         from preco_jax.diagnostics.probes import ProbeConfig  # jax and flax: on first use
 
-        return ProbeConfig(hidden_size=self.probe_hidden, batch_size=self.probe_batch,
-                           learning_rate=self.probe_lr)  # fmt: skip
+        return ProbeConfig(
+            hidden_size=self.probe_hidden, batch_size=self.probe_batch, learning_rate=self.probe_lr
+        )
 
 
 # Smoke only: the preset's layers at depth 0 and width 8, to compile in seconds.
 _SMOKE_LAYERS = {
     **{f"{k}_depth": 0 for k in ("sensor_embed", "mean", "stddev", "likelihood_mixture")},
-    **{f"{k}_size": 8 for k in ("control_embed_hidden", "control_embed", "sensor_embed_hidden",
-                                "sensor_embed", "preco_hidden", "mean_hidden", "stddev_hidden",
-                                "likelihood_mixture_hidden")},
-}  # fmt: skip
+    **{
+        f"{k}_size": 8
+        for k in (
+            "control_embed_hidden",
+            "control_embed",
+            "sensor_embed_hidden",
+            "sensor_embed",
+            "preco_hidden",
+            "mean_hidden",
+            "stddev_hidden",
+            "likelihood_mixture_hidden",
+        )
+    },
+}
 
 SIZES: dict[str, ShadowSize] = {
     "smoke": ShadowSize(
-        data="tiny", preco={**_SMOKE_LAYERS, "num_overshoot_steps": 2, "batch_size": 4,
-                            "remat": False, "eval_batch_size": 3},
-        preco_steps=2, preco_chunk=2, probe_hidden=8, probe_steps=2, probe_chunk=2,
-        probe_batch=2, probe_lr=1e-3, num_boot=40,
+        data="tiny",
+        preco={
+            **_SMOKE_LAYERS,
+            "num_overshoot_steps": 2,
+            "batch_size": 4,
+            "remat": False,
+            "eval_batch_size": 3,
+        },
+        preco_steps=2,
+        preco_chunk=2,
+        probe_hidden=8,
+        probe_steps=2,
+        probe_chunk=2,
+        probe_batch=2,
+        probe_lr=1e-3,
+        num_boot=40,
     ),
     "small": ShadowSize(
-        data="small", preco={"batch_size": 16, "remat": False, "eval_batch_size": 47},
-        preco_steps=1500, preco_chunk=500, probe_hidden=64, probe_steps=1500,
-        probe_chunk=500, probe_batch=16, probe_lr=1e-3, num_boot=500,
+        data="small",
+        preco={"batch_size": 16, "remat": False, "eval_batch_size": 47},
+        preco_steps=1500,
+        preco_chunk=500,
+        probe_hidden=64,
+        probe_steps=1500,
+        probe_chunk=500,
+        probe_batch=16,
+        probe_lr=1e-3,
+        num_boot=500,
     ),
     "paper": ShadowSize(
-        data="paper", preco={"batch_size": 16, "eval_batch_size": 47}, preco_steps=20000,
-        preco_chunk=1000, probe_hidden=128, probe_steps=5000, probe_chunk=1000,
-        probe_batch=32, probe_lr=1e-3, num_boot=1000,
+        data="paper",
+        preco={"batch_size": 16, "eval_batch_size": 47},
+        preco_steps=20000,
+        preco_chunk=1000,
+        probe_hidden=128,
+        probe_steps=5000,
+        probe_chunk=1000,
+        probe_batch=32,
+        probe_lr=1e-3,
+        num_boot=1000,
     ),
-}  # fmt: skip
+}
 
 
 def get_size(name: str) -> ShadowSize:

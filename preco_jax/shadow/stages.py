@@ -39,8 +39,11 @@ ACTION_PREFIX = "actions_"
 def model_view(ds: data.Dataset) -> data.Dataset:
     """``ds`` with the ``actions_*`` sensor values dropped: what PreCo models (49 values)."""
     keep = [i for i, n in enumerate(ds.sensor_names) if not n.startswith(ACTION_PREFIX)]
-    return dataclasses.replace(ds, observations=ds.observations[..., keep],
-                               sensor_names=tuple(ds.sensor_names[i] for i in keep))  # fmt: skip
+    return dataclasses.replace(
+        ds,
+        observations=ds.observations[..., keep],
+        sensor_names=tuple(ds.sensor_names[i] for i in keep),
+    )
 
 
 def collect_data(size: ShadowSize, data_dir: str, log: Log, deadline: budget.Deadline) -> dict:
@@ -48,28 +51,56 @@ def collect_data(size: ShadowSize, data_dir: str, log: Log, deadline: budget.Dea
     from preco_jax.collection import shadow_data
 
     train, test = shadow_data.collect_splits(
-        envs.make("shadow_turntable"), shadow_data.get_size(size.data), 0, data_dir,
-        log=log, deadline=deadline,
-    )  # fmt: skip
-    return {"num_train": train.num_episodes, "num_test": test.num_episodes,
-            "fingerprint_train": data.fingerprint(train),
-            "fingerprint_test": data.fingerprint(test)}  # fmt: skip
+        envs.make("shadow_turntable"),
+        shadow_data.get_size(size.data),
+        0,
+        data_dir,
+        log=log,
+        deadline=deadline,
+    )
+    return {
+        "num_train": train.num_episodes,
+        "num_test": test.num_episodes,
+        "fingerprint_train": data.fingerprint(train),
+        "fingerprint_test": data.fingerprint(test),
+    }
 
 
 def load_splits(data_dir: str) -> tuple[data.Dataset, data.Dataset]:
     return tuple(data.load(os.path.join(data_dir, f"{n}.npz")) for n in ("train", "test"))
 
 
-def train_preco(preco, train_ds, test_ds, workdir: str, size: ShadowSize, seeds, log: Log,
-                deadline: budget.Deadline) -> dict:  # fmt: skip
+def train_preco(
+    preco,
+    train_ds,
+    test_ds,
+    workdir: str,
+    size: ShadowSize,
+    seeds,
+    log: Log,
+    deadline: budget.Deadline,
+) -> dict:
     from preco_jax.training.train import train
 
     chunk = size.preco_chunk
-    result = train(preco, model_view(train_ds), model_view(test_ds), os.path.join(workdir, "preco"),
-                   size.preco_steps, seeds=seeds, checkpoint_every=chunk, eval_every=chunk,
-                   log_every=chunk, log=log, deadline=deadline)  # fmt: skip
-    return {"steps": result.step, "seeds": list(result.seeds),
-            "test_loss": [m.get("loss") for m in result.test_metrics]}  # fmt: skip
+    result = train(
+        preco,
+        model_view(train_ds),
+        model_view(test_ds),
+        os.path.join(workdir, "preco"),
+        size.preco_steps,
+        seeds=seeds,
+        checkpoint_every=chunk,
+        eval_every=chunk,
+        log_every=chunk,
+        log=log,
+        deadline=deadline,
+    )
+    return {
+        "steps": result.step,
+        "seeds": list(result.seeds),
+        "test_loss": [m.get("loss") for m in result.test_metrics],
+    }
 
 
 def probe_init_kwargs(kind: str, preco, preco_params, train_ds: data.Dataset) -> dict:
@@ -82,8 +113,10 @@ def probe_init_kwargs(kind: str, preco, preco_params, train_ds: data.Dataset) ->
         return {"preco_params": preco_params, "feat_mean": mean, "feat_std": std}
     x = np.asarray(train_ds.observations, np.float64).reshape(-1, train_ds.observations.shape[-1])
     sd = x.std(0)
-    return {"obs_mean": x.mean(0).astype(np.float32),
-            "obs_std": np.where(sd < 1e-6, 1.0, sd).astype(np.float32)}  # fmt: skip
+    return {
+        "obs_mean": x.mean(0).astype(np.float32),
+        "obs_std": np.where(sd < 1e-6, 1.0, sd).astype(np.float32),
+    }
 
 
 def _probe_data(kind: str, ds: data.Dataset) -> data.Dataset:
@@ -97,22 +130,42 @@ def make_probes(kind: str, preco, params: dict, train_ds, size: ShadowSize, seed
 
     probe = orientation.make_orientation_probe(kind, size.probe_config(), preco)
     k = orientation.KINDS.index(kind)
-    made = [probe.init(probe_training.init_key(s, k),
-                       **probe_init_kwargs(kind, preco, params[s], train_ds)) for s in seeds]  # fmt: skip
+    made = [
+        probe.init(
+            probe_training.init_key(s, k), **probe_init_kwargs(kind, preco, params[s], train_ds)
+        )
+        for s in seeds
+    ]
     return probe, seeds_lib.stack(made)
 
 
-def train_probes(kind: str, preco, params: dict, train_ds, workdir: str, size: ShadowSize,
-                 seeds, log: Log, deadline: budget.Deadline) -> dict:  # fmt: skip
+def train_probes(
+    kind: str,
+    preco,
+    params: dict,
+    train_ds,
+    workdir: str,
+    size: ShadowSize,
+    seeds,
+    log: Log,
+    deadline: budget.Deadline,
+) -> dict:
     from preco_jax.diagnostics import probe_training
 
     probe, init = make_probes(kind, preco, params, train_ds, size, seeds)
     k = orientation.KINDS.index(kind)
     _, losses = probe_training.train_probe(
-        probe, init, _probe_data(kind, train_ds), size.probe_steps, [probe_training.train_seed(s, k) for s in seeds],
-        checkpoint_dir=os.path.join(workdir, "probes", kind), chunk_steps=size.probe_chunk,
-        log=log, deadline=deadline, targets=orientation.angle_targets,
-    )  # fmt: skip
+        probe,
+        init,
+        _probe_data(kind, train_ds),
+        size.probe_steps,
+        [probe_training.train_seed(s, k) for s in seeds],
+        checkpoint_dir=os.path.join(workdir, "probes", kind),
+        chunk_steps=size.probe_chunk,
+        log=log,
+        deadline=deadline,
+        targets=orientation.angle_targets,
+    )
     return {"steps": size.probe_steps, "train_loss_per_chunk": losses}
 
 
@@ -157,8 +210,13 @@ JOINT_STAGES = ("collect", "train_preco", *(f"probe_{k}" for k in orientation.KI
 SEED_STAGES = ("evaluate", "figures")
 
 
-def run_stages(size_name: str, workdir: str, seeds: list[int], log: Log = print,
-               deadline: budget.Deadline = budget.NO_DEADLINE) -> tuple[dict, dict]:  # fmt: skip
+def run_stages(
+    size_name: str,
+    workdir: str,
+    seeds: list[int],
+    log: Log = print,
+    deadline: budget.Deadline = budget.NO_DEADLINE,
+) -> tuple[dict, dict]:
     """Runs (or resumes) every stage; returns ``(per-seed records, joint records)``."""
     from preco_jax.model.preco import make_preco
     from preco_jax.shadow import report
@@ -172,13 +230,19 @@ def run_stages(size_name: str, workdir: str, seeds: list[int], log: Log = print,
     train_ds, test_ds = load_splits(data_dir)
     preco = make_preco(size.preco_config())
     log(f"=== PreCo (shadow preset), seeds {', '.join(map(str, seeds))} as one program ===")
-    jrec["train_preco"] = joint.run("train_preco", lambda: train_preco(
-        preco, train_ds, test_ds, workdir, size, seeds, log, deadline))  # fmt: skip
+    jrec["train_preco"] = joint.run(
+        "train_preco",
+        lambda: train_preco(preco, train_ds, test_ds, workdir, size, seeds, log, deadline),
+    )
     params = {s: load_params(preco, os.path.join(workdir, "preco"), seed=s)[0] for s in seeds}
     for kind in orientation.KINDS:
         fresh = not joint.done(f"probe_{kind}")
-        jrec[f"probe_{kind}"] = joint.run(f"probe_{kind}", lambda kind=kind: train_probes(
-            kind, preco, params, train_ds, workdir, size, seeds, log, deadline))  # fmt: skip
+        jrec[f"probe_{kind}"] = joint.run(
+            f"probe_{kind}",
+            lambda kind=kind: train_probes(
+                kind, preco, params, train_ds, workdir, size, seeds, log, deadline
+            ),
+        )
         if fresh:
             deadline.check()
     probes, records = None, {s: {} for s in seeds}
@@ -195,15 +259,24 @@ def run_stages(size_name: str, workdir: str, seeds: list[int], log: Log = print,
     return records, jrec
 
 
-def run(size_name: str, workdir: str, seeds: list[int], log: Log = print,
-        deadline: budget.Deadline = budget.NO_DEADLINE) -> dict:  # fmt: skip
+def run(
+    size_name: str,
+    workdir: str,
+    seeds: list[int],
+    log: Log = print,
+    deadline: budget.Deadline = budget.NO_DEADLINE,
+) -> dict:
     """The whole experiment; returns the metrics written to ``workdir/metrics.json``."""
     from preco_jax.shadow import report
 
     size = get_size(size_name)
     os.makedirs(workdir, exist_ok=True)
-    spec = {"experiment": "shadow", "size": size_name, "seeds": list(seeds),
-            **json.loads(json.dumps(dataclasses.asdict(size)))}  # fmt: skip
+    spec = {
+        "experiment": "shadow",
+        "size": size_name,
+        "seeds": list(seeds),
+        **json.loads(json.dumps(dataclasses.asdict(size))),
+    }
     identity.claim(os.path.join(workdir, "experiment.json"), spec)
     t0 = time.time()
     records, joint = run_stages(size_name, workdir, seeds, log, deadline)

@@ -201,8 +201,10 @@ def cached_calibration(preco: PreCo, horizon: int, stride: int, batch_size: int)
 def _check_dataset(ds: data_lib.Dataset, d: int, a: int) -> None:
     obs, act = ds.observations, ds.actions
     if obs.ndim != 3 or obs.shape[-1] != d or act.shape[:2] != obs.shape[:2] or act.shape[-1] != a:
-        raise ValueError(f"calibration: episodes must be [N, T, {d}] and [N, T, {a}], got "
-                         f"{obs.shape} and {act.shape}")  # fmt: skip
+        raise ValueError(
+            f"calibration: episodes must be [N, T, {d}] and [N, T, {a}], got "
+            f"{obs.shape} and {act.shape}"
+        )
     if obs.shape[0] < 1 or obs.shape[1] < 2:
         raise ValueError(f"calibration: needs an episode of >= 2 steps, got {obs.shape[:2]}")
     if not (np.all(np.isfinite(obs)) and np.all(np.isfinite(act))):
@@ -224,8 +226,10 @@ def baseline_sums(b: model_eval.Baselines, ds: data_lib.Dataset, starts: np.ndar
     out = {"persistence": {"nll": [], "inside": []}, "marginal": {"nll": [], "inside": []}}
     for k in range(1, h + 1):  # numpy on the host: one [N, S, D] slice per horizon
         target = obs[:, starts + k]
-        for name, m, s in (("persistence", prev, b.persistence_std[k - 1]),
-                           ("marginal", b.marginal_mean, b.marginal_std)):  # fmt: skip
+        for name, m, s in (
+            ("persistence", prev, b.persistence_std[k - 1]),
+            ("marginal", b.marginal_mean, b.marginal_std),
+        ):
             out[name]["nll"].append(_gauss_nll(target, m, s).sum((0, 1)))
             out[name]["inside"].append((np.abs(target - m) <= z * s).sum((1, 2)))
     return {n: {k: np.stack(v, axis=-2) for k, v in o.items()} for n, o in out.items()}
@@ -255,13 +259,17 @@ def tables(sums: dict, base: dict, sensor_names: tuple[str, ...]) -> dict[str, d
         inner = np.stack([cum[:, half + j - 1] - cum[:, half - j - 1] for j in range(1, half)], -1)
         out[g] = {
             "dims": int(sel.sum()),
-            "nll": {"model": sums["nll"][:, sel].sum(-1) / n,
-                    **{k: v["nll"][:, sel].sum(-1) / n for k, v in base.items()}},
-            "coverage": {"model": sums["inside"][..., sel].sum(-1) / n,
-                         **{k: v["inside"][..., sel].sum(-1) / n for k, v in base.items()}},
+            "nll": {
+                "model": sums["nll"][:, sel].sum(-1) / n,
+                **{k: v["nll"][:, sel].sum(-1) / n for k, v in base.items()},
+            },
+            "coverage": {
+                "model": sums["inside"][..., sel].sum(-1) / n,
+                **{k: v["inside"][..., sel].sum(-1) / n for k, v in base.items()},
+            },
             "reliability": inner / n,
             "pit_hist": pit,
-        }  # fmt: skip
+        }
     return out
 
 
@@ -271,8 +279,13 @@ def summary(tab: dict[str, dict], horizon: int) -> dict[str, Any]:
     (``GOAL_RANGE`` at every horizon) is met."""
     ks = sorted({k for k in TABLE_HORIZONS if k <= horizon} | {horizon})
     li = LEVELS.index(GOAL_LEVEL)
-    out = {"horizon": horizon, "table_horizons": ks, "goal_level": GOAL_LEVEL,
-           "goal_range": list(GOAL_RANGE), "groups": {}}  # fmt: skip
+    out = {
+        "horizon": horizon,
+        "table_horizons": ks,
+        "goal_level": GOAL_LEVEL,
+        "goal_range": list(GOAL_RANGE),
+        "groups": {},
+    }
     for g, t in tab.items():
         cov = t["coverage"]["model"][li]
         worst = int(np.argmax(np.abs(cov - GOAL_LEVEL)))
@@ -280,11 +293,12 @@ def summary(tab: dict[str, dict], horizon: int) -> dict[str, Any]:
             "dims": t["dims"],
             "coverage90": [float(cov[k - 1]) for k in ks],
             "persistence_coverage90": [float(t["coverage"]["persistence"][li][k - 1]) for k in ks],
-            "coverage90_min": float(cov.min()), "coverage90_max": float(cov.max()),
+            "coverage90_min": float(cov.min()),
+            "coverage90_max": float(cov.max()),
             "worst_horizon": worst + 1,
             "goal_met": bool(np.all((cov >= GOAL_RANGE[0]) & (cov <= GOAL_RANGE[1]))),
             "nll": {m: [float(v[k - 1]) for k in ks] for m, v in t["nll"].items()},
-        }  # fmt: skip
+        }
     return out
 
 
@@ -331,21 +345,41 @@ def report(
     fitted = model_eval.fit_baselines(train_ds, h, config.min_stddev)
     base = baseline_sums(fitted, test_ds, starts, h)
     tab = tables(sums, base, test_ds.sensor_names)
-    record = {**summary(tab, h), "stride": stride, "num_starts": len(starts),
-              "num_test_episodes": test_ds.num_episodes}  # fmt: skip
+    record = {
+        **summary(tab, h),
+        "stride": stride,
+        "num_starts": len(starts),
+        "num_test_episodes": test_ds.num_episodes,
+    }
     os.makedirs(out_dir, exist_ok=True)
-    np.savez(os.path.join(out_dir, "calibration.npz"), **sums,
-             **{f"{k}_{n}": v for k, o in base.items() for n, v in o.items()})  # fmt: skip
-    io.write_json(os.path.join(out_dir, "calibration.json"), indent=None, obj={
-        "summary": record, "horizons": list(range(1, h + 1)), "starts": starts,
-        "num_test_episodes": test_ds.num_episodes, "levels": list(LEVELS),
-        "reliability_levels": reliability_levels(), "pit_bins": PIT_BINS,
-        "units": "NLL in nats per sensor dimension; coverage as fractions",
-        "groups": tab,
-    })  # fmt: skip
+    np.savez(
+        os.path.join(out_dir, "calibration.npz"),
+        **sums,
+        **{f"{k}_{n}": v for k, o in base.items() for n, v in o.items()},
+    )
+    io.write_json(
+        os.path.join(out_dir, "calibration.json"),
+        indent=None,
+        obj={
+            "summary": record,
+            "horizons": list(range(1, h + 1)),
+            "starts": starts,
+            "num_test_episodes": test_ds.num_episodes,
+            "levels": list(LEVELS),
+            "reliability_levels": reliability_levels(),
+            "pit_bins": PIT_BINS,
+            "units": "NLL in nats per sensor dimension; coverage as fractions",
+            "groups": tab,
+        },
+    )
     goal = (LEVELS.index(GOAL_LEVEL), GOAL_LEVEL, GOAL_RANGE)
-    plots.plot_reliability(tab, record["table_horizons"], reliability_levels(), goal,
-                           os.path.join(out_dir, "reliability.png"))  # fmt: skip
+    plots.plot_reliability(
+        tab,
+        record["table_horizons"],
+        reliability_levels(),
+        goal,
+        os.path.join(out_dir, "reliability.png"),
+    )
     plots.plot_pit(tab, h, os.path.join(out_dir, "pit.png"))
     plots.plot_coverage(tab, h, goal, os.path.join(out_dir, "coverage.png"))
     qs = (0.05, 0.25, 0.5, 0.75, 0.95)
@@ -353,9 +387,22 @@ def report(
     for e, s, touching in band_cases(test_ds, h):
         xs, us = test_ds.observations[e], test_ds.actions[e]
         b = cal.bands(params, xs, us, s, qs)
-        cases.append({"episode": e, "start": s, "contact": touching, "truth": xs[s + 1 : s + 1 + h],
-                      **{k: np.asarray(v) for k, v in b.items()}})  # fmt: skip
+        cases.append(
+            {
+                "episode": e,
+                "start": s,
+                "contact": touching,
+                "truth": xs[s + 1 : s + 1 + h],
+                **{k: np.asarray(v) for k, v in b.items()},
+            }
+        )
     scale = np.asarray(params["normalizer"]["obs_std"])
-    plots.plot_bands(cases, qs, test_ds.sensor_names, scale, sensors_per_group,
-                     os.path.join(out_dir, "bands.png"))  # fmt: skip
+    plots.plot_bands(
+        cases,
+        qs,
+        test_ds.sensor_names,
+        scale,
+        sensors_per_group,
+        os.path.join(out_dir, "bands.png"),
+    )
     return record

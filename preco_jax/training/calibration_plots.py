@@ -121,17 +121,36 @@ def plot_bands(cases: list[dict], qs, names, scale, per_group: int, path: str) -
         return _save(plt, fig, path)
     dims = figure_sensors(cases, names, scale, per_group)
     qi = {q: i for i, q in enumerate(qs)}
-    fig, axes = plt.subplots(len(dims), len(cases), figsize=(4.2 * len(cases), 1.5 * len(dims)),
-                             squeeze=False, sharex=True)  # fmt: skip
+    fig, axes = plt.subplots(
+        len(dims),
+        len(cases),
+        figsize=(4.2 * len(cases), 1.5 * len(dims)),
+        squeeze=False,
+        sharex=True,
+    )
     for j, c in enumerate(cases):
         q = c["quantiles"]
         ks = np.arange(1, q.shape[1] + 1)
         for i, d in enumerate(dims):
             ax = axes[i, j]
-            ax.fill_between(ks, q[qi[0.05], :, d], q[qi[0.95], :, d], alpha=0.25, color="C0",
-                            lw=0, label="5-95%")  # fmt: skip
-            ax.fill_between(ks, q[qi[0.25], :, d], q[qi[0.75], :, d], alpha=0.45, color="C0",
-                            lw=0, label="25-75%")  # fmt: skip
+            ax.fill_between(
+                ks,
+                q[qi[0.05], :, d],
+                q[qi[0.95], :, d],
+                alpha=0.25,
+                color="C0",
+                lw=0,
+                label="5-95%",
+            )
+            ax.fill_between(
+                ks,
+                q[qi[0.25], :, d],
+                q[qi[0.75], :, d],
+                alpha=0.45,
+                color="C0",
+                lw=0,
+                label="25-75%",
+            )
             ax.plot(ks, q[qi[0.5], :, d], color="C0", lw=1, label="median")
             ax.plot(ks, c["truth"][:, d], "k.", ms=2, label="actual")
             ax.tick_params(labelsize=6)
@@ -141,6 +160,12 @@ def plot_bands(cases: list[dict], qs, names, scale, per_group: int, path: str) -
         axes[0, j].set_title(f"episode {c['episode']}, from t={c['start']} ({contact})", fontsize=8)
         axes[-1, j].set_xlabel("horizon k (open loop)", fontsize=7)
     axes[0, 0].legend(fontsize=5, loc="upper left")
-    fig.subplots_adjust(left=0.1, right=0.98, top=1 - 0.35 / fig.get_figheight(),
-                        bottom=0.45 / fig.get_figheight(), hspace=0.3, wspace=0.2)  # fmt: skip
+    fig.subplots_adjust(
+        left=0.1,
+        right=0.98,
+        top=1 - 0.35 / fig.get_figheight(),
+        bottom=0.45 / fig.get_figheight(),
+        hspace=0.3,
+        wspace=0.2,
+    )
     _save(plt, fig, path, tight=False)

@@ -47,7 +47,9 @@ def lane_names(seeds: Sequence[int]) -> list[str]:
     return [lane_name(m, s) for m in MODELS for s in seeds]
 
 
-def with_empty_label(ds: data_lib.Dataset, num_classes: int = data_lib.NUM_SHAPE_CLASSES) -> data_lib.Dataset:
+def with_empty_label(
+    ds: data_lib.Dataset, num_classes: int = data_lib.NUM_SHAPE_CLASSES
+) -> data_lib.Dataset:
     """``ds`` with C zero label slots appended to every action: ``[N, T, A + C]``."""
     zeros = np.zeros((*ds.actions.shape[:2], num_classes), ds.actions.dtype)
     meta = {**ds.meta, "oracle": "zero label slots appended to the actions (plain lane)"}
@@ -89,8 +91,9 @@ def lane_data(splits: Sequence[tuple[data_lib.Dataset, data_lib.Dataset]]):
     return plain + told
 
 
-def initial_params(plain: PreCo, told: PreCo, seeds: Sequence[int],
-                   lane_train: Sequence[data_lib.Dataset]) -> list[Params]:  # fmt: skip
+def initial_params(
+    plain: PreCo, told: PreCo, seeds: Sequence[int], lane_train: Sequence[data_lib.Dataset]
+) -> list[Params]:
     """Every lane's params of step 0 (``lane_train``: each lane's training split, in
     ``lane_data`` order): each model's init from its seed's init key, with the normaliser
     of the lane's training split (a plain lane's label slots get mean 0, std 1 there, as
@@ -110,9 +113,14 @@ def initial_params(plain: PreCo, told: PreCo, seeds: Sequence[int],
     return out
 
 
-def train_plain_and_oracle(plain: PreCo, seeds: Sequence[int],
-                           splits: Sequence[tuple[data_lib.Dataset, data_lib.Dataset]],
-                           workdir: str, num_steps: int, **train_kw):  # fmt: skip
+def train_plain_and_oracle(
+    plain: PreCo,
+    seeds: Sequence[int],
+    splits: Sequence[tuple[data_lib.Dataset, data_lib.Dataset]],
+    workdir: str,
+    num_steps: int,
+    **train_kw,
+):
     """Trains (or resumes) the plain and the oracle PreCo of every seed as one program in
     ``workdir``; ``splits``: per seed ``(train, test)`` of the plain data. ``train_kw`` go
     to ``train.train``. Returns its ``TrainResult`` (lanes in ``lane_names`` order)."""
@@ -121,9 +129,17 @@ def train_plain_and_oracle(plain: PreCo, seeds: Sequence[int],
 
     told = make_preco(oracle_lib.oracle_config(plain.config))
     trains, tests = zip(*lane_data(splits), strict=True)
-    return train(told, list(trains), list(tests), workdir, num_steps,
-                 seeds=[*seeds, *seeds], lanes=lane_names(seeds),
-                 init_params=initial_params(plain, told, seeds, trains), **train_kw)  # fmt: skip
+    return train(
+        told,
+        list(trains),
+        list(tests),
+        workdir,
+        num_steps,
+        seeds=[*seeds, *seeds],
+        lanes=lane_names(seeds),
+        init_params=initial_params(plain, told, seeds, trains),
+        **train_kw,
+    )
 
 
 def load_lane(plain: PreCo, workdir: str, model: str, seed: int) -> tuple[Params, int]:

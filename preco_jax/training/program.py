@@ -135,8 +135,12 @@ def make_sharded_train_step(preco: PreCo, mesh: Mesh) -> Callable:
     """``make_train_step(preco)`` with the batch split over ``mesh`` and the state
     replicated (the scaling benchmark's unit of work)."""
     rep, batch = sharding.replicated(mesh), sharding.batch_sharding(mesh)
-    return jax.jit(step_fn(preco), in_shardings=(rep, batch, batch), out_shardings=(rep, rep),
-                   donate_argnums=donate_state())  # fmt: skip
+    return jax.jit(
+        step_fn(preco),
+        in_shardings=(rep, batch, batch),
+        out_shardings=(rep, rep),
+        donate_argnums=donate_state(),
+    )
 
 
 @functools.lru_cache(maxsize=8)
@@ -151,8 +155,9 @@ def init_keys(seed: int) -> tuple[jax.Array, jax.Array]:
     return k_init, k_data
 
 
-def init_state(preco: PreCo, seed: int, normalizer: dict[str, Any],
-               params: Params | None = None) -> TrainState:  # fmt: skip
+def init_state(
+    preco: PreCo, seed: int, normalizer: dict[str, Any], params: Params | None = None
+) -> TrainState:
     """One seed's state of step 0: params from ``PRNGKey(seed)`` with ``normalizer`` (as
     from ``compute_normalizer`` on that seed's training split), fresh Adam moments, the data
     key and cursor at the start. ``seeds.stack`` a list of these for ``make_chunk``.
@@ -163,17 +168,23 @@ def init_state(preco: PreCo, seed: int, normalizer: dict[str, Any],
         params = jitted_init(preco)(k_init, normalizer)
     zero = jnp.asarray(0, jnp.int32)
     opt_state = make_optimizer(preco.config).init(params)
-    return TrainState(params=params, opt_state=opt_state, step=zero, rng=k_data, epoch=zero,
-                      position=zero)  # fmt: skip
+    return TrainState(
+        params=params, opt_state=opt_state, step=zero, rng=k_data, epoch=zero, position=zero
+    )
 
 
 def state_template(preco: PreCo, num_seeds: int) -> TrainState:
     """Shapes and dtypes of an S-seed ``TrainState`` (to restore a checkpoint into)."""
     params = jax.eval_shape(preco.init, jax.random.PRNGKey(0))
     opt_state = jax.eval_shape(make_optimizer(preco.config).init, params)
-    one = TrainState(params, opt_state, jax.ShapeDtypeStruct((), jnp.int32),
-                     jax.ShapeDtypeStruct((2,), jnp.uint32), jax.ShapeDtypeStruct((), jnp.int32),
-                     jax.ShapeDtypeStruct((), jnp.int32))  # fmt: skip
+    one = TrainState(
+        params,
+        opt_state,
+        jax.ShapeDtypeStruct((), jnp.int32),
+        jax.ShapeDtypeStruct((2,), jnp.uint32),
+        jax.ShapeDtypeStruct((), jnp.int32),
+        jax.ShapeDtypeStruct((), jnp.int32),
+    )
     return jax.tree.map(lambda x: jax.ShapeDtypeStruct((num_seeds, *x.shape), x.dtype), one)
 
 
@@ -252,6 +263,6 @@ def make_chunk(
         return jax.lax.scan(body, state, None, length=num_steps)
 
     rep = sharding.replicated(mesh)
-    return jax.jit(chunk, in_shardings=(rep, rep), out_shardings=(rep, rep),
-                   donate_argnums=donate_state())  # fmt: skip
-
+    return jax.jit(
+        chunk, in_shardings=(rep, rep), out_shardings=(rep, rep), donate_argnums=donate_state()
+    )

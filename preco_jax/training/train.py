@@ -107,7 +107,9 @@ def _per_seed(data, num_seeds: int, what: str) -> list[data_lib.Dataset]:
         return [data] * num_seeds
     data = list(data)
     if len(data) != num_seeds:
-        raise TrainingError(f"{len(data)} {what} datasets for {num_seeds} seeds; pass one or one per seed")
+        raise TrainingError(
+            f"{len(data)} {what} datasets for {num_seeds} seeds; pass one or one per seed"
+        )
     return data
 
 
@@ -115,7 +117,9 @@ def read_run_seeds(workdir: str) -> list[int]:
     """The seeds a ``train`` workdir trains (its ``run.json``), one per lane."""
     info = io.read_json(os.path.join(workdir, "run.json"))
     if "seeds" not in info:
-        raise TrainingError(f"{workdir}/run.json names no seeds (a run of an older layout); retrain")
+        raise TrainingError(
+            f"{workdir}/run.json names no seeds (a run of an older layout); retrain"
+        )
     return [int(s) for s in info["seeds"]]
 
 
@@ -125,8 +129,9 @@ def read_run_lanes(workdir: str) -> list[str] | None:
     return None if lanes is None else [str(x) for x in lanes]
 
 
-def load_params(preco: PreCo, workdir: str, seed: int | None = None,
-                lane: str | None = None) -> tuple[Params, int]:  # fmt: skip
+def load_params(
+    preco: PreCo, workdir: str, seed: int | None = None, lane: str | None = None
+) -> tuple[Params, int]:
     """Params and step of the newest good checkpoint of a ``train`` workdir of ``preco``.
 
     ``seed`` picks one of the run's seeds (optional when it trained one); in a run of named
@@ -205,10 +210,16 @@ def _first_nonfinite(out: dict[str, np.ndarray], first_step: int, names: Sequenc
 def _train_data(datasets: list[data_lib.Dataset], shared: bool) -> TrainData:
     if shared:
         ds = datasets[0]
-        return TrainData(np.asarray(ds.observations, np.float32), np.asarray(ds.actions, np.float32),
-                         np.full(len(datasets), ds.num_episodes, np.int32))  # fmt: skip
+        return TrainData(
+            np.asarray(ds.observations, np.float32),
+            np.asarray(ds.actions, np.float32),
+            np.full(len(datasets), ds.num_episodes, np.int32),
+        )
     padded = seeds_lib.pad_stack(
-        [(np.asarray(d.observations, np.float32), np.asarray(d.actions, np.float32)) for d in datasets]
+        [
+            (np.asarray(d.observations, np.float32), np.asarray(d.actions, np.float32))
+            for d in datasets
+        ]
     )
     return TrainData(*padded.arrays, padded.num_episodes)
 
@@ -235,20 +246,20 @@ def train(
 ) -> TrainResult:
     """Trains (or resumes) ``preco`` for ``seeds`` in ``workdir`` until ``num_steps``.
 
-    ``train_data`` / ``test_data``: one dataset for every seed, or one per seed (their
-    episode counts may differ). ``steps_per_call`` steps run per jitted call (default: the
-    gcd of the three intervals, which it must divide). ``batch_transform`` (traced,
-    ``program.make_chunk``) alters batches (fault injection in tests). ``seed_batching``
-(``program.SEED_BATCHING``) is speed only: a run may resume under the other. ``devices``
-    (default ``jax.devices()``) share each batch. ``deadline`` is checked after each
-    checkpoint save.
+        ``train_data`` / ``test_data``: one dataset for every seed, or one per seed (their
+        episode counts may differ). ``steps_per_call`` steps run per jitted call (default: the
+        gcd of the three intervals, which it must divide). ``batch_transform`` (traced,
+        ``program.make_chunk``) alters batches (fault injection in tests). ``seed_batching``
+    (``program.SEED_BATCHING``) is speed only: a run may resume under the other. ``devices``
+        (default ``jax.devices()``) share each batch. ``deadline`` is checked after each
+        checkpoint save.
 
-    Lanes: by default each entry of ``seeds`` is one lane of the program, named by its
-    seed. ``lanes`` names the lanes instead (distinct names, one per entry of ``seeds``,
-    which may then repeat: two models of one seed), and ``init_params`` gives each lane's
-    initial params (normaliser included) in place of ``preco.init`` from its seed; the data
-    order is still the seed's. ``lanes.py`` trains a plain and an oracle PreCo this way.
-    Raises TrainingError, NonFiniteError, CheckpointError, budget.BudgetExceeded.
+        Lanes: by default each entry of ``seeds`` is one lane of the program, named by its
+        seed. ``lanes`` names the lanes instead (distinct names, one per entry of ``seeds``,
+        which may then repeat: two models of one seed), and ``init_params`` gives each lane's
+        initial params (normaliser included) in place of ``preco.init`` from its seed; the data
+        order is still the seed's. ``lanes.py`` trains a plain and an oracle PreCo this way.
+        Raises TrainingError, NonFiniteError, CheckpointError, budget.BudgetExceeded.
     """
     config = preco.config
     seeds = tuple(int(s) for s in seeds)
@@ -257,13 +268,18 @@ def train(
     if lanes is not None:
         lanes = tuple(str(x) for x in lanes)
         if len(lanes) != len(seeds) or len(set(lanes)) != len(lanes) or not all(lanes):
-            raise TrainingError(f"lanes must be {len(seeds)} distinct names, one per seed entry; "
-                                f"got {list(lanes)}")  # fmt: skip
+            raise TrainingError(
+                f"lanes must be {len(seeds)} distinct names, one per seed entry; got {list(lanes)}"
+            )
     if init_params is not None and len(init_params) != len(seeds):
         raise TrainingError(f"{len(init_params)} initial params for {len(seeds)} lanes")
     names = lanes or tuple(f"seed {s}" for s in seeds)
-    intervals = {"num_steps": num_steps, "checkpoint_every": checkpoint_every,
-                 "eval_every": eval_every, "log_every": log_every}  # fmt: skip
+    intervals = {
+        "num_steps": num_steps,
+        "checkpoint_every": checkpoint_every,
+        "eval_every": eval_every,
+        "log_every": log_every,
+    }
     for name, v in intervals.items():
         if v < 1:
             raise TrainingError(f"{name} must be >= 1, got {v}")
@@ -283,8 +299,10 @@ def train(
         check_data(config, tr, f"training data of seed {s}")
         check_data(config, te, f"test data of seed {s}")
         if tr.num_episodes < config.batch_size:
-            raise TrainingError(f"training data of seed {s} has {tr.num_episodes} episodes, "
-                                f"fewer than batch_size={config.batch_size}")  # fmt: skip
+            raise TrainingError(
+                f"training data of seed {s} has {tr.num_episodes} episodes, "
+                f"fewer than batch_size={config.batch_size}"
+            )
     if len({d.observations.shape[1:] for d in train_sets}) > 1:
         raise TrainingError("the seeds' training episodes differ in length or sensors")
     mesh = sharding.data_mesh(None if devices is None else list(devices))
@@ -295,14 +313,23 @@ def train(
             f"use a multiple of {n_dev}"
         )
     os.makedirs(workdir, exist_ok=True)
-    workdir_lib.check_run_file(workdir, workdir_lib.run_info(config, seeds, train_sets, test_sets, lanes))
+    workdir_lib.check_run_file(
+        workdir, workdir_lib.run_info(config, seeds, train_sets, test_sets, lanes)
+    )
     metrics_path = os.path.join(workdir, "metrics.jsonl")
     ids, id_key = (lanes, "lane") if lanes is not None else (seeds, "seed")
 
-    state = seeds_lib.stack([
-        init_state(preco, s, None if p is not None else compute_normalizer(tr.observations, tr.actions), p)
-        for s, tr, p in zip(seeds, train_sets, init_params or [None] * len(seeds), strict=True)
-    ])  # fmt: skip
+    state = seeds_lib.stack(
+        [
+            init_state(
+                preco,
+                s,
+                None if p is not None else compute_normalizer(tr.observations, tr.actions),
+                p,
+            )
+            for s, tr, p in zip(seeds, train_sets, init_params or [None] * len(seeds), strict=True)
+        ]
+    )
     ckpt = make_checkpointer(os.path.join(workdir, "checkpoints"), max_to_keep=max_to_keep)
     last_good = None
     try:
@@ -320,14 +347,20 @@ def train(
         step = int(np.asarray(state.step)[0])
         if step >= num_steps:
             log(f"already trained to step {step}; nothing to do for num_steps={num_steps}")
-            return TrainResult(jax.device_get(state.params), step, seeds, train_metrics,
-                               test_metrics, lanes)  # fmt: skip
+            return TrainResult(
+                jax.device_get(state.params), step, seeds, train_metrics, test_metrics, lanes
+            )
 
         kind = mesh.devices.flat[0].device_kind
-        what = (f"{len(lanes)} lanes ({', '.join(lanes)})" if lanes is not None else
-                f"{len(seeds)} {'seed' if len(seeds) == 1 else 'seeds'} ({', '.join(map(str, seeds))})")  # fmt: skip
-        log(f"training {what} on {n_dev} {'device' if n_dev == 1 else 'devices'} "
-            f"({kind}), {per_call} steps per call")  # fmt: skip
+        what = (
+            f"{len(lanes)} lanes ({', '.join(lanes)})"
+            if lanes is not None
+            else f"{len(seeds)} {'seed' if len(seeds) == 1 else 'seeds'} ({', '.join(map(str, seeds))})"
+        )
+        log(
+            f"training {what} on {n_dev} {'device' if n_dev == 1 else 'devices'} "
+            f"({kind}), {per_call} steps per call"
+        )
         state = sharding.replicate(state, mesh)
         data = sharding.replicate(_train_data(train_sets, shared), mesh)
         evaluator = model_eval.cached_evaluator(preco, config.eval_batch_size)
@@ -338,8 +371,10 @@ def train(
         while step < num_steps:
             n = min(per_call, num_steps - step)
             if n not in compiled:
-                log(f"compiling the train program ({n} steps x {len(seeds)} lanes per call; "
-                    "can take a minute on CPU)")  # fmt: skip
+                log(
+                    f"compiling the train program ({n} steps x {len(seeds)} lanes per call; "
+                    "can take a minute on CPU)"
+                )
                 t0 = time.perf_counter()
                 fn = make_chunk(preco, n, shared, mesh, batch_transform, seed_batching)
                 compiled[n] = fn.lower(state, data).compile()
@@ -363,12 +398,19 @@ def train(
                 epochs = np.asarray(jax.device_get(state.epoch))
                 train_metrics = []
                 for i, s in enumerate(seeds):
-                    rec = io.to_jsonable({
-                        "step": step, "split": "train", "seed": s,
-                        **({"lane": lanes[i]} if lanes is not None else {}),
-                        "loss": acc["loss"][i] / acc["n"], "grad_norm": out["grad_norm"][-1, i],
-                        "nll_per_horizon": nll_h[i], "steps_per_sec": sps, "epoch": epochs[i],
-                    })  # fmt: skip
+                    rec = io.to_jsonable(
+                        {
+                            "step": step,
+                            "split": "train",
+                            "seed": s,
+                            **({"lane": lanes[i]} if lanes is not None else {}),
+                            "loss": acc["loss"][i] / acc["n"],
+                            "grad_norm": out["grad_norm"][-1, i],
+                            "nll_per_horizon": nll_h[i],
+                            "steps_per_sec": sps,
+                            "epoch": epochs[i],
+                        }
+                    )
                     io.append_jsonl(metrics_path, rec)
                     train_metrics.append(rec)
                 eta = (num_steps - step) * run_s / run_steps
@@ -382,8 +424,10 @@ def train(
                 acc = {"loss": np.zeros(len(seeds)), "n": 0, "timed_n": 0, "timed_s": 0.0}
             if step % eval_every == 0 or step == num_steps:
                 if first_eval:
-                    log(f"evaluating on {test_sets[0].num_episodes} test episodes per seed "
-                        "(first call compiles)")  # fmt: skip
+                    log(
+                        f"evaluating on {test_sets[0].num_episodes} test episodes per seed "
+                        "(first call compiles)"
+                    )
                     first_eval = False
                 params = jax.device_get(state.params)
                 test_metrics = []
@@ -394,7 +438,7 @@ def train(
                             f"non-finite test NLL ({float(ev['loss'])}) at step {step} ({names[i]}): "
                             "the test data hold values the model cannot score (e.g. beyond "
                             f"float32 range after normalisation). Last good checkpoint: {last_good or 'none'}"
-                        )  # fmt: skip
+                        )
                     lane = {"lane": lanes[i]} if lanes is not None else {}
                     rec = io.to_jsonable({"step": step, "split": "test", "seed": s, **lane, **ev})
                     io.append_jsonl(metrics_path, rec)
@@ -406,13 +450,21 @@ def train(
                 )
             if step % checkpoint_every == 0 or step == num_steps:
                 epochs, positions = jax.device_get((state.epoch, state.position))
-                last_good = ckpt.save(step, state, {"seeds": list(seeds), **({"lanes": list(lanes)} if lanes else {}),
-                                                    "epoch": np.asarray(epochs).tolist(),
-                                                    "position": np.asarray(positions).tolist()})  # fmt: skip
+                last_good = ckpt.save(
+                    step,
+                    state,
+                    {
+                        "seeds": list(seeds),
+                        **({"lanes": list(lanes)} if lanes else {}),
+                        "epoch": np.asarray(epochs).tolist(),
+                        "position": np.asarray(positions).tolist(),
+                    },
+                )
                 if step < num_steps and deadline.expired():
                     log(f"time budget reached at step {step}/{num_steps}; saved {last_good}")
                     raise budget.BudgetExceeded
-        return TrainResult(jax.device_get(state.params), step, seeds, train_metrics, test_metrics,
-                           lanes)  # fmt: skip
+        return TrainResult(
+            jax.device_get(state.params), step, seeds, train_metrics, test_metrics, lanes
+        )
     finally:
         ckpt.close()

@@ -40,9 +40,13 @@ def run_info(config: PreCoConfig, seeds, train_sets, test_sets, lanes=None) -> d
     model = {k: v for k, v in json.loads(config.to_json()).items() if k not in EXECUTION_FIELDS}
     ids = [data_ids(tr, te) for tr, te in zip(train_sets, test_sets, strict=True)]
     named = {} if lanes is None else {"lanes": list(lanes)}
-    return {"config": model, "seeds": list(seeds), **named,
-            "train_data": [i["train_data"] for i in ids],
-            "test_data": [i["test_data"] for i in ids]}  # fmt: skip
+    return {
+        "config": model,
+        "seeds": list(seeds),
+        **named,
+        "train_data": [i["train_data"] for i in ids],
+        "test_data": [i["test_data"] for i in ids],
+    }
 
 
 def check_run_file(workdir: str, run_info: dict[str, Any]) -> None:
