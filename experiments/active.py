@@ -1,8 +1,9 @@
 """Active collection and the comparison of collection strategies (paper Sections 5.2, 6.3).
 
-    python -m experiments.active --size=small --workdir=runs/active_small
-    python -m experiments.active --size=paper --strategy=axent --seeds=0,1,2 \
+    python -m experiments.active --config=small --workdir=runs/active_small
+    python -m experiments.active --config=paper --strategy=axent --seeds=0,1,2 \
         --workdir=runs/active_paper --time_budget_s=3600
+    python -m experiments.active --config=small --config.planner.horizon=16 --workdir=runs/h16
 
 For each strategy and seed, actors collect episodes (IndNoise, CorNoise, or MPC on the
 current model for max entropy, AxEnt, or max fingertip pressure, AxTask) and a learner
@@ -17,14 +18,14 @@ reached (rerun to continue), 2 for bad flags, 1 for other failures.
 
 from __future__ import annotations
 
+import functools
+
 from absl import flags
 
 from experiments import cli
 from preco_jax.active.names import SIZE_NAMES, STRATEGIES
 
-_SIZE = flags.DEFINE_enum(
-    "size", "small", list(SIZE_NAMES), "experiment size (preco_jax/active/sizes.py)"
-)
+_CONFIG = cli.config_flag(SIZE_NAMES, "small", "experiment size (preco_jax/active/sizes.py)")
 _WORKDIR = cli.workdir_flag()
 _STRATEGY = flags.DEFINE_list("strategy", list(STRATEGIES), "strategies to run, in order")
 _SEEDS = cli.seeds_flag()
@@ -34,6 +35,11 @@ _BUDGET = cli.time_budget_flag("iteration")
 
 def main(argv) -> None:
     del argv
+    from preco_jax.active import sizes
+
+    name = _CONFIG.value
+    check = functools.partial(sizes.resolve, name)
+    _, deviations = cli.resolve_config(sizes.get_size(name), sizes.FIXED, check)
     workdir = cli.require(_WORKDIR.value, "workdir")
     bad = [s for s in _STRATEGY.value if s not in STRATEGIES]
     if bad or not _STRATEGY.value:
@@ -50,9 +56,10 @@ def main(argv) -> None:
     seeds = cli.parse_seeds(_SEEDS.value)
     log = lambda m: print(m, flush=True)  # noqa: E731
     deadline = budget.Deadline.after(_BUDGET.value)
-    experiment.run_all(_SIZE.value, workdir, tuple(_STRATEGY.value), seeds, log, deadline)
+    strategies = tuple(_STRATEGY.value)
+    experiment.run_all(name, workdir, strategies, seeds, log, deadline, deviations=deviations)
     if _COMPARE.value:
-        experiment.compare(_SIZE.value, workdir, log)
+        experiment.compare(name, workdir, log, deviations)
 
 
 if __name__ == "__main__":

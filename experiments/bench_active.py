@@ -59,6 +59,7 @@ def main(argv) -> None:
     from preco_jax.active.buffer import Episodes, make_buffer
     from preco_jax.active.learner import make_learner
     from preco_jax.active.loop import ActiveConfig, ActiveState, make_program
+    from preco_jax.control.planner import PlannerConfig
     from preco_jax.model.preco import make_preco
 
     model_cfg = bench_common.preset("active")
@@ -72,8 +73,7 @@ def main(argv) -> None:
             num_actors=b,
             episodes_per_actor=1,
             episode_length=t,
-            horizon=_HORIZON.value,
-            iterations=_ITERS.value,
+            planner=PlannerConfig(horizon=_HORIZON.value, iterations=_ITERS.value),
         )
         try:
             config = ActiveConfig(

@@ -20,7 +20,7 @@ from __future__ import annotations
 import json
 import os
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from typing import Any
 
 from absl import app, flags
@@ -56,7 +56,41 @@ def fail(message: str, status: int = EXIT_ERROR) -> None:
 _HELP_FLAGS = ("-h", "-?", "--help", "--helpshort", "--helpfull", "--helpxml")
 
 
+# Flags an older command line used, and what says the same now.
+_RENAMED = {
+    "size": "--config=NAME",
+    "preset": "--config=NAME",
+    "deviation": "--config.PATH=VALUE",
+    "override": "--config.PATH=VALUE",
+}
+_CONFIG_OVERRIDES: list[str] = []  # this process's --config.PATH=VALUE items, in order
+
+
+def _take_config_overrides(argv: list[str]) -> list[str]:
+    """``argv`` without its ``--config.PATH=VALUE`` items, which go to ``_CONFIG_OVERRIDES``
+    (absl cannot declare a flag per path of a config it has not chosen yet)."""
+    rest, items = [], []
+    for a in argv:
+        name = a.lstrip("-")
+        if a.startswith("-") and name.startswith("config."):
+            path, sep, value = name[len("config.") :].partition("=")
+            if not sep or not path:
+                fail(f"{a}: expected --config.PATH=VALUE (see --help)", EXIT_USAGE)
+            items.append(f"{path}={value}")
+        else:
+            rest.append(a)
+    if items and "config" not in flags.FLAGS:
+        fail(f"--config.{items[0]}: this binary takes no --config", EXIT_USAGE)
+    for a in rest[1:]:
+        name = a.lstrip("-").split("=")[0]
+        if a.startswith("-") and name in _RENAMED and name not in flags.FLAGS:
+            fail(f"--{name} is now {_RENAMED[name]} (see --help)", EXIT_USAGE)
+    _CONFIG_OVERRIDES[:] = items
+    return rest
+
+
 def _parse_flags(argv: list[str]) -> list[str]:
+    argv = _take_config_overrides(argv)
     try:
         return flags.FLAGS(argv)
     except flags.Error as e:
@@ -156,3 +190,56 @@ def time_budget_flag(unit: str = "chunk"):
         "limit); exit status 75, rerun the same command to continue",
         lower_bound=0.0,
     )
+
+
+def config_flag(names: Iterable[str], default: str, help: str):
+    """``--config=NAME``: one of a binary's named configs (its sizes or presets), changed
+    field by field with ``--config.PATH=VALUE`` (repeatable; ``preco_jax/overrides.py``),
+    and ``--print_config``. ``resolve_config`` applies the overrides to the chosen config."""
+    flags.DEFINE_bool(
+        "print_config", False, "print every field of the resolved config (PATH = VALUE) and exit"
+    )
+    return flags.DEFINE_enum(
+        "config",
+        default,
+        list(names),
+        f"{help}; change any field with --config.PATH=VALUE (repeatable), "
+        "e.g. --config.preco.num_overshoot_steps=48",
+    )
+
+
+def config_overrides() -> list[str]:
+    """The ``PATH=VALUE`` items of this command line's ``--config.PATH=VALUE`` flags."""
+    return list(_CONFIG_OVERRIDES)
+
+
+def resolve_config(
+    base: Any,
+    fixed: dict[str, str] | None = None,
+    check: Callable[[dict[str, Any]], Any] | None = None,
+) -> tuple[Any, dict[str, Any]]:
+    """``base`` (the config ``--config`` named) with the command line's overrides applied,
+    and the leaves they change (``{path: value}``, the run's deviations); a ``UsageError``
+    naming the override for an unknown path, a path in ``fixed``, a bad value, or one that
+    ``check(deviations)`` (the library's own resolver) refuses with a ValueError. With
+    ``--print_config``: prints every leaf, marks the changed ones, and exits 0."""
+    from preco_jax import overrides
+
+    try:
+        config = overrides.apply(base, _CONFIG_OVERRIDES, fixed)
+    except overrides.ConfigError as e:
+        raise UsageError(f"--config.{e}") from None
+    changed = overrides.changed(base, config)
+    if check is not None:
+        try:
+            check(changed)
+        except ValueError as e:
+            raise UsageError(f"--config: {str(e).splitlines()[0]}") from None
+    if flags.FLAGS["print_config"].value:
+        was = overrides.leaves(base)
+        name = flags.FLAGS["config"].value
+        for path, value in overrides.leaves(config).items():
+            note = f"  # changed ({name}: {was[path]!r})" if path in changed else ""
+            print(f"{path} = {value!r}{note}")
+        sys.exit(0)
+    return config, changed

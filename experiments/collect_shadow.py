@@ -1,6 +1,7 @@
 """Collects the turntable rig's grasp datasets (train and test splits of the paper's sizes).
 
-  python -m experiments.collect_shadow --size=paper --workdir=runs/shadow_data [--slip]
+  python -m experiments.collect_shadow --config=paper --workdir=runs/shadow_data [--slip]
+  python -m experiments.collect_shadow --config=small --config.num_train=400 --workdir=runs/d
 
 Writes ``episodes.npz``, ``train.npz`` and ``test.npz`` under ``--workdir``
 (``preco_jax/collection/shadow_data.py``). Rerunning the same command resumes a killed
@@ -14,7 +15,9 @@ from absl import flags
 
 from experiments import cli
 
-_SIZE = flags.DEFINE_enum("size", "paper", ["tiny", "small", "paper"], "Dataset size.")
+_CONFIG = cli.config_flag(
+    ("tiny", "small", "paper"), "paper", "dataset size (preco_jax/collection/shadow_data.py)"
+)
 _WORKDIR = cli.workdir_flag("output folder (created; resumed if present)")
 _SEED = flags.DEFINE_integer("seed", 0, "Seed of orientations and grasps.")
 _SLIP = flags.DEFINE_bool("slip", False, "Let the turntable slip under a firm grasp.")
@@ -30,11 +33,14 @@ def main(argv):
     from preco_jax import budget
     from preco_jax.collection import shadow_data
 
+    size, _ = cli.resolve_config(shadow_data.get_size(_CONFIG.value))
+    if min(size.num_train, size.num_test, size.chunk_size) < 1:
+        raise cli.UsageError(f"--config: num_train, num_test and chunk_size must be >= 1: {size}")
     workdir = cli.require(_WORKDIR.value, "workdir")
     env = envs.make("shadow_turntable", slip=_SLIP.value)
     train, test = shadow_data.collect_splits(
         env,
-        shadow_data.get_size(_SIZE.value),
+        size,
         _SEED.value,
         workdir,
         _BACKEND.value,

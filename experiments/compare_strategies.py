@@ -1,6 +1,6 @@
 """The comparison of collection strategies alone (paper Section 6.3, Fig. 5; Section 6.4).
 
-    python -m experiments.compare_strategies --size=small --workdir=runs/active_small
+    python -m experiments.compare_strategies --config=small --workdir=runs/active_small
 
 Evaluates every finished run of ``experiments.active`` in ``--workdir``
 (``<strategy>/seed_<s>/``) by MPC on max fingertip pressure, with no added noise, on the
@@ -13,28 +13,32 @@ figures). ``experiments.active`` runs this at its end unless ``--nocompare``. Ex
 
 from __future__ import annotations
 
+import functools
 import os
-
-from absl import flags
 
 from experiments import cli
 from preco_jax.active.names import SIZE_NAMES
 
-_SIZE = flags.DEFINE_enum(
-    "size", "small", list(SIZE_NAMES), "the size the runs were made at (its evaluation settings)"
+_CONFIG = cli.config_flag(
+    SIZE_NAMES, "small", "the size the runs were made at, with their --config.PATH=VALUE"
 )
 _WORKDIR = cli.workdir_flag("the experiments.active workdir")
 
 
 def main(argv) -> None:
     del argv
+    from preco_jax.active import sizes
+
+    name = _CONFIG.value
+    check = functools.partial(sizes.resolve, name)
+    _, deviations = cli.resolve_config(sizes.get_size(name), sizes.FIXED, check)
     workdir = cli.require(_WORKDIR.value, "workdir")
     if not os.path.isdir(workdir):
         raise cli.UsageError(f"--workdir={workdir}: no such folder")
     os.environ.setdefault("MUJOCO_GL", "egl")
     from preco_jax.active import experiment
 
-    experiment.compare(_SIZE.value, workdir, lambda m: print(m, flush=True))
+    experiment.compare(name, workdir, lambda m: print(m, flush=True), deviations)
 
 
 if __name__ == "__main__":

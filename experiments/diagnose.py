@@ -2,13 +2,14 @@
 
     python -m experiments.diagnose --data=runs/grasp.npz --preco=runs/preco --workdir=runs/diag
     python -m experiments.diagnose --data=runs/p/seed_0/data.npz --preco=runs/p/preco \
-        --workdir=runs/p_diag --seed=0 --size=medium
+        --workdir=runs/p_diag --seed=0 --config=medium --config.probe_steps=4000
 
 ``--preco`` is a ``train_preco`` workdir (its only seed, or ``--seed``) or a passive run's
 ``preco/`` folder (the plain lane of ``--seed``). The data (the project's ``.npz`` format,
 with ``shape_class`` and ``phase`` labels, e.g. ``experiments.collect --policy=grasp``) are
 split by ``--seed``; the probes (the diagnostic on the frozen PreCo states, MLP, LSTM,
-RandLSTM, linear readers) train under the passive ``--size``'s settings, with validation
+RandLSTM, linear readers) train under the settings of the passive size ``--config`` (its
+probe fields and ``test_fraction``, any changed by ``--config.PATH=VALUE``), with validation
 selection and positive controls (``preco_jax/diagnostics/diagnose.py``). Writes
 ``WORKDIR/report.html``, ``report.md`` and ``metrics.json``; rerunning resumes. Exit
 status: 0 done, 75 stopped at ``--time_budget_s`` (rerun to continue), 2 bad flags, 1
@@ -16,6 +17,8 @@ unusable inputs (a dataset without the labels, a PreCo of another sensor count..
 """
 
 from __future__ import annotations
+
+import functools
 
 from absl import flags
 
@@ -28,8 +31,7 @@ _PRECO = flags.DEFINE_string(
 )
 _WORKDIR = cli.workdir_flag()
 _SEED = flags.DEFINE_integer("seed", 0, "split seed (and the PreCo's seed or lane)", lower_bound=0)
-_SIZE = flags.DEFINE_enum("size", "small", list(SIZES), "passive size whose probe settings to use")
-_TEST_FRACTION = flags.DEFINE_float("test_fraction", None, "test episodes (default: the size's)")
+_CONFIG = cli.config_flag(SIZES, "small", "passive size whose probe settings and test split to use")
 _BUDGET = cli.time_budget_flag("chunk")
 
 
@@ -39,25 +41,25 @@ def main(argv) -> None:
 
     from preco_jax import budget
     from preco_jax.diagnostics import diagnose
+    from preco_jax.passive import sizes
 
+    name = _CONFIG.value
+    check = functools.partial(sizes.resolve, name)
+    size, deviations = cli.resolve_config(sizes.get_size(name), sizes.FIXED, check)
     data_path = cli.input_file(_DATA.value, "data")
     preco_dir = cli.require(_PRECO.value, "preco")
     if not os.path.isdir(preco_dir):
         raise cli.UsageError(f"--preco={preco_dir}: no such directory")
     workdir = cli.require(_WORKDIR.value, "workdir")
-    tf = _TEST_FRACTION.value
-    if tf is not None and not 0 < tf < 1:
-        raise cli.UsageError(f"--test_fraction must lie in (0, 1), got {tf}")
     log = lambda m: print(m, flush=True)  # noqa: E731
-    size = SIZES[_SIZE.value]
     m = diagnose.run(
         data_path,
         preco_dir,
         workdir,
         size.probe_settings(),
         _SEED.value,
-        size.test_fraction if tf is None else tf,
-        _SIZE.value,
+        size.test_fraction,
+        name + "".join(f", {k}={v}" for k, v in sorted(deviations.items())),
         log,
         budget.Deadline.after(_BUDGET.value),
     )

@@ -1,10 +1,10 @@
 """The passive awareness experiment (paper Section 6.2, Fig. 4), end to end.
 
-    python -m experiments.passive --size=small --workdir=runs/passive_small
-    python -m experiments.passive --size=small --workdir=runs/p3 --seeds=0,1,2
-    python -m experiments.passive --size=paper --workdir=runs/paper --time_budget_s=3600
-    python -m experiments.passive --size=paper --workdir=runs/paper_k45 --seeds=0,1,2 \
-        --deviation=num_overshoot_steps=45      # an ablation, labelled as such in the report
+    python -m experiments.passive --config=small --workdir=runs/passive_small
+    python -m experiments.passive --config=small --workdir=runs/p3 --seeds=0,1,2
+    python -m experiments.passive --config=paper --workdir=runs/paper --time_budget_s=3600
+    python -m experiments.passive --config=paper --workdir=runs/paper_k45 --seeds=0,1,2 \
+        --config.preco.num_overshoot_steps=45   # an ablation, labelled as such in the report
 
 Per seed: collect grasp data; then every seed's PreCo trains as one program, and so does
 each probe (the diagnostic and its baselines); per seed: evaluate on the test split ->
@@ -20,14 +20,14 @@ devices; the other stages run whole on each process, so give each its own ``--wo
 
 from __future__ import annotations
 
+import functools
+
 from absl import flags
 
 from experiments import cli, distributed_flags
 from preco_jax.passive.sizes import SIZES
 
-_SIZE = flags.DEFINE_enum(
-    "size", "small", list(SIZES), "experiment size (preco_jax/passive/sizes.py)"
-)
+_CONFIG = cli.config_flag(SIZES, "small", "experiment size (preco_jax/passive/sizes.py)")
 _WORKDIR = cli.workdir_flag()
 _SEEDS = cli.seeds_flag()
 _BUDGET = cli.time_budget_flag("chunk")
@@ -45,13 +45,6 @@ _SEED_BATCHING = flags.DEFINE_enum(
     "PreCo seeds batched in one program (vmap) or "
     "one after another inside it (map, bitwise the single-seed runs); speed only",
 )
-_DEVIATION = flags.DEFINE_multi_string(
-    "deviation",
-    [],
-    "FIELD=VALUE: change one field of the size (preco_steps, num_episodes, "
-    "probe_steps, ...) or of its PreCo model (num_overshoot_steps, preco_hidden_size, ...) "
-    "for an ablation; repeatable; the report names it as a deviation from the paper",
-)
 _RENDER = flags.DEFINE_bool(
     "render",
     False,
@@ -66,16 +59,14 @@ def main(argv) -> None:
     from preco_jax import budget
     from preco_jax.passive import pipeline, report, sizes
 
+    name = _CONFIG.value
+    check = functools.partial(sizes.resolve, name)  # before any work
+    _, deviations = cli.resolve_config(sizes.get_size(name), sizes.FIXED, check)
     workdir = cli.require(_WORKDIR.value, "workdir")
-    try:
-        seeds = cli.parse_seeds(_SEEDS.value)
-        deviations = sizes.parse_deviations(_DEVIATION.value)
-        sizes.with_deviations(sizes.get_size(_SIZE.value), deviations)  # before any work
-    except ValueError as e:
-        raise cli.UsageError(str(e)) from None
+    seeds = cli.parse_seeds(_SEEDS.value)
     log = lambda m: print(m, flush=True)  # noqa: E731
     metrics = pipeline.run(
-        _SIZE.value,
+        name,
         workdir,
         seeds,
         log,

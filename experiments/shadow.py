@@ -1,7 +1,9 @@
 """The turntable orientation experiment (paper Section 7, Fig. 10), end to end.
 
-    python -m experiments.shadow --size=small --workdir=runs/shadow_small
-    python -m experiments.shadow --size=paper --workdir=runs/shadow --seeds=0,1,2
+    python -m experiments.shadow --config=small --workdir=runs/shadow_small
+    python -m experiments.shadow --config=paper --workdir=runs/shadow --seeds=0,1,2
+    python -m experiments.shadow --config=paper --workdir=runs/shadow_k10 \
+        --config.preco.num_overshoot_steps=10   # an ablation, named in the report
 
 Collects the rig's grasps, trains PreCo (the paper's ``shadow`` preset), then probes the
 turntable angle from the frozen PreCo states, from the sensors (MLP) and with an LSTM on
@@ -13,14 +15,12 @@ skips finished stages and resumes an interrupted one. Exit status 0 when finishe
 
 from __future__ import annotations
 
-from absl import flags
+import functools
 
 from experiments import cli
 from preco_jax.shadow.sizes import SIZES
 
-_SIZE = flags.DEFINE_enum(
-    "size", "small", list(SIZES), "experiment size (preco_jax/shadow/sizes.py)"
-)
+_CONFIG = cli.config_flag(SIZES, "small", "experiment size (preco_jax/shadow/sizes.py)")
 _WORKDIR = cli.workdir_flag()
 _SEEDS = cli.seeds_flag("comma-separated model seeds, e.g. 0,1,2")
 _BUDGET = cli.time_budget_flag("chunk")
@@ -29,12 +29,16 @@ _BUDGET = cli.time_budget_flag("chunk")
 def main(argv) -> None:
     del argv
     from preco_jax import budget
-    from preco_jax.shadow import report, stages
+    from preco_jax.shadow import report, sizes, stages
 
+    name = _CONFIG.value
+    check = functools.partial(sizes.resolve, name)
+    _, deviations = cli.resolve_config(sizes.get_size(name), sizes.FIXED, check)
     workdir = cli.require(_WORKDIR.value, "workdir")
     seeds = cli.parse_seeds(_SEEDS.value)
     log = lambda m: print(m, flush=True)  # noqa: E731
-    metrics = stages.run(_SIZE.value, workdir, seeds, log, budget.Deadline.after(_BUDGET.value))
+    deadline = budget.Deadline.after(_BUDGET.value)
+    metrics = stages.run(name, workdir, seeds, log, deadline, deviations)
     for s in seeds:
         log(
             f"seed {s}, step {metrics['per_seed'][str(s)]['polar_step']['step']}: "

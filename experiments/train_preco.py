@@ -1,21 +1,23 @@
 """Trains a PreCo dynamics model; rerunning the same command resumes from the workdir.
 
-    python -m experiments.train_preco --preset=tiny --synthetic --workdir=runs/tiny \
+    python -m experiments.train_preco --config=tiny --synthetic --workdir=runs/tiny \
         --num_steps=300
-    python -m experiments.train_preco --preset=passive --data=runs/grasp.npz \
-        --workdir=runs/passive --num_steps=20000 --time_budget_s=3600 --seeds=0,1,2
+    python -m experiments.train_preco --config=passive --data=runs/grasp.npz \
+        --workdir=runs/passive --num_steps=20000 --time_budget_s=3600 --seeds=0,1,2 \
+        --config.num_overshoot_steps=45
 
 ``--seeds`` trains several seeds as one program (each with its own init, data order and
 train/test split of the data); writes ``run.json``, ``checkpoints/``, ``metrics.jsonl``
 and, at the end, ``report.html`` + ``report.md`` (``preco_jax/training/report.py``),
 ``eval/eval.json`` and ``eval/eval.png`` (test NLL per horizon against baselines;
-predicted bands; ``eval/seed_<s>/`` with several seeds) to the workdir. ``--override field=value`` (repeatable) sets any ``PreCoConfig`` field of the
-preset, typed by the field. Exit status: 0 done, 75 stopped at ``--time_budget_s`` (rerun
+predicted bands; ``eval/seed_<s>/`` with several seeds) to the workdir. ``--config`` names the model preset
+(paper Table 2); ``--config.FIELD=VALUE`` (repeatable) sets any ``PreCoConfig`` field of
+it, typed by the field. Exit status: 0 done, 75 stopped at ``--time_budget_s`` (rerun
 to continue), 2 bad flags, 1 other failure, with one line on stderr.
 
 Several hosts: add ``--coordinator_address=host0:1234 --num_processes=P --process_id=i``
 (``experiments/distributed_flags.py``) on each; every step then spans all hosts' devices
-(``--batch_size`` a multiple of their total). Give each process its own ``--workdir``
+(``--config.batch_size`` a multiple of their total). Give each process its own ``--workdir``
 (e.g. on local disk): every process holds and writes the same replicated state.
 """
 
@@ -26,8 +28,9 @@ import os
 from absl import flags
 
 from experiments import cli, distributed_flags
+from preco_jax.config import PRESETS
 
-_PRESET = flags.DEFINE_string("preset", "tiny", "passive | active | shadow | tiny")
+_CONFIG = cli.config_flag(PRESETS, "tiny", "PreCo model preset (preco_jax/config.py)")
 _DATA = flags.DEFINE_list(
     "data", None, "dataset .npz (preco_jax.data format); several, comma-separated, are joined"
 )
@@ -47,11 +50,6 @@ _SEED_BATCHING = flags.DEFINE_enum(
 _CKPT_EVERY = flags.DEFINE_integer("checkpoint_every", 200, "steps between checkpoints")
 _EVAL_EVERY = flags.DEFINE_integer("eval_every", 200, "steps between test evaluations")
 _LOG_EVERY = flags.DEFINE_integer("log_every", 50, "steps between progress lines")
-_BATCH = flags.DEFINE_integer("batch_size", None, "override the preset's batch_size")
-_LR = flags.DEFINE_float("learning_rate", None, "override adam_learning_rate")
-_OVERRIDE = flags.DEFINE_multi_string(
-    "override", [], "PreCoConfig field=value, typed by the field; repeatable"
-)
 _BUDGET = cli.time_budget_flag("checkpoint")
 _REPORT = flags.DEFINE_bool(
     "report", True, "write eval/ (figure + JSON) and report.html / report.md after training"
@@ -62,17 +60,9 @@ _REPORT_ROLLOUT = flags.DEFINE_integer(
 
 
 def _config():
-    from preco_jax.config import ConfigError, get_preset, parse_overrides
+    from preco_jax.config import get_preset
 
-    try:
-        overrides = parse_overrides(_OVERRIDE.value)
-        if _BATCH.value is not None:
-            overrides["batch_size"] = _BATCH.value
-        if _LR.value is not None:
-            overrides["adam_learning_rate"] = _LR.value
-        return get_preset(_PRESET.value, **overrides)
-    except ConfigError as e:
-        raise cli.UsageError(str(e)) from None
+    return cli.resolve_config(get_preset(_CONFIG.value))[0]
 
 
 def _check_data_flags() -> None:
@@ -110,12 +100,12 @@ def _summary(r: dict, out: str) -> str:
 
 def main(argv) -> None:
     del argv
+    config = _config()
     workdir = cli.require(_WORKDIR.value, "workdir")
     seeds = cli.parse_seeds(_SEEDS.value)
     if not 0.0 < _TEST_FRACTION.value < 1.0:
         raise cli.UsageError(f"--test_fraction must be in (0, 1), got {_TEST_FRACTION.value}")
     _check_data_flags()
-    config = _config()
     from preco_jax import budget
 
     deadline = budget.Deadline.after(_BUDGET.value)
@@ -128,7 +118,7 @@ def main(argv) -> None:
     ds = _dataset()
     splits = [data.split(ds, _TEST_FRACTION.value, s) for s in seeds]
     print(
-        f"preset {_PRESET.value}: {splits[0][0].num_episodes} train / {splits[0][1].num_episodes} "
+        f"preset {_CONFIG.value}: {splits[0][0].num_episodes} train / {splits[0][1].num_episodes} "
         f"test episodes of {ds.episode_length} steps per seed, {ds.observations.shape[-1]} "
         f"sensors, {ds.actions.shape[-1]} actions",
         flush=True,

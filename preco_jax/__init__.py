@@ -2,7 +2,7 @@
 
 The package, by what each part is (README's layout table has every module):
 
-  config, data, io, budget, identity, sharding, synthetic    leaf modules the rest builds on
+  config, overrides, data, io, budget, identity, sharding, synthetic    leaf modules
   report_doc, provenance    a run's report as one document (markdown and HTML); its command,
                             versions and hardware
   benchmarking  the benchmarks' timer, memory probe and table
@@ -18,7 +18,7 @@ The package, by what each part is (README's layout table has every module):
 
 The names below are the model-side API, importable from the package itself:
 
-  config      PreCoConfig, get_preset, PRESETS, parse_overrides, ConfigError
+  config      PreCoConfig, get_preset, PRESETS, ConfigError (overrides: preco_jax.overrides)
   mdn         Mixture, log_prob, renyi2_entropy
   preco       PreCo, make_preco, compute_normalizer
   overshoot   make_overshoot, Overshoot, SequenceNLL
@@ -39,7 +39,7 @@ import importlib
 
 _LAZY = {
     **dict.fromkeys(
-        ("PRESETS", "ConfigError", "PreCoConfig", "get_preset", "parse_overrides"),
+        ("PRESETS", "ConfigError", "PreCoConfig", "get_preset"),
         "preco_jax.config",
     ),
     **dict.fromkeys(

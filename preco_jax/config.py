@@ -12,22 +12,19 @@ sensors, 20 position targets; the paper does not state the sensor vector's size,
 our reading of its Section 6.2), and ``tiny`` (tests and the synthetic dataset: 5 sensors,
 2 actions, small layers).
 
-Overrides. A binary changes single fields with ``--override field=value`` (repeatable);
-``parse_overrides`` converts each value to the field's declared type (``int``, ``float``,
-``bool``, ``str``, ``X | None``) and refuses an unknown field or an unconvertible value in
-one line. The configs stay frozen dataclasses: hashable, so a config is static under
-``jax.jit`` and two equal configs are one compiled program.
+Overrides. A binary changes single fields with ``--config.FIELD=VALUE`` (repeatable), in
+the one override language of every configuration (``preco_jax/overrides.py``). The configs
+stay frozen dataclasses: hashable, so a config is static under ``jax.jit`` and two equal
+configs are one compiled program.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import difflib
 import json
-import math
-import typing
-from collections.abc import Iterable
 from typing import Any
+
+from preco_jax.overrides import ConfigError
 
 _ACTIVATIONS = ("relu", "elu", "tanh", "gelu", "swish")
 
@@ -35,10 +32,6 @@ _ACTIVATIONS = ("relu", "elu", "tanh", "gelu", "swish")
 # Fields that change how fast a run goes, never what it computes: resuming a run under other
 # values of these is allowed (train.py leaves them out of the run's identity).
 EXECUTION_FIELDS = ("scan_unroll",)
-
-
-class ConfigError(ValueError):
-    """A configuration value is invalid; the message names the field."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -125,57 +118,6 @@ class PreCoConfig:
         if unknown:
             raise ConfigError(f"unknown config field(s): {', '.join(unknown)}")
         return cls(**d)
-
-
-_BOOLS = {"true": True, "1": True, "yes": True, "false": False, "0": False, "no": False}
-
-
-def _finite_float(text: str) -> float:
-    value = float(text)
-    if not math.isfinite(value):
-        raise ValueError(text)
-    return value
-
-
-_CONVERTERS = {int: int, float: _finite_float, str: str, bool: lambda t: _BOOLS[t.lower()]}
-
-
-def _convert(name: str, kind: Any, text: str) -> Any:
-    """``text`` as a value of the annotated type ``kind``; ConfigError naming ``name``."""
-    args = typing.get_args(kind)
-    if type(None) in args:  # X | None
-        if text.strip().lower() in ("none", "null"):
-            return None
-        (kind,) = [a for a in args if a is not type(None)]
-    if kind not in _CONVERTERS:
-        raise ConfigError(f"override {name}: fields of type {kind} cannot be overridden")
-    try:
-        return _CONVERTERS[kind](text.strip())
-    except (KeyError, ValueError):
-        raise ConfigError(f"override {name}={text!r}: not a valid {kind.__name__}") from None
-
-
-def parse_overrides(items: Iterable[str], cls: type = PreCoConfig) -> dict[str, Any]:
-    """``["field=value", ...]`` -> ``{field: value}`` typed as ``cls``'s fields.
-
-    Raises ConfigError (one line) for an item without ``=``, a field ``cls`` lacks (with
-    the closest field names) or a value that does not convert (``"1.5"`` for an int field,
-    ``"nan"`` for a float, ``"maybe"`` for a bool).
-    """
-    hints = typing.get_type_hints(cls)
-    fields = [f.name for f in dataclasses.fields(cls)]
-    out = {}
-    for item in items:
-        name, sep, text = item.partition("=")
-        name = name.strip()
-        if not sep or not name:
-            raise ConfigError(f"override {item!r}: expected field=value")
-        if name not in fields:
-            close = difflib.get_close_matches(name, fields, n=3)
-            hint = f"; did you mean {' or '.join(close)}?" if close else ""
-            raise ConfigError(f"override {name}: {cls.__name__} has no such field{hint}")
-        out[name] = _convert(name, hints[name], text)
-    return out
 
 
 _PAPER = {

@@ -10,7 +10,7 @@ take their ``defaults`` when an old file lacks them.
 from __future__ import annotations
 
 import os
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from typing import Any
 
 from preco_jax import io
@@ -58,10 +58,13 @@ def claim(
     identity: Mapping[str, Any],
     defaults: Mapping[str, Any] | None = None,
     error: type[ValueError] = IdentityError,
+    upgrade: Callable[[dict[str, Any]], dict[str, Any]] | None = None,
 ) -> None:
     """Writes ``identity`` to ``path`` for a new run; else raises ``error`` (one line) unless
     the file there names the same run. ``defaults``: values of fields an older file may lack
-    (nested like the identity: ``{"settings": {"new_field": 3}}`` fills only that field)."""
+    (nested like the identity: ``{"settings": {"new_field": 3}}`` fills only that field).
+    ``upgrade``: the file's content as this version writes it, for a file of an older
+    layout (the same run said another way)."""
     workdir = os.path.dirname(path) or "."
     if not os.path.exists(path):
         io.write_json(path, identity)
@@ -72,6 +75,8 @@ def claim(
         raise error(f"{path}: unreadable run description ({e})") from None
     if not isinstance(old, dict):
         raise error(f"{path}: unreadable run description (not a JSON object)")
+    if upgrade is not None:
+        old = upgrade(old)
     diff = difference(
         _with_defaults(flatten(old), flatten(io.to_jsonable(defaults or {}))), flatten(identity)
     )

@@ -33,6 +33,7 @@ from preco_jax.active.planning import (
 )
 from preco_jax.config import get_preset
 from preco_jax.control import mpc_run
+from preco_jax.control.planner import PlannerConfig
 from preco_jax.diagnostics.evaluation import bootstrap_ci
 from preco_jax.model.preco import make_preco
 
@@ -41,7 +42,9 @@ SMALL = {
     for k in ("control_embed", "sensor_embed", "preco", "mean", "stddev", "likelihood_mixture")
 }
 SMALL.update(control_embed_size=16, sensor_embed_size=16)
-CONFIG = EvalConfig(num_episodes=3, num_steps=40, horizon=3, iterations=1, num_boot=200)
+CONFIG = EvalConfig(
+    num_episodes=3, num_steps=40, planner=PlannerConfig(horizon=3, iterations=1), num_boot=200
+)
 IDENTITY = {"env_steps": 1000, "learner": {"batch_size": 16}}
 
 

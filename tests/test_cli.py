@@ -45,6 +45,19 @@ BINARIES = (
     "diagnose",
 )
 BAD_FILES = ("missing", "text", "npy")
+# The binaries that run an experiment, each configured by --config=NAME and
+# --config.PATH=VALUE; with a field each case sets (nested where the config nests) and
+# the value it had.
+CONFIG_BINARIES = {
+    "passive": ("smoke", "preco.num_overshoot_steps", "2", "3"),
+    "active": ("smoke", "preco.preco_hidden_size", "8", "16"),
+    "compare_strategies": ("smoke", "eval_planner.horizon", "2", "3"),
+    "plan": ("short", "planner.horizon", "5", "20"),
+    "shadow": ("smoke", "preco.num_overshoot_steps", "3", "2"),
+    "train_preco": ("tiny", "num_overshoot_steps", "2", "4"),
+    "diagnose": ("smoke", "probe_steps", "6", "4"),
+    "collect_shadow": ("tiny", "num_train", "4", "6"),
+}
 _PARALLEL = 6  # subprocesses at a time: start-up is CPU-bound, and each holds ~200 MB
 _TIMEOUT_S = 240
 
@@ -116,9 +129,9 @@ def _bad_file_args(binary: str, kind: str, tmp) -> list[str]:
     if binary == "active":  # a run's run.json, read before anything is collected
         if kind == "missing":
             (d / "b_file").write_text("")
-            return [f"--workdir={d / 'b_file' / 'workdir'}", "--size=smoke"]
+            return [f"--workdir={d / 'b_file' / 'workdir'}", "--config=smoke"]
         _copy(bad_json, d / "active_workdir" / "indnoise" / "seed_0" / "run.json")
-        return [f"--workdir={d / 'active_workdir'}", "--size=smoke"]
+        return [f"--workdir={d / 'active_workdir'}", "--config=smoke"]
     raise KeyError(binary)
 
 
@@ -148,6 +161,11 @@ def _cases(tmp) -> dict[str, list[str]]:
     good = tmp / "good" / "grasp.npz"
     _grasp_dataset(good)
     cases["passive-help"] = ["passive", "--help"]
+    for b, (name, path, value, _) in CONFIG_BINARIES.items():
+        cases[f"{b}-config_help"] = [b, "--help"]
+        cases[f"{b}-config"] = [b, f"--config={name}", f"--config.{path}={value}", "--print_config"]
+    cases["passive-old_flag"] = ["passive", "--size=smoke", "--workdir=x"]
+    cases["train_preco-config_no_value"] = ["train_preco", "--config.batch_size"]
     cases["train_preco-seeds"] = [
         "train_preco",
         f"--workdir={tmp / 'seeds'}",
@@ -255,13 +273,44 @@ def test_open_phase_leak_prints_clean_json(results):
 def test_help_exits_zero_and_lists_the_flags(results):
     r = results["passive-help"]
     assert r.returncode == 0, r.stderr
-    assert "--size" in r.stdout and "--workdir" in r.stdout
+    assert "--config" in r.stdout and "--workdir" in r.stdout
     for shared in (
         "output directory (created; resumed if present)",
         "comma-separated seeds",
         "stop after the chunk that crosses",
     ):  # the flags cli.py defines for it
         assert shared in r.stdout, shared
+
+
+@pytest.mark.parametrize("binary", list(CONFIG_BINARIES))
+def test_every_experiment_binary_lists_the_one_config_flag(results, binary):
+    r = results[f"{binary}-config_help"]
+    assert r.returncode == 0, r.stderr
+    text = " ".join(r.stdout.split())
+    assert "--config: <" in text and "change any field with --config.PATH=VALUE" in text
+    assert "--[no]print_config: print every field of the resolved config" in text
+
+
+@pytest.mark.parametrize("binary", list(CONFIG_BINARIES))
+def test_a_config_field_is_set_through_the_flag(results, binary):
+    name, path, value, was = CONFIG_BINARIES[binary]
+    r = results[f"{binary}-config"]
+    assert r.returncode == 0, r.stderr[-2000:]
+    lines = dict(line.split(" = ", 1) for line in r.stdout.splitlines())
+    assert lines[path] == f"{value}  # changed ({name}: {was})", r.stdout
+    assert sum("# changed" in v for v in lines.values()) == 1  # nothing else moved
+
+
+def test_an_old_flag_names_its_replacement(results):
+    r = results["passive-old_flag"]
+    assert (
+        r.returncode == 2 and r.stderr.strip() == "error: --size is now --config=NAME (see --help)"
+    )
+    r = results["train_preco-config_no_value"]
+    assert r.returncode == 2
+    assert (
+        r.stderr.strip() == "error: --config.batch_size: expected --config.PATH=VALUE (see --help)"
+    )
 
 
 def test_every_binary_is_covered():

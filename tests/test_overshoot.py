@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 from jax.flatten_util import ravel_pytree
 
-from preco_jax.config import ConfigError, get_preset, parse_overrides
+from preco_jax import overrides
+from preco_jax.config import ConfigError, get_preset
 from preco_jax.model.overshoot import make_overshoot
 from preco_jax.model.preco import make_preco
 
@@ -276,6 +277,6 @@ def test_overshoot_starts_is_validated():
     for bad in (0, -2, 1.5, True):
         with pytest.raises(ConfigError, match="overshoot_starts"):
             get_preset("tiny", overshoot_starts=bad)
-    assert parse_overrides(["overshoot_starts=none", "overshoot_starts=5"]) == {
-        "overshoot_starts": 5
-    }
+    tiny = get_preset("tiny", overshoot_starts=3)
+    assert overrides.apply(tiny, ["overshoot_starts=none"]).overshoot_starts is None
+    assert overrides.apply(tiny, ["overshoot_starts=5"]).overshoot_starts == 5

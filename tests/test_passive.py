@@ -156,50 +156,29 @@ def test_report_html_opens_in_a_browser_with_every_figure_and_the_episode(
 def test_the_binary_reruns_a_finished_run_skipping_every_stage(smoke_dir):
     d, _ = smoke_dir
     before = os.path.getmtime(os.path.join(d, "stages", "train_preco.json"))
-    r = _cli("--size=smoke", f"--workdir={d}")
+    r = _cli("--config=smoke", f"--workdir={d}")
     assert r.returncode == 0, r.stderr[-2000:]
     for stage in ("collect", "train_preco", "calibrate_preco", "probe_lstm", "evaluate", "figures"):
         assert f"[{stage}] done earlier" in r.stdout
     assert os.path.getmtime(os.path.join(d, "stages", "train_preco.json")) == before
 
 
-def test_deviations_parse_to_typed_fields_and_bad_ones_name_the_problem():
-    got = sizes.parse_deviations(["num_overshoot_steps=30", "preco_steps = 6000", "probe_lr=3e-4"])
-    assert got == {"num_overshoot_steps": 30, "preco_steps": 6000, "probe_lr": 3e-4}
-    size = sizes.with_deviations(sizes.SIZES["medium"], got)
-    assert size.preco_steps == 6000 and size.preco_config().num_overshoot_steps == 30
-    assert size.preco_config().preco_hidden_size == 64  # the size's other overrides stay
-    assert sizes.SIZES["medium"].preco["num_overshoot_steps"] == 10  # the table is untouched
-    for items, why in [
-        (["num_overshoot_step=3"], "did you mean num_overshoot_steps"),
-        (["scan_unroll=4"], "cannot be changed"),
-        (["observation_size=10"], "cannot be changed"),
-        (["preco_steps=1", "preco_steps=2"], "given twice"),
-        (["preco_hidden_size=1.5"], "not a valid int"),
-        (["probe_lr=nan"], "not a valid float"),
-        (["preco_steps"], "expected field=value"),
-    ]:
-        with pytest.raises(ValueError, match=why):
-            sizes.parse_deviations(items)
-    for dev, why in [
-        ({"preco_steps": 0}, "preco_steps: must be >= 1"),
-        ({"test_fraction": 1.0}, "test_fraction"),
-        ({"num_overshoot_steps": 0}, "num_overshoot_steps must be >= 1"),
-    ]:
-        with pytest.raises(ValueError, match=why):
-            sizes.with_deviations(sizes.SIZES["small"], dev)
-
-
-def test_a_bad_deviation_flag_is_a_one_line_usage_error(tmp_path):
-    r = _cli("--size=smoke", f"--workdir={tmp_path / 'run'}", "--deviation=num_overshoot_step=3")
+def test_a_bad_config_override_is_a_one_line_usage_error(tmp_path):
+    r = _cli(
+        "--config=smoke", f"--workdir={tmp_path / 'run'}", "--config.preco.num_overshoot_step=3"
+    )
     assert r.returncode == 2
-    assert r.stderr.strip().splitlines()[-1].startswith("error: deviation")
+    assert (
+        r.stderr.strip()
+        .splitlines()[-1]
+        .startswith("error: --config.preco.num_overshoot_step: PreCoConfig has no field")
+    )
     assert not os.path.exists(tmp_path / "run")  # refused before anything was written
 
 
 def test_a_deviation_changes_the_model_and_is_named_in_the_report(smoke_dir, tmp_path):
     d, _ = smoke_dir
-    dev = {"num_overshoot_steps": 2, "grasp_cycles": 2}
+    dev = {"preco.num_overshoot_steps": 2, "grasp_cycles": 2}
     pipeline.run("smoke", str(tmp_path), [0], lambda s: None, deviations=dev)
     run = json.load(open(tmp_path / "preco" / "run.json"))
     assert run["config"]["num_overshoot_steps"] == 2
@@ -212,7 +191,7 @@ def test_a_deviation_changes_the_model_and_is_named_in_the_report(smoke_dir, tmp
     report = open(tmp_path / "report.md").read()
     assert (
         "**Deviation from the paper** (an ablation): this run changes grasp_cycles = 2 (size "
-        "`smoke`: 3); num_overshoot_steps = 2 (size `smoke`: 3)" in report
+        "`smoke`: 3); preco.num_overshoot_steps = 2 (size `smoke`: 3)" in report
     )
     assert "Deviation from the paper" not in open(os.path.join(d, "report.md")).read()
     with pytest.raises(
@@ -467,7 +446,7 @@ def test_diagnose_refuses_unusable_inputs_in_one_line(smoke_dir, tmp_path):
     preco = os.path.join(d, "preco")
     for path, why in ((unlabelled, "no 'phase' label"), (narrow, "reads 132 sensors")):
         r = _diagnose_cli(
-            f"--data={path}", f"--preco={preco}", f"--workdir={tmp_path / 'w'}", "--size=smoke"
+            f"--data={path}", f"--preco={preco}", f"--workdir={tmp_path / 'w'}", "--config=smoke"
         )
         last = r.stderr.strip().splitlines()[-1]
         assert r.returncode == 1 and last.startswith("error: ") and why in last, r.stderr

@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from preco_jax.config import ConfigError, PreCoConfig, get_preset, parse_overrides
+from preco_jax.config import ConfigError, PreCoConfig, get_preset
 from preco_jax.model import mdn
 from preco_jax.model.preco import compute_normalizer, make_preco
 
@@ -203,37 +203,3 @@ def test_mlp_depth_semantics_of_fig11():
     assert params["stddev_head"]["hidden_1"]["kernel"].shape == (122, 122)
     assert params["mean_head"]["out"]["kernel"].shape == (52, 49 * 2)
     assert isinstance(cfg, PreCoConfig) and cfg.state_size == 68
-
-
-def test_overrides_are_typed_by_field_and_refuse_unknown_fields():
-    got = parse_overrides(
-        [
-            "batch_size=4",
-            "grad_clip_norm=none",
-            "remat=False",
-            "adam_learning_rate=1e-3",
-            "activation=tanh",
-            "min_stddev=2",
-        ]
-    )
-    assert got == {
-        "batch_size": 4,
-        "grad_clip_norm": None,
-        "remat": False,
-        "adam_learning_rate": 1e-3,
-        "activation": "tanh",
-        "min_stddev": 2.0,
-    }
-    assert type(got["batch_size"]) is int and type(got["min_stddev"]) is float
-    assert get_preset("tiny", **got).batch_size == 4
-    for item, message in [
-        ("batch_size=1.5", "batch_size='1.5': not a valid int"),
-        ("remat=maybe", "not a valid bool"),
-        ("adam_learning_rate=nan", "not a valid float"),
-        ("grad_clip_norm=inf", "not a valid float"),
-        ("hiden_size=3", "no such field; did you mean"),
-        ("batch_size", "expected field=value"),
-    ]:
-        with pytest.raises(ConfigError) as e:
-            parse_overrides([item])
-        assert message in str(e.value) and "\n" not in str(e.value), e.value

@@ -408,8 +408,9 @@ def test_bad_inputs_give_clear_errors(splits, tmp_path):
     "args, status, message",
     [
         (["--data=/nonexistent/x.npz"], 2, "--data=/nonexistent/x.npz: no such file"),
-        (["--synthetic", "--override=hidden=3"], 2, "PreCoConfig has no such field"),
-        (["--synthetic", "--preset=passive"], 1, "observation_size=132"),
+        (["--synthetic", "--config.hidden=3"], 2, "PreCoConfig has no field 'hidden'"),
+        (["--synthetic", "--config=passive"], 1, "observation_size=132"),
+        (["--synthetic", "--preset=passive"], 2, "--preset is now --config=NAME"),
     ],
 )
 def test_binary_reports_bad_input_in_one_line(tmp_path, args, status, message):

@@ -54,8 +54,8 @@ class ActorConfig:
       num_actors: B hands, simulated in parallel.
       episodes_per_actor: E episodes each per call, one after another.
       episode_length: T control steps per episode.
-      horizon, iterations, learning_rate: the planner's (paper: 100, 20; unused by the
-        passive strategies).
+      planner: the MPC planner's settings (paper: horizon 100, 20 Adam iterations; unused by
+        the passive strategies); its ``action_size`` is the hand's.
       noise_damping, noise_sd: CorNoise (paper: 0.2, 0.2).
     """
 
@@ -63,9 +63,7 @@ class ActorConfig:
     num_actors: int
     episodes_per_actor: int
     episode_length: int
-    horizon: int
-    iterations: int
-    learning_rate: float = 0.1
+    planner: PlannerConfig = PlannerConfig()
     noise_damping: float = 0.2
     noise_sd: float = 0.2
 
@@ -74,7 +72,7 @@ class ActorConfig:
             raise ValueError(
                 f"strategy must be one of {', '.join(STRATEGIES)}, got {self.strategy!r}"
             )
-        for name in ("num_actors", "episodes_per_actor", "horizon"):
+        for name in ("num_actors", "episodes_per_actor"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.episode_length < 2:
@@ -136,12 +134,9 @@ def make_actors(env: MplHand, model: PreCo, config: ActorConfig) -> Actors:
     tips = jnp.asarray(fingertip_touch_indices(), jnp.int32)
 
     if config.strategy in PLANNING:
-        pcfg = PlannerConfig(
-            horizon=config.horizon,
-            action_size=a,
-            iterations=config.iterations,
-            learning_rate=config.learning_rate,
-        )
+        pcfg = config.planner
+        if pcfg.action_size != a:
+            raise ValueError(f"planner.action_size is {pcfg.action_size}; the hand has {a}")
         planner = make_planner(pcfg, model.predict, planner_cost(config.strategy, model))
         ccfg = closed_loop.ControlConfig(
             num_steps=t,

@@ -36,10 +36,12 @@ def run_all(
     log: Log = print,
     deadline: budget.Deadline = budget.NO_DEADLINE,
     devices=None,
+    deviations: dict | None = None,
 ) -> dict:
-    """Trains every (strategy, seed) of ``size_name`` not yet finished; returns
-    ``{(strategy, seed): last metrics record}``."""
-    size = sizes.get_size(size_name)
+    """Trains every (strategy, seed) of ``size_name`` (with its ``deviations``, ``{path:
+    value}``: ``sizes.resolve``) not yet finished; returns ``{(strategy, seed): last
+    metrics record}``."""
+    size = sizes.resolve(size_name, deviations)
     out = {}
     for strategy in strategies:
         config = size.active_config(strategy)
@@ -47,7 +49,7 @@ def run_all(
             wd = run_dir(workdir, strategy, seed)
             done = os.path.join(wd, "done.json")
             if os.path.exists(done):
-                run_lib.check_run_file(wd, run_lib.run_info(config, seed))
+                run_lib.check_run_file(wd, run_lib.run_info(config, seed), run_lib.upgrade_info)
                 out[strategy, seed] = io.read_json(done)
                 log(f"{strategy} seed {seed}: finished earlier ({wd})")
                 continue
@@ -91,16 +93,17 @@ def finished_runs(workdir: str) -> list[tuple[str, int, str]]:
     return found
 
 
-def compare(size_name: str, workdir: str, log: Log = print) -> dict:
+def compare(size_name: str, workdir: str, log: Log = print, deviations: dict | None = None) -> dict:
     """Evaluates every finished run in ``workdir`` by MPC on fingertip pressure on the same
     held-out targets (Fig. 5), plans the three objectives with the first AxEnt model (Section
     6.4), compares the shape diagnostic on the first AxEnt and Grasp models (Fig. 6), and
     writes them to ``workdir/comparison/`` (report.md, report.html, JSON, figures).
-    Runs of another size, budget or learner are refused (``evaluate.check_identity``)."""
+    Runs of another size (with ``deviations``), budget or learner are refused
+    (``evaluate.check_identity``)."""
     import envs
     from preco_jax.active import awareness, behaviours, evaluate
 
-    size = sizes.get_size(size_name)
+    size = sizes.resolve(size_name, deviations)
     runs = finished_runs(workdir)
     if not runs:
         raise ValueError(f"{workdir}: no finished active run to compare")
@@ -122,16 +125,15 @@ def compare(size_name: str, workdir: str, log: Log = print) -> dict:
     config = evaluate.EvalConfig(
         num_episodes=size.eval_episodes,
         num_steps=size.eval_steps,
-        horizon=size.eval_horizon,
-        iterations=size.eval_iterations,
+        planner=size.eval_planner,
         num_boot=size.num_boot,
     )
     out = os.path.join(workdir, "comparison")
     os.makedirs(out, exist_ok=True)
     log(
         f"comparing {len(entries)} runs by MPC on max fingertip pressure: {config.num_episodes} "
-        f"held-out targets x {config.num_steps} steps, horizon {config.horizon}, "
-        f"{config.iterations} iterations (compiles once per target shape first)"
+        f"held-out targets x {config.num_steps} steps, horizon {config.planner.horizon}, "
+        f"{config.planner.iterations} iterations (compiles once per target shape first)"
     )
     result = evaluate.evaluate(entries, config, env, log)
     sections = (runs_section(size_name, runs),)

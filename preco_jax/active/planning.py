@@ -47,16 +47,14 @@ class EvalConfig:
     Attributes:
       num_episodes: N held-out targets (every model faces the same ones).
       num_steps: T control steps per episode.
-      horizon, iterations, learning_rate: the planner's (``PlannerConfig``).
+      planner: the MPC planner's settings (its ``action_size`` is the hand's).
       seed: the targets' seed, distinct from any collection seed so no model has seen them.
       num_boot: bootstrap draws of every interval.
     """
 
     num_episodes: int = 20
     num_steps: int = 150
-    horizon: int = 100
-    iterations: int = 20
-    learning_rate: float = 0.1
+    planner: PlannerConfig = PlannerConfig()
     seed: int = 1_000_003
     num_boot: int = 2000
 
@@ -105,23 +103,13 @@ class ClosedLoopSetup(NamedTuple):
 
 
 @functools.lru_cache(maxsize=16)
-def closed_loop_setup(
-    model: PreCo,
-    action_size: int,
-    horizon: int,
-    iterations: int,
-    learning_rate: float,
-    num_steps: int,
-) -> ClosedLoopSetup:
+def closed_loop_setup(model: PreCo, pcfg: PlannerConfig, num_steps: int) -> ClosedLoopSetup:
     """The planner (``switchable_cost``) and configs of one closed-loop program.
 
     Cached: the same planner object for the same model and settings keeps
     ``closed_loop.run_episodes``' compiled controller (cached per planner), so every model
     of one architecture and every objective run one program per target shape.
     """
-    pcfg = PlannerConfig(
-        horizon=horizon, action_size=action_size, iterations=iterations, learning_rate=learning_rate
-    )
     # Plan means feed behaviours' planned-vs-realised figures; recorded always, since a
     # second setting would be a second program. They cost N*T*H*D floats.
     ccfg = closed_loop.ControlConfig(num_steps=num_steps, noise=False, record_plan_means=True)
@@ -134,14 +122,11 @@ def plan_episodes(model: PreCo, params, env, objective: str, config: EvalConfig)
     Returns:
       (targets [N], ``closed_loop.Trajectory`` [N, T, ...] as numpy).
     """
-    s = closed_loop_setup(
-        model,
-        env.action_size,
-        config.horizon,
-        config.iterations,
-        config.learning_rate,
-        config.num_steps,
-    )
+    if config.planner.action_size != env.action_size:
+        raise ValueError(
+            f"planner.action_size is {config.planner.action_size}; the hand has {env.action_size}"
+        )
+    s = closed_loop_setup(model, config.planner, config.num_steps)
     return closed_loop.run_episodes(
         env,
         model,

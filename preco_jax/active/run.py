@@ -27,6 +27,7 @@ import numpy as np
 
 from preco_jax import budget, io, sharding
 from preco_jax.active.loop import ActiveConfig, make_program
+from preco_jax.control.planner import PlannerConfig
 from preco_jax.model.preco import Params, make_preco
 from preco_jax.training.checkpoint import make_checkpointer
 from preco_jax.training.train import NonFiniteError
@@ -79,7 +80,7 @@ def train(
     if checkpoint_every < 1:
         raise ValueError(f"checkpoint_every must be >= 1, got {checkpoint_every}")
     os.makedirs(workdir, exist_ok=True)
-    check_run_file(workdir, run_info(config, seed))
+    check_run_file(workdir, run_info(config, seed), upgrade_info)
     env = config.make_env()
     mesh = sharding.data_mesh(list(devices) if devices is not None else jax.local_devices())
     prog = make_program(env, config, mesh)
@@ -163,7 +164,7 @@ def load_params(workdir: str) -> tuple[Params, dict, int]:
     path = os.path.join(workdir, "run.json")
     if not os.path.exists(path):
         raise FileNotFoundError(f"{workdir}: no run.json (not an active workdir)")
-    info = io.read_json(path)
+    info = upgrade_info(io.read_json(path))
     config = config_from_info(info)
     prog = make_program(config.make_env(), config, sharding.data_mesh(jax.local_devices()[:1]))
     ckpt = make_checkpointer(os.path.join(workdir, "checkpoints"))
@@ -177,20 +178,37 @@ def load_params(workdir: str) -> tuple[Params, dict, int]:
     return state.learner.params, info, int(meta["step"])
 
 
+def upgrade_info(info: dict) -> dict:
+    """A ``run.json`` written before the actors nested their planner settings (flat
+    ``horizon``, ``iterations``, ``learning_rate``, the other planner fields at their
+    defaults, the hand's 13 actions) as this version writes it."""
+    actors = (info.get("config") or {}).get("actors")
+    if not isinstance(actors, dict) or "horizon" not in actors:
+        return info
+    actors = dict(actors)
+    flat = {k: actors.pop(k) for k in ("horizon", "iterations", "learning_rate") if k in actors}
+    try:
+        actors["planner"] = dataclasses.asdict(PlannerConfig(**flat))
+    except (TypeError, ValueError):
+        return info  # compared as written, so refused as another run
+    return {**info, "config": {**info["config"], "actors": actors}}
+
+
 def config_from_info(info: dict) -> ActiveConfig:
     """The ``ActiveConfig`` a ``run.json`` records."""
     from preco_jax.active.actors import ActorConfig
     from preco_jax.config import PreCoConfig
 
     try:
-        c = info["config"]
+        c = upgrade_info(info)["config"]
         rest = {
             k: tuple(v) if isinstance(v, list) else v
             for k, v in c.items()
             if k not in ("model", "actors")
         }  # JSON lists back to the config's tuples
+        actors = {**c["actors"], "planner": PlannerConfig(**c["actors"]["planner"])}
         return ActiveConfig(
-            model=PreCoConfig.from_dict(c["model"]), actors=ActorConfig(**c["actors"]), **rest
+            model=PreCoConfig.from_dict(c["model"]), actors=ActorConfig(**actors), **rest
         )
     except (KeyError, TypeError) as e:
         raise ValueError(f"unreadable active run description ({e})") from None

@@ -1,7 +1,7 @@
 """Sizes of the active-collection experiment (paper Sections 5.2, 6.3).
 
-A size fixes everything but the strategy and the seed: the model (the paper's ``active``
-preset of Table 2 with overrides), the actors (B hands, E episodes each per iteration, T
+A size fixes everything but the strategy and the seed: the model (``preco``: the paper's
+``active`` preset of Table 2, changed where a size says so), the actors (B hands, E episodes each per iteration, T
 steps, the planner's horizon and Adam iterations), the learner (M steps per iteration),
 the buffer, the run's length, and the evaluation by MPC on fingertip pressure.
 
@@ -16,24 +16,26 @@ the buffer, the run's length, and the evaluation by MPC on fingertip pressure.
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Mapping
 from typing import Any
 
+from preco_jax import overrides
 from preco_jax.active.actors import ActorConfig
 from preco_jax.active.loop import ActiveConfig
-from preco_jax.active.names import SIZE_NAMES
-from preco_jax.config import ConfigError, get_preset
+from preco_jax.active.names import SIZE_NAMES, STRATEGIES
+from preco_jax.config import ConfigError, PreCoConfig, get_preset
+from preco_jax.control.planner import PlannerConfig
 
 
 @dataclasses.dataclass(frozen=True)
 class ActiveSize:
     """One row of the size table; see the module docstring."""
 
-    preco: dict[str, Any]  # overrides of the paper's ``active`` model preset
+    preco: PreCoConfig  # the paper's ``active`` model preset, changed where the size says
     num_actors: int
     episodes_per_actor: int
     episode_length: int
-    horizon: int
-    planner_iterations: int
+    planner: PlannerConfig  # the planning actors' MPC (AxEnt, AxTask)
     learner_steps: int
     num_iterations: int
     buffer_capacity: int
@@ -42,8 +44,7 @@ class ActiveSize:
     # Evaluation (Fig. 5): MPC on max fingertip pressure, no noise, held-out targets.
     eval_episodes: int
     eval_steps: int
-    eval_horizon: int
-    eval_iterations: int
+    eval_planner: PlannerConfig
     num_boot: int = 1000
     shape_classes: tuple[int, ...] = (0, 1, 2)
 
@@ -53,11 +54,10 @@ class ActiveSize:
             num_actors=self.num_actors,
             episodes_per_actor=self.episodes_per_actor,
             episode_length=self.episode_length,
-            horizon=self.horizon,
-            iterations=self.planner_iterations,
+            planner=self.planner,
         )
         return ActiveConfig(
-            model=get_preset("active", **self.preco),
+            model=self.preco,
             actors=actors,
             learner_steps=self.learner_steps,
             num_iterations=self.num_iterations,
@@ -98,12 +98,11 @@ _SMALL = dict(
 
 SIZES: dict[str, ActiveSize] = {
     "smoke": ActiveSize(
-        preco=_TINY,
+        preco=get_preset("active", **_TINY),
         num_actors=3,
         episodes_per_actor=1,
         episode_length=12,
-        horizon=3,
-        planner_iterations=1,
+        planner=PlannerConfig(horizon=3, iterations=1),
         learner_steps=2,
         num_iterations=2,
         buffer_capacity=9,
@@ -111,18 +110,16 @@ SIZES: dict[str, ActiveSize] = {
         checkpoint_every=1,
         eval_episodes=3,
         eval_steps=10,
-        eval_horizon=3,
-        eval_iterations=1,
+        eval_planner=PlannerConfig(horizon=3, iterations=1),
         num_boot=200,
         shape_classes=(0,),
     ),
     "small": ActiveSize(
-        preco=_SMALL,
+        preco=get_preset("active", **_SMALL),
         num_actors=6,
         episodes_per_actor=1,
         episode_length=50,
-        horizon=8,
-        planner_iterations=4,
+        planner=PlannerConfig(horizon=8, iterations=4),
         learner_steps=25,
         num_iterations=12,
         buffer_capacity=78,
@@ -130,16 +127,14 @@ SIZES: dict[str, ActiveSize] = {
         checkpoint_every=4,
         eval_episodes=12,
         eval_steps=50,
-        eval_horizon=8,
-        eval_iterations=4,
+        eval_planner=PlannerConfig(horizon=8, iterations=4),
     ),
     "paper": ActiveSize(
-        preco={},
+        preco=get_preset("active"),
         num_actors=256,
         episodes_per_actor=1,
         episode_length=150,
-        horizon=100,
-        planner_iterations=20,
+        planner=PlannerConfig(horizon=100, iterations=20),
         learner_steps=50,
         num_iterations=200,
         buffer_capacity=256 * 40,
@@ -147,8 +142,7 @@ SIZES: dict[str, ActiveSize] = {
         checkpoint_every=10,
         eval_episodes=60,
         eval_steps=150,
-        eval_horizon=100,
-        eval_iterations=20,
+        eval_planner=PlannerConfig(horizon=100, iterations=20),
     ),
 }
 if tuple(SIZES) != SIZE_NAMES:  # the binaries offer SIZE_NAMES before this module loads
@@ -159,3 +153,26 @@ def get_size(name: str) -> ActiveSize:
     if name not in SIZES:
         raise ConfigError(f"unknown size {name!r}; choose one of {', '.join(SIZES)}")
     return SIZES[name]
+
+
+# Fields an override may not change, and why.
+FIXED = {
+    "preco.observation_size": "the hand's sensors fix it",
+    "preco.action_size": "the hand's actuators fix it",
+    "planner.action_size": "the hand's actuators fix it",
+    "eval_planner.action_size": "the hand's actuators fix it",
+}
+
+
+def resolve(name: str, deviations: Mapping[str, Any] | None = None) -> ActiveSize:
+    """The size ``name`` with the leaves of ``deviations`` (``{path: value}``, e.g.
+    ``{"planner.horizon": 20}``) replaced, checked by building every strategy's config;
+    ConfigError naming the field."""
+    size = overrides.replace(get_size(name), deviations or {}, FIXED)
+    overrides.check_counts(size)
+    try:
+        for strategy in STRATEGIES:
+            size.active_config(strategy)
+    except ValueError as e:
+        raise ConfigError(str(e).splitlines()[0]) from None
+    return size

@@ -48,9 +48,7 @@ class MpcRunConfig:
     objective: str = "max_fingertip"
     num_episodes: int = 2
     num_steps: int = 50
-    horizon: int = 20
-    iterations: int = 10
-    learning_rate: float = 0.1
+    planner: PlannerConfig = PlannerConfig(horizon=20, iterations=10)
     noise: bool = False
     shape_class: int = -1  # -1: every class
     seed: int = 0
@@ -68,6 +66,15 @@ class MpcRunConfig:
             raise ValueError("num_episodes >= 1 and num_steps >= 2 required")
         if self.shape_class not in (-1, 0, 1, 2):
             raise ValueError(f"shape_class must be -1 (all), 0, 1 or 2, got {self.shape_class}")
+
+
+# The named configs of ``experiments.plan --config=NAME``.
+CONFIGS = {
+    "short": MpcRunConfig(),
+    "paper": MpcRunConfig(
+        num_episodes=4, num_steps=150, planner=PlannerConfig(horizon=100, iterations=20)
+    ),
+}
 
 
 def _fmt(v) -> str:
@@ -98,12 +105,11 @@ def run(workdir: str, out: str, config: MpcRunConfig, log: Callable[[str], None]
     unknown = [s for s in list(config.plot_sensors) if s not in env.sensor_names]
     if unknown:
         raise ValueError(f"plot_sensors: unknown sensor(s) {', '.join(unknown)}")
-    pcfg = PlannerConfig(
-        horizon=config.horizon,
-        action_size=env.action_size,
-        iterations=config.iterations,
-        learning_rate=config.learning_rate,
-    )
+    pcfg = config.planner
+    if pcfg.action_size != env.action_size:
+        raise ValueError(
+            f"planner.action_size is {pcfg.action_size}; the hand has {env.action_size}"
+        )
     ccfg = closed_loop.ControlConfig(num_steps=config.num_steps, noise=config.noise)
     planner = make_planner(pcfg, model.predict, _objective(config.objective, model))
     log(

@@ -3,9 +3,9 @@ in order, resumable, then the report.
 
 ``run`` checks that the workdir belongs to this size, its deviations and seed list
 (``experiment.json``), ``run_stages`` runs or skips each stage (the joint ones once for all
-seeds), and the report is written across seeds. A deviation (``sizes.parse_deviations``)
-changes one field of the size or of its PreCo model, for the controlled ablations; the
-report names each one.
+seeds), and the report is written across seeds. A deviation (an override,
+``sizes.resolve``) changes one field of the size or of its PreCo model, for the controlled
+ablations; the report names each one.
 """
 
 from __future__ import annotations
@@ -17,10 +17,12 @@ import os
 import time
 
 from preco_jax import budget, identity, io
+from preco_jax.config import get_preset
 from preco_jax.diagnostics import linear, oracle, suite
 from preco_jax.diagnostics import probes as probes_lib
 from preco_jax.experiment.stages import Log, Stages
-from preco_jax.passive.sizes import PassiveSize, get_size, with_deviations
+from preco_jax.passive import sizes as sizes_lib
+from preco_jax.passive.sizes import PassiveSize
 from preco_jax.passive.stages import (
     LINEAR_STAGES,
     SENSITIVITY_STAGES,
@@ -228,8 +230,9 @@ def run(
 ) -> dict:
     """The whole experiment; returns the metrics written to ``workdir/metrics.json``.
 
-    ``deviations``: ``{field: value}`` (``sizes.parse_deviations``) replacing fields of the
-    size or its PreCo model; they are part of the workdir's identity.
+    ``deviations``: ``{path: value}`` (``sizes.resolve``: ``{"preco.num_overshoot_steps":
+    45}``) replacing fields of the size or its PreCo model; they are part of the workdir's
+    identity.
 
     ``scan_unroll`` and ``seed_batching`` change the speed, not the results (beyond the
     last bits), so a run may resume under other values. ``render``: the first test episode
@@ -239,7 +242,7 @@ def run(
     from preco_jax.passive import report
 
     deviations = dict(deviations or {})
-    size = with_deviations(get_size(size_name), deviations)
+    size = sizes_lib.resolve(size_name, deviations)
     label = size_name + "".join(f", {k}={v}" for k, v in sorted(deviations.items()))
     os.makedirs(workdir, exist_ok=True)
     spec = json.loads(
@@ -257,6 +260,7 @@ def run(
         os.path.join(workdir, "experiment.json"),
         spec,
         defaults={**{k: spec[k] for k in LATER_FIELDS}, "deviations": {}},
+        upgrade=_upgrade_identity,
     )
     t0 = time.time()
     records, joint = run_stages(
@@ -276,6 +280,22 @@ def run(
     if render_error is not None:
         raise render_error
     return metrics
+
+
+def _upgrade_identity(old: dict) -> dict:
+    """An ``experiment.json`` written before sizes nested their model: its ``preco`` held
+    only the size's changes to the ``passive`` preset (deviations merged in), and its
+    deviations named PreCo fields without the ``preco.`` prefix."""
+    old = dict(old)
+    preco = old.get("preco")
+    if isinstance(preco, dict) and "preco_hidden_size" not in preco:
+        try:
+            old["preco"] = dataclasses.asdict(get_preset("passive", **preco))
+        except (ValueError, TypeError):
+            pass  # compared as written, so refused as another run
+    if isinstance(old.get("deviations"), dict):
+        old["deviations"] = sizes_lib.upgrade_deviations(old["deviations"])
+    return old
 
 
 def render_first_test_episode(size: PassiveSize, workdir: str, seed: int, log: Log = print) -> str:

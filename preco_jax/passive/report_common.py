@@ -47,4 +47,4 @@ class Inputs(NamedTuple):
     records: dict  # [seed][stage] stage records
     joint: dict | None  # [stage] records of the stages run for all seeds as one program
     run: dict  # provenance.run_info()
-    deviations: dict | None = None  # {field: value} replaced in the size (sizes.with_deviations)
+    deviations: dict | None = None  # {path: value} replaced in the size (sizes.resolve)

@@ -1,8 +1,11 @@
 """Sizes of the passive experiment: how much data, model and training each run gets.
 
 A size fixes everything but the seed: the dataset (episodes, length, test split), the PreCo
-model (the paper's ``passive`` preset of Table 2 with ``preco`` overrides), its training,
-the probes' training and the bootstrap. The model preset names (``passive``, ``active``,
+model (``preco``: the paper's ``passive`` preset of Table 2, changed where a size says so),
+its training, the probes' training and the bootstrap. A run changes any field of a size,
+its model's included, with an override (``preco_jax/overrides.py``; the binary's
+``--config.PATH=VALUE``): ``preco.num_overshoot_steps=45``, ``preco_steps=6000``. The
+report names every changed field as a deviation from the size. The model preset names (``passive``, ``active``,
 ``shadow``, ``tiny``) are the paper's table; these names are run sizes:
 
   smoke   seconds: the tests' pipeline check (12 episodes of 30 steps)
@@ -14,11 +17,11 @@ the probes' training and the bootstrap. The model preset names (``passive``, ``a
 from __future__ import annotations
 
 import dataclasses
-import difflib
-from collections.abc import Iterable
+from collections.abc import Mapping
 from typing import Any
 
-from preco_jax.config import ConfigError, PreCoConfig, get_preset, parse_overrides
+from preco_jax import overrides
+from preco_jax.config import ConfigError, PreCoConfig, get_preset
 
 
 @dataclasses.dataclass(frozen=True)
@@ -28,7 +31,7 @@ class PassiveSize:
     num_episodes: int
     episode_length: int
     test_fraction: float
-    preco: dict[str, Any]  # overrides of the paper's ``passive`` model preset
+    preco: PreCoConfig  # the paper's ``passive`` model preset, changed where the size says
     preco_steps: int
     preco_chunk: int  # steps between checkpoints / evaluations (and budget checks)
     probe_hidden: int
@@ -63,7 +66,7 @@ class PassiveSize:
 
     def preco_config(self, scan_unroll: int = 1) -> PreCoConfig:
         """The PreCo model and training config; ``scan_unroll`` changes speed only."""
-        return get_preset("passive", **self.preco, scan_unroll=scan_unroll)
+        return dataclasses.replace(self.preco, scan_unroll=scan_unroll)
 
     def probe_config(self, scan_unroll: int = 1):
         """The ``probes.ProbeConfig`` shared by the diagnostic and its baselines."""
@@ -120,14 +123,15 @@ SIZES: dict[str, PassiveSize] = {
         num_episodes=12,
         episode_length=30,
         test_fraction=0.25,
-        preco={
+        preco=get_preset(
+            "passive",
             **_SMALL_WIDTHS,
-            "num_overshoot_steps": 3,
-            "batch_size": 4,
-            "remat": False,
-            "adam_learning_rate": 3e-3,
-            "eval_batch_size": 8,
-        },
+            num_overshoot_steps=3,
+            batch_size=4,
+            remat=False,
+            adam_learning_rate=3e-3,
+            eval_batch_size=8,
+        ),
         preco_steps=3,
         preco_chunk=2,
         probe_hidden=16,
@@ -145,14 +149,15 @@ SIZES: dict[str, PassiveSize] = {
         num_episodes=200,
         episode_length=200,
         test_fraction=0.25,
-        preco={
+        preco=get_preset(
+            "passive",
             **_SMALL_WIDTHS,
-            "num_overshoot_steps": 4,
-            "batch_size": 8,
-            "remat": False,
-            "adam_learning_rate": 3e-3,
-            "eval_batch_size": 50,
-        },
+            num_overshoot_steps=4,
+            batch_size=8,
+            remat=False,
+            adam_learning_rate=3e-3,
+            eval_batch_size=50,
+        ),
         preco_steps=450,
         preco_chunk=150,
         probe_hidden=32,
@@ -168,14 +173,15 @@ SIZES: dict[str, PassiveSize] = {
         num_episodes=900,
         episode_length=200,
         test_fraction=1 / 6,
-        preco={
+        preco=get_preset(
+            "passive",
             **{k: 64 for k in _WIDTHS},
-            "num_overshoot_steps": 10,
-            "batch_size": 16,
-            "remat": False,
-            "adam_learning_rate": 1e-3,
-            "eval_batch_size": 50,
-        },
+            num_overshoot_steps=10,
+            batch_size=16,
+            remat=False,
+            adam_learning_rate=1e-3,
+            eval_batch_size=50,
+        ),
         preco_steps=3000,
         preco_chunk=500,
         probe_hidden=64,
@@ -192,7 +198,7 @@ SIZES: dict[str, PassiveSize] = {
         num_episodes=6000,
         episode_length=200,
         test_fraction=1 / 6,
-        preco={"batch_size": 16},
+        preco=get_preset("passive", batch_size=16),
         preco_steps=20000,
         preco_chunk=1000,
         probe_hidden=128,
@@ -214,70 +220,41 @@ def get_size(name: str) -> PassiveSize:
     return SIZES[name]
 
 
-# PreCo fields a deviation may not change: the environment's shapes, and speed-only
-# settings that have their own flag.
-_FIXED_PRECO = ("observation_size", "action_size", "scan_unroll")
+# Fields an override may not change, and why.
+FIXED = {
+    "preco.observation_size": "the hand's sensors fix it",
+    "preco.action_size": "the hand's actuators fix it",
+    "preco.scan_unroll": "speed only: set it with --scan_unroll",
+}
 
 
-def parse_deviations(items: Iterable[str]) -> dict[str, Any]:
-    """``["num_overshoot_steps=30", "preco_steps=6000"]`` -> ``{field: typed value}``.
-
-    A field is one of ``PassiveSize``'s (data, training lengths, probes) or of the PreCo
-    model's (``PreCoConfig``: widths, K, learning rate, ...). ConfigError (one line) for an
-    unknown or fixed field, a repeated one, or a value that does not convert."""
-    size_fields = [f.name for f in dataclasses.fields(PassiveSize) if f.name != "preco"]
-    preco_fields = [f.name for f in dataclasses.fields(PreCoConfig) if f.name not in _FIXED_PRECO]
-    out: dict[str, Any] = {}
-    for item in items:
-        name = item.partition("=")[0].strip()
-        if name in size_fields:
-            value = parse_overrides([item], PassiveSize)
-        elif name in preco_fields:
-            value = parse_overrides([item], PreCoConfig)
-        elif name in _FIXED_PRECO or name == "preco":
-            raise ConfigError(f"deviation {name}: this field cannot be changed by a deviation")
-        else:
-            close = difflib.get_close_matches(name, size_fields + preco_fields, n=3)
-            hint = f"; did you mean {' or '.join(close)}?" if close else ""
-            raise ConfigError(f"deviation {item!r}: not a passive size or PreCo field{hint}")
-        if name in out:
-            raise ConfigError(f"deviation {name} given twice")
-        out.update(value)
-    return out
-
-
-def with_deviations(size: PassiveSize, deviations: dict[str, Any]) -> PassiveSize:
-    """``size`` with the fields of ``deviations`` (``parse_deviations``'s output) replaced.
-    ConfigError (a ValueError) for a value the size or the PreCo config rejects, ValueError
-    for a ``probe_state`` the probes do not know."""
-    own = {f.name for f in dataclasses.fields(PassiveSize)}
-    preco = {k: v for k, v in deviations.items() if k not in own}
-    out = dataclasses.replace(
-        size, **{k: v for k, v in deviations.items() if k in own}, preco={**size.preco, **preco}
-    )
-    for f in dataclasses.fields(PassiveSize):
-        v = getattr(out, f.name)
-        if (
-            isinstance(v, int)
-            and not isinstance(v, bool)
-            and v < (0 if f.name == "eval_episodes" else 1)
-        ):
-            raise ConfigError(f"deviation {f.name}: must be >= 1, got {v}")
-    if not 0 < out.test_fraction < 1:
-        raise ConfigError(f"deviation test_fraction: must lie in (0, 1), got {out.test_fraction}")
-    if not out.probe_lr > 0:
-        raise ConfigError(f"deviation probe_lr: must be > 0, got {out.probe_lr}")
-    out.preco_config()  # the model config's own checks
+def check(size: PassiveSize) -> PassiveSize:
+    """``size`` if its values make a run, else ConfigError (a ValueError) naming the field."""
+    overrides.check_counts(size, zero_allowed=("eval_episodes",))  # 0: the test split
+    if not 0 < size.test_fraction < 1:
+        raise ConfigError(f"test_fraction: must lie in (0, 1), got {size.test_fraction}")
+    if not size.probe_lr > 0:
+        raise ConfigError(f"probe_lr: must be > 0, got {size.probe_lr}")
     try:
-        out.probe_settings()
+        size.probe_settings()
     except ValueError as e:
-        raise ConfigError(f"deviation: {e}") from None
-    return out
+        raise ConfigError(str(e)) from None
+    return size
 
 
-def describe_deviations(size_name: str, deviations: dict[str, Any]) -> list[str]:
-    """One phrase per deviation: ``"num_overshoot_steps = 30 (size `medium`: 10)"``."""
-    size = get_size(size_name)
-    config = dataclasses.asdict(size.preco_config())
-    base = {**config, **dataclasses.asdict(size)}
-    return [f"{k} = {v} (size `{size_name}`: {base[k]})" for k, v in sorted(deviations.items())]
+def resolve(name: str, deviations: Mapping[str, Any]) -> PassiveSize:
+    """The size ``name`` with the leaves of ``deviations`` (``{path: value}``, e.g.
+    ``{"preco.num_overshoot_steps": 30}``) replaced, checked; ConfigError naming the field."""
+    return check(overrides.replace(get_size(name), deviations, FIXED))
+
+
+def upgrade_deviations(old: Mapping[str, Any]) -> dict[str, Any]:
+    """Deviations as workdirs wrote them before sizes nested their model: a PreCo field
+    without its ``preco.`` prefix (``overshoot_starts``) gets it."""
+    own = {f.name for f in dataclasses.fields(PassiveSize)}
+    return {(k if k in own or "." in k else f"preco.{k}"): v for k, v in old.items()}
+
+
+def describe_deviations(size_name: str, deviations: Mapping[str, Any]) -> list[str]:
+    """One phrase per deviation: ``"preco.num_overshoot_steps = 30 (size `medium`: 10)"``."""
+    return overrides.describe(get_size(size_name), deviations, f"size `{size_name}`")

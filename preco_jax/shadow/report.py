@@ -16,8 +16,9 @@ import os
 
 import numpy as np
 
-from preco_jax import io, provenance
+from preco_jax import io, overrides, provenance
 from preco_jax import report_doc as doc
+from preco_jax.shadow.sizes import get_size
 
 CHANCE_DEG = 90.0  # median |error| of a uniform guess
 _LABELS = {"diagnostic": "PreCo states", "mlp": "sensors (MLP)", "lstm": "sensors (LSTM)"}
@@ -91,9 +92,11 @@ def verdict(at: dict) -> str:
     return f"no clear difference between the PreCo states and the sensors ({nums})"
 
 
-def write_outputs(workdir: str, size_name: str, seeds, records: dict, joint: dict) -> dict:
+def write_outputs(
+    workdir: str, size_name: str, seeds, records: dict, joint: dict, deviations=None
+) -> dict:
     """``metrics.json``, ``report.md`` and ``report.html`` from the seeds' summaries; returns
-    the metrics."""
+    the metrics. ``deviations``: ``{path: value}`` the run changed in its size."""
     per = {}
     for s in seeds:
         summary = io.read_json(os.path.join(workdir, f"seed_{s}", "eval", "summary.json"))
@@ -110,6 +113,7 @@ def write_outputs(workdir: str, size_name: str, seeds, records: dict, joint: dic
         "per_seed": per,
         "preco_test_loss": joint["train_preco"].get("test_loss"),
         "wall_s": {k: v["wall_s"] for k, v in joint.items()},
+        "deviations": dict(deviations or {}),
     }
     io.write_json(os.path.join(workdir, "metrics.json"), metrics)
     intro = [
@@ -121,6 +125,11 @@ def write_outputs(workdir: str, size_name: str, seeds, records: dict, joint: dic
             "median error is not below the sensors'. The LSTM on the sensors is the upper bound."
         )
     ]
+    if deviations:
+        changes = "; ".join(
+            overrides.describe(get_size(size_name), deviations, f"size `{size_name}`")
+        )
+        intro.append(doc.Paragraph(f"Deviation from the size (an ablation): {changes}."))
     if size_name == "smoke":
         intro.append(
             doc.Paragraph(

@@ -1,7 +1,8 @@
 """Sizes of the turntable orientation experiment: data, model, training, probes, bootstrap.
 
-The model is the paper's ``shadow`` preset (Table 2) with ``preco`` overrides; the data are
-the rig's collection of that name (``collection/shadow_data.py``).
+The model (``preco``) is the paper's ``shadow`` preset (Table 2), changed where a size says
+so; the data are the rig's collection of that name (``collection/shadow_data.py``). A run
+changes any field with an override (``--config.PATH=VALUE``, ``preco_jax/overrides.py``).
 
   smoke   the tests' pipeline check: tiny data (6 train, 3 test episodes), a PreCo of
           depth-0 width-8 layers, 2 training steps
@@ -12,8 +13,10 @@ the rig's collection of that name (``collection/shadow_data.py``).
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Mapping
 from typing import Any
 
+from preco_jax import overrides
 from preco_jax.config import ConfigError, PreCoConfig, get_preset
 
 POLAR_STEP = 40  # the paper's Fig. 10 polar plots: step 40, the first grasp released
@@ -22,7 +25,7 @@ POLAR_STEP = 40  # the paper's Fig. 10 polar plots: step 40, the first grasp rel
 @dataclasses.dataclass(frozen=True)
 class ShadowSize:
     data: str  # shadow_data.SIZES name
-    preco: dict[str, Any]  # overrides of the ``shadow`` preset
+    preco: PreCoConfig  # the paper's ``shadow`` preset, changed where the size says
     preco_steps: int
     preco_chunk: int  # steps between checkpoints / evaluations (and budget checks)
     probe_hidden: int
@@ -33,7 +36,7 @@ class ShadowSize:
     num_boot: int  # bootstrap resamples of the test episodes (>= 20)
 
     def preco_config(self) -> PreCoConfig:
-        return get_preset("shadow", **self.preco)
+        return self.preco
 
     def probe_config(self):
         from preco_jax.diagnostics.probes import ProbeConfig  # jax and flax: on first use
@@ -64,13 +67,14 @@ _SMOKE_LAYERS = {
 SIZES: dict[str, ShadowSize] = {
     "smoke": ShadowSize(
         data="tiny",
-        preco={
+        preco=get_preset(
+            "shadow",
             **_SMOKE_LAYERS,
-            "num_overshoot_steps": 2,
-            "batch_size": 4,
-            "remat": False,
-            "eval_batch_size": 3,
-        },
+            num_overshoot_steps=2,
+            batch_size=4,
+            remat=False,
+            eval_batch_size=3,
+        ),
         preco_steps=2,
         preco_chunk=2,
         probe_hidden=8,
@@ -82,7 +86,7 @@ SIZES: dict[str, ShadowSize] = {
     ),
     "small": ShadowSize(
         data="small",
-        preco={"batch_size": 16, "remat": False, "eval_batch_size": 47},
+        preco=get_preset("shadow", batch_size=16, remat=False, eval_batch_size=47),
         preco_steps=1500,
         preco_chunk=500,
         probe_hidden=64,
@@ -94,7 +98,7 @@ SIZES: dict[str, ShadowSize] = {
     ),
     "paper": ShadowSize(
         data="paper",
-        preco={"batch_size": 16, "eval_batch_size": 47},
+        preco=get_preset("shadow", batch_size=16, eval_batch_size=47),
         preco_steps=20000,
         preco_chunk=1000,
         probe_hidden=128,
@@ -107,7 +111,36 @@ SIZES: dict[str, ShadowSize] = {
 }
 
 
+# Fields an override may not change, and why.
+FIXED = {
+    "preco.observation_size": "the rig's sensors fix it",
+    "preco.action_size": "the rig's actuators fix it",
+}
+
+
 def get_size(name: str) -> ShadowSize:
     if name not in SIZES:
         raise ConfigError(f"unknown shadow size {name!r}; choose one of {', '.join(SIZES)}")
     return SIZES[name]
+
+
+def resolve(name: str, deviations: Mapping[str, Any] | None = None) -> ShadowSize:
+    """The size ``name`` with the leaves of ``deviations`` (``{path: value}``) replaced;
+    ConfigError naming the field."""
+    size = overrides.replace(get_size(name), deviations or {}, FIXED)
+    overrides.check_counts(size)
+    if size.num_boot < 20:
+        raise ConfigError(f"num_boot: must be >= 20, got {size.num_boot}")
+    return size
+
+
+def upgrade_identity(old: dict) -> dict:
+    """An ``experiment.json`` written before sizes nested their model: its ``preco`` held
+    only the size's changes to the ``shadow`` preset."""
+    preco = old.get("preco")
+    if isinstance(preco, dict) and "preco_hidden_size" not in preco:
+        try:
+            return {**old, "preco": dataclasses.asdict(get_preset("shadow", **preco))}
+        except (ValueError, TypeError):
+            pass  # compared as written, so refused as another run
+    return old

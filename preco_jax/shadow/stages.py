@@ -31,7 +31,7 @@ import numpy as np
 from preco_jax import budget, data, identity, io
 from preco_jax.diagnostics import orientation
 from preco_jax.experiment.stages import Log, Stages
-from preco_jax.shadow.sizes import POLAR_STEP, ShadowSize, get_size
+from preco_jax.shadow.sizes import POLAR_STEP, ShadowSize, resolve, upgrade_identity
 
 ACTION_PREFIX = "actions_"
 
@@ -216,13 +216,15 @@ def run_stages(
     seeds: list[int],
     log: Log = print,
     deadline: budget.Deadline = budget.NO_DEADLINE,
+    deviations: dict | None = None,
 ) -> tuple[dict, dict]:
-    """Runs (or resumes) every stage; returns ``(per-seed records, joint records)``."""
+    """Runs (or resumes) every stage of the size with its ``deviations`` (``{path: value}``);
+    returns ``(per-seed records, joint records)``."""
     from preco_jax.model.preco import make_preco
     from preco_jax.shadow import report
     from preco_jax.training.train import load_params
 
-    size = get_size(size_name)
+    size = resolve(size_name, deviations)
     joint = Stages(workdir, log)
     per = {s: Stages(os.path.join(workdir, f"seed_{s}"), log) for s in seeds}
     data_dir = os.path.join(workdir, "data")
@@ -265,21 +267,31 @@ def run(
     seeds: list[int],
     log: Log = print,
     deadline: budget.Deadline = budget.NO_DEADLINE,
+    deviations: dict | None = None,
 ) -> dict:
-    """The whole experiment; returns the metrics written to ``workdir/metrics.json``."""
+    """The whole experiment; returns the metrics written to ``workdir/metrics.json``.
+    ``deviations``: ``{path: value}`` replacing fields of the size or its PreCo model
+    (``sizes.resolve``), part of the workdir's identity and named in the report."""
     from preco_jax.shadow import report
 
-    size = get_size(size_name)
+    deviations = dict(deviations or {})
+    size = resolve(size_name, deviations)
     os.makedirs(workdir, exist_ok=True)
     spec = {
         "experiment": "shadow",
         "size": size_name,
         "seeds": list(seeds),
+        "deviations": deviations,
         **json.loads(json.dumps(dataclasses.asdict(size))),
     }
-    identity.claim(os.path.join(workdir, "experiment.json"), spec)
+    identity.claim(
+        os.path.join(workdir, "experiment.json"),
+        json.loads(json.dumps(spec)),
+        defaults={"deviations": {}},
+        upgrade=upgrade_identity,
+    )
     t0 = time.time()
-    records, joint = run_stages(size_name, workdir, seeds, log, deadline)
-    metrics = report.write_outputs(workdir, size_name, seeds, records, joint)
+    records, joint = run_stages(size_name, workdir, seeds, log, deadline, deviations)
+    metrics = report.write_outputs(workdir, size_name, seeds, records, joint, deviations)
     log(f"total {time.time() - t0:.1f} s; report: {os.path.join(workdir, 'report.md')}")
     return metrics

@@ -49,9 +49,12 @@ def run_info(config: PreCoConfig, seeds, train_sets, test_sets, lanes=None) -> d
     }
 
 
-def check_run_file(workdir: str, run_info: dict[str, Any]) -> None:
-    """Writes ``run.json`` for a new run; else raises TrainingError unless it matches."""
-    identity.claim(os.path.join(workdir, "run.json"), run_info, error=TrainingError)
+def check_run_file(workdir: str, run_info: dict[str, Any], upgrade=None) -> None:
+    """Writes ``run.json`` for a new run; else raises TrainingError unless it matches
+    (``upgrade``: an older layout of the file as this version writes it)."""
+    identity.claim(
+        os.path.join(workdir, "run.json"), run_info, error=TrainingError, upgrade=upgrade
+    )
 
 
 def read_run_config(workdir: str) -> PreCoConfig:
