@@ -29,7 +29,6 @@ with the horizon, not in the default list). ``first_call_s`` includes compilatio
 
 from __future__ import annotations
 
-import functools
 import os
 import statistics
 
@@ -43,7 +42,7 @@ from absl import flags  # noqa: E402
 
 from experiments import bench_common, cli  # noqa: E402
 from preco_jax.config import get_preset  # noqa: E402
-from preco_jax.control import objectives  # noqa: E402
+from preco_jax.control import objectives, torch_port  # noqa: E402
 from preco_jax.control.planner import PlannerConfig, make_planner  # noqa: E402
 from preco_jax.model.preco import make_preco  # noqa: E402
 
@@ -127,143 +126,6 @@ def _bench_jax(setup, batch, horizon, iterations):
     return _row("jax", batch, times, first, horizon, iterations)
 
 
-# ---- The same model and planner in PyTorch (optional) --------------------------------------
-
-
-def _torch_port(torch, params, preco_config, device):
-    """Copies the PreCo weights; returns (predict, decode, step_cost) on [B, ...] tensors."""
-    assert preco_config.activation == "relu"
-    net, nz = params["net"], params["normalizer"]
-    hs = preco_config.preco_hidden_size
-    d, k = preco_config.observation_size, preco_config.likelihood_num_components
-
-    def t(x):
-        return torch.as_tensor(np.array(x), dtype=torch.float32, device=device)
-
-    def mlp_layers(p, depth):
-        names = [f"hidden_{i}" for i in range(depth)] + ["out"]
-        return [(t(p[n]["kernel"]), t(p[n]["bias"])) for n in names]
-
-    embed = mlp_layers(net["control_embed"], preco_config.control_embed_depth)
-    heads = {
-        name: mlp_layers(net[name], depth)
-        for name, depth in (
-            ("mean_head", preco_config.mean_depth),
-            ("stddev_head", preco_config.stddev_depth),
-            ("mixture_head", preco_config.likelihood_mixture_depth),
-        )
-    }
-    lstm = net["predictor"]
-    w_x = t(np.concatenate([lstm[g]["kernel"] for g in ("ii", "if", "ig", "io")], axis=1))
-    w_h = t(np.concatenate([lstm[g]["kernel"] for g in ("hi", "hf", "hg", "ho")], axis=1))
-    b = t(np.concatenate([lstm[g]["bias"] for g in ("hi", "hf", "hg", "ho")]))
-    am, as_ = t(nz["act_mean"]), t(nz["act_std"])
-    om, os_ = t(nz["obs_mean"])[:, None], t(nz["obs_std"])[:, None]
-    log_2pi = float(np.log(2 * np.pi))
-    min_std = preco_config.min_stddev
-
-    def mlp(layers, x, activate_output):
-        for i, (w, bias) in enumerate(layers):
-            x = x @ w + bias
-            if i < len(layers) - 1 or activate_output:
-                x = torch.relu(x)
-        return x
-
-    def predict(h, u):
-        c, o = h[:, :hs], h[:, hs:]
-        x = mlp(embed, (u - am) / as_, True)
-        i, f, g, og = (x @ w_x + o @ w_h + b).chunk(4, dim=-1)
-        c = torch.sigmoid(f) * c + torch.sigmoid(i) * torch.tanh(g)
-        return torch.cat([c, torch.sigmoid(og) * torch.tanh(c)], dim=-1)
-
-    def decode(h):
-        o = h[:, hs:]
-        means = mlp(heads["mean_head"], o, False).reshape(-1, d, k)
-        std = torch.nn.functional.softplus(mlp(heads["stddev_head"], o, False)) + min_std
-        logits = mlp(heads["mixture_head"], o, False).reshape(-1, d, k)
-        return logits, om + os_ * means, os_ * std.reshape(-1, d, k)
-
-    def renyi2(logits, means, std):
-        log_w = torch.log_softmax(logits, dim=-1)
-        var = std**2
-        pair_var = var[..., :, None] + var[..., None, :]
-        diff = means[..., :, None] - means[..., None, :]
-        log_overlap = -0.5 * diff**2 / pair_var - 0.5 * (log_2pi + torch.log(pair_var))
-        terms = log_w[..., :, None] + log_w[..., None, :] + log_overlap
-        return -torch.logsumexp(terms.flatten(-2), dim=-1)
-
-    def step_cost(h, u_t):
-        """One planning step: [B, S], [B, A] -> (h_next [B, S], -sum_i H_2 [B])."""
-        h = predict(h, u_t)
-        return h, -renyi2(*decode(h)).sum(-1)
-
-    return predict, decode, step_cost
-
-
-def _total_cost(step_cost):
-    def total_cost(h, u):
-        """[B, S], [B, T, A] -> per-env total cost [B]."""
-        total = 0.0
-        for step in range(u.shape[1]):
-            h, c = step_cost(h, u[:, step])
-            total = total + c
-        return total
-
-    return total_cost
-
-
-def _torch_project(torch, u, u_prev, box, slew):
-    prev = u_prev.clamp(-box, box)
-    out = []
-    for step in range(u.shape[1]):
-        lo = (prev - slew).clamp(min=-box)
-        hi = (prev + slew).clamp(max=box)
-        prev = torch.minimum(torch.maximum(u[:, step], lo), hi)
-        out.append(prev)
-    return torch.stack(out, dim=1)
-
-
-def _make_torch_plan(torch, step_cost, config, device, variant):
-    """variant: torch_eager; torch_compile (compiles the per-step cell and the projection:
-    short compile, Python loop over time); torch_compile_rollout (compiles the whole unrolled
-    horizon: the closest to what XLA sees, but compile time grows with the horizon)."""
-
-    def project(u, u_prev):
-        return _torch_project(torch, u, u_prev, config.box, config.slew)
-
-    total_cost = _total_cost(step_cost)
-    if variant != "torch_eager":
-        torch._dynamo.config.cache_size_limit = 64
-        compile_ = functools.partial(torch.compile, mode=_COMPILE_MODE.value, dynamic=False)
-        project = compile_(project)
-        if variant == "torch_compile":
-            total_cost = _total_cost(compile_(step_cost))
-        else:
-            total_cost = compile_(total_cost)
-
-    def plan(h, u_init, u_prev):
-        """Same algorithm as preco_jax.control.planner (reset Adam each replan); returns
-        (controls [B, T, A], objective [iterations + 1, B])."""
-        with torch.no_grad():
-            u = project(u_init, u_prev).clone()
-        u.requires_grad_(True)
-        opt = torch.optim.Adam([u], lr=config.learning_rate, fused=device.type == "cuda")
-        objective = []
-        for _ in range(config.iterations):
-            costs = total_cost(h, u)
-            opt.zero_grad(set_to_none=True)
-            costs.sum().backward()  # envs are independent: d(sum)/du_b = d(cost_b)/du_b
-            opt.step()
-            with torch.no_grad():
-                u.copy_(project(u, u_prev))
-            objective.append(costs.detach())
-        with torch.no_grad():
-            objective.append(total_cost(h, u))
-        return u.detach(), torch.stack(objective)
-
-    return plan
-
-
 def _torch_setup(jax_setup):
     try:
         import torch
@@ -273,7 +135,7 @@ def _torch_setup(jax_setup):
     device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
     torch.set_float32_matmul_precision("high" if _PRECISION.value == "tf32" else "highest")
     model, planner, params, _, _ = jax_setup
-    port = _torch_port(torch, params, model.config, device)
+    port = torch_port.port_preco(torch, params, model.config, device)
     return torch, device, port
 
 
@@ -294,7 +156,7 @@ def _crosscheck(jax_setup, torch_setup, horizon):
         hs_torch = torch.stack(states, 1).cpu().numpy()
     states0 = jax.vmap(planner.init)(jnp.asarray(u_prev))
     _, res = jax.jit(planner.plan_batch)(params, states0, jnp.asarray(h))
-    plan = _make_torch_plan(torch, step_cost, planner_config(horizon), device, "torch_eager")
+    plan = torch_port.make_plan(torch, step_cost, planner_config(horizon), device, "torch_eager")
     init = torch.as_tensor(np.array(states0.controls), device=device)
     _, obj_t = plan(torch.as_tensor(h, device=device), init, torch.as_tensor(u_prev, device=device))
     obj_j, obj_t = np.asarray(res.objective).T, obj_t.cpu().numpy()
@@ -313,7 +175,7 @@ def _crosscheck(jax_setup, torch_setup, horizon):
 def _bench_torch(torch_setup, variant, batch, horizon, iterations):
     torch, device, (_, _, step_cost) = torch_setup
     config = planner_config(horizon)
-    plan = _make_torch_plan(torch, step_cost, config, device, variant)
+    plan = torch_port.make_plan(torch, step_cost, config, device, variant, _COMPILE_MODE.value)
     h, u_prev = _start_states(batch, _SEED.value)
     h = torch.as_tensor(h, device=device)
     u_prev = torch.as_tensor(u_prev, device=device)

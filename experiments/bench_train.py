@@ -118,23 +118,6 @@ _SEED = flags.DEFINE_integer("seed", 0, "Seed of weights and data (seeds seed..s
 _OUT = flags.DEFINE_string("out", None, "Write the results as JSON here.")
 
 
-def _make_step(loss_fn, optimizer):
-    """The same step as ``preco_jax.training.program.make_train_step``, around another loss."""
-    import jax
-    import optax
-
-    from preco_jax.training.program import donate_state
-
-    def step_fn(state, xs, us):
-        (loss, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params, xs, us)
-        updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
-        params = optax.apply_updates(state.params, updates)
-        out = {"loss": loss, "grad_norm": optax.tree.norm(grads), **metrics}
-        return state.replace(params=params, opt_state=opt_state, step=state.step + 1), out
-
-    return jax.jit(step_fn, donate_argnums=donate_state())
-
-
 def _check(params, xs, us, naive_loss, vec_loss):
     """Loss, per-horizon NLL and gradient agreement at highest matmul precision."""
     import time
@@ -241,7 +224,8 @@ def _host_step_rows(preco, variants, xs, us, t_naive: int, normalizer, result):
         if t_naive < t and "naive" in variants:
             jobs.append(("vectorised", program.make_train_step(preco), xs_n, us_n))
     if "naive" in variants:
-        jobs.append(("naive", _make_step(naive_loss, program.make_optimizer(config)), xs_n, us_n))
+        naive_step = program.make_train_step(preco, lambda p, x, u, rng: naive_loss(p, x, u))
+        jobs.append(("naive", naive_step, xs_n, us_n))
     for variant, step, xs_j, us_j in jobs:
         state = program.init_state(preco, _SEED.value, normalizer)  # fresh: it is donated
         yield variant, xs_j.shape[1], _step_row(step, state, xs_j, us_j)

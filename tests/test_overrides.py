@@ -121,6 +121,25 @@ def test_an_old_deviation_name_gets_its_model_prefix():
 
 
 def test_an_active_override_is_checked_by_building_the_strategies():
-    assert active_sizes.resolve("smoke", {"horizon": 5}).active_config("axent").actors.horizon == 5
-    with pytest.raises(ConfigError, match="horizon: must be >= 1"):
-        active_sizes.resolve("smoke", {"horizon": 0})
+    size = active_sizes.resolve("smoke", {"planner.horizon": 5})
+    assert size.active_config("axent").actors.planner.horizon == 5
+    with pytest.raises(ConfigError, match=r"planner\.horizon: need horizon, action_size >= 1"):
+        active_sizes.resolve("smoke", {"planner.horizon": 0})
+    with pytest.raises(ConfigError, match=r"planner\.action_size: cannot be changed"):
+        active_sizes.resolve("smoke", {"planner.action_size": 4})
+    with pytest.raises(ConfigError, match="num_actors: must be >= 1"):
+        active_sizes.resolve("smoke", {"num_actors": 0})
+
+
+def test_an_active_run_json_of_the_flat_planner_layout_is_the_same_run():
+    from preco_jax.active import run
+
+    info = run.run_info(active_sizes.resolve("smoke").active_config("axent"), 0)
+    old = {**info, "config": {**info["config"], "actors": dict(info["config"]["actors"])}}
+    planner = old["config"]["actors"].pop("planner")
+    old["config"]["actors"].update(
+        {k: planner[k] for k in ("horizon", "iterations", "learning_rate")}
+    )
+    assert run.upgrade_info(old) == info
+    assert run.config_from_info(old) == active_sizes.resolve("smoke").active_config("axent")
+    assert run.upgrade_info(info) is info  # the current layout is left alone

@@ -416,8 +416,8 @@ def write_report(out: str, result: dict, sections: Sequence[doc.Section] = ()) -
     plot_boxplot(result, os.path.join(out, "rewards_boxplot.png"))
     cfg = result["config"]
     intro = doc.Paragraph(
-        f"Every model plans maximum fingertip pressure by MPC (horizon {cfg['horizon']}, "
-        f"{cfg['iterations']} Adam iterations, no added noise) for {cfg['num_steps']} steps on "
+        f"Every model plans maximum fingertip pressure by MPC (horizon {cfg['planner']['horizon']}, "
+        f"{cfg['planner']['iterations']} Adam iterations, no added noise) for {cfg['num_steps']} steps on "
         f"the same {cfg['num_episodes']} held-out targets (seed {cfg['seed']}). Reward: "
         f"{result['reward']}. Reference: {result['reference']}."
     )

@@ -81,16 +81,18 @@ def make_optimizer(config: PreCoConfig) -> optax.GradientTransformation:
 OVERSHOOT_STREAM = 2**31 - 1
 
 
-def step_fn(preco: PreCo) -> Callable:
+def step_fn(preco: PreCo, loss: Callable | None = None) -> Callable:
     """The unjitted one-seed step ``(state, xs [B,T,D], us [B,T,A]) -> (state, metrics)``;
-    metrics: ``loss []``, ``grad_norm []``, ``nll_per_horizon [K]``.
+    metrics: ``loss []``, ``grad_norm []``, ``nll_per_horizon [K]``. ``loss(params, xs, us,
+    rng) -> (loss, metrics)``: the overshooting loss (``make_overshoot``) unless given, e.g.
+    the naive reference of ``bench_train``.
 
     With ``config.overshoot_starts`` the loss subsamples starts with the key
     ``fold_in(fold_in(state.rng, OVERSHOOT_STREAM), state.step)``: a fresh draw each step,
     the same draws for every run of one seed. Otherwise no key is made and the step is the
     paper's.
     """
-    overshoot = make_overshoot(preco)
+    loss_fn = make_overshoot(preco).loss if loss is None else loss
     optimizer = make_optimizer(preco.config)
     subsample = preco.config.overshoot_starts is not None
 
@@ -103,13 +105,13 @@ def step_fn(preco: PreCo) -> Callable:
                 )
             stream = jax.random.fold_in(state.rng, OVERSHOOT_STREAM)
             rng = jax.random.fold_in(stream, state.step)
-        (loss, metrics), grads = jax.value_and_grad(overshoot.loss, has_aux=True)(
+        (value, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(
             state.params, xs, us, rng
         )
         updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
         out = {
-            "loss": loss,
+            "loss": value,
             "grad_norm": optax.tree.norm(grads),
             "nll_per_horizon": metrics["nll_per_horizon"],
         }
@@ -124,10 +126,13 @@ def donate_state() -> tuple[int, ...]:
 
 
 @functools.lru_cache(maxsize=8)
-def make_train_step(preco: PreCo) -> Callable[[TrainState, jax.Array, jax.Array], Any]:
-    """The jitted one-seed step ``(state, xs [B,T,D], us [B,T,A]) -> (state, metrics)``,
-    for benchmarks and checks of the step itself (``train`` runs ``make_chunk``)."""
-    return jax.jit(step_fn(preco), donate_argnums=donate_state())
+def make_train_step(
+    preco: PreCo, loss: Callable | None = None
+) -> Callable[[TrainState, jax.Array, jax.Array], Any]:
+    """The jitted one-seed step ``(state, xs [B,T,D], us [B,T,A]) -> (state, metrics)``
+    (``loss``: as ``step_fn``), for benchmarks and checks of the step itself (``train``
+    runs ``make_chunk``)."""
+    return jax.jit(step_fn(preco, loss), donate_argnums=donate_state())
 
 
 @functools.lru_cache(maxsize=8)
