@@ -9,6 +9,8 @@ report names every changed field as a deviation from the size. The model preset 
 ``shadow``, ``tiny``) are the paper's table; these names are run sizes:
 
   smoke   seconds: the tests' pipeline check (12 episodes of 30 steps)
+  quick   minutes on a 2-core CPU: every stage and every section of the report (README's
+          first command) on 60 episodes, a 32-unit PreCo, K = 4; its numbers say nothing
   small   minutes on a 2-core CPU: 200 episodes, a 32-unit PreCo, K = 4
   medium  under an hour on a 2-core CPU: 900 episodes, the paper's layers at 64 units, K = 10
   paper   the paper's setting (Table 2, passive): 6000 episodes, 128 units, K = 30; a GPU run
@@ -118,6 +120,30 @@ _WIDTHS = (
     "likelihood_mixture_hidden_size",
 )
 
+_SMALL = PassiveSize(
+    num_episodes=200,
+    episode_length=200,
+    test_fraction=0.25,
+    preco=get_preset(
+        "passive",
+        **_SMALL_WIDTHS,
+        num_overshoot_steps=4,
+        batch_size=8,
+        remat=False,
+        adam_learning_rate=3e-3,
+        eval_batch_size=50,
+    ),
+    preco_steps=450,
+    preco_chunk=150,
+    probe_hidden=32,
+    probe_steps=600,
+    probe_chunk=300,
+    probe_batch=16,
+    probe_lr=3e-3,
+    num_boot=500,
+    collect_chunk=200,
+)
+
 SIZES: dict[str, PassiveSize] = {
     "smoke": PassiveSize(
         num_episodes=12,
@@ -145,29 +171,22 @@ SIZES: dict[str, PassiveSize] = {
         probe_eval_every=2,
         linear_steps=50,
     ),
-    "small": PassiveSize(
-        num_episodes=200,
-        episode_length=200,
-        test_fraction=0.25,
-        preco=get_preset(
-            "passive",
-            **_SMALL_WIDTHS,
-            num_overshoot_steps=4,
-            batch_size=8,
-            remat=False,
-            adam_learning_rate=3e-3,
-            eval_batch_size=50,
-        ),
-        preco_steps=450,
-        preco_chunk=150,
-        probe_hidden=32,
-        probe_steps=600,
-        probe_chunk=300,
-        probe_batch=16,
-        probe_lr=3e-3,
-        num_boot=500,
-        collect_chunk=200,
+    "quick": dataclasses.replace(
+        _SMALL,
+        num_episodes=60,
+        preco=dataclasses.replace(_SMALL.preco, eval_batch_size=15),
+        preco_steps=150,
+        probe_hidden=16,
+        probe_steps=150,
+        probe_chunk=150,
+        num_boot=200,
+        collect_chunk=60,
+        calibration_horizon=30,
+        calibration_stride=20,
+        probe_eval_every=50,
+        linear_steps=100,
     ),
+    "small": _SMALL,
     # Not a paper setting: the paper's layer layout at 64 units, K = 10, sized for a CPU.
     "medium": PassiveSize(
         num_episodes=900,
