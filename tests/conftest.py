@@ -31,13 +31,6 @@ if "xla_force_host_platform_device_count" not in _xla_flags:
 if "xla_backend_optimization_level" not in _xla_flags:
     _xla_flags += " --xla_backend_optimization_level=0"
 os.environ["XLA_FLAGS"] = _xla_flags
-# Many tests, and the binaries they start, compile the same programs (the MJX hand, the
-# probes): XLA's persistent cache, shared by the xdist workers and those subprocesses,
-# compiles each once per run, and a rerun on an unchanged tree reuses the last run's.
-_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.path.join(_ROOT, ".pytest_cache", "jax"))
-os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
-os.environ.setdefault("JAX_COMPILATION_CACHE_MAX_SIZE", str(2 * 1024**3))
 
 import pytest  # noqa: E402
 
