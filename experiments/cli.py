@@ -208,11 +208,6 @@ def config_flag(names: Iterable[str], default: str, help: str):
     )
 
 
-def config_overrides() -> list[str]:
-    """The ``PATH=VALUE`` items of this command line's ``--config.PATH=VALUE`` flags."""
-    return list(_CONFIG_OVERRIDES)
-
-
 def resolve_config(
     base: Any,
     fixed: dict[str, str] | None = None,

@@ -208,6 +208,18 @@ _PAPER = {
 PRESETS = tuple(_PAPER)
 
 
+def expand_preset_changes(name: str, preco: Any) -> Any:
+    """A model as older workdirs recorded it, only its changes to preset ``name``, as the
+    full config dict this version records; anything else (a full config already, or
+    changes the preset refuses) is returned as it is."""
+    if not isinstance(preco, dict) or "preco_hidden_size" in preco:
+        return preco
+    try:
+        return dataclasses.asdict(get_preset(name, **preco))
+    except (ValueError, TypeError):
+        return preco
+
+
 def get_preset(name: str, **overrides: Any) -> PreCoConfig:
     """The named preset (``passive``, ``active``, ``shadow``, ``tiny``) with ``overrides``."""
     if name not in _PAPER:

@@ -17,7 +17,7 @@ import os
 import time
 
 from preco_jax import budget, identity, io
-from preco_jax.config import get_preset
+from preco_jax.config import expand_preset_changes
 from preco_jax.diagnostics import linear, oracle, suite
 from preco_jax.diagnostics import probes as probes_lib
 from preco_jax.experiment.stages import Log, Stages
@@ -286,13 +286,8 @@ def _upgrade_identity(old: dict) -> dict:
     """An ``experiment.json`` written before sizes nested their model: its ``preco`` held
     only the size's changes to the ``passive`` preset (deviations merged in), and its
     deviations named PreCo fields without the ``preco.`` prefix."""
-    old = dict(old)
-    preco = old.get("preco")
-    if isinstance(preco, dict) and "preco_hidden_size" not in preco:
-        try:
-            old["preco"] = dataclasses.asdict(get_preset("passive", **preco))
-        except (ValueError, TypeError):
-            pass  # compared as written, so refused as another run
+    if "preco" in old:
+        old = {**old, "preco": expand_preset_changes("passive", old["preco"])}
     if isinstance(old.get("deviations"), dict):
         old["deviations"] = sizes_lib.upgrade_deviations(old["deviations"])
     return old

@@ -17,7 +17,7 @@ from collections.abc import Mapping
 from typing import Any
 
 from preco_jax import overrides
-from preco_jax.config import ConfigError, PreCoConfig, get_preset
+from preco_jax.config import ConfigError, PreCoConfig, expand_preset_changes, get_preset
 
 POLAR_STEP = 40  # the paper's Fig. 10 polar plots: step 40, the first grasp released
 
@@ -137,10 +137,6 @@ def resolve(name: str, deviations: Mapping[str, Any] | None = None) -> ShadowSiz
 def upgrade_identity(old: dict) -> dict:
     """An ``experiment.json`` written before sizes nested their model: its ``preco`` held
     only the size's changes to the ``shadow`` preset."""
-    preco = old.get("preco")
-    if isinstance(preco, dict) and "preco_hidden_size" not in preco:
-        try:
-            return {**old, "preco": dataclasses.asdict(get_preset("shadow", **preco))}
-        except (ValueError, TypeError):
-            pass  # compared as written, so refused as another run
-    return old
+    if "preco" not in old:
+        return old
+    return {**old, "preco": expand_preset_changes("shadow", old["preco"])}
