@@ -176,10 +176,20 @@ def test_a_bad_config_override_is_a_one_line_usage_error(tmp_path):
     assert not os.path.exists(tmp_path / "run")  # refused before anything was written
 
 
-def test_a_deviation_changes_the_model_and_is_named_in_the_report(smoke_dir, tmp_path):
+def test_a_deviation_changes_the_model_and_the_data_and_is_part_of_the_run(smoke_dir, tmp_path):
+    # Up to the first PreCo chunk: enough to see the deviations reach the model and the data
+    # (the report's naming of a deviation is checked by the two-seed run below).
     d, _ = smoke_dir
     dev = {"preco.num_overshoot_steps": 2, "grasp_cycles": 2}
-    pipeline.run("smoke", str(tmp_path), [0], lambda s: None, deviations=dev)
+    for _ in range(4):
+        try:
+            pipeline.run(
+                "smoke", str(tmp_path), [0], lambda s: None, budget.Deadline(0.0), deviations=dev
+            )
+        except budget.BudgetExceeded:
+            pass
+        if os.path.exists(tmp_path / "preco" / "run.json"):
+            break
     run = json.load(open(tmp_path / "preco" / "run.json"))
     assert run["config"]["num_overshoot_steps"] == 2
     assert (
@@ -187,12 +197,6 @@ def test_a_deviation_changes_the_model_and_is_named_in_the_report(smoke_dir, tmp
     )
     assert data.load(tmp_path / "seed_0" / "data.npz").meta["grasp_cycles"] == 2
     assert json.load(open(tmp_path / "experiment.json"))["deviations"] == dev
-    assert json.load(open(tmp_path / "metrics.json"))["deviations"] == dev
-    report = open(tmp_path / "report.md").read()
-    assert (
-        "**Deviation from the paper** (an ablation): this run changes grasp_cycles = 2 (size "
-        "`smoke`: 3); preco.num_overshoot_steps = 2 (size `smoke`: 3)" in report
-    )
     assert "Deviation from the paper" not in open(os.path.join(d, "report.md")).read()
     with pytest.raises(
         ValueError, match=r"different run \(deviations\.grasp_cycles: 2 there, absent now"
@@ -344,10 +348,14 @@ def test_recollected_data_differing_only_in_bits_are_used_and_recorded(smoke_dir
 
 def test_seeds_train_as_one_program_each_with_its_outputs(smoke_dir, tmp_path):
     """``--seeds=0,1``: one PreCo program and one program per probe for both seeds; seed 0
-    beside seed 1 ends where it ends alone (to the last bits of the vmapped PreCo)."""
+    beside seed 1 ends where it ends alone (to the last bits of the vmapped PreCo); a
+    deviation is recorded and named in the report."""
     d, _ = smoke_dir
     logs = []
-    pipeline.run("smoke", str(tmp_path), [0, 1], logs.append)
+    # The bootstrap's resamples change no per-step loss compared below: a deviation that
+    # leaves seed 0's numbers as they are alone, to see how the report names one.
+    dev = {"num_boot": 40}
+    pipeline.run("smoke", str(tmp_path), [0, 1], logs.append, deviations=dev)
     assert (
         "=== PreCo and the oracle PreCo (told the shape), seeds 0, 1: 4 lanes of one program ==="
         in logs
@@ -362,6 +370,11 @@ def test_seeds_train_as_one_program_each_with_its_outputs(smoke_dir, tmp_path):
         assert os.path.getsize(tmp_path / f"seed_{s}" / "fig4.png") > 0
     report = open(tmp_path / "report.md").read()
     assert "All seeds (0, 1) as one program" in report and "seed_1/fig4.png" in report
+    assert (
+        "**Deviation from the paper** (an ablation): this run changes num_boot = 40 (size "
+        "`smoke`: 50)" in report
+    )
+    assert json.load(open(tmp_path / "metrics.json"))["deviations"] == dev
     for kind in ("diagnostic", "lstm"):
         alone = np.load(os.path.join(d, "seed_0", "eval", f"{kind}.npz"))["total"]
         beside = np.load(tmp_path / "seed_0" / "eval" / f"{kind}.npz")["total"]

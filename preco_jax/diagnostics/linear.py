@@ -488,10 +488,9 @@ def passive_linear_probe(
       (``Sensitivity.to_json``); ``sensor_group`` and ``preco_state_pca`` also name their
       ``group`` (``pc<k>``: k components) and every candidate's ``group_cv_ce``.
     """
-    import jax
     import jax.numpy as jnp
 
-    from preco_jax.diagnostics.probes import select_state
+    from preco_jax.diagnostics.probes import batched_filter, select_state
 
     if window not in (*WINDOWS, "all"):
         raise ValueError(
@@ -504,7 +503,7 @@ def passive_linear_probe(
     if min(have) == 0:
         return {"skipped": f"{have[0]} training and {have[1]} test steps in the {window} window"}
     num_classes = NUM_SHAPE_CLASSES
-    filt = jax.jit(jax.vmap(preco.filter, in_axes=(None, 0, 0)))
+    filt = batched_filter(preco)
 
     def states(ds):
         def get(a, b):

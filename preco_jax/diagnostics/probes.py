@@ -240,6 +240,7 @@ def probe_features(kind: str, preco, lstm: Lstm, state: str = "corrected"):
     return features
 
 
+@functools.lru_cache(maxsize=64)
 def make_probe(kind: str, config: ProbeConfig, preco: PreCo | None = None) -> Probe:
     """Builds probe ``kind`` (one of ``KINDS``); ``diagnostic`` needs the ``preco`` model.
 
@@ -330,6 +331,13 @@ def make_probe(kind: str, config: ProbeConfig, preco: PreCo | None = None) -> Pr
     return Probe(init, apply, loss, kind, config)
 
 
+@functools.cache
+def batched_filter(preco: PreCo):
+    """Jitted ``(params, xs [N, T, D], us [N, T, A]) -> (h_c, h_p) [N, T, S]``, compiled once
+    per model object (a rerun in one process reuses it)."""
+    return jax.jit(jax.vmap(preco.filter, in_axes=(None, 0, 0)))
+
+
 def state_statistics(
     preco: PreCo,
     preco_params,
@@ -342,7 +350,7 @@ def state_statistics(
     by default) over ``ds``'s first ``max_episodes`` episodes (std below 1e-6 becomes 1);
     ``[G, F]``, one row per step group (``group_statistics``), with ``per_group``."""
     n = min(ds.num_episodes, max_episodes)
-    h_c, h_p = jax.jit(jax.vmap(preco.filter, in_axes=(None, 0, 0)))(
+    h_c, h_p = batched_filter(preco)(
         preco_params, jnp.asarray(ds.observations[:n]), jnp.asarray(ds.actions[:n])
     )
     h = np.asarray(select_state(h_c, h_p, state), np.float64)

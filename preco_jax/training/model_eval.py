@@ -132,6 +132,22 @@ def sensor_group(name: str) -> str:
     return name.split("_", 1)[0]
 
 
+@functools.lru_cache(maxsize=8)
+def _one_step_sums(preco: PreCo):
+    """Jitted ``(params, xs [B,T,D], us [B,T,A], w [B]) -> [D]``: the weighted sum over
+    episodes of each sensor's filtered one-step NLL summed over t = 1..T-1."""
+
+    def chunk_sums(params, xs, us, w):
+        def episode(x, u):
+            _, h_p = preco.filter(params, x, u)
+            lp = jax.vmap(preco.log_prob, in_axes=(None, 0, 0))(params, h_p[1:], x[1:])
+            return -lp.sum(0)  # [D]
+
+        return jnp.einsum("b,bd->d", w, jax.vmap(episode)(xs, us))
+
+    return jax.jit(chunk_sums)
+
+
 def one_step_by_group(
     preco: PreCo, params: Params, b: Baselines, ds: data_lib.Dataset, batch_size: int = 64
 ) -> dict[str, dict[str, float]]:
@@ -146,16 +162,7 @@ def one_step_by_group(
       ``{group: {"dims", "model", "persistence", "dims_model_better"}}``, NLLs in nats per
       dimension, plus ``"all"``.
     """
-
-    @jax.jit
-    def chunk_sums(params, xs, us, w):
-        def episode(x, u):
-            _, h_p = preco.filter(params, x, u)
-            lp = jax.vmap(preco.log_prob, in_axes=(None, 0, 0))(params, h_p[1:], x[1:])
-            return -lp.sum(0)  # [D]
-
-        return jnp.einsum("b,bd->d", w, jax.vmap(episode)(xs, us))
-
+    chunk_sums = _one_step_sums(preco)
     n, t = ds.num_episodes, ds.observations.shape[1]
     total = np.zeros(ds.observations.shape[-1])
     for start in range(0, n, batch_size):  # last chunk padded and masked: one compile
@@ -198,15 +205,11 @@ def figure_dims(z: np.ndarray, sensor_names: tuple[str, ...], num_dims: int) -> 
     return picked + rest[: max(0, num_dims - len(picked))]
 
 
-def predictive_bands(
-    preco: PreCo, params: Params, xs: np.ndarray, us: np.ndarray, start: int, length: int
-) -> dict[str, np.ndarray]:
-    """Filtered one-step predictions for x_0..x_start, then an open-loop rollout of ``length``.
+@functools.lru_cache(maxsize=8)
+def _bands(preco: PreCo):
+    """Jitted ``(params, xs_obs, us_obs, us_plan) -> {q05, q50, q95, mean}`` of
+    ``predictive_bands``, compiled once per model object."""
 
-    Returns ``t [start+1+length]`` and ``q05, q50, q95, mean [start+1+length, D]``.
-    """
-
-    @jax.jit
     def bands(params, xs_obs, us_obs, us_plan):
         h_c, h_p = preco.filter(params, xs_obs, us_obs)
         hs = jnp.concatenate([h_p, preco.rollout(params, h_c[-1], us_plan)])
@@ -214,7 +217,17 @@ def predictive_bands(
         out = {f"q{int(q * 100):02d}": mdn.quantile(*mix, q) for q in (0.05, 0.5, 0.95)}
         return {**out, "mean": mdn.mean(*mix)}
 
-    out = bands(params, xs[: start + 1], us[: start + 1], us[start : start + length])
+    return jax.jit(bands)
+
+
+def predictive_bands(
+    preco: PreCo, params: Params, xs: np.ndarray, us: np.ndarray, start: int, length: int
+) -> dict[str, np.ndarray]:
+    """Filtered one-step predictions for x_0..x_start, then an open-loop rollout of ``length``.
+
+    Returns ``t [start+1+length]`` and ``q05, q50, q95, mean [start+1+length, D]``.
+    """
+    out = _bands(preco)(params, xs[: start + 1], us[: start + 1], us[start : start + length])
     return {"t": np.arange(start + 1 + length), **{k: np.asarray(v) for k, v in out.items()}}
 
 
