@@ -25,7 +25,12 @@ from absl import flags
 from experiments import cli
 from preco_jax.active.names import SIZE_NAMES, STRATEGIES
 
-_CONFIG = cli.config_flag(SIZE_NAMES, "small", "experiment size (preco_jax/active/sizes.py)")
+_CONFIG = cli.config_flag(
+    SIZE_NAMES,
+    "small",
+    "experiment size (preco_jax/active/sizes.py)",
+    example="planner.horizon=20",
+)
 _WORKDIR = cli.workdir_flag()
 _STRATEGY = flags.DEFINE_list("strategy", list(STRATEGIES), "strategies to run, in order")
 _SEEDS = cli.seeds_flag()

@@ -17,6 +17,7 @@ what is wrong with the input. Anything else is a bug and keeps its traceback.
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import sys
@@ -66,7 +67,7 @@ _RENAMED = {
 _CONFIG_OVERRIDES: list[str] = []  # this process's --config.PATH=VALUE items, in order
 
 
-def _take_config_overrides(argv: list[str]) -> list[str]:
+def _take_config_overrides(argv: list[str], renamed: dict[str, str] | None = None) -> list[str]:
     """``argv`` without its ``--config.PATH=VALUE`` items, which go to ``_CONFIG_OVERRIDES``
     (absl cannot declare a flag per path of a config it has not chosen yet)."""
     rest, items = [], []
@@ -81,16 +82,17 @@ def _take_config_overrides(argv: list[str]) -> list[str]:
             rest.append(a)
     if items and "config" not in flags.FLAGS:
         fail(f"--config.{items[0]}: this binary takes no --config", EXIT_USAGE)
+    hints = {**_RENAMED, **(renamed or {})}
     for a in rest[1:]:
         name = a.lstrip("-").split("=")[0]
-        if a.startswith("-") and name in _RENAMED and name not in flags.FLAGS:
-            fail(f"--{name} is now {_RENAMED[name]} (see --help)", EXIT_USAGE)
+        if a.startswith("-") and name in hints and name not in flags.FLAGS:
+            fail(f"--{name} is now {hints[name]} (see --help)", EXIT_USAGE)
     _CONFIG_OVERRIDES[:] = items
     return rest
 
 
-def _parse_flags(argv: list[str]) -> list[str]:
-    argv = _take_config_overrides(argv)
+def _parse_flags(argv: list[str], renamed: dict[str, str] | None = None) -> list[str]:
+    argv = _take_config_overrides(argv, renamed)
     try:
         return flags.FLAGS(argv)
     except flags.Error as e:
@@ -102,8 +104,9 @@ def _parse_flags(argv: list[str]) -> list[str]:
         raise
 
 
-def run(main: Callable[[list[str]], Any]) -> None:
-    """``absl.app.run(main)`` with the project's exit statuses and one-line errors."""
+def run(main: Callable[[list[str]], Any], renamed: dict[str, str] | None = None) -> None:
+    """``absl.app.run(main)`` with the project's exit statuses and one-line errors;
+    ``renamed``: ``{old flag: what says the same now}`` for this binary's retired flags."""
 
     def wrapped(argv):
         from absl import logging
@@ -123,7 +126,7 @@ def run(main: Callable[[list[str]], Any]) -> None:
         except _expected_errors() as e:
             fail(str(e))
 
-    app.run(wrapped, flags_parser=_parse_flags)
+    app.run(wrapped, flags_parser=functools.partial(_parse_flags, renamed=renamed))
 
 
 def require(flag_value: Any, name: str) -> Any:
@@ -192,10 +195,16 @@ def time_budget_flag(unit: str = "chunk"):
     )
 
 
-def config_flag(names: Iterable[str], default: str, help: str):
+def config_flag(
+    names: Iterable[str],
+    default: str,
+    help: str,
+    example: str = "preco.num_overshoot_steps=48",
+):
     """``--config=NAME``: one of a binary's named configs (its sizes or presets), changed
-    field by field with ``--config.PATH=VALUE`` (repeatable; ``preco_jax/overrides.py``),
-    and ``--print_config``. ``resolve_config`` applies the overrides to the chosen config."""
+    field by field with ``--config.PATH=VALUE`` (repeatable; ``preco_jax/overrides.py``;
+    ``example`` is one such ``PATH=VALUE`` of this binary's config), and ``--print_config``.
+    ``resolve_config`` applies the overrides to the chosen config."""
     flags.DEFINE_bool(
         "print_config", False, "print every field of the resolved config (PATH = VALUE) and exit"
     )
@@ -203,8 +212,7 @@ def config_flag(names: Iterable[str], default: str, help: str):
         "config",
         default,
         list(names),
-        f"{help}; change any field with --config.PATH=VALUE (repeatable), "
-        "e.g. --config.preco.num_overshoot_steps=48",
+        f"{help}; change any field with --config.PATH=VALUE (repeatable), e.g. --config.{example}",
     )
 
 

@@ -1,8 +1,11 @@
 """Collects a passive dataset on the simulated MPL hand, optionally rendering episode 0.
 
-  python -m experiments.collect --policy=grasp --num_episodes=12 --episode_length=200 \
-      --backend=mujoco --out=runs/grasp.npz --render=runs/episode0.gif
+  python -m experiments.collect --config=grasp --config.num_episodes=12 --out=runs/grasp.npz
+  python -m experiments.collect --config=cornoise --backend=mjx --out=runs/cornoise.npz
 
+``--config`` names the policy (``grasp``, ``indnoise``, ``cornoise``); its fields
+(``num_episodes``, ``episode_length``, ``num_cycles``, ``chunk_size``:
+``preco_jax/collection/collect.py: CollectConfig``) change with ``--config.PATH=VALUE``.
 Rerunning the same command resumes a killed collection (finished chunks are kept). With
 ``--time_budget_s`` it stops after the chunk that crosses the budget and exits with status
 75; rerun the same command to continue. Bad flags or input: one ``error:`` line, status 2
@@ -23,19 +26,17 @@ from absl import flags
 
 from experiments import cli, distributed_flags
 
-_POLICY = flags.DEFINE_enum(
-    "policy", "grasp", ["grasp", "indnoise", "cornoise"], "Collection policy."
-)
-_NUM_EPISODES = flags.DEFINE_integer("num_episodes", 12, "Episodes to collect.", lower_bound=1)
-_EPISODE_LENGTH = flags.DEFINE_integer(
-    "episode_length", 200, "Control steps per episode (50 Hz).", lower_bound=2
+_CONFIG = cli.config_flag(
+    ("grasp", "indnoise", "cornoise"),
+    "grasp",
+    "collection policy and sizes (preco_jax/collection/collect.py: CollectConfig)",
+    example="num_episodes=600",
 )
 _BACKEND = flags.DEFINE_enum(
     "backend", "mujoco", ["mujoco", "mjx"], "mujoco: C MuJoCo (fast on CPU); mjx: JAX."
 )
-_OUT = flags.DEFINE_string("out", None, "Output dataset path (.npz).", required=True)
+_OUT = flags.DEFINE_string("out", None, "Output dataset path (.npz); required.")
 _SEED = flags.DEFINE_integer("seed", 0, "Seed of targets and policy noise.")
-_CHUNK = flags.DEFINE_integer("chunk_size", 256, "Episodes per resumable chunk.", lower_bound=1)
 _RENDER = flags.DEFINE_string(
     "render", None, "If set, render episode 0 to this .gif (+ a .png contact sheet)."
 )
@@ -46,6 +47,11 @@ _MERGE = flags.DEFINE_integer(
     "Instead of collecting, join the P files <out stem>.proc<i>of<P>.npz into --out.",
     lower_bound=2,
 )
+# The flat flags an older command line used.
+_RENAMED = {
+    "policy": "--config=NAME",
+    **{f: f"--config.{f}=VALUE" for f in ("num_episodes", "episode_length", "chunk_size")},
+}
 
 
 def main(argv):
@@ -61,9 +67,11 @@ def main(argv):
     from preco_jax.collection import collect
     from preco_jax.collection.render import render_episode
 
+    config, _ = cli.resolve_config(collect.CONFIGS[_CONFIG.value])
+    out_path = cli.require(_OUT.value, "out")
     deadline = budget.Deadline.after(_BUDGET.value)
     if _MERGE.value:
-        collect.merge_process_files(_OUT.value, _MERGE.value)
+        collect.merge_process_files(out_path, _MERGE.value)
         return
     if _RENDER.value:  # before collecting, not after an hour of it
         from envs import render
@@ -73,19 +81,20 @@ def main(argv):
             cli.fail(f"--render: {reason}")
     env = envs.make("mpl_hand")
     index, count = jax.process_index(), jax.process_count()
-    out = collect.process_path(_OUT.value, index, count)  # --out itself with one process
-    episodes = sharding.process_shard(_NUM_EPISODES.value, index, count)
+    out = collect.process_path(out_path, index, count)  # --out itself with one process
+    episodes = sharding.process_shard(config.num_episodes, index, count)
     ds = collect.collect(
         env,
-        _POLICY.value,
-        _NUM_EPISODES.value,
-        _EPISODE_LENGTH.value,
+        config.policy,
+        config.num_episodes,
+        config.episode_length,
         _BACKEND.value,
         _SEED.value,
         out,
-        chunk_size=_CHUNK.value,
+        chunk_size=config.chunk_size,
         episodes=episodes,
         deadline=deadline,
+        num_cycles=config.num_cycles,
     )
     touch = ds.observations[..., env.sensor_slices["touch"]]
     per_shape = np.bincount(ds.labels["shape_class"], minlength=len(SHAPE_NAMES)).tolist()
@@ -97,11 +106,12 @@ def main(argv):
         try:
             sheet = render_episode(
                 env,
-                _POLICY.value,
+                config.policy,
                 _SEED.value,
                 int(ds.labels["episode_index"][0]),
-                _EPISODE_LENGTH.value,
+                config.episode_length,
                 _RENDER.value,
+                num_cycles=config.num_cycles,
             )
         except RuntimeError as e:
             cli.fail(f"--render: {e}")
@@ -109,4 +119,4 @@ def main(argv):
 
 
 if __name__ == "__main__":
-    cli.run(main)
+    cli.run(main, renamed=_RENAMED)

@@ -16,7 +16,10 @@ from absl import flags
 from experiments import cli
 
 _CONFIG = cli.config_flag(
-    ("tiny", "small", "paper"), "paper", "dataset size (preco_jax/collection/shadow_data.py)"
+    ("tiny", "small", "paper"),
+    "paper",
+    "dataset size (preco_jax/collection/shadow_data.py)",
+    example="num_train=400",
 )
 _WORKDIR = cli.workdir_flag("output folder (created; resumed if present)")
 _SEED = flags.DEFINE_integer("seed", 0, "Seed of orientations and grasps.")

@@ -20,7 +20,10 @@ from experiments import cli
 from preco_jax.active.names import SIZE_NAMES
 
 _CONFIG = cli.config_flag(
-    SIZE_NAMES, "small", "the size the runs were made at, with their --config.PATH=VALUE"
+    SIZE_NAMES,
+    "small",
+    "the size the runs were made at, with their --config.PATH=VALUE",
+    example="eval_planner.horizon=20",
 )
 _WORKDIR = cli.workdir_flag("the experiments.active workdir")
 

@@ -6,7 +6,7 @@
 
 ``--preco`` is a ``train_preco`` workdir (its only seed, or ``--seed``) or a passive run's
 ``preco/`` folder (the plain lane of ``--seed``). The data (the project's ``.npz`` format,
-with ``shape_class`` and ``phase`` labels, e.g. ``experiments.collect --policy=grasp``) are
+with ``shape_class`` and ``phase`` labels, e.g. ``experiments.collect --config=grasp``) are
 split by ``--seed``; the probes (the diagnostic on the frozen PreCo states, MLP, LSTM,
 RandLSTM, linear readers) train under the settings of the passive size ``--config`` (its
 probe fields and ``test_fraction``, any changed by ``--config.PATH=VALUE``), with validation
@@ -31,7 +31,12 @@ _PRECO = flags.DEFINE_string(
 )
 _WORKDIR = cli.workdir_flag()
 _SEED = flags.DEFINE_integer("seed", 0, "split seed (and the PreCo's seed or lane)", lower_bound=0)
-_CONFIG = cli.config_flag(SIZES, "small", "passive size whose probe settings and test split to use")
+_CONFIG = cli.config_flag(
+    SIZES,
+    "small",
+    "passive size whose probe settings and test split to use",
+    example="probe_steps=4000",
+)
 _BUDGET = cli.time_budget_flag("chunk")
 
 

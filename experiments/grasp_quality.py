@@ -13,7 +13,7 @@ from absl import flags
 from experiments import cli
 
 _DATA = flags.DEFINE_string(
-    "data", None, "Grasp dataset (.npz) from experiments.collect --policy=grasp."
+    "data", None, "Grasp dataset (.npz) from experiments.collect --config=grasp."
 )
 _MIN_DIGITS = flags.DEFINE_integer(
     "min_digits", 4, "Digits that must touch at the grasp peak.", lower_bound=1, upper_bound=5

@@ -6,7 +6,7 @@ This fits a linear probe (``preco_jax.diagnostics.linear.open_phase_leak``: soft
 regression on x_t at open steps after the first grasp, per sensor group, split by episode)
 and reports test cross-entropy (chance ln 3 = 1.10 nats) and accuracy (chance 0.33).
 
-    python -m experiments.collect --num_episodes=120 --out=runs/leak/grasp.npz
+    python -m experiments.collect --config.num_episodes=120 --out=runs/leak/grasp.npz
     python -m experiments.open_phase_leak --data=runs/leak/grasp.npz --out=runs/leak/leak.json
 
 The JSON goes to ``--out`` (and the table to stdout), or without ``--out`` alone on stdout

@@ -33,6 +33,7 @@ _CONFIG = cli.config_flag(
     "short: 2 episodes of 50 steps, H = 20, 10 iterations; paper: 4 of 150, H = 100, 20 "
     "(preco_jax/control/mpc_run.py's MpcRunConfig: objective, num_episodes, num_steps, "
     "planner.horizon, noise, shape_class, seed, model_seed, render, plot_sensors, ...)",
+    example="planner.horizon=50",
 )
 
 

@@ -30,7 +30,9 @@ from absl import flags
 from experiments import cli, distributed_flags
 from preco_jax.config import PRESETS
 
-_CONFIG = cli.config_flag(PRESETS, "tiny", "PreCo model preset (preco_jax/config.py)")
+_CONFIG = cli.config_flag(
+    PRESETS, "tiny", "PreCo model preset (preco_jax/config.py)", example="num_overshoot_steps=48"
+)
 _DATA = flags.DEFINE_list(
     "data", None, "dataset .npz (preco_jax.data format); several, comma-separated, are joined"
 )

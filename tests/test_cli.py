@@ -57,6 +57,7 @@ CONFIG_BINARIES = {
     "train_preco": ("tiny", "num_overshoot_steps", "2", "4"),
     "diagnose": ("smoke", "probe_steps", "6", "4"),
     "collect_shadow": ("tiny", "num_train", "4", "6"),
+    "collect": ("cornoise", "num_cycles", "2", "3"),
 }
 _PARALLEL = 6  # subprocesses at a time: start-up is CPU-bound, and each holds ~200 MB
 _TIMEOUT_S = 240

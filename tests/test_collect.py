@@ -220,7 +220,10 @@ def _binary(*args):
 @pytest.mark.parametrize(
     "args, message",
     [
-        (["--policy=dance", "--out=z.npz"], "policy"),
+        (["--config=dance", "--out=z.npz"], "config"),
+        (["--config.policy=dance", "--out=z.npz"], "policy must be one of"),
+        (["--config.episode_length=1", "--out=z.npz"], "episode_length must be >= 2"),
+        (["--policy=grasp", "--out=z.npz"], "--policy is now --config=NAME"),
         ([], "--out"),
         (["--out=z.npz", "--time_budget_s=-1"], "time_budget_s"),
     ],
@@ -236,9 +239,9 @@ def test_collect_binary_exits_75_at_its_budget(tmp_path):
     out = tmp_path / "z.npz"
     r = _binary(
         f"--out={out}",
-        "--num_episodes=2",
-        "--episode_length=5",
-        "--chunk_size=1",
+        "--config.num_episodes=2",
+        "--config.episode_length=5",
+        "--config.chunk_size=1",
         "--time_budget_s=1e-6",
     )
     assert r.returncode == 75, r.stderr

@@ -38,6 +38,32 @@ from preco_jax.collection import policies
 from preco_jax.collection.rollout import mjx_rollout_by_shape
 
 BACKENDS = ("mujoco", "mjx")
+POLICIES = ("grasp", "indnoise", "cornoise")
+
+
+@dataclasses.dataclass(frozen=True)
+class CollectConfig:
+    """What ``experiments.collect`` collects: ``num_episodes`` episodes of ``episode_length``
+    control steps (50 Hz) of ``policy``, written in resumable chunks of ``chunk_size``;
+    ``num_cycles`` grasp-release cycles per episode of the scripted grasp."""
+
+    policy: str = "grasp"
+    num_episodes: int = 12
+    episode_length: int = 200
+    num_cycles: int = 3
+    chunk_size: int = 256
+
+    def __post_init__(self):
+        if self.policy not in POLICIES:
+            raise ValueError(f"policy must be one of {', '.join(POLICIES)}, got {self.policy!r}")
+        if min(self.num_episodes, self.chunk_size, self.num_cycles) < 1:
+            raise ValueError("num_episodes, chunk_size and num_cycles must be >= 1")
+        if self.episode_length < 2:
+            raise ValueError(f"episode_length must be >= 2, got {self.episode_length}")
+
+
+# ``experiments.collect --config=NAME``: one named config per policy.
+CONFIGS = {name: CollectConfig(policy=name) for name in POLICIES}
 
 
 def episode_keys(seed: int, start: int, count: int) -> tuple[jax.Array, jax.Array]:

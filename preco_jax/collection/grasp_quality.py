@@ -18,7 +18,9 @@ from preco_jax.data import Dataset, DatasetError
 def grasp_quality(ds: Dataset, min_digits: int = 4, num_cycles: int = 3) -> dict:
     """Figures as a JSON-able dict; needs the ``phase`` label of grasp collection."""
     if "phase" not in ds.labels:
-        raise DatasetError("dataset has no 'phase' label: collect it with --policy=grasp")
+        raise DatasetError(
+            "dataset has no 'phase' label: collect it with experiments.collect --config=grasp"
+        )
     names = list(ds.sensor_names)
     obs, phase, cls = ds.observations, ds.labels["phase"], ds.labels["shape_class"]
     length = ds.episode_length // num_cycles

@@ -147,7 +147,9 @@ def open_phase_leak(
     ``chance_ce`` (ln C) and ``groups``: name -> {dims, test_ce, test_accuracy}.
     """
     if "phase" not in ds.labels:
-        raise DatasetError("dataset has no 'phase' label: collect it with --policy=grasp")
+        raise DatasetError(
+            "dataset has no 'phase' label: collect it with experiments.collect --config=grasp"
+        )
     if not 0.0 < test_fraction < 1.0:
         raise ValueError(f"test_fraction must be in (0, 1), got {test_fraction}")
     obs, phase, cls = ds.observations, ds.labels["phase"], ds.labels["shape_class"]
@@ -498,7 +500,9 @@ def passive_linear_probe(
         )
     for ds in (train_ds, test_ds):
         if "phase" not in ds.labels:
-            raise DatasetError("dataset has no 'phase' label: collect it with --policy=grasp")
+            raise DatasetError(
+                "dataset has no 'phase' label: collect it with experiments.collect --config=grasp"
+            )
     have = [int(_window_mask(ds, window).sum()) for ds in (train_ds, test_ds)]
     if min(have) == 0:
         return {"skipped": f"{have[0]} training and {have[1]} test steps in the {window} window"}
