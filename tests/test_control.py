@@ -211,3 +211,12 @@ def test_mpc_report_holds_each_episode_and_the_figure(tmp_path):
     assert "MPC / scripted grasp on the same targets: 0.50" in text
     page = open(html).read()
     assert page.count("data:image/png;base64,") == 1 and "episode0.gif" not in page
+
+
+def test_reward_ratio_uses_stable_pairs_and_is_undefined_without_scripted_touch():
+    from preco_jax.control.mpc_run import reward_ratio
+
+    nan = np.nan
+    assert reward_ratio(np.array([2.0, nan, 4.0]), np.array([1.0, 5.0, nan])) == 2.0
+    assert reward_ratio(np.array([3.0, 1.0]), np.array([0.0, 0.0])) is None
+    assert reward_ratio(np.array([nan, 1.0]), np.array([1.0, nan])) is None

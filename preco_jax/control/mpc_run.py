@@ -258,16 +258,22 @@ def scripted_reference(env, rewards: np.ndarray, finite: np.ndarray, seed: int) 
     idx = np.asarray(ref.labels["episode_index"])
     scripted[idx] = ref.observations[:, 1:, fingertip_touch_indices()].sum((1, 2))
     mpc = np.where(finite, rewards[:, : t - 1].sum(1), np.nan)
-    both = np.isfinite(scripted) & np.isfinite(mpc)
-
     return {
         "reference": "scripted grasp on the same targets; rewards over x_1..x_{T-1}",
         "mpc_reward_per_episode_to_T-1": mpc,
         "scripted_reward_per_episode": scripted,
-        "mean_mpc_over_scripted": float(mpc[both].mean() / scripted[both].mean())
-        if both.any()
-        else None,
+        "mean_mpc_over_scripted": reward_ratio(mpc, scripted),
     }
+
+
+def reward_ratio(mpc: np.ndarray, scripted: np.ndarray) -> float | None:
+    """Mean MPC over mean scripted reward on the episodes where both are finite (``[N]``
+    each, NaN where unstable). None, not NaN, without such a pair or when the scripted
+    grasp never touched there: a ratio to zero reward says nothing."""
+    both = np.isfinite(scripted) & np.isfinite(mpc)
+    if not both.any() or scripted[both].mean() <= 0:
+        return None
+    return float(mpc[both].mean() / scripted[both].mean())
 
 
 def plot_planned_vs_realised(
