@@ -107,6 +107,24 @@ def test_buffer_refuses_bad_settings():
 # --- budgets ----------------------------------------------------------------------------
 
 
+@pytest.mark.parametrize("name", ["smoke", "small", "paper"])
+def test_the_passive_counterpart_has_the_active_run_s_model_and_steps(name):
+    """Fig. 6's passive model: the size's model, trained on 3-cycle scripted grasps of the
+    awareness test's length, on the run's environment steps (to a whole episode) and for
+    its learner steps."""
+    from preco_jax.active import awareness, counterpart
+
+    size = sizes.get_size(name)
+    test_length = awareness.AWARENESS_SIZES[name].episode_length
+    c = counterpart.counterpart(size, test_length)
+    assert c.preco == size.preco and c.shape_classes == size.shape_classes
+    assert c.episode_length == test_length and c.num_cycles == 3
+    spent = size.active_config("axent").env_step_budget
+    assert 0 <= c.env_steps - spent < c.episode_length
+    assert c.num_steps == size.num_iterations * size.learner_steps
+    assert c.test_episodes >= 2
+
+
 def test_every_strategy_of_a_size_spends_the_same_budget():
     size = sizes.get_size("small")
     infos = [
@@ -343,6 +361,16 @@ def test_compare_evaluates_the_finished_runs_of_a_workdir(smoke, full_run, tmp_p
         "min_entropy",
         "max_fingertip",
     }
+    # Fig. 6 against the passive counterpart: as many environment steps (to one episode)
+    # and learner steps as the AxEnt run, on 3-cycle grasps of the test's length.
+    from preco_jax.active import awareness
+
+    passive = saved["awareness"]["counterpart"]
+    test_length = awareness.AWARENESS_SIZES["smoke"].episode_length
+    assert passive["episode_length"] == test_length and passive["num_cycles"] == 3
+    assert 0 <= passive["env_steps"] - rec["env_steps"] < test_length
+    assert passive["learner_steps"] == rec["learner_step"]
+    assert "passive counterpart" in open(out / "report.md").read()
 
 
 @pytest.mark.skipif(

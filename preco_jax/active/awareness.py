@@ -1,8 +1,9 @@
 """Fig. 6: the shape diagnostic on an actively and a passively trained model, compared.
 
 Paper Section 6.3. Each model (the AxEnt one, ``active``, and its passive counterpart,
-trained on scripted grasps with the same architecture and budget, ``passive``; any two
-models of the hand's sensors compare, whatever their architectures) gets its own
+``passive``: ``counterpart.py``, the same architecture trained on scripted 3-cycle grasps
+of the test's episode length for the same environment and learner steps; any two models
+of the hand's sensors compare, whatever their architectures) gets its own
 diagnostic: the passive experiment's per-timestep MLP head on its frozen, standardised
 PreCo corrector states h^c_t (``diagnostics.probes``, kind ``diagnostic``; Section 6.2),
 trained with the same seed on the same scripted-grasp episodes and evaluated on the same
@@ -482,11 +483,22 @@ def awareness_section(result: dict) -> doc.Section:
         for name, w in result["windows"].items()
     ]
     cfg = result["config"]
+    passive = result.get("counterpart")
+    trained = (
+        (
+            f"The passive model is the active run's counterpart: the same architecture, "
+            f"trained for {passive['learner_steps']} learner steps on {passive['env_steps']} "
+            f"environment steps of scripted {passive['num_cycles']}-cycle grasps of "
+            f"{passive['episode_length']} steps (seed {passive['seed']}). "
+        )
+        if passive
+        else ""
+    )
     intro = (
-        f"The shape diagnostic of Section 6.2 on each model, trained for {cfg['probe_steps']} "
-        f"steps on {result['num_train_episodes']} scripted grasps of {cfg['episode_length']} "
-        f"steps and tested on {result['num_episodes']} others (data seed "
-        f"{cfg['data_seed']}). {METHODS}"
+        f"{trained}The shape diagnostic of Section 6.2 on each model, trained for "
+        f"{cfg['probe_steps']} steps on {result['num_train_episodes']} scripted grasps of "
+        f"{cfg['episode_length']} steps and tested on {result['num_episodes']} others (data "
+        f"seed {cfg['data_seed']}). {METHODS}"
     )
     caption = (
         "P(active better) and the mean loss margin per timestep, with 95% bands over "

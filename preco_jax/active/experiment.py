@@ -96,12 +96,14 @@ def finished_runs(workdir: str) -> list[tuple[str, int, str]]:
 def compare(size_name: str, workdir: str, log: Log = print, deviations: dict | None = None) -> dict:
     """Evaluates every finished run in ``workdir`` by MPC on fingertip pressure on the same
     held-out targets (Fig. 5), plans the three objectives with the first AxEnt model (Section
-    6.4), compares the shape diagnostic on the first AxEnt and Grasp models (Fig. 6), and
-    writes them to ``workdir/comparison/`` (report.md, report.html, JSON, figures).
+    6.4), compares the shape diagnostic on the first AxEnt model and its passive counterpart
+    (``counterpart.py``, trained in ``workdir/passive_counterpart/seed_<s>`` on the first
+    call; Fig. 6), and writes them to ``workdir/comparison/`` (report.md, report.html, JSON,
+    figures).
     Runs of another size (with ``deviations``), budget or learner are refused
     (``evaluate.check_identity``)."""
     import envs
-    from preco_jax.active import awareness, behaviours, evaluate
+    from preco_jax.active import awareness, behaviours, counterpart, evaluate
 
     size = sizes.resolve(size_name, deviations)
     runs = finished_runs(workdir)
@@ -143,21 +145,32 @@ def compare(size_name: str, workdir: str, log: Log = print, deviations: dict | N
         b = behaviours.behaviours(axent[0].preco, axent[0].params, env, config, out, log)
         result["behaviours"] = b
         sections = (behaviours.behaviours_section(b),)
-    grasp = [e for e in entries if e.strategy == "Grasp"]
-    if axent and grasp:
+    if axent:
+        aw_config = awareness.AWARENESS_SIZES[size_name]
+        seed = axent[0].seed
+        c = counterpart.counterpart(size, aw_config.episode_length)
+        log(
+            f"awareness (Fig. 6): the passive counterpart of seed {seed} ({c.num_episodes} "
+            f"scripted {c.num_cycles}-cycle grasps of {c.episode_length} steps, "
+            f"{c.num_steps} learner steps)"
+        )
+        passive = counterpart.train(
+            c, seed, os.path.join(workdir, "passive_counterpart", f"seed_{seed}"), log
+        )
         # Every class: the diagnostic reads the shape, so its test targets must vary in it.
         log(
-            f"awareness (Fig. 6): the shape diagnostic on AxEnt seed {axent[0].seed} and Grasp "
-            f"seed {grasp[0].seed}, on the same scripted-grasp episodes"
+            f"awareness (Fig. 6): the shape diagnostic on AxEnt seed {seed} and its passive "
+            "counterpart, on the same scripted-grasp episodes"
         )
         aw = awareness.compare_awareness(
             (axent[0].preco, axent[0].params),
-            (grasp[0].preco, grasp[0].params),
-            awareness.AWARENESS_SIZES[size_name],
+            passive[:2],
+            aw_config,
             envs.make("mpl_hand"),
             out,
             log,
         )
+        aw["counterpart"] = passive[2]
         result["awareness"] = aw
         sections = (*sections, awareness.awareness_section(aw))
     _, html = evaluate.write_report(out, result, sections)
