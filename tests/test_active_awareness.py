@@ -20,6 +20,7 @@ from preco_jax.active.awareness import (
     compare_awareness,
     compare_losses,
     verdict,
+    verdict_over_models,
     window_masks,
 )
 from preco_jax.config import get_preset
@@ -98,6 +99,30 @@ def test_planted_no_contact_advantage():
     mirrored = compare_losses(passive, active, contact, phase, num_boot=300)
     assert mirrored["windows"]["no_contact"]["p_active_better"]["hi"] < 0.5
     assert verdict(mirrored, 3)["code"] == "contradicts"
+
+
+def _pair(code, p, margin):
+    band = lambda v: {"value": v, "lo": v - 0.05, "hi": v + 0.05}  # noqa: E731
+    return {
+        "verdict": {"code": code},
+        "windows": {"no_contact": {"p_active_better": band(p), "margin": band(margin)}},
+    }
+
+
+def test_the_verdict_over_models_needs_every_pair():
+    agree = {s: _pair("supports", 0.8, 0.2) for s in range(3)}
+    over = verdict_over_models(agree)
+    assert over["code"] == "supports" and "3 pair(s)" in over["sentence"]
+    assert "Margin over pairs: 0.200 +- 0.000" in over["sentence"]
+    split = {0: _pair("supports", 0.8, 0.2), 1: _pair("contradicts", 0.2, -0.2)}
+    assert verdict_over_models(split)["code"] == "inconclusive"
+    weak = {0: _pair("supports", 0.8, 0.2), 1: _pair("inconclusive", 0.55, 0.01)}
+    assert verdict_over_models(weak)["code"] == "inconclusive"
+    against = {s: _pair("contradicts", 0.2, -0.1) for s in (4, 7)}
+    assert verdict_over_models(against)["code"] == "contradicts"
+    one = verdict_over_models({0: _pair("supports", 0.8, 0.2), 1: _pair("untestable", 0.5, 0)})
+    assert one["code"] == "supports" and "One pair cannot speak" in one["sentence"]
+    assert verdict_over_models({0: _pair("untestable", 0.5, 0.0)})["code"] == "untestable"
 
 
 def test_shape_mismatch_is_refused():

@@ -38,7 +38,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 
 import chex
 import jax
@@ -341,6 +341,55 @@ def verdict(result: dict, num_classes: int) -> dict:
     return {"code": code, "sentence": sentence}
 
 
+def verdict_over_models(results: Mapping[int, dict]) -> dict:
+    """The claim read over model pairs (``{seed: compare_awareness result}``, each an AxEnt
+    model and its passive counterpart): ``supports`` when every pair's own verdict does,
+    ``contradicts`` when every pair's does, else ``inconclusive`` (untestable pairs are
+    left out; none testable: ``untestable``). ``per_seed`` holds each pair's
+    ``no_contact`` P(active better), margin and code; ``sentence`` says it with numbers."""
+    rows = {
+        int(s): {
+            "code": r["verdict"]["code"],
+            "p_active_better": r["windows"]["no_contact"].get("p_active_better"),
+            "margin": r["windows"]["no_contact"].get("margin"),
+        }
+        for s, r in sorted(results.items())
+    }
+    tested = {s: r for s, r in rows.items() if r["code"] != "untestable"}
+    if not tested:
+        return {
+            "code": "untestable",
+            "per_seed": rows,
+            "sentence": f"No model pair could test {CLAIM}.",
+        }
+    codes = {r["code"] for r in tested.values()}
+    code = codes.pop() if len(codes) == 1 and codes <= {"supports", "contradicts"} else None
+    code = code or "inconclusive"
+    margins = np.array([r["margin"]["value"] for r in tested.values()])
+    each = "; ".join(
+        f"seed {s}: P(active better) {_fmt(r['p_active_better'])}, margin {_fmt(r['margin'])} "
+        f"nats ({r['code']})"
+        for s, r in tested.items()
+    )
+    lead = {
+        "supports": f"Every model pair supports {CLAIM}",
+        "contradicts": f"Every model pair contradicts {CLAIM}",
+        "inconclusive": f"Over model pairs, the comparison is inconclusive about {CLAIM}",
+    }[code]
+    spread = f"{margins.mean():.3f} +- {margins.std(ddof=1):.3f}" if len(margins) > 1 else None
+    sentence = (
+        f"{lead}. {len(tested)} pair(s) of an AxEnt model and its passive counterpart, out of "
+        f"contact after the first touch: {each}."
+        + (f" Margin over pairs: {spread} nats (mean +- sd)." if spread else "")
+        + (
+            " One pair cannot speak for the spread between training runs."
+            if len(tested) < 2
+            else ""
+        )
+    )
+    return {"code": code, "per_seed": rows, "sentence": sentence}
+
+
 def plot_fig6(result: dict, path: str) -> None:
     """Fig. 6: P(active better) (top) and the mean loss margin (bottom) per timestep with
     their 95% bands; grey where most test episodes are in contact; black lines at the
@@ -504,10 +553,30 @@ def awareness_section(result: dict) -> doc.Section:
         "P(active better) and the mean loss margin per timestep, with 95% bands over "
         "test episodes; grey: most episodes in contact"
     )
+    over = result.get("over_models")
+    parts = [doc.Paragraph(over["sentence"])] if over else []
+    if over and len(over["per_seed"]) > 1:
+        parts.append(
+            doc.table(
+                ("AxEnt seed", "verdict", "P(active better), no contact", "margin (nats)"),
+                [
+                    [
+                        s,
+                        r["code"],
+                        _fmt(r["p_active_better"]) if r["p_active_better"] else "-",
+                        _fmt(r["margin"]) if r["margin"] else "-",
+                    ]
+                    for s, r in over["per_seed"].items()
+                ],
+                id="awareness_pairs",
+            )
+        )
+    first = f"AxEnt seed {passive['seed']} and its counterpart: " if passive else ""
     return doc.section(
         "Awareness: active vs passive data collection (paper Fig. 6)",
         doc.Paragraph(intro),
-        doc.Paragraph(result["verdict"]["sentence"]),
+        *parts,
+        doc.Paragraph(first + result["verdict"]["sentence"]),
         doc.table(_TABLE_HEADER, rows, id="awareness"),
         doc.Figure(result["figure"], caption),
     )

@@ -96,10 +96,11 @@ def finished_runs(workdir: str) -> list[tuple[str, int, str]]:
 def compare(size_name: str, workdir: str, log: Log = print, deviations: dict | None = None) -> dict:
     """Evaluates every finished run in ``workdir`` by MPC on fingertip pressure on the same
     held-out targets (Fig. 5), plans the three objectives with the first AxEnt model (Section
-    6.4), compares the shape diagnostic on the first AxEnt model and its passive counterpart
+    6.4), compares the shape diagnostic on every AxEnt model and its passive counterpart
     (``counterpart.py``, trained in ``workdir/passive_counterpart/seed_<s>`` on the first
-    call; Fig. 6), and writes them to ``workdir/comparison/`` (report.md, report.html, JSON,
-    figures).
+    call; Fig. 6: each pair in ``comparison/awareness_seed_<s>/``, the first pair's curves
+    and the verdict over pairs in the report), and writes them to ``workdir/comparison/``
+    (report.md, report.html, JSON, figures).
     Runs of another size (with ``deviations``), budget or learner are refused
     (``evaluate.check_identity``)."""
     import envs
@@ -144,35 +145,38 @@ def compare(size_name: str, workdir: str, log: Log = print, deviations: dict | N
         log(f"behaviours of AxEnt seed {axent[0].seed}: max entropy, min entropy, max fingertip")
         b = behaviours.behaviours(axent[0].preco, axent[0].params, env, config, out, log)
         result["behaviours"] = b
-        sections = (behaviours.behaviours_section(b),)
-    if axent:
+        sections = (*sections, behaviours.behaviours_section(b))
         aw_config = awareness.AWARENESS_SIZES[size_name]
-        seed = axent[0].seed
         c = counterpart.counterpart(size, aw_config.episode_length)
-        log(
-            f"awareness (Fig. 6): the passive counterpart of seed {seed} ({c.num_episodes} "
-            f"scripted {c.num_cycles}-cycle grasps of {c.episode_length} steps, "
-            f"{c.num_steps} learner steps)"
-        )
-        passive = counterpart.train(
-            c, seed, os.path.join(workdir, "passive_counterpart", f"seed_{seed}"), log
-        )
-        # Every class: the diagnostic reads the shape, so its test targets must vary in it.
-        log(
-            f"awareness (Fig. 6): the shape diagnostic on AxEnt seed {seed} and its passive "
-            "counterpart, on the same scripted-grasp episodes"
-        )
-        aw = awareness.compare_awareness(
-            (axent[0].preco, axent[0].params),
-            passive[:2],
-            aw_config,
-            envs.make("mpl_hand"),
-            out,
-            log,
-        )
-        aw["counterpart"] = passive[2]
-        result["awareness"] = aw
-        sections = (*sections, awareness.awareness_section(aw))
+        pairs = {}
+        for e in axent:
+            log(
+                f"awareness (Fig. 6): the passive counterpart of seed {e.seed} ({c.num_episodes} "
+                f"scripted {c.num_cycles}-cycle grasps of {c.episode_length} steps, "
+                f"{c.num_steps} learner steps)"
+            )
+            passive = counterpart.train(
+                c, e.seed, os.path.join(workdir, "passive_counterpart", f"seed_{e.seed}"), log
+            )
+            # Every class: the diagnostic reads the shape, so its test targets must vary in it.
+            log(
+                f"awareness (Fig. 6): the shape diagnostic on AxEnt seed {e.seed} and its "
+                "passive counterpart, on the same scripted-grasp episodes"
+            )
+            sub = f"awareness_seed_{e.seed}"
+            aw = awareness.compare_awareness(
+                (e.preco, e.params),
+                passive[:2],
+                aw_config,
+                envs.make("mpl_hand"),
+                os.path.join(out, sub),
+                log,
+            )
+            pairs[e.seed] = {**aw, "counterpart": passive[2], "figure": f"{sub}/{aw['figure']}"}
+        over = awareness.verdict_over_models(pairs)
+        log(over["sentence"])
+        result["awareness"] = {**pairs[axent[0].seed], "over_models": over}
+        sections = (*sections, awareness.awareness_section(result["awareness"]))
     _, html = evaluate.write_report(out, result, sections)
     log(f"report: {html}")
     return result
