@@ -121,6 +121,44 @@ def test_model_view_drops_the_commands():
     assert v.actions is ds.actions
 
 
+def test_the_paper_size_collects_with_the_turntable_slipping(monkeypatch, tmp_path):
+    import dataclasses
+    import json
+
+    import envs
+    from preco_jax import budget
+    from preco_jax.shadow import sizes
+
+    class Stop(Exception):
+        pass
+
+    seen = {}
+
+    def make(name, **kw):
+        seen.update(kw, name=name)
+        raise Stop
+
+    monkeypatch.setattr(envs, "make", make)
+    for name, slip in (("paper", True), ("small", False), ("smoke", False)):
+        with pytest.raises(Stop):
+            stages.collect_data(sizes.get_size(name), str(tmp_path), print, budget.NO_DEADLINE)
+        assert seen == {"name": "shadow_turntable", "slip": slip}
+    # A paper workdir of before the field was collected without slip: another run now.
+    # A workdir of before the field was collected without slip: a `small` one resumes, a
+    # `paper` one is another run now.
+    for name in ("small", "paper"):
+        spec = json.loads(json.dumps(dataclasses.asdict(sizes.get_size(name))))
+        del spec["slip"]
+        wd = tmp_path / name
+        io.write_json(
+            wd / "experiment.json", {"experiment": "shadow", "size": name, "seeds": [0], **spec}
+        )
+    stages.claim_workdir("small", str(tmp_path / "small"), [0], {})
+    assert io.read_json(tmp_path / "small" / "experiment.json")["slip"] is False
+    with pytest.raises(ValueError, match=r"different run \(slip: absent there, True now\)"):
+        stages.claim_workdir("paper", str(tmp_path / "paper"), [0], {})
+
+
 def test_smoke_end_to_end(tmp_path):
     workdir = str(tmp_path / "run")
     metrics = stages.run("smoke", workdir, [0], log=lambda m: None)
@@ -144,6 +182,7 @@ def test_smoke_end_to_end(tmp_path):
     )
     report = open(os.path.join(workdir, "report.md")).read()
     assert "Step 40 (hand open after the first grasp):" in report and "P(fail)" in report
+    assert "The turntable holds its orientation (slip off)." in report
     page = open(os.path.join(workdir, "report.html")).read()
     assert "data:image/png;base64," in page and "Step 40 (hand open after the first grasp):" in page
     assert os.path.getsize(os.path.join(workdir, "seed_0", "fig10.png")) > 10_000

@@ -18,7 +18,7 @@ import numpy as np
 
 from preco_jax import io, overrides, provenance
 from preco_jax import report_doc as doc
-from preco_jax.shadow.sizes import get_size
+from preco_jax.shadow.sizes import get_size, resolve
 
 CHANCE_DEG = 90.0  # median |error| of a uniform guess
 _LABELS = {"diagnostic": "PreCo states", "mlp": "sensors (MLP)", "lstm": "sensors (LSTM)"}
@@ -125,6 +125,14 @@ def write_outputs(
             "median error is not below the sensors'. The LSTM on the sensors is the upper bound."
         )
     ]
+    intro.append(
+        doc.Paragraph(
+            "The turntable slips under a firm grasp (by up to 10-20 degrees, unrecorded: the "
+            "labels keep the drawn orientation), as the paper's did."
+            if resolve(size_name, deviations).slip
+            else "The turntable holds its orientation (slip off)."
+        )
+    )
     if deviations:
         changes = "; ".join(
             overrides.describe(get_size(size_name), deviations, f"size `{size_name}`")

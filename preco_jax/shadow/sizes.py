@@ -7,7 +7,8 @@ changes any field with an override (``--config.PATH=VALUE``, ``preco_jax/overrid
   smoke   the tests' pipeline check: tiny data (6 train, 3 test episodes), a PreCo of
           depth-0 width-8 layers, 2 training steps
   small   200 train, 47 test episodes, the preset as published, 1500 steps
-  paper   the paper's setting: 1093 train, 47 test episodes, the preset as published
+  paper   the paper's setting: 1093 train, 47 test episodes, the preset as published,
+          the turntable slipping under a firm grasp as the paper's did
 """
 
 from __future__ import annotations
@@ -34,6 +35,9 @@ class ShadowSize:
     probe_batch: int
     probe_lr: float
     num_boot: int  # bootstrap resamples of the test episodes (>= 20)
+    # The turntable may slip under a firm grasp (10-20 degrees, unrecorded: the paper's
+    # "extra unrecorded source of error"); ``envs/shadow_turntable.py``.
+    slip: bool = False
 
     def preco_config(self) -> PreCoConfig:
         return self.preco
@@ -107,6 +111,7 @@ SIZES: dict[str, ShadowSize] = {
         probe_batch=32,
         probe_lr=1e-3,
         num_boot=1000,
+        slip=True,
     ),
 }
 

@@ -51,7 +51,7 @@ def collect_data(size: ShadowSize, data_dir: str, log: Log, deadline: budget.Dea
     from preco_jax.collection import shadow_data
 
     train, test = shadow_data.collect_splits(
-        envs.make("shadow_turntable"),
+        envs.make("shadow_turntable", slip=size.slip),
         shadow_data.get_size(size.data),
         0,
         data_dir,
@@ -275,6 +275,17 @@ def run(
     from preco_jax.shadow import report
 
     deviations = dict(deviations or {})
+    claim_workdir(size_name, workdir, seeds, deviations)
+    t0 = time.time()
+    records, joint = run_stages(size_name, workdir, seeds, log, deadline, deviations)
+    metrics = report.write_outputs(workdir, size_name, seeds, records, joint, deviations)
+    log(f"total {time.time() - t0:.1f} s; report: {os.path.join(workdir, 'report.md')}")
+    return metrics
+
+
+def claim_workdir(size_name: str, workdir: str, seeds: list[int], deviations: dict) -> None:
+    """Writes ``workdir/experiment.json`` for a new run; a ValueError (one line) if the
+    workdir holds another (``identity.claim``)."""
     size = resolve(size_name, deviations)
     os.makedirs(workdir, exist_ok=True)
     spec = {
@@ -287,11 +298,8 @@ def run(
     identity.claim(
         os.path.join(workdir, "experiment.json"),
         json.loads(json.dumps(spec)),
-        defaults={"deviations": {}},
+        # Written before ``slip`` existed: collected without it (a `paper` run of then is
+        # another run now that the size slips).
+        defaults={"deviations": {}, "slip": False},
         upgrade=upgrade_identity,
     )
-    t0 = time.time()
-    records, joint = run_stages(size_name, workdir, seeds, log, deadline, deviations)
-    metrics = report.write_outputs(workdir, size_name, seeds, records, joint, deviations)
-    log(f"total {time.time() - t0:.1f} s; report: {os.path.join(workdir, 'report.md')}")
-    return metrics
