@@ -363,8 +363,8 @@ def verdict_over_models(results: Mapping[int, dict]) -> dict:
             "sentence": f"No model pair could test {CLAIM}.",
         }
     codes = {r["code"] for r in tested.values()}
-    code = codes.pop() if len(codes) == 1 and codes <= {"supports", "contradicts"} else None
-    code = code or "inconclusive"
+    agreed = len(codes) == 1 and codes <= {"supports", "contradicts"}
+    code = codes.pop() if agreed else "inconclusive"
     margins = np.array([r["margin"]["value"] for r in tested.values()])
     each = "; ".join(
         f"seed {s}: P(active better) {_fmt(r['p_active_better'])}, margin {_fmt(r['margin'])} "
@@ -438,7 +438,13 @@ def plot_fig6(result: dict, path: str) -> None:
 
 
 def compare_awareness(
-    active: tuple, passive: tuple, config: AwarenessConfig, env, out: str, log: Log = print
+    active: tuple,
+    passive: tuple,
+    config: AwarenessConfig,
+    env,
+    out: str,
+    log: Log = print,
+    episodes: tuple[data.Dataset, data.Dataset] | None = None,
 ) -> dict:
     """The Fig. 6 comparison of two trained models; writes ``awareness.json`` and
     ``fig6.png`` into ``out`` (atomically).
@@ -449,13 +455,15 @@ def compare_awareness(
       config: the episodes, diagnostic training and bootstrap (``AWARENESS_SIZES``).
       env: the MPL hand the scripted grasps run on; it should offer all three shapes
         (``envs.make("mpl_hand")``): with one, the verdict is ``untestable``.
+      episodes: ``collect_episodes(env, config)`` if already collected (several pairs
+        compared on the same episodes), else collected here.
     Returns:
       JSON-ready dict: ``compare_losses``' keys, ``config``, ``num_train_episodes``,
       ``num_dropped`` (unstable train / test episodes), ``models[name]`` (``state_size``,
       ``train_loss_per_chunk``), ``verdict`` and ``figure`` (``fig6.png``, relative to ``out``).
     """
     os.makedirs(out, exist_ok=True)
-    train, test = collect_episodes(env, config, log)
+    train, test = episodes if episodes is not None else collect_episodes(env, config, log)
     losses = {}
     for name, (preco, params) in (("active", active), ("passive", passive)):
         log(f"awareness: training the {name} model's shape diagnostic ({config.probe_steps} steps)")

@@ -148,6 +148,9 @@ def compare(size_name: str, workdir: str, log: Log = print, deviations: dict | N
         sections = (*sections, behaviours.behaviours_section(b))
         aw_config = awareness.AWARENESS_SIZES[size_name]
         c = counterpart.counterpart(size, aw_config.episode_length)
+        # Every class: the diagnostic reads the shape, so its test targets must vary in it.
+        aw_env = envs.make("mpl_hand")
+        episodes = awareness.collect_episodes(aw_env, aw_config, log)  # shared by the pairs
         pairs = {}
         for e in axent:
             log(
@@ -158,7 +161,6 @@ def compare(size_name: str, workdir: str, log: Log = print, deviations: dict | N
             passive = counterpart.train(
                 c, e.seed, os.path.join(workdir, "passive_counterpart", f"seed_{e.seed}"), log
             )
-            # Every class: the diagnostic reads the shape, so its test targets must vary in it.
             log(
                 f"awareness (Fig. 6): the shape diagnostic on AxEnt seed {e.seed} and its "
                 "passive counterpart, on the same scripted-grasp episodes"
@@ -168,9 +170,10 @@ def compare(size_name: str, workdir: str, log: Log = print, deviations: dict | N
                 (e.preco, e.params),
                 passive[:2],
                 aw_config,
-                envs.make("mpl_hand"),
+                aw_env,
                 os.path.join(out, sub),
                 log,
+                episodes,
             )
             pairs[e.seed] = {**aw, "counterpart": passive[2], "figure": f"{sub}/{aw['figure']}"}
         over = awareness.verdict_over_models(pairs)
