@@ -137,6 +137,28 @@ def test_resume_reproduces_uninterrupted_params_bitwise(splits, uninterrupted, t
     assert sorted(int(p) for p in os.listdir(ckpts)) == [4, 6, 8]
 
 
+def test_a_run_killed_while_it_evaluates_keeps_its_checkpoint_and_evaluates_on_resume(
+    splits, uninterrupted, tmp_path
+):
+    ref_dir, ref, _ = uninterrupted
+
+    def die_evaluating(line):
+        if line.startswith("evaluating on"):
+            raise _Crash("killed during the evaluation of step 4")
+
+    with pytest.raises(_Crash):
+        _run(splits, tmp_path, 8, log=die_evaluating)
+    assert sorted(int(p) for p in os.listdir(tmp_path / "checkpoints")) == [2, 4]
+    logs = []
+    resumed = _run(splits, tmp_path, 8, log=logs.append)
+    assert any(s.endswith("(step 4/8)") for s in logs if s.startswith("resuming from"))
+    assert [s for s in logs if s.startswith("step 4/8 | test")], logs
+    _assert_same_params(resumed.params, ref.params)
+    strip = [{k: v for k, v in r.items() if k != "steps_per_sec"} for r in _metrics(tmp_path)]
+    want = [{k: v for k, v in r.items() if k != "steps_per_sec"} for r in _metrics(ref_dir)]
+    assert strip == want
+
+
 def test_resume_under_another_scan_unroll_is_the_same_run(splits, uninterrupted, tmp_path):
     """scan_unroll is speed only: a run resumes under another value, and a model field
     changed the same way is still refused."""
@@ -253,7 +275,10 @@ def test_non_finite_test_evaluation_is_an_error(splits, tmp_path):
             log_every=2,
             log=lambda s: None,
         )
-    assert not os.path.exists(tmp_path / "checkpoints" / "2")  # stopped before saving step 2
+    # Step 2's params are finite and saved; a rerun evaluates them again and stops again.
+    with pytest.raises(NonFiniteError, match=r"at step 2 .*Last good checkpoint: .*checkpoints/2"):
+        train(PRECO, train_ds, huge, str(tmp_path), num_steps=4, seeds=[5], checkpoint_every=2,
+              eval_every=2, log_every=2, log=lambda s: None)  # fmt: skip
 
 
 def _same_bits(a, b) -> bool:

@@ -252,7 +252,8 @@ def train(
         ``program.make_chunk``) alters batches (fault injection in tests). ``seed_batching``
     (``program.SEED_BATCHING``) is speed only: a run may resume under the other. ``devices``
         (default ``jax.devices()``) share each batch. ``deadline`` is checked after each
-        checkpoint save.
+        checkpoint save and its step's evaluation; the save comes first, so a run killed while
+        it evaluates evaluates that step again when it resumes.
 
         Lanes: by default each entry of ``seeds`` is one lane of the program, named by its
         seed. ``lanes`` names the lanes instead (distinct names, one per entry of ``seeds``,
@@ -345,7 +346,13 @@ def train(
             log(f"new run in {workdir}")
             train_metrics, test_metrics = workdir_lib.truncate_metrics(metrics_path, 0, ids, id_key)
         step = int(np.asarray(state.step)[0])
-        if step >= num_steps:
+        # A checkpoint whose step is due an evaluation that did not finish (killed after the save).
+        unevaluated = (
+            restored is not None
+            and (step % eval_every == 0 or step == num_steps)
+            and any(m.get("step") != step for m in test_metrics)
+        )
+        if step >= num_steps and not unevaluated:
             log(f"already trained to step {step}; nothing to do for num_steps={num_steps}")
             return TrainResult(
                 jax.device_get(state.params), step, seeds, train_metrics, test_metrics, lanes
@@ -364,10 +371,47 @@ def train(
         state = sharding.replicate(state, mesh)
         data = sharding.replicate(_train_data(train_sets, shared), mesh)
         evaluator = model_eval.cached_evaluator(preco, config.eval_batch_size)
+        first_eval = True
+
+        def evaluate(params, step, last_good):
+            """Every lane's test metrics at ``step``, appended to the metrics file."""
+            nonlocal first_eval
+            if first_eval:
+                log(
+                    f"evaluating on {test_sets[0].num_episodes} test episodes per seed "
+                    "(first call compiles)"
+                )
+                first_eval = False
+            params = jax.device_get(params)
+            records = []
+            for i, (s, te) in enumerate(zip(seeds, test_sets, strict=True)):
+                ev = evaluator(seeds_lib.unstack(params, i), te)
+                if not np.isfinite(ev["loss"]):
+                    raise NonFiniteError(
+                        f"non-finite test NLL ({float(ev['loss'])}) at step {step} ({names[i]}): "
+                        "the test data hold values the model cannot score (e.g. beyond "
+                        f"float32 range after normalisation). Last good checkpoint: {last_good or 'none'}"
+                    )
+                lane = {"lane": lanes[i]} if lanes is not None else {}
+                rec = io.to_jsonable({"step": step, "split": "test", "seed": s, **lane, **ev})
+                io.append_jsonl(metrics_path, rec)
+                records.append(rec)
+            per_h = np.asarray([r["nll_per_horizon"] for r in records], float)
+            log(
+                f"step {step}/{num_steps} | test  nll {_joined([r['loss'] for r in records])} "
+                f"(h1 {_joined(per_h[:, 0])}, h{per_h.shape[1]} {_joined(per_h[:, -1])})"
+            )
+            return records
+
+        if unevaluated:
+            # The file may hold some lanes' records of this step: rewrite them all.
+            train_metrics, test_metrics = workdir_lib.truncate_metrics(
+                metrics_path, step, ids, id_key, keep_test_at=False
+            )
+            test_metrics = evaluate(state.params, step, last_good)
         compiled: dict[int, Callable] = {}
         acc = {"loss": np.zeros(len(seeds)), "n": 0, "timed_n": 0, "timed_s": 0.0}
         run_steps, run_s = 0, 0.0  # for the ETA: training calls only
-        first_eval = True
         while step < num_steps:
             n = min(per_call, num_steps - step)
             if n not in compiled:
@@ -422,32 +466,6 @@ def train(
                     f"{sps:.2f} steps/s{seed_steps} | ETA {budget.format_duration(eta)}"
                 )
                 acc = {"loss": np.zeros(len(seeds)), "n": 0, "timed_n": 0, "timed_s": 0.0}
-            if step % eval_every == 0 or step == num_steps:
-                if first_eval:
-                    log(
-                        f"evaluating on {test_sets[0].num_episodes} test episodes per seed "
-                        "(first call compiles)"
-                    )
-                    first_eval = False
-                params = jax.device_get(state.params)
-                test_metrics = []
-                for i, (s, te) in enumerate(zip(seeds, test_sets, strict=True)):
-                    ev = evaluator(seeds_lib.unstack(params, i), te)
-                    if not np.isfinite(ev["loss"]):
-                        raise NonFiniteError(
-                            f"non-finite test NLL ({float(ev['loss'])}) at step {step} ({names[i]}): "
-                            "the test data hold values the model cannot score (e.g. beyond "
-                            f"float32 range after normalisation). Last good checkpoint: {last_good or 'none'}"
-                        )
-                    lane = {"lane": lanes[i]} if lanes is not None else {}
-                    rec = io.to_jsonable({"step": step, "split": "test", "seed": s, **lane, **ev})
-                    io.append_jsonl(metrics_path, rec)
-                    test_metrics.append(rec)
-                per_h = np.asarray([r["nll_per_horizon"] for r in test_metrics], float)
-                log(
-                    f"step {step}/{num_steps} | test  nll {_joined([r['loss'] for r in test_metrics])} "
-                    f"(h1 {_joined(per_h[:, 0])}, h{per_h.shape[1]} {_joined(per_h[:, -1])})"
-                )
             if step % checkpoint_every == 0 or step == num_steps:
                 epochs, positions = jax.device_get((state.epoch, state.position))
                 last_good = ckpt.save(
@@ -460,9 +478,13 @@ def train(
                         "position": np.asarray(positions).tolist(),
                     },
                 )
-                if step < num_steps and deadline.expired():
-                    log(f"time budget reached at step {step}/{num_steps}; saved {last_good}")
-                    raise budget.BudgetExceeded
+            # After the save: on CPU at the paper size one evaluation takes many minutes, and
+            # a kill then must not lose the steps before it.
+            if step % eval_every == 0 or step == num_steps:
+                test_metrics = evaluate(state.params, step, last_good)
+            if step % checkpoint_every == 0 and step < num_steps and deadline.expired():
+                log(f"time budget reached at step {step}/{num_steps}; saved {last_good}")
+                raise budget.BudgetExceeded
         return TrainResult(
             jax.device_get(state.params), step, seeds, train_metrics, test_metrics, lanes
         )

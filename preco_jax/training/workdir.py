@@ -91,10 +91,18 @@ def truncate_jsonl(path: str, keep: Callable[[dict[str, Any]], bool]) -> list[di
     return records
 
 
-def truncate_metrics(path: str, step: int, ids, key: str = "seed") -> tuple[list[dict], list[dict]]:
-    """Drops the lines past ``step``; returns the last kept train and test records of each
-    of ``ids`` (``{}`` where none): seeds, or lane names with ``key="lane"``."""
+def truncate_metrics(
+    path: str, step: int, ids, key: str = "seed", keep_test_at: bool = True
+) -> tuple[list[dict], list[dict]]:
+    """Drops the lines past ``step`` (and, unless ``keep_test_at``, the test lines at it);
+    returns the last kept train and test records of each of ``ids`` (``{}`` where none):
+    seeds, or lane names with ``key="lane"``."""
+
+    def keep(r):
+        at = r.get("step", 0)
+        return at < step or (at == step and (keep_test_at or r.get("split") != "test"))
+
     last = {(split, s): {} for split in ("train", "test") for s in ids}
-    for record in truncate_jsonl(path, lambda r: r.get("step", 0) <= step):
+    for record in truncate_jsonl(path, keep):
         last[record.get("split", "train"), record.get(key)] = record
     return [last["train", s] for s in ids], [last["test", s] for s in ids]
