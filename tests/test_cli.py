@@ -3,8 +3,8 @@
 Every binary of ``experiments/``, given an invalid flag, and every one that reads an input
 file or a workdir, given a missing one, a text file and a plain ``.npy`` where a dataset
 (``.npz``) or a JSON file belongs, exits non-zero with exactly one line on stderr, starting
-``error:``, and no traceback. Each case is a subprocess (1-3 s of Python, absl and numpy
-start-up), so a module fixture starts them all at once, a few at a time, and the
+``error:``, and no traceback. Each case runs as ``python -m`` would, forked from one warm process
+(``cli_runner.py``), so a module fixture runs them all at once, a few at a time, and the
 parametrised tests read the results.
 """
 
@@ -15,7 +15,6 @@ import os
 import re
 import subprocess
 import sys
-import time
 
 import numpy as np
 import pytest
@@ -59,7 +58,6 @@ CONFIG_BINARIES = {
     "collect_shadow": ("tiny", "num_train", "4", "6"),
     "collect": ("cornoise", "num_cycles", "2", "3"),
 }
-_PARALLEL = 6  # subprocesses at a time: start-up is CPU-bound, and each holds ~200 MB
 _TIMEOUT_S = 240
 
 
@@ -182,37 +180,25 @@ def _cases(tmp) -> dict[str, list[str]]:
 
 
 def _run_all(cases: dict[str, list[str]]) -> dict[str, subprocess.CompletedProcess]:
+    """Every case as ``python -m experiments.<binary> ARGS``, forked from one warm process
+    (``cli_runner.py``: the start-up of Python, JAX and absl is paid once)."""
     env = {
         **os.environ,
         "JAX_PLATFORMS": "cpu",
         "PYTHONPATH": os.pathsep.join(filter(None, (ROOT, os.environ.get("PYTHONPATH")))),
     }
-    pending, running, done = list(cases.items()), {}, {}
-    deadline = time.monotonic() + _TIMEOUT_S
-    while pending or running:
-        while pending and len(running) < _PARALLEL:
-            name, (binary, *args) = pending.pop(0)
-            cmd = [sys.executable, "-m", f"experiments.{binary}", *args]
-            running[name] = (
-                cmd,
-                subprocess.Popen(
-                    cmd,
-                    cwd=ROOT,
-                    env=env,
-                    text=True,
-                    stdout=subprocess.PIPE,
-                    stderr=subprocess.PIPE,
-                ),
-            )
-        for name, (cmd, p) in list(running.items()):
-            if p.poll() is not None or time.monotonic() > deadline:
-                if p.poll() is None:
-                    p.kill()
-                out, err = p.communicate()
-                done[name] = subprocess.CompletedProcess(cmd, p.returncode, out, err)
-                del running[name]
-        time.sleep(0.05)
-    return done
+    runner = os.path.join(ROOT, "tests", "cli_runner.py")
+    request = json.dumps({"cases": cases, "timeout_s": _TIMEOUT_S})
+    p = subprocess.run(
+        [sys.executable, runner], input=request, cwd=ROOT, env=env, text=True, capture_output=True
+    )
+    assert p.returncode == 0, p.stderr[-3000:]
+    return {
+        name: subprocess.CompletedProcess(
+            [sys.executable, "-m", f"experiments.{cases[name][0]}", *cases[name][1:]], *r
+        )
+        for name, r in json.loads(p.stdout).items()
+    }
 
 
 @pytest.fixture(scope="module")
