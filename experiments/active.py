@@ -18,8 +18,6 @@ reached (rerun to continue), 2 for bad flags, 1 for other failures.
 
 from __future__ import annotations
 
-import functools
-
 from absl import flags
 
 from experiments import cli
@@ -43,8 +41,7 @@ def main(argv) -> None:
     from preco_jax.active import sizes
 
     name = _CONFIG.value
-    check = functools.partial(sizes.resolve, name)
-    _, deviations = cli.resolve_config(sizes.get_size(name), sizes.FIXED, check)
+    _, deviations = cli.resolve_size(sizes, name)
     workdir = cli.require(_WORKDIR.value, "workdir")
     bad = [s for s in _STRATEGY.value if s not in STRATEGIES]
     if bad or not _STRATEGY.value:

@@ -216,6 +216,17 @@ def config_flag(
     )
 
 
+def resolve_size(sizes_module, name: str) -> tuple[Any, dict[str, Any]]:
+    """``resolve_config`` of an experiment's size ``name`` (``sizes_module``: the
+    experiment's ``sizes``, with ``get_size``, ``FIXED`` and ``resolve``, which checks the
+    deviations)."""
+    return resolve_config(
+        sizes_module.get_size(name),
+        sizes_module.FIXED,
+        lambda changed: sizes_module.resolve(name, changed),
+    )
+
+
 def resolve_config(
     base: Any,
     fixed: dict[str, str] | None = None,

@@ -13,7 +13,6 @@ figures). ``experiments.active`` runs this at its end unless ``--nocompare``. Ex
 
 from __future__ import annotations
 
-import functools
 import os
 
 from experiments import cli
@@ -33,8 +32,7 @@ def main(argv) -> None:
     from preco_jax.active import sizes
 
     name = _CONFIG.value
-    check = functools.partial(sizes.resolve, name)
-    _, deviations = cli.resolve_config(sizes.get_size(name), sizes.FIXED, check)
+    _, deviations = cli.resolve_size(sizes, name)
     workdir = cli.require(_WORKDIR.value, "workdir")
     if not os.path.isdir(workdir):
         raise cli.UsageError(f"--workdir={workdir}: no such folder")

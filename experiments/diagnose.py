@@ -18,8 +18,6 @@ unusable inputs (a dataset without the labels, a PreCo of another sensor count..
 
 from __future__ import annotations
 
-import functools
-
 from absl import flags
 
 from experiments import cli
@@ -49,8 +47,7 @@ def main(argv) -> None:
     from preco_jax.passive import sizes
 
     name = _CONFIG.value
-    check = functools.partial(sizes.resolve, name)
-    size, deviations = cli.resolve_config(sizes.get_size(name), sizes.FIXED, check)
+    size, deviations = cli.resolve_size(sizes, name)
     data_path = cli.input_file(_DATA.value, "data")
     preco_dir = cli.require(_PRECO.value, "preco")
     if not os.path.isdir(preco_dir):

@@ -20,8 +20,6 @@ devices; the other stages run whole on each process, so give each its own ``--wo
 
 from __future__ import annotations
 
-import functools
-
 from absl import flags
 
 from experiments import cli, distributed_flags
@@ -60,8 +58,7 @@ def main(argv) -> None:
     from preco_jax.passive import pipeline, report, sizes
 
     name = _CONFIG.value
-    check = functools.partial(sizes.resolve, name)  # before any work
-    _, deviations = cli.resolve_config(sizes.get_size(name), sizes.FIXED, check)
+    _, deviations = cli.resolve_size(sizes, name)  # checked before any work
     workdir = cli.require(_WORKDIR.value, "workdir")
     seeds = cli.parse_seeds(_SEEDS.value)
     log = lambda m: print(m, flush=True)  # noqa: E731

@@ -15,8 +15,6 @@ skips finished stages and resumes an interrupted one. Exit status 0 when finishe
 
 from __future__ import annotations
 
-import functools
-
 from experiments import cli
 from preco_jax.shadow.sizes import SIZES
 
@@ -32,8 +30,7 @@ def main(argv) -> None:
     from preco_jax.shadow import report, sizes, stages
 
     name = _CONFIG.value
-    check = functools.partial(sizes.resolve, name)
-    _, deviations = cli.resolve_config(sizes.get_size(name), sizes.FIXED, check)
+    _, deviations = cli.resolve_size(sizes, name)  # checked before any work
     workdir = cli.require(_WORKDIR.value, "workdir")
     seeds = cli.parse_seeds(_SEEDS.value)
     log = lambda m: print(m, flush=True)  # noqa: E731
