@@ -31,13 +31,6 @@ if "xla_force_host_platform_device_count" not in _xla_flags:
 if "xla_backend_optimization_level" not in _xla_flags:
     _xla_flags += " --xla_backend_optimization_level=0"
 os.environ["XLA_FLAGS"] = _xla_flags
-# Compiled programs persist on disk, shared by the suite's processes (the pytest workers and
-# the binaries tests start) and by the next run: test files compile many of the same programs.
-os.environ.setdefault(
-    "JAX_COMPILATION_CACHE_DIR",
-    os.path.join(tempfile.gettempdir(), f"preco_jax_tests_xla_cache_{os.getuid()}"),
-)
-os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
 
 import pytest  # noqa: E402
 

@@ -96,6 +96,7 @@ def test_passive_sizes_nest_their_model_and_resolve_deviations():
         {"preco.num_overshoot_steps": "30", "preco_steps": " 6000", "probe_lr": "3e-4"},
     )
     size = sizes.resolve("medium", dev)
+    assert sizes.resolve("small", {"preco_eval_every": 300}).preco_eval_every == 300
     assert size.preco_steps == 6000 and size.preco_config().num_overshoot_steps == 30
     assert size.preco_config().preco_hidden_size == 64  # the size's own model changes stay
     assert sizes.SIZES["medium"].preco.num_overshoot_steps == 10  # the table is untouched
@@ -108,6 +109,7 @@ def test_passive_sizes_nest_their_model_and_resolve_deviations():
         ({"preco.num_overshoot_steps": 0}, "num_overshoot_steps must be >= 1"),
         ({"preco.scan_unroll": 4}, "--scan_unroll"),
         ({"preco.observation_size": 10}, "cannot be changed"),
+        ({"preco_eval_every": 225}, "preco_eval_every: must be a multiple of preco_chunk=150"),
     ]:
         with pytest.raises(ConfigError, match=why):
             sizes.resolve("small", dev)

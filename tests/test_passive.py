@@ -180,7 +180,7 @@ def test_a_deviation_changes_the_model_and_the_data_and_is_part_of_the_run(smoke
     # Up to the first PreCo chunk: enough to see the deviations reach the model and the data
     # (the report's naming of a deviation is checked by the two-seed run below).
     d, _ = smoke_dir
-    dev = {"preco.num_overshoot_steps": 2, "grasp_cycles": 2}
+    dev = {"preco.num_overshoot_steps": 2, "grasp_cycles": 2, "preco_eval_every": 4}
     for _ in range(4):
         try:
             pipeline.run(
@@ -196,6 +196,12 @@ def test_a_deviation_changes_the_model_and_the_data_and_is_part_of_the_run(smoke
         json.load(open(os.path.join(d, "preco", "run.json")))["config"]["num_overshoot_steps"] == 3
     )
     assert data.load(tmp_path / "seed_0" / "data.npz").meta["grasp_cycles"] == 2
+
+    def tested_steps(root):
+        with open(os.path.join(root, "preco", "metrics.jsonl")) as f:
+            return {r["step"] for r in map(json.loads, f) if r["split"] == "test"}
+
+    assert 2 in tested_steps(d) and 2 not in tested_steps(tmp_path)  # checkpoint 2, no eval
     assert json.load(open(tmp_path / "experiment.json"))["deviations"] == dev
     assert "Deviation from the paper" not in open(os.path.join(d, "report.md")).read()
     with pytest.raises(

@@ -68,6 +68,7 @@ LATER_FIELDS = (
     "probe_standardise",
     "linear_steps",
     "eval_episodes",
+    "preco_eval_every",
 )
 
 

@@ -65,6 +65,10 @@ class PassiveSize:
     # that many episodes per seed, collected after the training episodes (the paper's
     # Fig. 4 evaluates on 5000), so the PreCo's training and test split stay the size's.
     eval_episodes: int = 0
+    # Steps between the PreCo's test evaluations, a multiple of ``preco_chunk``; 0: at every
+    # checkpoint. At ``paper`` one evaluation scores all 200 starts of each test episode,
+    # about 200 training steps' work per lane.
+    preco_eval_every: int = 0
 
     def preco_config(self, scan_unroll: int = 1) -> PreCoConfig:
         """The PreCo model and training config; ``scan_unroll`` changes speed only."""
@@ -250,7 +254,13 @@ FIXED = {
 
 def check(size: PassiveSize) -> PassiveSize:
     """``size`` if its values make a run, else ConfigError (a ValueError) naming the field."""
-    overrides.check_counts(size, zero_allowed=("eval_episodes",))  # 0: the test split
+    # eval_episodes 0: the test split; preco_eval_every 0: at every checkpoint.
+    overrides.check_counts(size, zero_allowed=("eval_episodes", "preco_eval_every"))
+    if size.preco_eval_every % size.preco_chunk:
+        raise ConfigError(
+            f"preco_eval_every: must be a multiple of preco_chunk={size.preco_chunk} "
+            f"(or 0), got {size.preco_eval_every}"
+        )
     if not 0 < size.test_fraction < 1:
         raise ConfigError(f"test_fraction: must lie in (0, 1), got {size.test_fraction}")
     if not size.probe_lr > 0:

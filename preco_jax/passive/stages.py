@@ -242,7 +242,7 @@ def train_preco(
         os.path.join(workdir, "preco"),
         size.preco_steps,
         checkpoint_every=size.preco_chunk,
-        eval_every=size.preco_chunk,
+        eval_every=size.preco_eval_every or size.preco_chunk,
         log_every=preco_log_every(size),
         seed_batching=seed_batching,
         log=log,
