@@ -158,6 +158,39 @@ def _episode_identity(n, seed, t=10, f=30):
     return x, rng.integers(0, 3, n), np.ones((n, t), bool)
 
 
+def test_cross_validation_as_one_batch_equals_one_fit_per_l2_fold_and_group():
+    rng = np.random.default_rng(0)
+    ep = np.repeat(np.arange(30), 20)
+    y = ep % 3
+    x = rng.normal(size=(600, 6)) * [1.0, 2.0, 0.01, 5.0, 1.0, 0.0] + [0, 0, 100.0, 0, 0, 3.0]
+    x[:, 0] += 0.3 * y
+    grid, steps = (1e-2, 1.0, 100.0), 30
+    fold = linear._episode_folds(ep, 3, seed=0)
+
+    def by_fit(cols, **stats):
+        cv = {}
+        for l2 in grid:
+            held = 0.0
+            for f in range(3):
+                fit = fold != f
+                p = linear.fit_logistic(x[fit][:, cols], y[fit], 3, steps, l2, **stats)
+                held += linear.evaluate(p, x[~fit][:, cols], y[~fit])[0] * (~fit).sum()
+            cv[str(l2)] = held / len(x)
+        return cv
+
+    for stats in ({}, {"mean": x.mean(0), "scale": x.std(0)}):
+        best, cv = linear.choose_l2(x, y, ep, 3, grid, steps, seed=0, **stats)
+        want = by_fit(list(range(6)), **stats)
+        assert cv == pytest.approx(want, rel=1e-10) and best == min(
+            grid, key=lambda v: want[str(v)]
+        )
+    steps_ = linear.MaskedSteps(x, y, x.mean(0), x.std(0), ep)
+    groups = {"a": [0, 1], "b": [2, 3, 5]}
+    name, cv = linear.best_group(steps_, groups, 3, steps, grid, seed=0)
+    want = {g: min(by_fit(c).values()) for g, c in groups.items()}
+    assert cv == pytest.approx(want, rel=1e-10) and name == "a"
+
+
 def test_cross_validated_l2_keeps_a_probe_that_memorises_episodes_at_chance():
     train, test = _episode_identity(24, 0), _episode_identity(60, 1)
     fixed = linear.masked_probe(*train, *test, 3, steps=300, l2=1e-3)

@@ -95,6 +95,75 @@ def fit_logistic(
     return LinearProbe(mean, scale, w, b)
 
 
+def _held_ce_many(
+    x: np.ndarray,
+    y: np.ndarray,
+    num_classes: int,
+    steps: int,
+    l2: np.ndarray,
+    fit_rows: np.ndarray,
+    columns: np.ndarray,
+    learning_rate: float = 0.5,
+    mean: np.ndarray | None = None,
+    scale: np.ndarray | None = None,
+) -> np.ndarray:
+    """``fit_logistic`` for L fits at once on the rows and columns of one ``x`` [M, D], each
+    scored on the rows it does not fit: the summed held-out CE ``[L]`` (``evaluate``'s CE
+    times the held rows).
+
+    Fit l has its own ``l2[l]``, fitting rows ``fit_rows[l]`` [M] (bool) and feature columns
+    ``columns[l]`` [D] (bool: the others stay at zero weight, as if left out), and is
+    standardised on its own fitting rows (or with the shared ``mean``, ``scale``). Each
+    standardisation is folded into that fit's weights, so each descent step is one matrix
+    product per class each way for all fits together, where separate fits read ``x`` twice
+    per fit: the same arithmetic as L ``fit_logistic`` calls, in another summation order.
+    """
+    x = np.asarray(x, np.float64)
+    r = np.asarray(fit_rows, np.float64)  # [L, M]
+    cols = np.asarray(columns, np.float64)  # [L, D]
+    n = r.sum(1)  # [L]
+    if mean is None:  # each fit's own rows, centred first (as ``np.std``): exact for the
+        # tiny spreads of resting sensors far from zero
+        m_ = (r @ x) / n[:, None]
+        s_ = (
+            np.stack(
+                [np.sqrt(ri @ (x - mi) ** 2 / ni) for ri, mi, ni in zip(r, m_, n, strict=True)]
+            )
+            + 1e-6
+        )
+    else:
+        m_ = np.broadcast_to(np.asarray(mean, np.float64), cols.shape)
+        s_ = np.broadcast_to(np.asarray(scale, np.float64) + 1e-6, cols.shape)
+    # Class-major arrays ([C, M, L]): the softmax reduces over a leading axis of C slices,
+    # which numpy does slice by slice instead of over a trailing axis of length 3.
+    onehot = (np.arange(num_classes)[:, None] == y[None, :]).astype(np.float64)[:, :, None]
+    w = np.zeros((num_classes, x.shape[1], len(r)))  # weights of the standardised features
+    b = np.zeros((num_classes, len(r)))
+    inv_s, m_over_s = 1.0 / s_.T, (m_ / s_).T  # [D, L]
+    weight = (r / n[:, None]).T  # [M, L]: each fit's mean over its own rows
+
+    def probs():
+        z = np.stack([x @ (wc * inv_s) for wc in w])  # raw features, standardisation folded in
+        z += (b - np.einsum("dl,cdl->cl", m_over_s, w))[:, None, :]
+        z -= z.max(0)
+        np.exp(z, out=z)
+        z /= z.sum(0)
+        return z  # [C, M, L]
+
+    for _ in range(steps):
+        g = probs()
+        g -= onehot
+        g *= weight
+        gsum = g.sum(1)  # [C, L]
+        grad = np.stack([x.T @ gc for gc in g]) * inv_s - m_over_s * gsum[:, None, :]
+        w -= learning_rate * grad
+        w /= 1.0 + learning_rate * l2
+        w *= cols.T
+        b -= learning_rate * gsum
+    p = probs()[y, np.arange(len(y))]  # [M, L]: each row's probability of its class
+    return ((1.0 - r.T) * -np.log(p + 1e-12)).sum(0)
+
+
 def predict_proba(probe: LinearProbe, x: np.ndarray) -> np.ndarray:
     """Class probabilities [M, C] of ``x`` [M, D]."""
     z = (np.asarray(x, np.float64) - probe.mean) / probe.scale
@@ -266,22 +335,57 @@ def choose_l2(
       episodes, that (first) candidate and an empty dict.
     """
     grid = tuple(float(v) for v in grid)
-    ids = np.unique(episodes)
-    if len(grid) == 1 or len(ids) < folds:
+    fold = _episode_folds(episodes, folds, seed)
+    if len(grid) == 1 or fold is None:
         return grid[0], {}
+    return _cross_validate(x, y, fold, folds, num_classes, grid, steps, mean, scale)
+
+
+def _episode_folds(episodes: np.ndarray, folds: int, seed: int) -> np.ndarray | None:
+    """The fold [M] of each row, whole episodes per fold (seeded); None with fewer
+    episodes than folds."""
+    ids = np.unique(episodes)
+    if len(ids) < folds:
+        return None
     fold_of = dict(
         zip(np.random.default_rng(seed).permutation(ids), np.arange(len(ids)) % folds, strict=True)
     )
-    fold = np.vectorize(fold_of.get)(episodes)
-    cv = {}
-    for l2 in grid:
-        ces = []
-        for f in range(folds):
-            fit, held = fold != f, fold == f
-            probe = fit_logistic(x[fit], y[fit], num_classes, steps, l2, mean=mean, scale=scale)
-            ces.append(evaluate(probe, x[held], y[held])[0] * held.sum())
-        cv[str(l2)] = float(np.sum(ces) / len(x))
-    return min(grid, key=lambda v: cv[str(v)]), cv
+    return np.vectorize(fold_of.get)(episodes)
+
+
+def _cross_validate(
+    x, y, fold, folds, num_classes, grid, steps, mean=None, scale=None, groups=None
+):
+    """``choose_l2``'s cross-validation as one batch of fits (``_held_ce_many``): every l2 of
+    ``grid`` on every fold, for each column group of ``groups`` (``{name: columns}``; None:
+    all columns). Returns ``(l2, cv)`` without groups, else ``{name: (l2, cv)}``."""
+    x = np.asarray(x, np.float64)
+    y = np.asarray(y)
+    named = {"": list(range(x.shape[1]))} if groups is None else groups
+    l2s, rows, cols, keys = [], [], [], []
+    for name, idx in named.items():
+        col = np.zeros(x.shape[1], bool)
+        col[idx] = True
+        for l2 in grid:
+            for f in range(folds):
+                l2s.append(l2)
+                rows.append(fold != f)
+                cols.append(col)
+                keys.append((name, l2))
+    held = _held_ce_many(
+        x, y, num_classes, steps, np.asarray(l2s), np.stack(rows), np.stack(cols),
+        mean=mean, scale=scale,
+    )  # fmt: skip
+    out = {}
+    for name in named:
+        cv = {
+            str(l2): float(
+                sum(h for k, h in zip(keys, held, strict=True) if k == (name, l2)) / len(x)
+            )
+            for l2 in grid
+        }
+        out[name] = (min(grid, key=lambda v: cv[str(v)]), cv)
+    return out[""] if groups is None else out
 
 
 def masked_probe_from_steps(
@@ -363,12 +467,13 @@ def best_group(
     Returns ``(name, {name: CV CE})``."""
     x, y, ep = train.rows, np.asarray(train.labels, np.int64), train.episodes
     rows = np.sort(np.random.default_rng(seed + 1).permutation(len(x))[:_CV_ROWS])
-    cv = {}
-    for name, idx in groups.items():
-        best, ces = choose_l2(
-            x[rows][:, idx], y[rows], ep[rows], num_classes, grid, steps, seed=seed
-        )
-        cv[name] = ces[str(best)] if ces else float("nan")
+    fold = _episode_folds(ep[rows], 3, seed)
+    grid = tuple(float(v) for v in grid)
+    if fold is None or len(grid) == 1:
+        cv = {name: float("nan") for name in groups}
+    else:
+        per = _cross_validate(x[rows], y[rows], fold, 3, num_classes, grid, steps, groups=groups)
+        cv = {name: c[str(best)] for name, (best, c) in per.items()}
     return min(cv, key=lambda g: (np.isnan(cv[g]), cv[g])), cv
 
 
