@@ -22,6 +22,7 @@ import tempfile
 N_DEVICES = 4
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # as the binaries (experiments/__init__.py)
 os.environ.setdefault("MUJOCO_GL", "egl")
 _xla_flags = os.environ.get("XLA_FLAGS", "")
 if "xla_force_host_platform_device_count" not in _xla_flags:

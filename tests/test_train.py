@@ -260,9 +260,8 @@ def test_non_finite_test_evaluation_is_an_error(splits, tmp_path):
     train_ds, test_ds = splits
     huge = dataclasses.replace(test_ds, observations=test_ds.observations * np.float32(3e37))
     assert np.all(np.isfinite(huge.observations))
-    with pytest.raises(
-        NonFiniteError, match=r"non-finite test NLL .* at step 2 \(seed 5\): the test data"
-    ):
+
+    def run():
         train(
             PRECO,
             train_ds,
@@ -275,10 +274,14 @@ def test_non_finite_test_evaluation_is_an_error(splits, tmp_path):
             log_every=2,
             log=lambda s: None,
         )
+
+    with pytest.raises(
+        NonFiniteError, match=r"non-finite test NLL .* at step 2 \(seed 5\): the test data"
+    ):
+        run()
     # Step 2's params are finite and saved; a rerun evaluates them again and stops again.
     with pytest.raises(NonFiniteError, match=r"at step 2 .*Last good checkpoint: .*checkpoints/2"):
-        train(PRECO, train_ds, huge, str(tmp_path), num_steps=4, seeds=[5], checkpoint_every=2,
-              eval_every=2, log_every=2, log=lambda s: None)  # fmt: skip
+        run()
 
 
 def _same_bits(a, b) -> bool:

@@ -95,73 +95,54 @@ def fit_logistic(
     return LinearProbe(mean, scale, w, b)
 
 
-def _held_ce_many(
+def _held_ce_per_l2(
     x: np.ndarray,
     y: np.ndarray,
+    x_held: np.ndarray,
+    y_held: np.ndarray,
     num_classes: int,
     steps: int,
-    l2: np.ndarray,
-    fit_rows: np.ndarray,
-    columns: np.ndarray,
+    l2s: tuple[float, ...],
     learning_rate: float = 0.5,
     mean: np.ndarray | None = None,
     scale: np.ndarray | None = None,
 ) -> np.ndarray:
-    """``fit_logistic`` for L fits at once on the rows and columns of one ``x`` [M, D], each
-    scored on the rows it does not fit: the summed held-out CE ``[L]`` (``evaluate``'s CE
-    times the held rows).
-
-    Fit l has its own ``l2[l]``, fitting rows ``fit_rows[l]`` [M] (bool) and feature columns
-    ``columns[l]`` [D] (bool: the others stay at zero weight, as if left out), and is
-    standardised on its own fitting rows (or with the shared ``mean``, ``scale``). Each
-    standardisation is folded into that fit's weights, so each descent step is one matrix
-    product per class each way for all fits together, where separate fits read ``x`` twice
-    per fit: the same arithmetic as L ``fit_logistic`` calls, in another summation order.
-    """
+    """``fit_logistic`` of ``x`` [M, D], ``y`` at every l2 of ``l2s`` [L] at once, each scored on
+    ``x_held``, ``y_held``: the summed held-out CE ``[L]`` (``evaluate``'s CE times the held
+    rows). The same arithmetic as L calls, with one matrix product each way per descent step
+    for all L (the fits share their rows and standardisation), and the softmax over a
+    leading class axis of ``[C, M, L]`` arrays, which numpy reduces slice by slice instead
+    of over a trailing axis of length 3."""
     x = np.asarray(x, np.float64)
-    r = np.asarray(fit_rows, np.float64)  # [L, M]
-    cols = np.asarray(columns, np.float64)  # [L, D]
-    n = r.sum(1)  # [L]
-    if mean is None:  # each fit's own rows, centred first (as ``np.std``): exact for the
-        # tiny spreads of resting sensors far from zero
-        m_ = (r @ x) / n[:, None]
-        s_ = (
-            np.stack(
-                [np.sqrt(ri @ (x - mi) ** 2 / ni) for ri, mi, ni in zip(r, m_, n, strict=True)]
-            )
-            + 1e-6
-        )
+    if mean is None:
+        mean, scale = x.mean(0), x.std(0) + 1e-6
     else:
-        m_ = np.broadcast_to(np.asarray(mean, np.float64), cols.shape)
-        s_ = np.broadcast_to(np.asarray(scale, np.float64) + 1e-6, cols.shape)
-    # Class-major arrays ([C, M, L]): the softmax reduces over a leading axis of C slices,
-    # which numpy does slice by slice instead of over a trailing axis of length 3.
-    onehot = (np.arange(num_classes)[:, None] == y[None, :]).astype(np.float64)[:, :, None]
-    w = np.zeros((num_classes, x.shape[1], len(r)))  # weights of the standardised features
-    b = np.zeros((num_classes, len(r)))
-    inv_s, m_over_s = 1.0 / s_.T, (m_ / s_).T  # [D, L]
-    weight = (r / n[:, None]).T  # [M, L]: each fit's mean over its own rows
+        mean, scale = np.asarray(mean, np.float64), np.asarray(scale, np.float64) + 1e-6
+    z, z_held = (x - mean) / scale, (np.asarray(x_held, np.float64) - mean) / scale
+    l2 = np.asarray(l2s, np.float64)
+    c, d, fits = num_classes, x.shape[1], len(l2)
+    onehot = (np.arange(c)[:, None] == np.asarray(y)[None]).astype(np.float64)[:, :, None]
+    w = np.zeros((d, c, fits))
+    b = np.zeros((c, 1, fits))
 
-    def probs():
-        z = np.stack([x @ (wc * inv_s) for wc in w])  # raw features, standardisation folded in
-        z += (b - np.einsum("dl,cdl->cl", m_over_s, w))[:, None, :]
-        z -= z.max(0)
-        np.exp(z, out=z)
-        z /= z.sum(0)
-        return z  # [C, M, L]
+    def probs(features):
+        # One product for every class and fit, then class-major for the softmax.
+        p = (features @ w.reshape(d, -1)).reshape(len(features), c, fits).transpose(1, 0, 2)
+        p = np.ascontiguousarray(p) + b  # [C, M, L]
+        p -= p.max(0)
+        np.exp(p, out=p)
+        p /= p.sum(0)
+        return p
 
     for _ in range(steps):
-        g = probs()
+        g = probs(z)
         g -= onehot
-        g *= weight
-        gsum = g.sum(1)  # [C, L]
-        grad = np.stack([x.T @ gc for gc in g]) * inv_s - m_over_s * gsum[:, None, :]
-        w -= learning_rate * grad
-        w /= 1.0 + learning_rate * l2
-        w *= cols.T
-        b -= learning_rate * gsum
-    p = probs()[y, np.arange(len(y))]  # [M, L]: each row's probability of its class
-    return ((1.0 - r.T) * -np.log(p + 1e-12)).sum(0)
+        g /= len(z)
+        grad = (z.T @ g.transpose(1, 0, 2).reshape(len(z), -1)).reshape(d, c, fits)
+        w = (w - learning_rate * grad) / (1.0 + learning_rate * l2)
+        b -= learning_rate * g.sum(1, keepdims=True)
+    p = probs(z_held)[np.asarray(y_held), np.arange(len(y_held))]  # [M_held, L]
+    return -np.log(p + 1e-12).sum(0)
 
 
 def predict_proba(probe: LinearProbe, x: np.ndarray) -> np.ndarray:
@@ -353,39 +334,26 @@ def _episode_folds(episodes: np.ndarray, folds: int, seed: int) -> np.ndarray | 
     return np.vectorize(fold_of.get)(episodes)
 
 
-def _cross_validate(
-    x, y, fold, folds, num_classes, grid, steps, mean=None, scale=None, groups=None
-):
-    """``choose_l2``'s cross-validation as one batch of fits (``_held_ce_many``): every l2 of
-    ``grid`` on every fold, for each column group of ``groups`` (``{name: columns}``; None:
-    all columns). Returns ``(l2, cv)`` without groups, else ``{name: (l2, cv)}``."""
-    x = np.asarray(x, np.float64)
-    y = np.asarray(y)
-    named = {"": list(range(x.shape[1]))} if groups is None else groups
-    l2s, rows, cols, keys = [], [], [], []
-    for name, idx in named.items():
-        col = np.zeros(x.shape[1], bool)
-        col[idx] = True
-        for l2 in grid:
-            for f in range(folds):
-                l2s.append(l2)
-                rows.append(fold != f)
-                cols.append(col)
-                keys.append((name, l2))
-    held = _held_ce_many(
-        x, y, num_classes, steps, np.asarray(l2s), np.stack(rows), np.stack(cols),
-        mean=mean, scale=scale,
-    )  # fmt: skip
-    out = {}
-    for name in named:
-        cv = {
-            str(l2): float(
-                sum(h for k, h in zip(keys, held, strict=True) if k == (name, l2)) / len(x)
-            )
-            for l2 in grid
-        }
-        out[name] = (min(grid, key=lambda v: cv[str(v)]), cv)
-    return out[""] if groups is None else out
+def _cross_validate(x, y, fold, folds, num_classes, grid, steps, mean=None, scale=None):
+    """``choose_l2``'s cross-validation, every l2 of ``grid`` fitted as one batch per fold
+    (``_held_ce_per_l2``). Returns ``(l2, {str(l2): mean held-out CE})``."""
+    x, y = np.asarray(x, np.float64), np.asarray(y)
+    held = sum(
+        _held_ce_per_l2(
+            x[fold != f],
+            y[fold != f],
+            x[fold == f],
+            y[fold == f],
+            num_classes,
+            steps,
+            grid,
+            mean=mean,
+            scale=scale,
+        )
+        for f in range(folds)
+    )
+    cv = {str(l2): float(h / len(x)) for l2, h in zip(grid, held, strict=True)}
+    return min(grid, key=lambda v: cv[str(v)]), cv
 
 
 def masked_probe_from_steps(
@@ -472,8 +440,10 @@ def best_group(
     if fold is None or len(grid) == 1:
         cv = {name: float("nan") for name in groups}
     else:
-        per = _cross_validate(x[rows], y[rows], fold, 3, num_classes, grid, steps, groups=groups)
-        cv = {name: c[str(best)] for name, (best, c) in per.items()}
+        cv = {}  # a batch per group, on its own columns only
+        for name, idx in groups.items():
+            best, c = _cross_validate(x[rows][:, idx], y[rows], fold, 3, num_classes, grid, steps)
+            cv[name] = c[str(best)]
     return min(cv, key=lambda g: (np.isnan(cv[g]), cv[g])), cv
 
 
