@@ -45,7 +45,11 @@ def _child(binary: str, args: list[str], out_path: str, err_path: str) -> None:
 
 
 def run_cases(cases: dict[str, list[str]], timeout_s: float) -> dict[str, list]:
-    tmp = tempfile.mkdtemp(prefix="cli_runner_")
+    with tempfile.TemporaryDirectory(prefix="cli_runner_") as tmp:
+        return _run_cases(cases, timeout_s, tmp)
+
+
+def _run_cases(cases: dict[str, list[str]], timeout_s: float, tmp: str) -> dict[str, list]:
     pending, running, done = list(cases.items()), {}, {}
     deadline = time.monotonic() + timeout_s
     while pending or running:

@@ -441,8 +441,9 @@ def best_group(
         cv = {name: float("nan") for name in groups}
     else:
         cv = {}  # a batch per group, on its own columns only
+        xr, yr = x[rows], y[rows]
         for name, idx in groups.items():
-            best, c = _cross_validate(x[rows][:, idx], y[rows], fold, 3, num_classes, grid, steps)
+            best, c = _cross_validate(xr[:, idx], yr, fold, 3, num_classes, grid, steps)
             cv[name] = c[str(best)]
     return min(cv, key=lambda g: (np.isnan(cv[g]), cv[g])), cv
 
