@@ -4,6 +4,9 @@
   python -m experiments.plan --workdir=runs/active --out_dir=runs/plan_entropy \
       --config.objective=max_entropy --config.planner.horizon=40 --config.render=false
 
+  python -m experiments.plan --workdir=runs/p/preco --out_dir=runs/plan_identify \
+      --config.objective=min_shape_entropy --config.diagnostic=runs/p_diag
+
 Loads the newest good checkpoint of a ``train_preco`` workdir, runs the episodes in MJX
 (one compiled program per target class present) and writes to ``--out_dir``:
 
@@ -12,6 +15,13 @@ Loads the newest good checkpoint of a ``train_preco`` workdir, runs the episodes
   episode0.gif              episode 0 re-simulated on C MuJoCo (skipped without GL)
   planned_vs_realised.png   episode 0: realised sensors, plans from t=0 and t=T/2, and
                             one-step predictions
+  identification.json       with ``--config.diagnostic`` (an ``experiments.diagnose`` workdir
+                            of this PreCo, diagnosed with ``--config.probe_standardise=global``):
+                            its shape accuracy every ``identify_every`` steps against the
+                            scripted grasp on the same targets
+
+``min_shape_entropy`` plans to make that diagnostic sure of the shape (paper Section 5);
+with a diagnostic, ``--workdir`` may also be a passive run's ``preco/`` (the diagnosed lane).
 
 Exit status 0 done, 2 bad flags (a missing --workdir or --out), 1 other failures (no
 checkpoint, non-finite model params), each with one line on stderr.
@@ -31,8 +41,8 @@ _CONFIG = cli.config_flag(
     ("short", "paper"),
     "short",
     "short: 2 episodes of 50 steps, H = 20, 10 iterations; paper: 4 of 150, H = 100, 20 "
-    "(preco_jax/control/mpc_run.py's MpcRunConfig: objective, num_episodes, num_steps, "
-    "planner.horizon, noise, shape_class, seed, model_seed, render, plot_sensors, ...)",
+    "(preco_jax/control/mpc_run.py's MpcRunConfig: objective, diagnostic, num_episodes, "
+    "num_steps, planner.horizon, noise, shape_class, seed, model_seed, render, ...)",
     example="planner.horizon=50",
 )
 

@@ -272,7 +272,7 @@ def test_rewards_and_scripted_reference_follow_mpc_run(setup, evaluated):
     result, _ = evaluated
     targets, traj = plan_episodes(model, a, env, "max_fingertip", CONFIG)  # cached program
     finite = episode_stats(traj).kept
-    ref = mpc_run.scripted_reference(env, np.asarray(traj.rewards), finite, CONFIG.seed)
+    ref, _ = mpc_run.scripted_reference(env, np.asarray(traj.rewards), finite, CONFIG.seed)
     np.testing.assert_allclose(_per_seed(result, "AxEnt")[0], ref["mpc_reward_per_episode_to_T-1"])
     scripted = np.asarray(result["scripted"]["reward_per_episode"], float)
     np.testing.assert_allclose(scripted, ref["scripted_reward_per_episode"])

@@ -204,10 +204,28 @@ def test_mpc_report_holds_each_episode_and_the_figure(tmp_path):
         "shape_class": [0, 2],
         "scripted_reward_per_episode": [3.0, 2.0],
         "mean_mpc_over_scripted": 0.5,
+        "identification": {
+            "diagnostic": "runs/d",
+            "uniform_ce": 1.0986,
+            "num_episodes": 2,
+            "by_step": [
+                {
+                    "step": 4,
+                    "plan_accuracy": 1.0,
+                    "reference_accuracy": 0.5,
+                    "plan_ce": 0.25,
+                    "reference_ce": 0.75,
+                    "plan_lower_ce": 1.0,
+                }
+            ],
+        },
     }
     md, html = mpc_run.write_report(str(tmp_path), summary)
     text = open(md).read()
     assert "| 0 | 1.50 | 3.00 | 0 |" in text and "| 1 | n/a | 2.00 | 2 |" in text
+    assert "| 4 | 1.00 | 0.50 | 0.250 | 0.750 | 1.00 |" in text and "runs/d" in text
+    with pytest.raises(ValueError, match="min_shape_entropy needs diagnostic="):
+        mpc_run.MpcRunConfig(objective="min_shape_entropy")
     assert "MPC / scripted grasp on the same targets: 0.50" in text
     page = open(html).read()
     assert page.count("data:image/png;base64,") == 1 and "episode0.gif" not in page

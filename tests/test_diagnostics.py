@@ -400,3 +400,56 @@ def test_per_group_standardisation_puts_a_faint_resting_trace_at_unit_scale():
 
 def rng_normal(shape, seed=5):
     return np.random.default_rng(seed).normal(size=shape)
+
+
+def test_read_state_is_the_diagnostic_at_that_step_and_planning_makes_it_surer():
+    """``read_state`` on one filtered state gives the logits ``apply`` gives at that step,
+    under global and per-group statistics; the shape-entropy cost built on it is the
+    Shannon entropy of those logits, and planning through the PreCo's predictor lowers it."""
+    from preco_jax.control import identify
+    from preco_jax.control.planner import PlannerConfig, make_planner
+
+    preco = make_preco(get_preset("tiny"))
+    params = preco.init(jax.random.PRNGKey(0))
+    ds = _phased(3)
+    xs, us = jnp.asarray(ds.observations[1]), jnp.asarray(ds.actions[1])
+    group = jnp.asarray(diagnostics.step_groups_of(ds)[1])
+    h_c, h_p = preco.filter(params, xs, us)
+    for state, h, per_group in (("predicted", h_p, False), ("corrected", h_c, True)):
+        cfg = diagnostics.ProbeConfig(hidden_size=8, batch_size=4, state=state)
+        probe = diagnostics.make_probe("diagnostic", cfg, preco)
+        fm, fs = diagnostics.state_statistics(preco, params, ds, state=state, per_group=per_group)
+        p = probe.init(jax.random.PRNGKey(2), preco_params=params, feat_mean=fm, feat_std=fs)
+        want = probe.apply(p, xs, us, group)["logits"]
+        got = jax.vmap(lambda h, g, p=p, cfg=cfg: diagnostics.read_state(p, cfg, h, g))(h, group)
+        np.testing.assert_allclose(got["logits"], want, rtol=1e-5, atol=1e-5, err_msg=state)
+    with pytest.raises(ValueError, match="standardises per window"):
+        identify.shape_logits(probe, p)
+    with pytest.raises(ValueError, match="needs the diagnostic"):
+        identify.shape_logits(diagnostics.make_probe("mlp", cfg), p)
+
+    cfg = diagnostics.ProbeConfig(hidden_size=8, batch_size=4, state="predicted")
+    probe = diagnostics.make_probe("diagnostic", cfg, preco)
+    fm, fs = diagnostics.state_statistics(preco, params, ds, state="predicted")
+    p = probe.init(jax.random.PRNGKey(2), preco_params=params, feat_mean=fm, feat_std=fs)
+    cost = identify.shape_entropy_cost(probe, p)
+    prob = jax.nn.softmax(diagnostics.read_state(p, cfg, h_p[4])["logits"])
+    entropy = -float(jnp.sum(prob * jnp.log(prob)))
+    np.testing.assert_allclose(cost(params, h_p[4], us[0]), entropy, rtol=1e-5)
+    config = PlannerConfig(horizon=4, action_size=A, iterations=15, learning_rate=0.3)
+    planner = make_planner(config, preco.predict, cost)
+    # Away from u = 0, where an untrained PreCo's control gradient is exactly zero.
+    _, result = jax.jit(planner.plan)(params, planner.init(jnp.full(A, 0.5)), h_c[3])
+    obj = np.asarray(result.objective)
+    assert 0.1 < obj[0] < 4 * np.log(3) and obj[-1] < obj[0] - 1e-3, obj
+    plan = {"ce": np.array([[1.0, 0.2], [1.0, 0.5]]), "correct": np.array([[0, 1], [0, 0.0]])}
+    ref = {"ce": np.array([[1.0, 0.4], [1.0, 0.3]]), "correct": np.array([[0, 1], [1, 1.0]])}
+    (row,) = identify.compare(plan, ref, [1])["by_step"]
+    assert row == {
+        "step": 1,
+        "plan_accuracy": 0.5,
+        "reference_accuracy": 1.0,
+        "plan_ce": pytest.approx(0.35),
+        "reference_ce": pytest.approx(0.35),
+        "plan_lower_ce": 0.5,
+    }

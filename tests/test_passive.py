@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from preco_jax import budget, data
+from preco_jax.diagnostics import probes as probes_lib
 from preco_jax.experiment.stages import Stages
 from preco_jax.passive import pipeline, sizes, stages
 
@@ -419,6 +420,15 @@ def test_diagnose_is_the_pipeline_s_own_suite_on_any_dataset_and_preco(smoke_dir
     )
     kw = {"test_fraction": smoke.test_fraction, "label": "smoke", "log": lambda s: None}
     m = diagnose.run(*args, **kw)
+    # The planner's loader rebuilds the diagnostic and its statistics: the run's test CE.
+    _, _, probe, probe_params, ident = diagnose.load_diagnostic(out)
+    assert ident["preco_model"] == "lane plain/0"
+    _, test_ds = data.split(data.load(args[0]), smoke.test_fraction, 0)
+    ce = probes_lib.make_eval_fn(probe)(probe_params, test_ds)["ce"]
+    saved = np.load(os.path.join(out, "eval", "diagnostic.npz"))["ce"]
+    np.testing.assert_allclose(ce, saved, rtol=1e-5, atol=1e-6)
+    with pytest.raises(diagnose.InputError, match="not an experiments.diagnose workdir"):
+        diagnose.load_diagnostic(str(tmp_path))
     with open(os.path.join(d, "seed_0", "eval", "summary.json")) as f:
         own = json.load(f)["windows"]
     for w in ("release", "rest", "closed", "all"):

@@ -307,7 +307,7 @@ def evaluate(
         )
     n, t = config.num_episodes, config.num_steps
     # Only the scripted half of this reference is used: the MPC half is per entry above.
-    ref = mpc_run.scripted_reference(env, np.zeros((n, t)), np.ones(n, bool), config.seed)
+    ref, _ = mpc_run.scripted_reference(env, np.zeros((n, t)), np.ones(n, bool), config.seed)
     out = summarize(runs, ref["scripted_reward_per_episode"], config.num_boot)
     log(out["finding"]["sentence"])
     return io.to_jsonable(

@@ -8,6 +8,9 @@ plans on the MJX hand (``closed_loop.run_episodes``) and writes to ``out``:
                             and (``compare_scripted``) the scripted grasp on the same targets
   planned_vs_realised.png   episode 0: realised sensors, plans from t=0 and t=T/2, one-step
                             predictions
+  identification.json       (with ``diagnostic``) the diagnostic's shape accuracy and CE
+                            every ``identify_every`` steps, MPC against the scripted grasp on
+                            the same targets (``identify.py``)
   episode0.gif              episode 0 replayed on C MuJoCo (``render``; skipped without GL)
   report.md, report.html    the above in one document (``write_report``)
 """
@@ -27,12 +30,12 @@ from envs.mpl_hand import fingertip_touch_indices
 from preco_jax import data as data_lib
 from preco_jax import io
 from preco_jax.collection import collect
-from preco_jax.control import closed_loop, objectives
+from preco_jax.control import closed_loop, identify, objectives
 from preco_jax.control.planner import PlannerConfig, make_planner
 from preco_jax.model.preco import make_preco
 from preco_jax.training import train as train_lib
 
-OBJECTIVES = ("max_entropy", "min_entropy", "max_fingertip")
+OBJECTIVES = ("max_entropy", "min_entropy", "max_fingertip", "min_shape_entropy")
 DEFAULT_PLOT_SENSORS = (
     "touch_index_distal",
     "touch_thumb_distal",
@@ -56,6 +59,11 @@ class MpcRunConfig:
     render: bool = True
     compare_scripted: bool = True
     plot_sensors: tuple[str, ...] = DEFAULT_PLOT_SENSORS
+    # An experiments.diagnose workdir (probe_standardise=global) of the PreCo that plans:
+    # min_shape_entropy plans through its diagnostic; with any objective it scores the
+    # episodes' shape identification against the scripted grasp.
+    diagnostic: str = ""
+    identify_every: int = 10  # steps between the identification table's rows
 
     def __post_init__(self):
         if self.objective not in OBJECTIVES:
@@ -64,6 +72,12 @@ class MpcRunConfig:
             )
         if self.num_episodes < 1 or self.num_steps < 2:
             raise ValueError("num_episodes >= 1 and num_steps >= 2 required")
+        if self.objective == "min_shape_entropy" and not self.diagnostic:
+            raise ValueError(
+                "objective min_shape_entropy needs diagnostic= (an experiments.diagnose workdir)"
+            )
+        if self.identify_every < 1:
+            raise ValueError(f"identify_every must be >= 1, got {self.identify_every}")
         if self.shape_class not in (-1, 0, 1, 2):
             raise ValueError(f"shape_class must be -1 (all), 0, 1 or 2, got {self.shape_class}")
 
@@ -84,12 +98,56 @@ def _fmt(v) -> str:
     return "nan" if v is None else f"{v:.4g}"
 
 
-def _objective(name: str, model):
+def _objective(name: str, model, diagnostic=None):
+    if name == "min_shape_entropy":
+        return identify.shape_entropy_cost(*diagnostic)
     if name == "max_entropy":
         return objectives.make_max_entropy(model.decode)
     if name == "min_entropy":
         return objectives.make_min_entropy(model.decode)
     return objectives.make_max_fingertip_pressure(model.decode, fingertip_touch_indices())
+
+
+def _load(workdir: str, config: MpcRunConfig):
+    """``(model, params, step, diagnostic)``: the ``train_preco`` workdir's model, or with
+    ``config.diagnostic`` the PreCo that diagnostic reads (which ``workdir`` must name: a
+    ``train_preco`` workdir or a passive run's ``preco/``) and ``(probe, probe_params)``."""
+    if not config.diagnostic:
+        model = make_preco(train_lib.read_run_config(workdir))
+        params, step = train_lib.load_params(model, workdir, seed=config.model_seed)
+        return model, params, step, None
+    from preco_jax.diagnostics import diagnose
+
+    model, params, probe, probe_params, ident = diagnose.load_diagnostic(config.diagnostic)
+    if os.path.abspath(workdir) != ident["preco"]:
+        raise ValueError(
+            f"diagnostic {config.diagnostic} reads the PreCo of {ident['preco']}, not {workdir}"
+        )
+    if config.model_seed is not None and config.model_seed != int(ident["seed"]):
+        raise ValueError(
+            f"diagnostic {config.diagnostic} reads seed {ident['seed']}, not model_seed "
+            f"{config.model_seed}"
+        )
+    identify.shape_logits(probe, probe_params)  # refuses per-window statistics up front
+    return model, params, int(ident["preco_step"]), (probe, probe_params)
+
+
+def identification(diagnostic, ds, reference, every: int, where: str) -> dict:
+    """The diagnostic's shape accuracy and CE every ``every`` steps (and at the last) on the
+    MPC episodes ``ds`` against the scripted grasp ``reference`` on the same targets (the
+    episodes both kept stable)."""
+    probe, probe_params = diagnostic
+    idx = np.intersect1d(ds.labels["episode_index"], reference.labels["episode_index"])
+
+    def on(d):
+        pos = {int(e): i for i, e in enumerate(d.labels["episode_index"])}
+        return identify.identification(probe, probe_params, d.select([pos[int(e)] for e in idx]))
+
+    t = ds.observations.shape[1]
+    steps = sorted({*range(every - 1, t, every), t - 1})
+    out = identify.compare(on(ds), on(reference), steps)
+    chance = float(np.log(probe.config.num_classes))
+    return {"diagnostic": os.path.abspath(where), "uniform_ce": chance, **out}
 
 
 def run(workdir: str, out: str, config: MpcRunConfig, log: Callable[[str], None] = print) -> dict:
@@ -98,8 +156,7 @@ def run(workdir: str, out: str, config: MpcRunConfig, log: Callable[[str], None]
     what is wrong with the workdir or the config."""
     from envs import render
 
-    model = make_preco(train_lib.read_run_config(workdir))
-    params, step = train_lib.load_params(model, workdir, seed=config.model_seed)
+    model, params, step, diagnostic = _load(workdir, config)
     env_kw = {} if config.shape_class < 0 else {"shape_classes": (config.shape_class,)}
     env = envs.make("mpl_hand", **env_kw)
     unknown = [s for s in list(config.plot_sensors) if s not in env.sensor_names]
@@ -111,7 +168,7 @@ def run(workdir: str, out: str, config: MpcRunConfig, log: Callable[[str], None]
             f"planner.action_size is {pcfg.action_size}; the hand has {env.action_size}"
         )
     ccfg = closed_loop.ControlConfig(num_steps=config.num_steps, noise=config.noise)
-    planner = make_planner(pcfg, model.predict, _objective(config.objective, model))
+    planner = make_planner(pcfg, model.predict, _objective(config.objective, model, diagnostic))
     log(
         f"checkpoint step {step} of {workdir}; objective {config.objective}; "
         f"{config.num_episodes} episodes x {config.num_steps} steps, H={pcfg.horizon}, "
@@ -168,8 +225,11 @@ def run(workdir: str, out: str, config: MpcRunConfig, log: Callable[[str], None]
         "shape_class": np.asarray(targets.shape_class).tolist(),
         "wall_s_incl_compile": wall,
     }
-    if config.compare_scripted:
-        summary.update(scripted_reference(env, rewards, finite, config.seed))
+    reference = None
+    if config.compare_scripted or diagnostic is not None:
+        ref_summary, reference = scripted_reference(env, rewards, finite, config.seed)
+        if config.compare_scripted:
+            summary.update(ref_summary)
     summary = io.to_jsonable(summary)  # NaN (an unstable episode) -> null
     io.write_json(os.path.join(out, "reward.json"), summary)
     log(
@@ -181,6 +241,19 @@ def run(workdir: str, out: str, config: MpcRunConfig, log: Callable[[str], None]
         log(
             f"scripted grasp on the same targets: {_fmt(summary['scripted_reward_per_episode'])}; "
             f"mean MPC / scripted (x_1..x_T-1) {_fmt(summary['mean_mpc_over_scripted'])}"
+        )
+
+    if diagnostic is not None:
+        summary["identification"] = identification(
+            diagnostic, ds, reference, config.identify_every, config.diagnostic
+        )
+        io.write_json(os.path.join(out, "identification.json"), summary["identification"])
+        last = summary["identification"]["by_step"][-1]
+        log(
+            f"the diagnostic's shape accuracy at step {last['step']}: MPC "
+            f"{last['plan_accuracy']:.2f} (CE {last['plan_ce']:.3f}), scripted grasp "
+            f"{last['reference_accuracy']:.2f} (CE {last['reference_ce']:.3f}), "
+            f"{summary['identification']['num_episodes']} targets"
         )
 
     png = os.path.join(out, "planned_vs_realised.png")
@@ -240,14 +313,42 @@ def write_report(out: str, summary: dict) -> tuple[str, str]:
                 ["episode", "MPC reward", "scripted grasp", "shape class"], rows, id="headline"
             ),
         ),
+        *_identification_section(summary.get("identification")),
         doc.section("Figures", *blocks),
         provenance.run_section(provenance.run_info()),
     )
     return doc.write(doc.Document("MPC run", (intro,), sections), out)
 
 
-def scripted_reference(env, rewards: np.ndarray, finite: np.ndarray, seed: int) -> dict:
-    """The scripted grasp (the passive data's policy) on the same targets, as a reference.
+def _identification_section(ident: dict | None) -> tuple:
+    from preco_jax import report_doc as doc
+
+    if ident is None:
+        return ()
+    rows = [
+        [
+            r["step"],
+            f"{r['plan_accuracy']:.2f}",
+            f"{r['reference_accuracy']:.2f}",
+            f"{r['plan_ce']:.3f}",
+            f"{r['reference_ce']:.3f}",
+            f"{r['plan_lower_ce']:.2f}",
+        ]
+        for r in ident["by_step"]
+    ]
+    intro = doc.Paragraph(
+        f"The diagnostic of `{ident['diagnostic']}` reads the shape off the PreCo states of "
+        f"what the hand sensed, on the {ident['num_episodes']} targets both the MPC and the "
+        f"scripted grasp kept stable (a uniform guess: CE {ident['uniform_ce']:.3f} nats)."
+    )
+    header = ["step", "MPC accuracy", "scripted accuracy", "MPC CE", "scripted CE"]
+    table = doc.table([*header, "P(MPC CE lower)"], rows, id="identification")
+    return (doc.section("Shape identification", intro, table),)
+
+
+def scripted_reference(env, rewards: np.ndarray, finite: np.ndarray, seed: int):
+    """The scripted grasp (the passive data's policy) on the same targets, as a reference:
+    ``(summary, episodes)``.
 
     ``rewards [N, T]`` are the MPC episodes' per-step rewards, ``finite [N]`` which of them
     stayed stable. The scripted episodes hold x_0..x_{T-1}, so both rewards are summed over
@@ -263,7 +364,7 @@ def scripted_reference(env, rewards: np.ndarray, finite: np.ndarray, seed: int) 
         "mpc_reward_per_episode_to_T-1": mpc,
         "scripted_reward_per_episode": scripted,
         "mean_mpc_over_scripted": reward_ratio(mpc, scripted),
-    }
+    }, ref
 
 
 def reward_ratio(mpc: np.ndarray, scripted: np.ndarray) -> float | None:

@@ -12,6 +12,8 @@ in the paper:
   max entropy (exploration, Section 6):  C = -sum_i w_i H_2(f_i)
   min entropy (Appendix, Fig. min-entropy): C = +sum_i w_i H_2(f_i)
   max fingertip pressure (Section 7):    C = -sum_{i in idx} E[f_i]
+  min class entropy (Section 5, planning through a diagnostic model):
+                                         C = -sum_c p_c(h) log p_c(h),  p = softmax(g(h))
   any function of the state (e.g. a diagnostic's output), ``from_function``.
 
 ``H_2(f) = -log int f(x)^2 dx`` is the closed-form Renyi-2 entropy of a Gaussian mixture,
@@ -112,6 +114,28 @@ def make_max_sensor_sum(decode: Decode, indices: Array | Sequence[int]) -> Cost:
 
 
 make_max_fingertip_pressure = make_max_sensor_sum
+
+
+def make_min_class_entropy(logits_fn: Callable[[Params, Any], Array]) -> Cost:
+    """Identification cost ``C(h, u) = H(softmax(g(h)))``, the Shannon entropy (nats) of a
+    classifier's belief about a hidden property read off the state, e.g. a diagnostic's
+    shape logits (``control/identify.py``): planning makes the reader sure.
+
+    Args:
+      logits_fn: ``(params, h) -> [C]`` unnormalised class log-probabilities.
+
+    Returns:
+      ``cost(params, h, u) -> scalar`` in ``[0, log C]``.
+    """
+
+    def cost(params, h, u):
+        del u
+        logits = logits_fn(params, h)
+        chex.assert_rank(logits, 1)
+        logp = jax.nn.log_softmax(logits)
+        return -jnp.sum(jnp.exp(logp) * logp)
+
+    return cost
 
 
 def from_function(fn: Callable[[Params, Any, Array], Array], maximize: bool = False) -> Cost:

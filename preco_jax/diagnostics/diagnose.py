@@ -87,6 +87,46 @@ def load_preco(preco_dir: str, seed: int, ds: data.Dataset):
     return preco, params, step, what
 
 
+def load_diagnostic(workdir: str):
+    """``(preco, preco_params, probe, probe_params, identity)``: the diagnostic a ``run`` in
+    ``workdir`` trained (its checkpoint of best validation CE on all steps), with the PreCo
+    it reads and ``diagnose.json``'s record. The statistics its inputs are standardised
+    with are recomputed from the recorded dataset, as ``run`` computed them; InputError if
+    the workdir's diagnostic is not trained or its dataset has changed."""
+    from preco_jax.training import seeds as seeds_lib
+
+    path = os.path.join(workdir, "diagnose.json")
+    if not os.path.exists(path):
+        raise InputError(f"{workdir}: no diagnose.json (not an experiments.diagnose workdir)")
+    if not os.path.exists(os.path.join(workdir, "stages", "probe_diagnostic.json")):
+        raise InputError(f"{workdir}: the diagnostic is not trained yet (rerun diagnose there)")
+    ident = io.read_json(path)
+    try:
+        raw = dict(ident["probe_settings"])
+        config = probes_lib.ProbeConfig(**raw.pop("config"))
+        settings = suite.ProbeSettings(config=config, **raw)
+        data_path, preco_dir, seed = ident["data"], ident["preco"], int(ident["seed"])
+    except (KeyError, TypeError, ValueError) as e:
+        raise InputError(f"{path}: unreadable probe settings ({e})") from None
+    ds = load_dataset(data_path)
+    if data.fingerprint(ds) != ident["data_fingerprint"]:
+        raise InputError(f"{data_path} changed since {workdir} was diagnosed")
+    preco, params, step, what = load_preco(preco_dir, seed, ds)
+    if (what, int(step)) != (ident["preco_model"], int(ident["preco_step"])):
+        raise InputError(
+            f"{preco_dir} now gives {what} at step {step}; {workdir} diagnosed "
+            f"{ident['preco_model']} at step {ident['preco_step']}"
+        )
+    train_ds, _ = data.split(ds, float(ident["test_fraction"]), seed)
+    fit_ds, _ = suite.fit_val_split(train_ds, settings, seed)
+    inputs = {seed: suite.probe_inputs(preco, params, fit_ds, settings)}
+    loaded = suite.load_probes(
+        inputs, os.path.join(workdir, "probes"), settings, [seed], kinds=("diagnostic",)
+    )
+    probe, selected = loaded["diagnostic"]
+    return preco, params, probe, seeds_lib.unstack(selected.params["all"], 0), ident
+
+
 def _identity(
     data_path: str,
     ds,

@@ -331,6 +331,23 @@ def make_probe(kind: str, config: ProbeConfig, preco: PreCo | None = None) -> Pr
     return Probe(init, apply, loss, kind, config)
 
 
+def read_state(params, config: ProbeConfig, h: jax.Array, group: jax.Array | None = None):
+    """A trained diagnostic's outputs for one flat PreCo state ``h [S]`` (e.g. a state the
+    planner predicts), as ``apply`` computes them at a step whose state is ``h``: the probed
+    part of ``h`` (``config.state``; the same ``h`` stands for the corrected or the
+    predicted state), standardised (``group``: the step's group, [] int, for ``[G, F]``
+    statistics), through the head. Returns ``{"logits": [C], "size": [3], "yaw": [2]}``."""
+    frozen = params["frozen"]
+    if "plant" in frozen:
+        raise ValueError("read_state: the params carry a planted code (a positive control)")
+    chex.assert_rank(h, 1)
+    f = select_state(h, h, config.state)[None]
+    g = None if group is None else jnp.reshape(group, (1,))
+    z = standardise(f, frozen["feat_mean"], frozen["feat_std"], g)[0]
+    head = _Head(config.hidden_size, config.head_depth, config.num_classes)
+    return head.apply({"params": params["trainable"]["head"]}, z)
+
+
 @functools.cache
 def batched_filter(preco: PreCo):
     """Jitted ``(params, xs [N, T, D], us [N, T, A]) -> (h_c, h_p) [N, T, S]``, compiled once

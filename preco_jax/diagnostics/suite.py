@@ -178,10 +178,12 @@ def selection_record(sel: probe_training.Selected) -> dict:
     }
 
 
-def load_probes(inputs: dict, probes_dir: str, settings: ProbeSettings, seeds) -> dict:
-    """``{kind: (probe, Selected)}`` from ``probes_dir/<kind>``."""
+def load_probes(
+    inputs: dict, probes_dir: str, settings: ProbeSettings, seeds, kinds=probes_lib.KINDS
+) -> dict:
+    """``{kind: (probe, Selected)}`` from ``probes_dir/<kind>`` for each of ``kinds``."""
     out = {}
-    for kind in probes_lib.KINDS:
+    for kind in kinds:
         probe, template = _stacked(kind, inputs, settings, seeds)
         out[kind] = (
             probe,
