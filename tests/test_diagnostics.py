@@ -453,3 +453,7 @@ def test_read_state_is_the_diagnostic_at_that_step_and_planning_makes_it_surer()
         "reference_ce": pytest.approx(0.35),
         "plan_lower_ce": 0.5,
     }
+    # The state penalty adds the mean square of the standardised input, nothing else.
+    z2 = float(jnp.mean(((h_p[4] - fm) / fs) ** 2))
+    penalised = identify.shape_entropy_cost(probe, p, state_penalty=0.5)
+    np.testing.assert_allclose(penalised(params, h_p[4], us[0]), entropy + 0.5 * z2, rtol=1e-5)

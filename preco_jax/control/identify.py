@@ -21,6 +21,7 @@ sensed, e.g. a plan's episodes against the scripted grasp on the same targets.
 
 from __future__ import annotations
 
+import jax.numpy as jnp
 import numpy as np
 
 from preco_jax import data as data_lib
@@ -48,9 +49,26 @@ def shape_logits(probe: probes_lib.Probe, probe_params):
     return logits
 
 
-def shape_entropy_cost(probe: probes_lib.Probe, probe_params) -> objectives.Cost:
-    """The MPC cost ``H(softmax(g(h)))`` in nats (module docstring)."""
-    return objectives.make_min_class_entropy(shape_logits(probe, probe_params))
+def shape_entropy_cost(
+    probe: probes_lib.Probe, probe_params, state_penalty: float = 0.0
+) -> objectives.Cost:
+    """The MPC cost ``H(softmax(g(h)))`` in nats (module docstring), plus ``state_penalty``
+    times the mean square of the diagnostic's standardised input ``z(h)``: entropy alone
+    rewards states far outside the diagnostic's training data, where its logits saturate
+    whatever the shape; the penalty keeps the plan where ``z`` has unit scale."""
+    entropy = objectives.make_min_class_entropy(shape_logits(probe, probe_params))
+    if state_penalty < 0:
+        raise ValueError(f"state_penalty must be >= 0, got {state_penalty}")
+    if state_penalty == 0:
+        return entropy
+    frozen, state = probe_params["frozen"], probe.config.state
+
+    def spread(params, h, u):
+        del params, u
+        f = probes_lib.select_state(h, h, state)
+        return jnp.mean(((f - frozen["feat_mean"]) / frozen["feat_std"]) ** 2)
+
+    return objectives.add([entropy, spread], [1.0, state_penalty])
 
 
 def identification(probe: probes_lib.Probe, probe_params, ds: data_lib.Dataset) -> dict:

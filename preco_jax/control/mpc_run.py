@@ -64,6 +64,9 @@ class MpcRunConfig:
     # episodes' shape identification against the scripted grasp.
     diagnostic: str = ""
     identify_every: int = 10  # steps between the identification table's rows
+    # min_shape_entropy: weight of the diagnostic's standardised input's mean square
+    # (identify.shape_entropy_cost), which keeps the plan where the diagnostic was trained.
+    state_penalty: float = 0.0
 
     def __post_init__(self):
         if self.objective not in OBJECTIVES:
@@ -76,6 +79,8 @@ class MpcRunConfig:
             raise ValueError(
                 "objective min_shape_entropy needs diagnostic= (an experiments.diagnose workdir)"
             )
+        if self.state_penalty < 0:
+            raise ValueError(f"state_penalty must be >= 0, got {self.state_penalty}")
         if self.identify_every < 1:
             raise ValueError(f"identify_every must be >= 1, got {self.identify_every}")
         if self.shape_class not in (-1, 0, 1, 2):
@@ -98,9 +103,9 @@ def _fmt(v) -> str:
     return "nan" if v is None else f"{v:.4g}"
 
 
-def _objective(name: str, model, diagnostic=None):
+def _objective(name: str, model, diagnostic=None, state_penalty: float = 0.0):
     if name == "min_shape_entropy":
-        return identify.shape_entropy_cost(*diagnostic)
+        return identify.shape_entropy_cost(*diagnostic, state_penalty=state_penalty)
     if name == "max_entropy":
         return objectives.make_max_entropy(model.decode)
     if name == "min_entropy":
@@ -168,7 +173,9 @@ def run(workdir: str, out: str, config: MpcRunConfig, log: Callable[[str], None]
             f"planner.action_size is {pcfg.action_size}; the hand has {env.action_size}"
         )
     ccfg = closed_loop.ControlConfig(num_steps=config.num_steps, noise=config.noise)
-    planner = make_planner(pcfg, model.predict, _objective(config.objective, model, diagnostic))
+    planner = make_planner(
+        pcfg, model.predict, _objective(config.objective, model, diagnostic, config.state_penalty)
+    )
     log(
         f"checkpoint step {step} of {workdir}; objective {config.objective}; "
         f"{config.num_episodes} episodes x {config.num_steps} steps, H={pcfg.horizon}, "
@@ -205,7 +212,8 @@ def run(workdir: str, out: str, config: MpcRunConfig, log: Callable[[str], None]
     rewards = np.asarray(traj.rewards, np.float64)  # [N, T]
     finite = np.all(np.isfinite(rewards), axis=1)
     summary = {
-        "objective": config.objective,
+        "objective": config.objective
+        + (f" + {config.state_penalty:g} x state spread" if config.state_penalty else ""),
         "checkpoint": meta["checkpoint"],
         "checkpoint_step": step,
         "num_episodes": config.num_episodes,
