@@ -403,6 +403,8 @@ def rng_normal(shape, seed=5):
 
 
 def test_read_state_is_the_diagnostic_at_that_step_and_planning_makes_it_surer():
+    import dataclasses
+
     """``read_state`` on one filtered state gives the logits ``apply`` gives at that step,
     under global and per-group statistics; the shape-entropy cost built on it is the
     Shannon entropy of those logits, and planning through the PreCo's predictor lowers it."""
@@ -415,7 +417,9 @@ def test_read_state_is_the_diagnostic_at_that_step_and_planning_makes_it_surer()
     xs, us = jnp.asarray(ds.observations[1]), jnp.asarray(ds.actions[1])
     group = jnp.asarray(diagnostics.step_groups_of(ds)[1])
     h_c, h_p = preco.filter(params, xs, us)
-    for state, h, per_group in (("predicted", h_p, False), ("corrected", h_c, True)):
+    # The last case standardises per window: the refusals below are about it.
+    cases = (("predicted", h_p, False), ("corrected_output", h_c, False), ("corrected", h_c, True))
+    for state, h, per_group in cases:
         cfg = diagnostics.ProbeConfig(hidden_size=8, batch_size=4, state=state)
         probe = diagnostics.make_probe("diagnostic", cfg, preco)
         fm, fs = diagnostics.state_statistics(preco, params, ds, state=state, per_group=per_group)
@@ -443,17 +447,35 @@ def test_read_state_is_the_diagnostic_at_that_step_and_planning_makes_it_surer()
     obj = np.asarray(result.objective)
     assert 0.1 < obj[0] < 4 * np.log(3) and obj[-1] < obj[0] - 1e-3, obj
     plan = {"ce": np.array([[1.0, 0.2], [1.0, 0.5]]), "correct": np.array([[0, 1], [0, 0.0]])}
-    ref = {"ce": np.array([[1.0, 0.4], [1.0, 0.3]]), "correct": np.array([[0, 1], [1, 1.0]])}
+    ref = {"ce": np.array([[1.0, 0.6], [1.0, 0.7]]), "correct": np.array([[0, 1], [1, 1.0]])}
     (row,) = identify.compare(plan, ref, [1])["by_step"]
     assert row == {
         "step": 1,
         "plan_accuracy": 0.5,
         "reference_accuracy": 1.0,
         "plan_ce": pytest.approx(0.35),
-        "reference_ce": pytest.approx(0.35),
-        "plan_lower_ce": 0.5,
+        "reference_ce": pytest.approx(0.65),
+        "plan_lower_ce": 1.0,
     }
+    assert identify.compare(ref, plan, [1])["by_step"][0]["plan_lower_ce"] == 0.0
     # The state penalty adds the mean square of the standardised input, nothing else.
     z2 = float(jnp.mean(((h_p[4] - fm) / fs) ** 2))
     penalised = identify.shape_entropy_cost(probe, p, state_penalty=0.5)
     np.testing.assert_allclose(penalised(params, h_p[4], us[0]), entropy + 0.5 * z2, rtol=1e-5)
+
+    # mpc_run's table: the targets both kept stable, paired by episode index whatever the
+    # order, the diagnostic's accuracy on each; and the steps every identify_every and the last.
+    from preco_jax.control import mpc_run
+
+    ds4 = ds.select([0, 1, 2, 3])
+    ds4 = dataclasses.replace(
+        ds4, labels={**ds4.labels, "episode_index": np.arange(4, dtype=np.int64)}
+    )
+    mpc, ref = ds4.select([3, 0, 2]), ds4.select([1, 2, 3])  # 0 and 1 unstable on one side
+    table = mpc_run.identification((probe, p), mpc, ref, 3, "d")
+    assert table["num_episodes"] == 2 and [r["step"] for r in table["by_step"]] == [2, 5, 7]
+    both = identify.identification(probe, p, ds4.select([2, 3]))
+    for r in table["by_step"]:
+        assert r["plan_ce"] == r["reference_ce"] == pytest.approx(both["ce"][:, r["step"]].mean())
+    with pytest.raises(ValueError, match="no target kept stable"):
+        mpc_run.identification((probe, p), ds4.select([0]), ds4.select([1]), 3, "d")

@@ -57,3 +57,13 @@ def test_a_failing_stage_keeps_its_time_for_the_rerun(tmp_path):
     assert json.load(open(tmp_path / "stages" / "s.partial.json"))["wall_s"] >= 0.2
     rec = st.run("s", dict)
     assert rec["resumed"] and rec["wall_s"] >= 0.2
+
+
+def test_a_deadline_stops_after_a_stage_that_ran_never_after_a_skipped_one(tmp_path):
+    from preco_jax import budget
+
+    stages = Stages(str(tmp_path), lambda m: None, deadline=budget.Deadline(0.0))
+    with pytest.raises(budget.BudgetExceeded):
+        stages.run("a", lambda: {"x": 1})
+    assert stages.done("a") and stages.record("a")["x"] == 1  # recorded before stopping
+    assert stages.run("a", lambda: {"x": 2})["x"] == 1  # skipped: no stop

@@ -421,14 +421,30 @@ def test_diagnose_is_the_pipeline_s_own_suite_on_any_dataset_and_preco(smoke_dir
     kw = {"test_fraction": smoke.test_fraction, "label": "smoke", "log": lambda s: None}
     m = diagnose.run(*args, **kw)
     # The planner's loader rebuilds the diagnostic and its statistics: the run's test CE.
-    _, _, probe, probe_params, ident = diagnose.load_diagnostic(out)
-    assert ident["preco_model"] == "lane plain/0"
+    loaded = diagnose.load_diagnostic(out)
+    probe, probe_params = loaded.probe, loaded.probe_params
+    assert loaded.identity["preco_model"] == "lane plain/0" and loaded.data_meta["seed"] == 0
     _, test_ds = data.split(data.load(args[0]), smoke.test_fraction, 0)
     ce = probes_lib.make_eval_fn(probe)(probe_params, test_ds)["ce"]
     saved = np.load(os.path.join(out, "eval", "diagnostic.npz"))["ce"]
     np.testing.assert_allclose(ce, saved, rtol=1e-5, atol=1e-6)
     with pytest.raises(diagnose.InputError, match="not an experiments.diagnose workdir"):
         diagnose.load_diagnostic(str(tmp_path))
+    # plan refuses a diagnostic it cannot use, in one line each: targets it was trained
+    # on, another PreCo, or per-window statistics (smoke's), which a plan's steps lack.
+    from preco_jax.control import mpc_run
+
+    def load(workdir, **kw):
+        mpc_run._load(workdir, mpc_run.MpcRunConfig(diagnostic=out, **kw))
+
+    with pytest.raises(ValueError, match="draws the targets of the episodes"):
+        load(os.path.join(d, "preco"), seed=0)
+    with pytest.raises(ValueError, match="reads the PreCo of"):
+        load(str(tmp_path), seed=1)
+    with pytest.raises(ValueError, match="reads lane plain/0, not model_seed 1"):
+        load(os.path.join(d, "preco"), seed=1, model_seed=1)
+    with pytest.raises(ValueError, match="standardises per window"):
+        load(os.path.join(d, "preco"), seed=1)
     with open(os.path.join(d, "seed_0", "eval", "summary.json")) as f:
         own = json.load(f)["windows"]
     for w in ("release", "rest", "closed", "all"):

@@ -74,6 +74,10 @@ def shape_entropy_cost(
 def identification(probe: probes_lib.Probe, probe_params, ds: data_lib.Dataset) -> dict:
     """The diagnostic on ``ds``'s episodes: ``{"ce": [N, T], "correct": [N, T]}`` (nats;
     1.0 where the most likely shape is the episode's), from its whole filtered episode."""
+    if np.ndim(probe_params["frozen"]["feat_mean"]) != 1 and "phase" not in ds.labels:
+        raise ValueError("the diagnostic standardises per window; the episodes have no phases")
+    if ds.num_episodes == 0:
+        raise ValueError("identification: no episodes")
     out = probes_lib.make_eval_fn(probe)(probe_params, ds)
     return {"ce": out["ce"], "correct": out["correct"]}
 
@@ -83,6 +87,8 @@ def compare(plan: dict, reference: dict, steps) -> dict:
     ``reference`` (``identification``'s outputs on the same targets, episode for episode),
     and the fraction of targets whose CE the plan made lower."""
     n = plan["ce"].shape[0]
+    if n == 0:
+        raise ValueError("compare: no episodes")
     if reference["ce"].shape[0] != n:
         raise ValueError(f"{n} planned episodes but {reference['ce'].shape[0]} references")
     rows = []

@@ -81,6 +81,8 @@ class MpcRunConfig:
             )
         if self.state_penalty < 0:
             raise ValueError(f"state_penalty must be >= 0, got {self.state_penalty}")
+        if self.state_penalty and self.objective != "min_shape_entropy":
+            raise ValueError("state_penalty applies to objective min_shape_entropy only")
         if self.identify_every < 1:
             raise ValueError(f"identify_every must be >= 1, got {self.identify_every}")
         if self.shape_class not in (-1, 0, 1, 2):
@@ -123,18 +125,27 @@ def _load(workdir: str, config: MpcRunConfig):
         return model, params, step, None
     from preco_jax.diagnostics import diagnose
 
-    model, params, probe, probe_params, ident = diagnose.load_diagnostic(config.diagnostic)
-    if os.path.abspath(workdir) != ident["preco"]:
+    d = diagnose.load_diagnostic(config.diagnostic)
+    ident = d.identity
+    if os.path.realpath(workdir) != os.path.realpath(ident["preco"]):
         raise ValueError(
             f"diagnostic {config.diagnostic} reads the PreCo of {ident['preco']}, not {workdir}"
         )
-    if config.model_seed is not None and config.model_seed != int(ident["seed"]):
+    model_seed = int(ident["preco_model"].replace("/", " ").split()[-1])  # "seed N", "lane plain/N"
+    if config.model_seed is not None and config.model_seed != model_seed:
         raise ValueError(
-            f"diagnostic {config.diagnostic} reads seed {ident['seed']}, not model_seed "
+            f"diagnostic {config.diagnostic} reads {ident['preco_model']}, not model_seed "
             f"{config.model_seed}"
         )
-    identify.shape_logits(probe, probe_params)  # refuses per-window statistics up front
-    return model, params, int(ident["preco_step"]), (probe, probe_params)
+    if d.data_meta.get("seed") == config.seed:
+        # Episode i of a seed faces the same target (and the scripted grasp plays the same
+        # episode) as episode i of any collection with that seed: the diagnostic's own data.
+        raise ValueError(
+            f"seed {config.seed} draws the targets of the episodes {config.diagnostic} was "
+            "trained on (its dataset was collected with that seed); plan with another seed"
+        )
+    identify.shape_logits(d.probe, d.probe_params)  # refuses per-window statistics up front
+    return d.preco, d.preco_params, int(ident["preco_step"]), (d.probe, d.probe_params)
 
 
 def identification(diagnostic, ds, reference, every: int, where: str) -> dict:
@@ -148,6 +159,10 @@ def identification(diagnostic, ds, reference, every: int, where: str) -> dict:
         pos = {int(e): i for i, e in enumerate(d.labels["episode_index"])}
         return identify.identification(probe, probe_params, d.select([pos[int(e)] for e in idx]))
 
+    if idx.size == 0:
+        raise ValueError(
+            "identification: no target kept stable by both the MPC and the scripted grasp"
+        )
     t = ds.observations.shape[1]
     steps = sorted({*range(every - 1, t, every), t - 1})
     out = identify.compare(on(ds), on(reference), steps)
@@ -238,6 +253,11 @@ def run(workdir: str, out: str, config: MpcRunConfig, log: Callable[[str], None]
         ref_summary, reference = scripted_reference(env, rewards, finite, config.seed)
         if config.compare_scripted:
             summary.update(ref_summary)
+    if diagnostic is not None:
+        summary["identification"] = identification(
+            diagnostic, ds, reference, config.identify_every, config.diagnostic
+        )
+        io.write_json(os.path.join(out, "identification.json"), summary["identification"])
     summary = io.to_jsonable(summary)  # NaN (an unstable episode) -> null
     io.write_json(os.path.join(out, "reward.json"), summary)
     log(
@@ -252,10 +272,6 @@ def run(workdir: str, out: str, config: MpcRunConfig, log: Callable[[str], None]
         )
 
     if diagnostic is not None:
-        summary["identification"] = identification(
-            diagnostic, ds, reference, config.identify_every, config.diagnostic
-        )
-        io.write_json(os.path.join(out, "identification.json"), summary["identification"])
         last = summary["identification"]["by_step"][-1]
         log(
             f"the diagnostic's shape accuracy at step {last['step']}: MPC "

@@ -23,6 +23,7 @@ from __future__ import annotations
 import dataclasses
 import os
 from collections.abc import Callable
+from typing import Any, NamedTuple
 
 from preco_jax import budget, data, identity, io
 from preco_jax.diagnostics import diagnose_report, linear, suite
@@ -87,12 +88,22 @@ def load_preco(preco_dir: str, seed: int, ds: data.Dataset):
     return preco, params, step, what
 
 
-def load_diagnostic(workdir: str):
-    """``(preco, preco_params, probe, probe_params, identity)``: the diagnostic a ``run`` in
-    ``workdir`` trained (its checkpoint of best validation CE on all steps), with the PreCo
-    it reads and ``diagnose.json``'s record. The statistics its inputs are standardised
-    with are recomputed from the recorded dataset, as ``run`` computed them; InputError if
-    the workdir's diagnostic is not trained or its dataset has changed."""
+class Diagnostic(NamedTuple):
+    """A trained diagnostic and the PreCo whose states it reads (``load_diagnostic``)."""
+
+    preco: Any
+    preco_params: Any
+    probe: probes_lib.Probe
+    probe_params: Any  # unstacked, its checkpoint of best validation CE on all steps
+    identity: dict  # diagnose.json's record
+    data_meta: dict  # the diagnosed dataset's meta (its collection seed, if recorded)
+
+
+def load_diagnostic(workdir: str) -> Diagnostic:
+    """The diagnostic a ``run`` in ``workdir`` trained, with the PreCo it reads. The
+    statistics its inputs are standardised with are recomputed from the recorded dataset,
+    as ``run`` computed them; InputError if the workdir's diagnostic is not trained, or its
+    dataset or PreCo checkpoint has changed since."""
     from preco_jax.training import seeds as seeds_lib
 
     path = os.path.join(workdir, "diagnose.json")
@@ -124,7 +135,8 @@ def load_diagnostic(workdir: str):
         inputs, os.path.join(workdir, "probes"), settings, [seed], kinds=("diagnostic",)
     )
     probe, selected = loaded["diagnostic"]
-    return preco, params, probe, seeds_lib.unstack(selected.params["all"], 0), ident
+    probe_params = seeds_lib.unstack(selected.params["all"], 0)
+    return Diagnostic(preco, params, probe, probe_params, ident, dict(ds.meta))
 
 
 def _identity(

@@ -5,7 +5,9 @@ time); a rerun skips it and returns the record. An unfinished stage resumes from
 checkpoints, and its wall time adds up over the calls it took: a running clock keeps
 ``stages/<name>.partial.json`` current, so even a run killed without warning counts its
 time to within ``clock_every_s``, and says every ``clock_every_s`` that the stage is still
-running, so no stage is silent for longer.
+running, so no stage is silent for longer. With a ``deadline``, a stage that ran in this call
+is followed by ``deadline.check()``: a budgeted run stops at the first stage boundary after
+its budget (a skipped stage spent nothing, so it never stops a rerun).
 """
 
 from __future__ import annotations
@@ -15,7 +17,7 @@ import threading
 import time
 from collections.abc import Callable
 
-from preco_jax import io
+from preco_jax import budget, io
 
 Log = Callable[[str], None]
 
@@ -50,11 +52,18 @@ class _WallClock:
 class Stages:
     """Which stages of one seed are finished: ``stages/<name>.json`` holds each record."""
 
-    def __init__(self, root: str, log: Log, clock_every_s: float = 30.0):
+    def __init__(
+        self,
+        root: str,
+        log: Log,
+        clock_every_s: float = 30.0,
+        deadline: budget.Deadline = budget.NO_DEADLINE,
+    ):
         self.dir = os.path.join(root, "stages")
         os.makedirs(self.dir, exist_ok=True)
         self.log = log
         self.clock_every_s = clock_every_s
+        self.deadline = deadline
 
     def _path(self, name: str) -> str:
         return os.path.join(self.dir, f"{name}.json")
@@ -90,4 +99,5 @@ class Stages:
         if os.path.exists(partial):
             os.unlink(partial)
         self.log(f"[{name}] finished in {rec['wall_s']:.1f} s")
+        self.deadline.check()
         return rec

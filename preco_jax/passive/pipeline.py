@@ -93,7 +93,8 @@ def run_stages(
 
     check_preco_layout(workdir)
     joint = Stages(workdir, log)
-    per = {s: Stages(_seed_root(workdir, s), log) for s in seeds}
+    # Each seed stage ends at a budget check: after PreCo a window stops between them.
+    per = {s: Stages(_seed_root(workdir, s), log, deadline=deadline) for s in seeds}
     records: dict[int, dict] = {s: {} for s in seeds}
     for s in seeds:
         path = os.path.join(_seed_root(workdir, s), "data.npz")
