@@ -35,7 +35,10 @@ from preco_jax.control.planner import PlannerConfig, make_planner
 from preco_jax.model.preco import make_preco
 from preco_jax.training import train as train_lib
 
-OBJECTIVES = ("max_entropy", "min_entropy", "max_fingertip", "min_shape_entropy")
+# What a model alone plans (the active experiment's behaviours plan each of them), and
+# what it plans through a diagnostic of its states (``diagnostic``).
+OBJECTIVES = ("max_entropy", "min_entropy", "max_fingertip")
+DIAGNOSTIC_OBJECTIVES = ("min_shape_entropy",)
 DEFAULT_PLOT_SENSORS = (
     "touch_index_distal",
     "touch_thumb_distal",
@@ -69,9 +72,10 @@ class MpcRunConfig:
     state_penalty: float = 0.0
 
     def __post_init__(self):
-        if self.objective not in OBJECTIVES:
+        if self.objective not in OBJECTIVES + DIAGNOSTIC_OBJECTIVES:
             raise ValueError(
-                f"objective must be one of {', '.join(OBJECTIVES)}, got {self.objective!r}"
+                f"objective must be one of {', '.join(OBJECTIVES + DIAGNOSTIC_OBJECTIVES)}, "
+                f"got {self.objective!r}"
             )
         if self.num_episodes < 1 or self.num_steps < 2:
             raise ValueError("num_episodes >= 1 and num_steps >= 2 required")
