@@ -14,12 +14,20 @@ fully open no touch sensor fires, so a memoryless reader of x_t should be near c
 only (e.g. the rest window of ``diagnostics.windows``), standardised with the statistics
 of the masked training steps, beside the same probe standardised over all steps; and
 ``passive_linear_probe`` applies it to the passive run's PreCo states h^c_t and raw
-sensors x_t. Only ``passive_linear_probe`` needs JAX, and imports it when called, so the
-rest of the module stays numpy.
+sensors x_t.
+
+The gradient descent itself is one compiled JAX program (``_descent``: float32, matmuls at
+the highest precision, every l2 of a grid as one batch), so that it runs on the
+accelerator when there is one and on every CPU core otherwise: in float64 numpy on one
+thread a run's linear probes cost more than its PreCo training. Standardisation and
+scoring stay float64 numpy. Rows and columns are padded to a few bucket sizes (zero rows
+and zero columns leave the fit unchanged) so that the many feature sets of a run share
+compiled programs. JAX is imported when a fit first runs.
 """
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import numpy as np
@@ -85,14 +93,8 @@ def fit_logistic(
                 f"[D] = {x.shape[1:]}"
             )
     z = (x - mean) / scale
-    w, b = np.zeros((x.shape[1], num_classes)), np.zeros(num_classes)
-    onehot = np.eye(num_classes)[y]
-    for _ in range(steps):
-        g = _softmax(z @ w + b) - onehot  # d mean CE / d logits, times M
-        # The decay step is implicit (proximal), so it is stable for any l2.
-        w = (w - learning_rate * (z.T @ g / len(z))) / (1.0 + learning_rate * l2)
-        b -= learning_rate * g.mean(0)
-    return LinearProbe(mean, scale, w, b)
+    w, b = _fit_standardised(z, y, num_classes, steps, (float(l2),), learning_rate)
+    return LinearProbe(mean, scale, w[0], b[0])
 
 
 def _held_ce_per_l2(
@@ -109,40 +111,70 @@ def _held_ce_per_l2(
 ) -> np.ndarray:
     """``fit_logistic`` of ``x`` [M, D], ``y`` at every l2 of ``l2s`` [L] at once, each scored on
     ``x_held``, ``y_held``: the summed held-out CE ``[L]`` (``evaluate``'s CE times the held
-    rows). The same arithmetic as L calls, with one matrix product each way per descent step
-    for all L (the fits share their rows and standardisation), and the softmax over a
-    leading class axis of ``[C, M, L]`` arrays, which numpy reduces slice by slice instead
-    of over a trailing axis of length 3."""
+    rows). The same fits as L calls, as one batch of ``_descent`` (they share their rows
+    and standardisation)."""
     x = np.asarray(x, np.float64)
     if mean is None:
         mean, scale = x.mean(0), x.std(0) + 1e-6
     else:
         mean, scale = np.asarray(mean, np.float64), np.asarray(scale, np.float64) + 1e-6
     z, z_held = (x - mean) / scale, (np.asarray(x_held, np.float64) - mean) / scale
-    l2 = np.asarray(l2s, np.float64)
-    c, d, fits = num_classes, x.shape[1], len(l2)
-    onehot = (np.arange(c)[:, None] == np.asarray(y)[None]).astype(np.float64)[:, :, None]
-    w = np.zeros((d, c, fits))
-    b = np.zeros((c, 1, fits))
+    w, b = _fit_standardised(z, y, num_classes, steps, l2s, learning_rate)  # [L, D, C], [L, C]
+    logits = np.einsum("md,ldc->lmc", z_held, w) + b[:, None]
+    p = _softmax(logits)[:, np.arange(len(y_held)), np.asarray(y_held)]  # [L, M_held]
+    return -np.log(p + 1e-12).sum(1)
 
-    def probs(features):
-        # One product for every class and fit, then class-major for the softmax.
-        p = (features @ w.reshape(d, -1)).reshape(len(features), c, fits).transpose(1, 0, 2)
-        p = np.ascontiguousarray(p) + b  # [C, M, L]
-        p -= p.max(0)
-        np.exp(p, out=p)
-        p /= p.sum(0)
-        return p
 
-    for _ in range(steps):
-        g = probs(z)
-        g -= onehot
-        g /= len(z)
-        grad = (z.T @ g.transpose(1, 0, 2).reshape(len(z), -1)).reshape(d, c, fits)
-        w = (w - learning_rate * grad) / (1.0 + learning_rate * l2)
-        b -= learning_rate * g.sum(1, keepdims=True)
-    p = probs(z_held)[np.asarray(y_held), np.arange(len(y_held))]  # [M_held, L]
-    return -np.log(p + 1e-12).sum(0)
+def _bucket(n: int, small: int, step: int) -> int:
+    """``n`` rounded up: to a power of two (at least ``small``) below ``step``, else to a
+    multiple of ``step``; so that few shapes compile."""
+    if n <= step:
+        return max(small, 1 << max(n - 1, 0).bit_length())
+    return -(-n // step) * step
+
+
+def _fit_standardised(z, y, num_classes, steps, l2s, learning_rate):
+    """``_descent`` on standardised rows ``z`` [M, D], classes ``y`` [M], at every l2 of
+    ``l2s`` [L]: float64 ``(weights [L, D, C], bias [L, C])``."""
+    m, d = z.shape
+    rows, cols = _bucket(m, 64, 4096), _bucket(d, 8, 32)
+    zp = np.zeros((rows, cols), np.float32)
+    zp[:m, :d] = z
+    onehot = np.zeros((rows, num_classes), np.float32)
+    onehot[np.arange(m), np.asarray(y)] = 1.0
+    valid = np.zeros(rows, np.float32)
+    valid[:m] = 1.0
+    w, b = _descent(int(steps))(
+        zp, onehot, valid, np.float32(m), np.asarray(l2s, np.float32), np.float32(learning_rate)
+    )
+    return np.asarray(w, np.float64)[:, :d], np.asarray(b, np.float64)
+
+
+@functools.cache
+def _descent(steps: int):
+    """The compiled fit: ``steps`` full-batch gradient steps on the mean cross-entropy plus
+    ``l2/2 |W|^2`` from zero weights, the decay taken implicitly (proximal) so that any l2
+    is stable. Padded rows (``valid`` 0) carry no gradient; zero columns keep zero weights.
+    ``(z [M, D], onehot [M, C], valid [M], count, l2 [L], lr) -> (w [L, D, C], b [L, C])``."""
+    import jax
+    import jax.numpy as jnp
+
+    dot = functools.partial(jnp.matmul, precision=jax.lax.Precision.HIGHEST)
+
+    def fit(z, onehot, valid, count, l2s, lr):
+        def one(l2):
+            def step(wb, _):
+                w, b = wb
+                g = (jax.nn.softmax(dot(z, w) + b) - onehot) * valid[:, None]
+                w = (w - lr * dot(z.T, g) / count) / (1.0 + lr * l2)
+                return (w, b - lr * g.sum(0) / count), None
+
+            init = (jnp.zeros((z.shape[1], onehot.shape[1])), jnp.zeros(onehot.shape[1]))
+            return jax.lax.scan(step, init, None, length=steps)[0]
+
+        return jax.vmap(one)(l2s)
+
+    return jax.jit(fit)
 
 
 def predict_proba(probe: LinearProbe, x: np.ndarray) -> np.ndarray:
