@@ -5,6 +5,7 @@ import dataclasses
 import glob
 import json
 import os
+import shutil
 import subprocess
 import sys
 
@@ -382,6 +383,27 @@ def test_trained_workdir_loads_its_config_and_newest_params(uninterrupted, tmp_p
         train_lib.read_run_config(str(tmp_path))
     with pytest.raises(FileNotFoundError, match="checkpoints"):
         train_lib.load_params(PRECO, str(tmp_path))
+
+
+def test_a_finished_run_loads_its_params_from_final_alone(uninterrupted, tmp_path):
+    ref_dir, ref, _ = uninterrupted
+    work = tmp_path / "run"
+    shutil.copytree(ref_dir, work)
+    shutil.rmtree(work / "checkpoints")  # as a finished run's workdir carried without them
+    params, step = train_lib.load_params(PRECO, str(work))
+    assert step == 8
+    _assert_same_params(params, ref.seed_params(0))
+    # An export older than the newest checkpoint (a run trained on after it) is passed over.
+    older = tmp_path / "older"
+    shutil.copytree(ref_dir, older)
+    shutil.rmtree(older / "final")
+    shutil.move(older / "checkpoints" / "8", tmp_path / "8")
+    train_lib.export_final(PRECO, str(older))
+    assert train_lib.load_params(PRECO, str(older))[1] == 6
+    shutil.move(tmp_path / "8", older / "checkpoints" / "8")
+    params, step = train_lib.load_params(PRECO, str(older))
+    assert step == 8
+    _assert_same_params(params, ref.seed_params(0))
 
 
 def _corrupt(step_dir):

@@ -89,7 +89,7 @@ def run_stages(
     """Runs (or resumes) every stage of ``size`` (``label`` names it in the figures);
     returns ``(per-seed records, joint records)``."""
     from preco_jax.model.preco import make_preco
-    from preco_jax.training.lanes import load_lane
+    from preco_jax.training.lanes import export_final, load_lane
 
     check_preco_layout(workdir)
     joint = Stages(workdir, log)
@@ -133,6 +133,7 @@ def run_stages(
         )
     }
     lanes_dir = os.path.join(workdir, "preco")
+    export_final(preco, lanes_dir)  # for a run finished before final/ was written
     params = {s: load_lane(preco, lanes_dir, "plain", s)[0] for s in seeds}
     oracle_params = {s: load_lane(preco, lanes_dir, "oracle", s)[0] for s in seeds}
     inputs, fit_val, probe_tests = {}, [], []

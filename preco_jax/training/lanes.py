@@ -142,6 +142,14 @@ def train_plain_and_oracle(
     )
 
 
+def export_final(plain: PreCo, workdir: str) -> str:
+    """``train.export_final`` of a finished ``train_plain_and_oracle`` workdir."""
+    from preco_jax.model.preco import make_preco
+    from preco_jax.training.train import export_final as export
+
+    return export(make_preco(oracle_lib.oracle_config(plain.config)), workdir)
+
+
 def load_lane(plain: PreCo, workdir: str, model: str, seed: int) -> tuple[Params, int]:
     """``(params, step)`` of one lane of a ``train_plain_and_oracle`` workdir, as params of
     ``plain`` (model ``"plain"``) or of its oracle (``"oracle"``)."""

@@ -14,7 +14,11 @@ rerun of the same command resumes and ends bitwise where an uninterrupted run wo
 
 Workdir layout: ``run.json`` and ``metrics.jsonl`` (see ``workdir.py``; a rerun must
 match the run description, seeds included; each metrics line names its seed),
-``checkpoints/<step>/`` (see ``checkpoint.py``; the newest ``max_to_keep`` kept).
+``checkpoints/<step>/`` (see ``checkpoint.py``; the newest ``max_to_keep`` kept) and, once
+the run has reached ``num_steps``, ``final/<step>/``: the params alone (a third of a
+checkpoint, without the optimizer's moments), which is all that evaluation, probes and
+planning read (``load_params`` prefers it unless a checkpoint is newer), so a finished
+run's workdir travels without ``checkpoints/``.
 
 A non-finite loss or gradient of any seed stops the run at the end of that call, before
 anything is saved for it, and raises ``NonFiniteError`` naming the step, the seed and the
@@ -144,7 +148,8 @@ def load_params(
       NonFiniteError: the checkpoint's params hold NaN or inf.
     """
     ckpt_dir = os.path.join(workdir, "checkpoints")
-    if not os.path.isdir(ckpt_dir):
+    have_final = os.path.isdir(os.path.join(workdir, FINAL))
+    if not os.path.isdir(ckpt_dir) and not have_final:
         raise FileNotFoundError(f"{workdir}: no checkpoints/ folder")
     run_seeds = read_run_seeds(workdir)
     run_lanes = read_run_lanes(workdir)
@@ -160,19 +165,90 @@ def load_params(
         if seed is not None and seed not in run_seeds:
             raise TrainingError(f"{workdir} trains seeds {run_seeds}, not seed {seed}")
         i = 0 if seed is None else run_seeds.index(seed)
+    template = state_template(preco, len(run_seeds))
+    restored = _restore_final(workdir, template.params, _newest_step(ckpt_dir))
+    if restored is None:
+        if not os.path.isdir(ckpt_dir):
+            raise FileNotFoundError(f"{workdir}: no checkpoints/ folder, and final/ is empty")
+        ckpt = make_checkpointer(ckpt_dir)
+        try:
+            restored = ckpt.restore_latest(template)
+        finally:
+            ckpt.close()
+        if restored is None:
+            raise FileNotFoundError(f"{ckpt_dir}: no checkpoint")
+        restored = (restored[0].params, restored[1])
+    stacked, meta = restored
+    params = jax.tree.map(lambda x: np.asarray(x)[i], stacked)
+    bad = _nonfinite_leaves(params)
+    if bad:
+        raise NonFiniteError(f"{ckpt_dir}/{meta['step']}: non-finite params in {bad[0]}")
+    return params, int(meta["step"])
+
+
+FINAL = "final"  # a finished run's params alone: ``final/<step>/``
+
+
+def _newest_step(ckpt_dir: str) -> int | None:
+    """The newest step folder of ``ckpt_dir`` (None without one), without reading it."""
+    if not os.path.isdir(ckpt_dir):
+        return None
+    steps = [int(n) for n in os.listdir(ckpt_dir) if n.isdigit()]
+    return max(steps) if steps else None
+
+
+def _save_final(workdir: str, params: Any, step: int, meta: dict) -> None:
+    """Writes ``workdir/final/<step>/`` (the stacked params and ``meta``) unless there."""
+    ckpt = make_checkpointer(os.path.join(workdir, FINAL), max_to_keep=1)
+    try:
+        if step not in ckpt.steps():
+            ckpt.save(step, jax.device_get(params), meta)
+    finally:
+        ckpt.close()
+
+
+def _restore_final(workdir: str, template: Any, newest: int | None):
+    """``(stacked params, meta)`` of ``workdir/final/`` if it verifies and no checkpoint
+    is newer than it (a run trained on after its export), else None."""
+    d = os.path.join(workdir, FINAL)
+    if not os.path.isdir(d):
+        return None
+    ckpt = make_checkpointer(d, max_to_keep=1)
+    try:
+        steps = ckpt.steps()
+        if not steps or (newest is not None and newest > max(steps)):
+            return None
+        return ckpt.restore_latest(template)
+    finally:
+        ckpt.close()
+
+
+def export_final(preco: PreCo, workdir: str) -> str:
+    """Writes ``final/`` for a finished run from before it was written on completion: the
+    params of the newest checkpoint (the caller knows the run is finished). Idempotent;
+    returns the folder."""
+    ckpt_dir, folder = os.path.join(workdir, "checkpoints"), os.path.join(workdir, FINAL)
+    newest = _newest_step(ckpt_dir)
+    if newest is None and not _final_steps(workdir):
+        raise FileNotFoundError(f"{workdir}: no checkpoints/ folder")
+    if newest is None or newest in _final_steps(workdir):
+        return folder
     ckpt = make_checkpointer(ckpt_dir)
     try:
-        restored = ckpt.restore_latest(state_template(preco, len(run_seeds)))
+        restored = ckpt.restore_latest(state_template(preco, len(read_run_seeds(workdir))))
     finally:
         ckpt.close()
     if restored is None:
         raise FileNotFoundError(f"{ckpt_dir}: no checkpoint")
     state, meta = restored
-    params = jax.tree.map(lambda x: np.asarray(x)[i], state.params)
-    bad = _nonfinite_leaves(params)
-    if bad:
-        raise NonFiniteError(f"{ckpt_dir}/{meta['step']}: non-finite params in {bad[0]}")
-    return params, int(meta["step"])
+    extra = {k: v for k, v in meta.items() if k not in ("step", "sha256")}
+    _save_final(workdir, state.params, int(meta["step"]), extra)
+    return folder
+
+
+def _final_steps(workdir: str) -> list[int]:
+    d = os.path.join(workdir, FINAL)
+    return [int(n) for n in os.listdir(d) if n.isdigit()] if os.path.isdir(d) else []
 
 
 def _nonfinite_leaves(tree: Any) -> list[str]:
@@ -331,6 +407,16 @@ def train(
             for s, tr, p in zip(seeds, train_sets, init_params or [None] * len(seeds), strict=True)
         ]
     )
+
+    def ckpt_meta(state) -> dict:
+        epochs, positions = jax.device_get((state.epoch, state.position))
+        return {
+            "seeds": list(seeds),
+            **({"lanes": list(lanes)} if lanes else {}),
+            "epoch": np.asarray(epochs).tolist(),
+            "position": np.asarray(positions).tolist(),
+        }
+
     ckpt = make_checkpointer(os.path.join(workdir, "checkpoints"), max_to_keep=max_to_keep)
     last_good = None
     try:
@@ -354,6 +440,7 @@ def train(
         )
         if step >= num_steps and not unevaluated:
             log(f"already trained to step {step}; nothing to do for num_steps={num_steps}")
+            _save_final(workdir, state.params, step, ckpt_meta(state))
             return TrainResult(
                 jax.device_get(state.params), step, seeds, train_metrics, test_metrics, lanes
             )
@@ -467,17 +554,7 @@ def train(
                 )
                 acc = {"loss": np.zeros(len(seeds)), "n": 0, "timed_n": 0, "timed_s": 0.0}
             if step % checkpoint_every == 0 or step == num_steps:
-                epochs, positions = jax.device_get((state.epoch, state.position))
-                last_good = ckpt.save(
-                    step,
-                    state,
-                    {
-                        "seeds": list(seeds),
-                        **({"lanes": list(lanes)} if lanes else {}),
-                        "epoch": np.asarray(epochs).tolist(),
-                        "position": np.asarray(positions).tolist(),
-                    },
-                )
+                last_good = ckpt.save(step, state, ckpt_meta(state))
             # After the save: on CPU at the paper size one evaluation takes many minutes, and
             # a kill then must not lose the steps before it.
             if step % eval_every == 0 or step == num_steps:
@@ -485,6 +562,7 @@ def train(
             if step % checkpoint_every == 0 and step < num_steps and deadline.expired():
                 log(f"time budget reached at step {step}/{num_steps}; saved {last_good}")
                 raise budget.BudgetExceeded
+        _save_final(workdir, state.params, step, ckpt_meta(state))
         return TrainResult(
             jax.device_get(state.params), step, seeds, train_metrics, test_metrics, lanes
         )
