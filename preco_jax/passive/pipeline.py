@@ -20,6 +20,7 @@ from preco_jax import budget, identity, io
 from preco_jax.config import expand_preset_changes
 from preco_jax.diagnostics import linear, oracle, suite
 from preco_jax.diagnostics import probes as probes_lib
+from preco_jax.experiment.preco_stage import preco_record
 from preco_jax.experiment.stages import Log, Stages
 from preco_jax.passive import sizes as sizes_lib
 from preco_jax.passive.sizes import PassiveSize
@@ -35,7 +36,6 @@ from preco_jax.passive.stages import (
     learned_sensitivity,
     load_probes,
     oracle_check,
-    preco_record,
     probe_inputs,
     probe_test_set,
     recollect_missing,

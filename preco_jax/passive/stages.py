@@ -38,6 +38,7 @@ from preco_jax import budget, data, io
 from preco_jax.diagnostics import oracle
 from preco_jax.diagnostics.suite import SENSITIVITY_KINDS
 from preco_jax.diagnostics.windows import WINDOWS
+from preco_jax.experiment import preco_stage
 from preco_jax.experiment.stages import Log, Stages
 from preco_jax.passive.sizes import PassiveSize
 
@@ -213,13 +214,6 @@ def split(size: PassiveSize, seed: int, root: str) -> tuple[data.Dataset, data.D
 # ---------------------------------------------------------------------------- PreCo
 
 
-def preco_log_every(size: PassiveSize) -> int:
-    """Progress about 3-4 times per checkpoint, at a divisor of it: each host visit ends a
-    call of the compiled program, and one call length compiles once."""
-    chunk = size.preco_chunk
-    return max([d for d in range(1, chunk // 3 + 1) if chunk % d == 0], default=chunk)
-
-
 def train_preco(
     preco,
     splits,
@@ -231,34 +225,21 @@ def train_preco(
     seed_batching: str = "vmap",
 ):
     """Trains (or resumes, or just loads when finished) every seed's plain and oracle PreCo
-    in ``workdir/preco`` as lanes of one program (``lanes.py``); ``splits``: per seed
-    ``(train, test)`` of the plain data."""
-    from preco_jax.training import lanes
-
-    return lanes.train_plain_and_oracle(
+    in ``workdir/preco`` as lanes of one program (``experiment.preco_stage``); ``splits``:
+    per seed ``(train, test)`` of the plain data."""
+    return preco_stage.train_preco(
         preco,
-        seeds,
         splits,
-        os.path.join(workdir, "preco"),
+        workdir,
         size.preco_steps,
-        checkpoint_every=size.preco_chunk,
+        size.preco_chunk,
+        seeds,
+        log,
+        deadline,
+        oracle=True,
         eval_every=size.preco_eval_every or size.preco_chunk,
-        log_every=preco_log_every(size),
         seed_batching=seed_batching,
-        log=log,
-        deadline=deadline,
     )
-
-
-def preco_record(result) -> dict:
-    """The joint PreCo stage's record: steps, seeds, lanes and each lane's test loss."""
-    named = {} if result.lanes is None else {"lanes": list(result.lanes)}
-    return {
-        "steps": result.step,
-        "seeds": list(result.seeds),
-        **named,
-        "test_loss": [m.get("loss") for m in result.test_metrics],
-    }
 
 
 def check_preco_layout(workdir: str) -> None:

@@ -30,6 +30,7 @@ import numpy as np
 
 from preco_jax import budget, data, identity, io
 from preco_jax.diagnostics import orientation
+from preco_jax.experiment import preco_stage
 from preco_jax.experiment.stages import Log, Stages
 from preco_jax.shadow.sizes import POLAR_STEP, ShadowSize, resolve, upgrade_identity
 
@@ -80,27 +81,18 @@ def train_preco(
     log: Log,
     deadline: budget.Deadline,
 ) -> dict:
-    from preco_jax.training.train import train
-
-    chunk = size.preco_chunk
-    result = train(
+    """Every seed's PreCo on the one collection (``experiment.preco_stage``); its record."""
+    result = preco_stage.train_preco(
         preco,
-        model_view(train_ds),
-        model_view(test_ds),
-        os.path.join(workdir, "preco"),
+        [(model_view(train_ds), model_view(test_ds))],
+        workdir,
         size.preco_steps,
-        seeds=seeds,
-        checkpoint_every=chunk,
-        eval_every=chunk,
-        log_every=chunk,
-        log=log,
-        deadline=deadline,
+        size.preco_chunk,
+        seeds,
+        log,
+        deadline,
     )
-    return {
-        "steps": result.step,
-        "seeds": list(result.seeds),
-        "test_loss": [m.get("loss") for m in result.test_metrics],
-    }
+    return preco_stage.preco_record(result)
 
 
 def probe_init_kwargs(kind: str, preco, preco_params, train_ds: data.Dataset) -> dict:
