@@ -404,6 +404,16 @@ def test_a_finished_run_loads_its_params_from_final_alone(uninterrupted, tmp_pat
     params, step = train_lib.load_params(PRECO, str(older))
     assert step == 8
     _assert_same_params(params, ref.seed_params(0))
+    # An unreadable final/ falls back to the checkpoints, and is an error without them.
+    both = tmp_path / "both"
+    shutil.copytree(ref_dir, both)
+    _corrupt(both / "final" / "8")
+    params, step = train_lib.load_params(PRECO, str(both))
+    assert step == 8
+    _assert_same_params(params, ref.seed_params(0))
+    _corrupt(work / "final" / "8")
+    with pytest.raises(CheckpointError, match="no readable checkpoint"):
+        train_lib.load_params(PRECO, str(work))
 
 
 def _corrupt(step_dir):

@@ -51,7 +51,7 @@ from preco_jax.model.preco import Params, PreCo, compute_normalizer
 from preco_jax.training import model_eval
 from preco_jax.training import seeds as seeds_lib
 from preco_jax.training import workdir as workdir_lib
-from preco_jax.training.checkpoint import make_checkpointer
+from preco_jax.training.checkpoint import CheckpointError, make_checkpointer
 from preco_jax.training.program import (  # noqa: F401  (the package's training API)
     SEED_BATCHING,
     BatchTransform,
@@ -167,7 +167,9 @@ def load_params(
         i = 0 if seed is None else run_seeds.index(seed)
     template = state_template(preco, len(run_seeds))
     restored = _restore_final(workdir, template.params, _newest_step(ckpt_dir))
+    source = os.path.join(workdir, FINAL)
     if restored is None:
+        source = ckpt_dir
         if not os.path.isdir(ckpt_dir):
             raise FileNotFoundError(f"{workdir}: no checkpoints/ folder, and final/ is empty")
         ckpt = make_checkpointer(ckpt_dir)
@@ -182,7 +184,7 @@ def load_params(
     params = jax.tree.map(lambda x: np.asarray(x)[i], stacked)
     bad = _nonfinite_leaves(params)
     if bad:
-        raise NonFiniteError(f"{ckpt_dir}/{meta['step']}: non-finite params in {bad[0]}")
+        raise NonFiniteError(f"{source}/{meta['step']}: non-finite params in {bad[0]}")
     return params, int(meta["step"])
 
 
@@ -208,8 +210,9 @@ def _save_final(workdir: str, params: Any, step: int, meta: dict) -> None:
 
 
 def _restore_final(workdir: str, template: Any, newest: int | None):
-    """``(stacked params, meta)`` of ``workdir/final/`` if it verifies and no checkpoint
-    is newer than it (a run trained on after its export), else None."""
+    """``(stacked params, meta)`` of ``workdir/final/`` if no checkpoint is newer than it
+    (a run trained on after its export), else None; an unreadable one is None when there
+    are checkpoints to fall back to (``CheckpointError`` otherwise)."""
     d = os.path.join(workdir, FINAL)
     if not os.path.isdir(d):
         return None
@@ -219,6 +222,10 @@ def _restore_final(workdir: str, template: Any, newest: int | None):
         if not steps or (newest is not None and newest > max(steps)):
             return None
         return ckpt.restore_latest(template)
+    except CheckpointError:
+        if newest is None:
+            raise
+        return None
     finally:
         ckpt.close()
 
