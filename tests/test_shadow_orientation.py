@@ -183,6 +183,12 @@ def test_smoke_end_to_end(tmp_path):
     report = open(os.path.join(workdir, "report.md")).read()
     assert "Step 40 (hand open after the first grasp):" in report and "P(fail)" in report
     assert "The turntable holds its orientation (slip off)." in report
+    sens = io.read_json(os.path.join(workdir, "seed_0", "eval", "sensitivity.json"))
+    assert sens["step"] == 40 and o["sensitivity"] == sens
+    for name in ("preco_state", "sensors"):
+        m = sens[name]
+        assert m["num_test"] == 3 and len(m["detected"]) == len(m["strengths"])
+    assert "Linear readers at step 40 (positive control): PreCo states: median error" in report
     page = open(os.path.join(workdir, "report.html")).read()
     assert "data:image/png;base64," in page and "Step 40 (hand open after the first grasp):" in page
     assert os.path.getsize(os.path.join(workdir, "seed_0", "fig10.png")) > 10_000

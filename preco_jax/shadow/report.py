@@ -92,6 +92,25 @@ def verdict(at: dict) -> str:
     return f"no clear difference between the PreCo states and the sensors ({nums})"
 
 
+def _sensitivity_line(sens: dict) -> str:
+    """The linear readers' positive control at the polar step, in words."""
+    parts = []
+    for name, label in (("preco_state", "PreCo states"), ("sensors", "sensors")):
+        m = sens[name]
+        found = (
+            f"a planted code is found from {m['mde_strength']:g} std (MDE {m['mde_deg']:.1f} deg)"
+            if m["mde_strength"] is not None
+            else "no planted code up to the strongest is found"
+        )
+        own = "beats" if m["base_p_detect"] >= 0.95 else "does not beat"
+        parts.append(
+            f"{label}: median error {m['base_error_deg']:.1f} deg [{m['base_error_lo']:.1f}, "
+            f"{m['base_error_hi']:.1f}], {own} the constant guess ({m['chance_deg']:.1f} deg); "
+            f"{found}"
+        )
+    return f"Linear readers at step {sens['step']} (positive control): " + "; ".join(parts) + "."
+
+
 def write_outputs(
     workdir: str, size_name: str, seeds, records: dict, joint: dict, deviations=None
 ) -> dict:
@@ -107,6 +126,9 @@ def write_outputs(
             for k, p in summary["polar"].items()
         }
         per[str(s)]["num_test_episodes"] = summary["num_episodes"]
+        sens = os.path.join(workdir, f"seed_{s}", "eval", "sensitivity.json")
+        if os.path.exists(sens):
+            per[str(s)]["sensitivity"] = io.read_json(sens)
     metrics = {
         "size": size_name,
         "seeds": list(seeds),
@@ -163,6 +185,8 @@ def write_outputs(
             f"{_LABELS[k]} {a:.0f} / {b:.0f} deg" for k, (a, b) in o["polar_cones_deg"].items()
         )
         items.append(f"50 / 75 percentile error cones at step {o['polar_step']['step']}: {cones}.")
+        if "sensitivity" in o:
+            items.append(_sensitivity_line(o["sensitivity"]))
         sections.append(
             doc.section(
                 f"Seed {s} ({o['num_test_episodes']} test episodes)",

@@ -4,6 +4,7 @@
   (all seeds)    train_preco  PreCo, the ``shadow`` preset, overshooting loss     -> preco/
   (all seeds)    probe_<kind> (sin, cos) of the angle from PreCo states, sensors, LSTM -> probes/<kind>/
   seed_<s>/      evaluate     per-timestep angular errors on the test set, stats -> eval/
+  seed_<s>/      sensitivity  linear readers at step 40 with a planted code   -> eval/sensitivity.json
   seed_<s>/      figures      Fig. 10: median error, P(fail), polar plots at step 40 -> fig10.png
 
 then ``report.write_outputs`` writes ``metrics.json`` and ``report.md``. Records, resuming,
@@ -198,8 +199,46 @@ def load_probes(preco, params: dict, train_ds, workdir: str, size: ShadowSize, s
     return out
 
 
+def sensitivity(preco, preco_params, train_ds, test_ds, root: str, size: ShadowSize) -> dict:
+    """The linear readers' positive control at the polar step (``angle_sensitivity``), of
+    the frozen PreCo corrector states and of the raw sensors (all values of the frame, as the
+    sensor baselines read): ``eval/sensitivity.json``, also the record."""
+    import jax.numpy as jnp
+
+    from preco_jax.diagnostics import angle_sensitivity
+    from preco_jax.diagnostics.probes import batched_filter
+
+    step = min(POLAR_STEP, test_ds.episode_length - 1)
+    filt = batched_filter(preco)
+
+    def states(ds):
+        view = model_view(ds)
+        out = []
+        for a in range(0, ds.num_episodes, 256):
+            h_c, _ = filt(
+                preco_params,
+                jnp.asarray(view.observations[a : a + 256]),
+                jnp.asarray(view.actions[a : a + 256]),
+            )
+            out.append(np.asarray(h_c[:, step], np.float64))
+        return np.concatenate(out)
+
+    def angles(ds):
+        return np.asarray(ds.labels["angle"], np.float64)
+
+    out = {"step": step}
+    for name, feat in (("preco_state", states), ("sensors", lambda ds: ds.observations[:, step])):
+        out[name] = angle_sensitivity.measure(
+            (feat(train_ds), angles(train_ds)),
+            (feat(test_ds), angles(test_ds)),
+            num_boot=size.num_boot,
+        )
+    io.write_json(os.path.join(root, "eval", "sensitivity.json"), out)
+    return out
+
+
 JOINT_STAGES = ("collect", "train_preco", *(f"probe_{k}" for k in orientation.KINDS))
-SEED_STAGES = ("evaluate", "figures")
+SEED_STAGES = ("evaluate", "sensitivity", "figures")
 
 
 def run_stages(
@@ -246,6 +285,10 @@ def run_stages(
             probes = load_probes(preco, params, train_ds, workdir, size, seeds)
         records[s]["evaluate"] = per[s].run(
             "evaluate", lambda i=i, root=root, s=s, p=probes: evaluate(p, i, test_ds, root, size, s)
+        )
+        records[s]["sensitivity"] = per[s].run(
+            "sensitivity",
+            lambda root=root, s=s: sensitivity(preco, params[s], train_ds, test_ds, root, size),
         )
         records[s]["figures"] = per[s].run(
             "figures", lambda root=root, s=s: report.draw_figure(root, size_name, s)
