@@ -38,3 +38,10 @@ def test_bad_inputs_are_named():
         angle_sensitivity.fit_reader(x[0], theta)
     with pytest.raises(ValueError, match="increasing"):
         angle_sensitivity.measure((x, theta), (x, theta), strengths=(0.5, 0.1))
+
+
+def test_the_code_lies_in_the_features_that_vary():
+    varying = np.array([True, False, True, True, False])
+    u, v = angle_sensitivity.directions(varying, seed=3)
+    assert np.allclose(u[~varying], 0) and np.allclose(v[~varying], 0)
+    assert np.isclose(u @ u, 1) and np.isclose(v @ v, 1) and np.isclose(u @ v, 0)

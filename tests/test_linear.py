@@ -288,3 +288,28 @@ def test_the_principal_component_reader_gathers_a_code_spread_over_many_units():
         *(linear.select_columns(s, dims[group]) for s in (p_train, p_test)), 3, 200, linear.L2_GRID
     )
     assert r["ce"] < r["chance"]["test_split_ce"] - 0.15, (group, r["ce"])
+
+
+def _numpy_descent(z, y, c, steps, l2, lr=0.5):
+    """The fit as plain float64 numpy, unpadded: the reference for the compiled descent."""
+    w, b, onehot = np.zeros((z.shape[1], c)), np.zeros(c), np.eye(c)[y]
+    for _ in range(steps):
+        logits = z @ w + b
+        p = np.exp(logits - logits.max(1, keepdims=True))
+        g = p / p.sum(1, keepdims=True) - onehot
+        w = (w - lr * (z.T @ g / len(z))) / (1.0 + lr * l2)
+        b = b - lr * g.mean(0)
+    return w, b
+
+
+@pytest.mark.parametrize("m, d", [(37, 3), (600, 6), (5000, 33)])
+def test_the_compiled_padded_descent_is_the_float64_fit(m, d):
+    rng = np.random.default_rng(m)
+    y = rng.integers(0, 3, m)
+    z = rng.normal(size=(m, d)) + 0.5 * y[:, None] * (np.arange(d) == 0)
+    l2s = (1e-3, 1.0, 1000.0)
+    w, b = linear._fit_standardised(z, y, 3, 60, l2s, 0.5)
+    for i, l2 in enumerate(l2s):
+        w_ref, b_ref = _numpy_descent(z, y, 3, 60, l2)
+        np.testing.assert_allclose(w[i], w_ref, rtol=1e-4, atol=1e-6)
+        np.testing.assert_allclose(b[i], b_ref, rtol=1e-4, atol=1e-6)

@@ -385,7 +385,7 @@ def test_trained_workdir_loads_its_config_and_newest_params(uninterrupted, tmp_p
         train_lib.load_params(PRECO, str(tmp_path))
 
 
-def test_a_finished_run_loads_its_params_from_final_alone(uninterrupted, tmp_path):
+def test_a_finished_run_loads_its_params_from_final_alone(splits, uninterrupted, tmp_path):
     ref_dir, ref, _ = uninterrupted
     work = tmp_path / "run"
     shutil.copytree(ref_dir, work)
@@ -393,6 +393,10 @@ def test_a_finished_run_loads_its_params_from_final_alone(uninterrupted, tmp_pat
     params, step = train_lib.load_params(PRECO, str(work))
     assert step == 8
     _assert_same_params(params, ref.seed_params(0))
+    metrics = open(work / "metrics.jsonl").read()
+    with pytest.raises(TrainingError, match="final/ params but no checkpoints/"):
+        _run(splits, work, 8)  # must not start again from step 0 over its metrics
+    assert open(work / "metrics.jsonl").read() == metrics
     # An export older than the newest checkpoint (a run trained on after it) is passed over.
     older = tmp_path / "older"
     shutil.copytree(ref_dir, older)
@@ -409,8 +413,11 @@ def test_a_finished_run_loads_its_params_from_final_alone(uninterrupted, tmp_pat
     shutil.copytree(ref_dir, both)
     _corrupt(both / "final" / "8")
     params, step = train_lib.load_params(PRECO, str(both))
-    assert step == 8
+    assert step == 8 and os.path.isdir(both / "final_corrupt" / "8")
     _assert_same_params(params, ref.seed_params(0))
+    train_lib.export_final(PRECO, str(both))  # written again from the checkpoints
+    shutil.rmtree(both / "checkpoints")
+    _assert_same_params(train_lib.load_params(PRECO, str(both))[0], ref.seed_params(0))
     _corrupt(work / "final" / "8")
     with pytest.raises(CheckpointError, match="no readable checkpoint"):
         train_lib.load_params(PRECO, str(work))

@@ -11,11 +11,12 @@ episodes, in degrees.
 Planted code: two orthonormal random directions ``u, v`` (seeded) of the standardised
 feature space; an episode at angle theta gets ``strength * (cos theta u + sin theta v)``
 in units of each feature's spread at that step, so ``strength`` is the code's radius in
-standard deviations. The reader is refitted on the planted training episodes and scored on
-the planted test episodes. Chance is the median error of the best constant guess (the
-training angles' circular mean) on the test episodes (90 degrees for uniform angles). A
-strength is detected when the median error is below chance in at least ``1 - alpha`` of
-bootstrap resamples of the test episodes; the minimum detectable effect (``mde_deg``) is
+standard deviations (over the features that vary at that step: a constant one carries no
+code). The reader is refitted on the planted training episodes and scored on the planted
+test episodes. Chance is the median error of the best constant guess (the training angles'
+circular mean) on the test episodes (90 degrees for uniform angles). A strength is detected
+when the reader's median error is below the guess's on the same bootstrap resample of the
+test episodes in at least ``1 - alpha`` of resamples; the minimum detectable effect (``mde_deg``) is
 chance minus the median error at the smallest detected strength: a reader that finds
 nothing says "no linear code larger than this". The unplanted reader is scored the same way
 (``base_*``): detected there, the features hold a code of their own.
@@ -78,12 +79,16 @@ def plant(x: np.ndarray, theta: np.ndarray, strength: float, scale, u, v) -> np.
     return np.asarray(x, np.float64) + strength * code * np.asarray(scale)[None]
 
 
-def directions(dims: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
-    """Two orthonormal random ``[F]`` directions, fixed by ``seed``."""
-    if dims < 2:
-        raise ValueError(f"directions: need at least 2 feature dimensions, got {dims}")
-    q, _ = np.linalg.qr(np.random.default_rng(seed).normal(size=(dims, 2)))
-    return q[:, 0], q[:, 1]
+def directions(varying: np.ndarray, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Two orthonormal random ``[F]`` directions over the features where ``varying [F]``
+    (bool) holds, zero elsewhere; fixed by ``seed``."""
+    varying = np.asarray(varying, bool)
+    if varying.sum() < 2:
+        raise ValueError(f"directions: need at least 2 varying features, got {varying.sum()}")
+    q, _ = np.linalg.qr(np.random.default_rng(seed).normal(size=(int(varying.sum()), 2)))
+    u, v = np.zeros(varying.shape), np.zeros(varying.shape)
+    u[varying], v[varying] = q[:, 0], q[:, 1]
+    return u, v
 
 
 def measure(
@@ -104,17 +109,20 @@ def measure(
     if list(strengths) != sorted(strengths) or min(strengths) <= 0:
         raise ValueError(f"measure: strengths must be positive and increasing, got {strengths}")
     scale = np.asarray(x_tr, np.float64).std(0)
-    u, v = directions(np.shape(x_tr)[1], seed)
+    u, v = directions(scale > 1e-12, seed)
     guess = np.angle(np.exp(1j * th_tr).mean())
-    chance = float(np.rad2deg(np.median(_errors(guess, th_te))))
+    guess_err = np.rad2deg(_errors(guess, th_te))
+    chance = float(np.median(guess_err))
     idx = np.random.default_rng(seed + 1).integers(0, len(th_te), (num_boot, len(th_te)))
+    guess_boots = np.median(guess_err[idx], axis=1)  # paired: the same resamples
 
     def score(x_fit, x_eval):
         predict, l2 = fit_reader(x_fit, th_tr)
         err = np.rad2deg(_errors(predict(x_eval), th_te))
         boots = np.median(err[idx], axis=1)
         lo, hi = np.quantile(boots, [0.025, 0.975])
-        return float(np.median(err)), float(lo), float(hi), float((boots < chance).mean()), l2
+        p = float((boots < guess_boots).mean())
+        return float(np.median(err)), float(lo), float(hi), p, l2
 
     base = score(x_tr, x_te)
     out = {

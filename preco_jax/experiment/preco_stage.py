@@ -3,8 +3,8 @@
 
 ``oracle=True`` trains each seed's PreCo and the same PreCo told the shape as lanes of
 one program (``training/lanes.py``, the passive recipe); otherwise one lane per seed (the
-turntable). Either way a finished run leaves ``preco/final/`` (its params alone), which is
-what the later stages read.
+turntable). Either way a run that reaches its last step leaves ``preco/final/`` (its params
+alone, ``train.py``), which the later stages read first.
 """
 
 from __future__ import annotations

@@ -37,6 +37,8 @@ from __future__ import annotations
 
 import math
 import os
+import shutil
+import sys
 import time
 from collections.abc import Callable, Sequence
 from typing import Any, NamedTuple
@@ -136,7 +138,8 @@ def read_run_lanes(workdir: str) -> list[str] | None:
 def load_params(
     preco: PreCo, workdir: str, seed: int | None = None, lane: str | None = None
 ) -> tuple[Params, int]:
-    """Params and step of the newest good checkpoint of a ``train`` workdir of ``preco``.
+    """Params and step of a ``train`` workdir of ``preco``: its ``final/`` params unless a
+    checkpoint is newer (or ``final/`` does not read), else the newest good checkpoint.
 
     ``seed`` picks one of the run's seeds (optional when it trained one); in a run of named
     lanes ``lane`` picks one instead.
@@ -222,9 +225,23 @@ def _restore_final(workdir: str, template: Any, newest: int | None):
         if not steps or (newest is not None and newest > max(steps)):
             return None
         return ckpt.restore_latest(template)
-    except CheckpointError:
+    except CheckpointError as e:
         if newest is None:
             raise
+        # Set aside, so that the next export writes it again from the checkpoints.
+        quarantine = d.rstrip("/") + "_corrupt"
+        os.makedirs(quarantine, exist_ok=True)
+        for step in steps:
+            dest = os.path.join(quarantine, str(step))
+            if os.path.exists(dest):
+                shutil.rmtree(dest)
+            shutil.move(os.path.join(d, str(step)), dest)
+        print(
+            f"warning: {d} does not read ({str(e).splitlines()[0]}); moved to {quarantine}, "
+            "reading the checkpoints",
+            file=sys.stderr,
+            flush=True,
+        )
         return None
     finally:
         ckpt.close()
@@ -434,6 +451,11 @@ def train(
             log(f"resuming from {last_good} (step {meta['step']}/{num_steps})")
             train_metrics, test_metrics = workdir_lib.truncate_metrics(
                 metrics_path, int(meta["step"]), ids, id_key
+            )
+        elif _final_steps(workdir):
+            raise TrainingError(
+                f"{workdir} holds a finished run's final/ params but no checkpoints/ to resume "
+                "from; read it with load_params, or train in a new workdir"
             )
         else:
             log(f"new run in {workdir}")
