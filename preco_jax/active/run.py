@@ -29,7 +29,7 @@ from preco_jax import budget, io, sharding
 from preco_jax.active.loop import ActiveConfig, make_program
 from preco_jax.control.planner import PlannerConfig
 from preco_jax.model.preco import Params, make_preco
-from preco_jax.training.checkpoint import make_checkpointer
+from preco_jax.training.checkpoint import make_checkpointer, restore_newest
 from preco_jax.training.train import NonFiniteError
 from preco_jax.training.workdir import check_run_file, truncate_jsonl
 
@@ -167,14 +167,7 @@ def load_params(workdir: str) -> tuple[Params, dict, int]:
     info = upgrade_info(io.read_json(path))
     config = config_from_info(info)
     prog = make_program(config.make_env(), config, sharding.data_mesh(jax.local_devices()[:1]))
-    ckpt = make_checkpointer(os.path.join(workdir, "checkpoints"))
-    try:
-        restored = ckpt.restore_latest(prog.template())
-    finally:
-        ckpt.close()
-    if restored is None:
-        raise FileNotFoundError(f"{workdir}: no checkpoint yet")
-    state, meta = restored
+    state, meta = restore_newest(os.path.join(workdir, "checkpoints"), prog.template())
     return state.learner.params, info, int(meta["step"])
 
 

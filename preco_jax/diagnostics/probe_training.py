@@ -36,7 +36,7 @@ from preco_jax import data as data_lib
 from preco_jax.diagnostics.probes import Probe, episode_targets
 from preco_jax.diagnostics.windows import WINDOWS, window_masks
 from preco_jax.training import seeds as seeds_lib
-from preco_jax.training.checkpoint import CheckpointError, make_checkpointer
+from preco_jax.training.checkpoint import CheckpointError, make_checkpointer, restore_newest
 
 
 def init_key(seed: int, kind_index: int) -> jax.Array:
@@ -569,14 +569,7 @@ def load_selected(probe: Probe, checkpoint_dir: str, template: Any) -> Selected:
         "train": _initial_state(probe, template, meta["seeds"]),
         "best": _initial_best(template, len(meta["seeds"])),
     }
-    ckpt = make_checkpointer(checkpoint_dir)
-    try:
-        restored = ckpt.restore_latest(tree)
-    finally:
-        ckpt.close()
-    if restored is None:
-        raise CheckpointError(f"{checkpoint_dir}: no probe checkpoint")
-    (tree, meta) = restored
+    tree, meta = restore_newest(checkpoint_dir, tree)
     final = jax.tree.map(
         np.asarray, {**template, "trainable": ProbeState(*tree["train"]).params["trainable"]}
     )
@@ -603,11 +596,6 @@ def load_params(probe: Probe, checkpoint_dir: str, template: Any) -> Any:
             f"{checkpoint_dir} holds probe params of seeds {saved} (S={len(saved)}); "
             f"the template is stacked for S={seeds_lib.num_seeds(template)}"
         )
-    ckpt = make_checkpointer(checkpoint_dir)
-    try:
-        restored = ckpt.restore_latest(_initial_state(probe, template, saved))
-    finally:
-        ckpt.close()
-    if restored is None:
-        raise CheckpointError(f"{checkpoint_dir}: no probe checkpoint")
-    return ProbeState(*restored[0]).params
+    return ProbeState(
+        *restore_newest(checkpoint_dir, _initial_state(probe, template, saved))[0]
+    ).params

@@ -148,3 +148,17 @@ def make_checkpointer(directory: str, max_to_keep: int = 3) -> Checkpointer:
     return Checkpointer(
         save=save, restore_latest=restore_latest, steps=steps, close=close, directory=directory
     )
+
+
+def restore_newest(directory: str, template: Any) -> tuple[Any, dict[str, Any]]:
+    """``restore_latest`` of a checkpointer opened and closed for this one read: the newest
+    checkpoint of ``directory`` that verifies, as ``(state, meta)``. ``CheckpointError``
+    (one line) when the folder holds no checkpoint or none that reads."""
+    ckpt = make_checkpointer(directory)
+    try:
+        restored = ckpt.restore_latest(template)
+    finally:
+        ckpt.close()
+    if restored is None:
+        raise CheckpointError(f"{directory}: no checkpoint")
+    return restored

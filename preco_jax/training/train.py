@@ -53,7 +53,7 @@ from preco_jax.model.preco import Params, PreCo, compute_normalizer
 from preco_jax.training import model_eval
 from preco_jax.training import seeds as seeds_lib
 from preco_jax.training import workdir as workdir_lib
-from preco_jax.training.checkpoint import CheckpointError, make_checkpointer
+from preco_jax.training.checkpoint import CheckpointError, make_checkpointer, restore_newest
 from preco_jax.training.program import (  # noqa: F401  (the package's training API)
     SEED_BATCHING,
     BatchTransform,
@@ -145,9 +145,9 @@ def load_params(
     lanes ``lane`` picks one instead.
 
     Raises:
-      FileNotFoundError: no ``checkpoints/`` folder or no checkpoint in it.
+      FileNotFoundError: neither ``final/`` nor ``checkpoints/``.
       TrainingError: ``seed`` or ``lane`` is not one of the run's, or is needed and not given.
-      checkpoint.CheckpointError: no checkpoint reads and verifies.
+      checkpoint.CheckpointError: no checkpoint, or none that reads and verifies.
       NonFiniteError: the checkpoint's params hold NaN or inf.
     """
     ckpt_dir = os.path.join(workdir, "checkpoints")
@@ -175,14 +175,8 @@ def load_params(
         source = ckpt_dir
         if not os.path.isdir(ckpt_dir):
             raise FileNotFoundError(f"{workdir}: no checkpoints/ folder, and final/ is empty")
-        ckpt = make_checkpointer(ckpt_dir)
-        try:
-            restored = ckpt.restore_latest(template)
-        finally:
-            ckpt.close()
-        if restored is None:
-            raise FileNotFoundError(f"{ckpt_dir}: no checkpoint")
-        restored = (restored[0].params, restored[1])
+        state, meta = restore_newest(ckpt_dir, template)
+        restored = (state.params, meta)
     stacked, meta = restored
     params = jax.tree.map(lambda x: np.asarray(x)[i], stacked)
     bad = _nonfinite_leaves(params)
@@ -257,14 +251,7 @@ def export_final(preco: PreCo, workdir: str) -> str:
         raise FileNotFoundError(f"{workdir}: no checkpoints/ folder")
     if newest is None or newest in _final_steps(workdir):
         return folder
-    ckpt = make_checkpointer(ckpt_dir)
-    try:
-        restored = ckpt.restore_latest(state_template(preco, len(read_run_seeds(workdir))))
-    finally:
-        ckpt.close()
-    if restored is None:
-        raise FileNotFoundError(f"{ckpt_dir}: no checkpoint")
-    state, meta = restored
+    state, meta = restore_newest(ckpt_dir, state_template(preco, len(read_run_seeds(workdir))))
     extra = {k: v for k, v in meta.items() if k not in ("step", "sha256")}
     _save_final(workdir, state.params, int(meta["step"]), extra)
     return folder
