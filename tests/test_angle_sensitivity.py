@@ -40,8 +40,15 @@ def test_bad_inputs_are_named():
         angle_sensitivity.measure((x, theta), (x, theta), strengths=(0.5, 0.1))
 
 
-def test_the_code_lies_in_the_features_that_vary():
-    varying = np.array([True, False, True, True, False])
-    u, v = angle_sensitivity.directions(varying, seed=3)
-    assert np.allclose(u[~varying], 0) and np.allclose(v[~varying], 0)
-    assert np.isclose(u @ u, 1) and np.isclose(v @ v, 1) and np.isclose(u @ v, 0)
+def test_the_code_lies_where_the_features_vary_at_their_own_scale():
+    # Two features that move together, one of their own and a constant: a unit code is one
+    # standard deviation of their variation in the whitened space, none of it on the constant.
+    rng = np.random.default_rng(0)
+    t = rng.normal(size=(5000, 2))
+    x = np.stack([3 * t[:, 0], 3 * t[:, 0] + 0.01 * t[:, 1], t[:, 1], np.ones(5000)], 1)
+    a, b = angle_sensitivity.code_axes(x, seed=1)
+    assert abs(a[3]) < 1e-9 and abs(b[3]) < 1e-9
+    prec = np.linalg.pinv(np.cov(x, rowvar=False))  # Mahalanobis metric of the features
+    np.testing.assert_allclose([a @ prec @ a, b @ prec @ b, a @ prec @ b], [1, 1, 0], atol=1e-6)
+    with pytest.raises(ValueError, match="fewer than 2 directions"):
+        angle_sensitivity.code_axes(np.stack([t[:, 0], 2 * t[:, 0]], 1), seed=0)

@@ -8,11 +8,14 @@ episodes, its l2 chosen on a validation split of whole training episodes (``L2_G
 its angle is ``atan2`` of the prediction, its score the median angular error over test
 episodes, in degrees.
 
-Planted code: two orthonormal random directions ``u, v`` (seeded) of the standardised
-feature space; an episode at angle theta gets ``strength * (cos theta u + sin theta v)``
-in units of each feature's spread at that step, so ``strength`` is the code's radius in
-standard deviations (over the features that vary at that step: a constant one carries no
-code). The reader is refitted on the planted training episodes and scored on the planted
+Planted code: two orthonormal random directions ``u, v`` (seeded) of the whitened feature
+space; an episode at angle theta gets ``strength * C^(1/2) (cos theta u + sin theta v)``,
+``C`` the features' covariance over the training episodes at that step. So ``strength`` is
+the code's radius in standard deviations of the features' own variation along it, and the
+code lies where the features vary: step-40 features are strongly correlated (the open
+hand's sensors move together), and a code scaled per feature along a random direction
+would mostly fall where no episode varies, readable at any strength (BUILD_NOTES,
+"Numbers"). The reader is refitted on the planted training episodes and scored on the planted
 test episodes. Chance is the median error of the best constant guess (the training angles'
 circular mean) on the test episodes (90 degrees for uniform angles). A strength is detected
 when the reader's median error is below the guess's on the same bootstrap resample of the
@@ -73,22 +76,26 @@ def fit_reader(x: np.ndarray, theta: np.ndarray, grid=L2_GRID, val_fraction: flo
     return (lambda x_new: _predict(w, (np.asarray(x_new, np.float64) - mean) / scale)), best
 
 
-def plant(x: np.ndarray, theta: np.ndarray, strength: float, scale, u, v) -> np.ndarray:
-    """``x [N, F]`` plus ``strength * (cos theta u + sin theta v) * scale``."""
-    code = np.cos(theta)[:, None] * u[None] + np.sin(theta)[:, None] * v[None]
-    return np.asarray(x, np.float64) + strength * code * np.asarray(scale)[None]
+def plant(x: np.ndarray, theta: np.ndarray, strength: float, a, b) -> np.ndarray:
+    """``x [N, F]`` plus ``strength * (cos theta a + sin theta b)`` (``a, b [F]``: the code's
+    axes, ``code_axes``)."""
+    code = np.cos(theta)[:, None] * a[None] + np.sin(theta)[:, None] * b[None]
+    return np.asarray(x, np.float64) + strength * code
 
 
-def directions(varying: np.ndarray, seed: int) -> tuple[np.ndarray, np.ndarray]:
-    """Two orthonormal random ``[F]`` directions over the features where ``varying [F]``
-    (bool) holds, zero elsewhere; fixed by ``seed``."""
-    varying = np.asarray(varying, bool)
-    if varying.sum() < 2:
-        raise ValueError(f"directions: need at least 2 varying features, got {varying.sum()}")
-    q, _ = np.linalg.qr(np.random.default_rng(seed).normal(size=(int(varying.sum()), 2)))
-    u, v = np.zeros(varying.shape), np.zeros(varying.shape)
-    u[varying], v[varying] = q[:, 0], q[:, 1]
-    return u, v
+def code_axes(x: np.ndarray, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """``C^(1/2) u, C^(1/2) v`` for two orthonormal random directions ``u, v`` (fixed by
+    ``seed``) of the span of ``C``, the covariance of ``x [N, F]``: a unit code along them
+    is one standard deviation of ``x``'s variation in the whitened space, and has no part
+    where ``x`` does not vary."""
+    x = np.asarray(x, np.float64)
+    evals, evecs = np.linalg.eigh(np.cov(x, rowvar=False).reshape(x.shape[1], x.shape[1]))
+    span = evals > 1e-12 * max(evals.max(), 1e-300)
+    if span.sum() < 2:
+        raise ValueError("code_axes: the features vary in fewer than 2 directions")
+    q, _ = np.linalg.qr(np.random.default_rng(seed).normal(size=(int(span.sum()), 2)))
+    axes = evecs[:, span] * np.sqrt(evals[span])  # C^(1/2) on the span, in its eigenbasis
+    return axes @ q[:, 0], axes @ q[:, 1]
 
 
 def measure(
@@ -108,8 +115,7 @@ def measure(
     th_tr, th_te = np.asarray(th_tr, np.float64), np.asarray(th_te, np.float64)
     if list(strengths) != sorted(strengths) or min(strengths) <= 0:
         raise ValueError(f"measure: strengths must be positive and increasing, got {strengths}")
-    scale = np.asarray(x_tr, np.float64).std(0)
-    u, v = directions(scale > 1e-12, seed)
+    a, b = code_axes(x_tr, seed)
     guess = np.angle(np.exp(1j * th_tr).mean())
     guess_err = np.rad2deg(_errors(guess, th_te))
     chance = float(np.median(guess_err))
@@ -137,9 +143,7 @@ def measure(
         **{k: [] for k in ("error_deg", "error_lo", "error_hi", "p_detect", "detected")},
     }
     for s in strengths:
-        err, lo, hi, p, _ = score(
-            plant(x_tr, th_tr, s, scale, u, v), plant(x_te, th_te, s, scale, u, v)
-        )
+        err, lo, hi, p, _ = score(plant(x_tr, th_tr, s, a, b), plant(x_te, th_te, s, a, b))
         keys = ("error_deg", "error_lo", "error_hi", "p_detect")
         for k, val in zip(keys, (err, lo, hi, p), strict=True):
             out[k].append(val)
