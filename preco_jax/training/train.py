@@ -188,12 +188,15 @@ def load_params(
 FINAL = "final"  # a finished run's params alone: ``final/<step>/``
 
 
+def _steps(folder: str) -> list[int]:
+    """The step folders of a checkpoint ``folder`` (none if it is missing), unread."""
+    return (
+        sorted(int(n) for n in os.listdir(folder) if n.isdigit()) if os.path.isdir(folder) else []
+    )
+
+
 def _newest_step(ckpt_dir: str) -> int | None:
-    """The newest step folder of ``ckpt_dir`` (None without one), without reading it."""
-    if not os.path.isdir(ckpt_dir):
-        return None
-    steps = [int(n) for n in os.listdir(ckpt_dir) if n.isdigit()]
-    return max(steps) if steps else None
+    return max(_steps(ckpt_dir), default=None)
 
 
 def _save_final(workdir: str, params: Any, step: int, meta: dict) -> None:
@@ -246,20 +249,15 @@ def export_final(preco: PreCo, workdir: str) -> str:
     params of the newest checkpoint (the caller knows the run is finished). Idempotent;
     returns the folder."""
     ckpt_dir, folder = os.path.join(workdir, "checkpoints"), os.path.join(workdir, FINAL)
-    newest = _newest_step(ckpt_dir)
-    if newest is None and not _final_steps(workdir):
+    newest, exported = _newest_step(ckpt_dir), _steps(folder)
+    if newest is None and not exported:
         raise FileNotFoundError(f"{workdir}: no checkpoints/ folder")
-    if newest is None or newest in _final_steps(workdir):
+    if newest is None or newest in exported:
         return folder
     state, meta = restore_newest(ckpt_dir, state_template(preco, len(read_run_seeds(workdir))))
     extra = {k: v for k, v in meta.items() if k not in ("step", "sha256")}
     _save_final(workdir, state.params, int(meta["step"]), extra)
     return folder
-
-
-def _final_steps(workdir: str) -> list[int]:
-    d = os.path.join(workdir, FINAL)
-    return [int(n) for n in os.listdir(d) if n.isdigit()] if os.path.isdir(d) else []
 
 
 def _nonfinite_leaves(tree: Any) -> list[str]:
@@ -439,7 +437,7 @@ def train(
             train_metrics, test_metrics = workdir_lib.truncate_metrics(
                 metrics_path, int(meta["step"]), ids, id_key
             )
-        elif _final_steps(workdir):
+        elif _steps(os.path.join(workdir, FINAL)):
             raise TrainingError(
                 f"{workdir} holds a finished run's final/ params but no checkpoints/ to resume "
                 "from; read it with load_params, or train in a new workdir"
