@@ -19,17 +19,23 @@ def _features(n_episodes, steps=12, dims=8, seed=0):
     return rows, labels, episodes
 
 
-def test_plant_adds_the_class_code_along_one_direction_in_units_of_the_spread():
-    rows = np.zeros((3, 4))
-    u = sensitivity.direction(4, seed=1)
-    scale = np.array([1.0, 2.0, 3.0, 4.0])
-    out = sensitivity.plant(rows, np.array([0, 1, 2]), 0.5, scale, u, 3)
-    np.testing.assert_allclose(out[0], -0.5 * u * scale)
+def test_plant_adds_the_class_code_along_one_whitened_axis():
+    # Correlated features and a constant one: neighbouring classes end `strength` apart in
+    # the features' Mahalanobis metric, and the constant feature gets none of the code.
+    rng = np.random.default_rng(0)
+    t = rng.normal(size=(4000, 2))
+    x = np.stack([2 * t[:, 0], 2 * t[:, 0] + 0.1 * t[:, 1], t[:, 1], np.ones(4000)], 1)
+    cov = sensitivity.covariance(x)
+    axis = sensitivity.code_axis(cov, seed=1)
+    out = sensitivity.plant(np.zeros((3, 4)), np.array([0, 1, 2]), 0.5, axis, 3)
+    np.testing.assert_allclose(out[0], -0.5 * axis)
     np.testing.assert_allclose(out[1], 0.0)
-    np.testing.assert_allclose(out[2], 0.5 * u * scale)
-    assert np.isclose(np.linalg.norm(u), 1.0)
+    np.testing.assert_allclose(out[2], 0.5 * axis)
+    step = out[1] - out[0]
+    assert abs(step[3]) < 1e-9
+    assert np.isclose(step @ np.linalg.pinv(cov) @ step, 0.25, rtol=1e-6)
     with pytest.raises(ValueError, match=r"must be \[M, F\], \[M\] and \[F\]"):
-        sensitivity.plant(rows, np.array([0, 1]), 0.5, scale, u, 3)
+        sensitivity.plant(np.zeros((3, 4)), np.array([0, 1]), 0.5, axis, 3)
 
 
 def test_the_stated_sensitivity_holds_on_features_it_was_not_measured_on():

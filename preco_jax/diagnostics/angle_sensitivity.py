@@ -31,7 +31,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from preco_jax.diagnostics.sensitivity import STRENGTHS
+from preco_jax.diagnostics.sensitivity import STRENGTHS, covariance, whitened_axes
 
 L2_GRID = (1e-2, 1e-1, 1.0, 10.0, 100.0, 1e3, 1e4)
 
@@ -85,17 +85,10 @@ def plant(x: np.ndarray, theta: np.ndarray, strength: float, a, b) -> np.ndarray
 
 def code_axes(x: np.ndarray, seed: int) -> tuple[np.ndarray, np.ndarray]:
     """``C^(1/2) u, C^(1/2) v`` for two orthonormal random directions ``u, v`` (fixed by
-    ``seed``) of the span of ``C``, the covariance of ``x [N, F]``: a unit code along them
-    is one standard deviation of ``x``'s variation in the whitened space, and has no part
-    where ``x`` does not vary."""
-    x = np.asarray(x, np.float64)
-    evals, evecs = np.linalg.eigh(np.cov(x, rowvar=False).reshape(x.shape[1], x.shape[1]))
-    span = evals > 1e-12 * max(evals.max(), 1e-300)
-    if span.sum() < 2:
-        raise ValueError("code_axes: the features vary in fewer than 2 directions")
-    q, _ = np.linalg.qr(np.random.default_rng(seed).normal(size=(int(span.sum()), 2)))
-    axes = evecs[:, span] * np.sqrt(evals[span])  # C^(1/2) on the span, in its eigenbasis
-    return axes @ q[:, 0], axes @ q[:, 1]
+    ``seed``) of the span of ``C``, the covariance of ``x [N, F]``
+    (``sensitivity.whitened_axes``)."""
+    a, b = whitened_axes(covariance(x), 2, seed)
+    return a, b
 
 
 def measure(

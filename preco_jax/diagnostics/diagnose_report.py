@@ -185,7 +185,8 @@ def document(m: dict) -> doc.Document:
         "Sensitivity: the smallest shape code each probe reads",
         doc.Paragraph(
             "A class code of known strength (in standard deviations of the probe's "
-            "input at the window's steps, along one random direction) planted into "
+            "input at the window's steps along one random direction of its whitened "
+            "variation) planted into "
             "what the probe reads at those steps, the probe retrained on it under the "
             "same budget rule; detected when its test CE lies below the test split's "
             "chance in 95% of bootstrap resamples. MDE: chance minus the CE at the "

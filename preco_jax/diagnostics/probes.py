@@ -366,14 +366,22 @@ def state_statistics(
     """Per-dimension mean and std ``[F]`` of the probed ``state`` (the corrector states h^c_t
     by default) over ``ds``'s first ``max_episodes`` episodes (std below 1e-6 becomes 1);
     ``[G, F]``, one row per step group (``group_statistics``), with ``per_group``."""
+    h = probed_states(preco, preco_params, ds, max_episodes, state)
+    groups = step_groups_of(ds)[: len(h)] if per_group else np.zeros(h.shape[:2], np.int32)
+    mean, std = group_statistics(h, groups, len(GROUPS) if per_group else 1)
+    return (mean, std) if per_group else (mean[0], std[0])
+
+
+def probed_states(
+    preco: PreCo, preco_params, ds: data_lib.Dataset, max_episodes: int, state: str
+) -> np.ndarray:
+    """``[n, T, F]`` float64 probed ``state`` of ``ds``'s first ``n = min(N,
+    max_episodes)`` episodes."""
     n = min(ds.num_episodes, max_episodes)
     h_c, h_p = batched_filter(preco)(
         preco_params, jnp.asarray(ds.observations[:n]), jnp.asarray(ds.actions[:n])
     )
-    h = np.asarray(select_state(h_c, h_p, state), np.float64)
-    groups = step_groups_of(ds)[:n] if per_group else np.zeros(h.shape[:2], np.int32)
-    mean, std = group_statistics(h, groups, len(GROUPS) if per_group else 1)
-    return (mean, std) if per_group else (mean[0], std[0])
+    return np.asarray(select_state(h_c, h_p, state), np.float64)
 
 
 def step_groups_of(ds: data_lib.Dataset) -> np.ndarray:

@@ -4,12 +4,16 @@ A probe at chance says "no memory" only as far as it could have seen one. To sta
 a code of known strength is planted into the very features and steps the probe is judged
 on, the probe is fitted again, and the smallest strength it detects is its sensitivity.
 
-Planted code. One random unit direction ``u`` (seeded) in the standardised feature space;
-an episode of class c gets, at every judged step, the offset ``strength * a_c * u`` in
-units of each feature's spread at those steps (``scale``), with ``a_c`` spaced evenly in
-[-1, 1] over the C classes (-1, 0, 1 for three). So ``strength`` is the distance between
-neighbouring classes along ``u``, in standard deviations of the features there; the rest
-of the features (and whatever they already hold) is left as it is.
+Planted code. One random unit direction ``u`` (seeded) of the whitened feature space,
+mapped back by ``C^(1/2)`` (``C`` the features' covariance at the judged steps of the
+fitting episodes): an episode of class c gets, at every judged step, the offset
+``strength * a_c * C^(1/2) u``, with ``a_c`` spaced evenly in [-1, 1] over the C classes
+(-1, 0, 1 for three). So ``strength`` is the Mahalanobis distance between neighbouring
+classes, in standard deviations of the features' own variation along the code, and the
+code lies where the features vary. Scaled per feature along a random direction instead, a
+code over correlated features (a hand's sensors move together) would mostly fall where no
+episode varies and be read at any strength: a sensitivity stated that way is optimistic.
+The rest of the features (and whatever they already hold) is left as it is.
 
 Detection, as the verdict reads a probe: at each strength the planted probe is scored on
 the planted test steps, one mean CE per test episode; the strength is detected when that
@@ -28,7 +32,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-# Strengths tried, in standard deviations of the judged features: from far below a
+# Strengths tried, in standard deviations of the features along the code: from far below a
 # residual trace to an obvious code.
 STRENGTHS = (0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0)
 
@@ -40,30 +44,52 @@ def class_codes(num_classes: int) -> np.ndarray:
     return np.linspace(-1.0, 1.0, num_classes)
 
 
-def direction(dims: int, seed: int) -> np.ndarray:
-    """``[F]`` a random unit vector (the planted code's direction), fixed by ``seed``."""
-    u = np.random.default_rng(seed).normal(size=dims)
-    return u / np.linalg.norm(u)
+def whitened_axes(cov: np.ndarray, count: int, seed: int) -> np.ndarray:
+    """``[count, F]``: ``C^(1/2) q_i`` for ``count`` orthonormal random directions ``q_i``
+    (fixed by ``seed``) of the span of ``cov [F, F]`` (``C``). A unit code along one is one
+    standard deviation of the features' variation in the whitened space, and has no part
+    where they do not vary."""
+    cov = np.asarray(cov, np.float64)
+    if cov.ndim != 2 or cov.shape[0] != cov.shape[1] or not np.isfinite(cov).all():
+        raise ValueError(f"whitened_axes: covariance {cov.shape} must be a finite [F, F]")
+    evals, evecs = np.linalg.eigh((cov + cov.T) / 2)
+    span = evals > 1e-12 * max(evals.max(), 1e-300)
+    if span.sum() < count:
+        raise ValueError(f"whitened_axes: the features vary in fewer than {count} directions")
+    q, _ = np.linalg.qr(np.random.default_rng(seed).normal(size=(int(span.sum()), count)))
+    return ((evecs[:, span] * np.sqrt(evals[span])) @ q).T
+
+
+def covariance(rows: np.ndarray) -> np.ndarray:
+    """``[F, F]`` covariance (float64) of ``rows [M, F]`` (M >= 2)."""
+    rows = np.asarray(rows, np.float64)
+    if rows.ndim != 2 or len(rows) < 2:
+        raise ValueError(f"covariance: rows {rows.shape} must be [M >= 2, F]")
+    return np.atleast_2d(np.cov(rows, rowvar=False))
+
+
+def code_axis(cov: np.ndarray, seed: int) -> np.ndarray:
+    """``[F]`` the planted code's axis ``C^(1/2) u`` (module docstring) of features with
+    covariance ``cov [F, F]``."""
+    return whitened_axes(cov, 1, seed)[0]
 
 
 def plant(
     rows: np.ndarray,
     labels: np.ndarray,
     strength: float,
-    scale: np.ndarray,
-    u: np.ndarray,
+    axis: np.ndarray,
     num_classes: int,
 ) -> np.ndarray:
     """``rows [M, F]`` with the code of each row's class ``labels [M]`` added: ``strength *
-    a_c * u * scale`` (``scale [F]``: the features' spread at these steps)."""
+    a_c * axis`` (``axis [F]``: ``code_axis``)."""
     rows = np.asarray(rows, np.float64)
-    if rows.ndim != 2 or labels.shape != rows.shape[:1] or u.shape != rows.shape[1:]:
+    if rows.ndim != 2 or labels.shape != rows.shape[:1] or axis.shape != rows.shape[1:]:
         raise ValueError(
-            f"plant: rows {rows.shape}, labels {labels.shape} and direction "
-            f"{u.shape} must be [M, F], [M] and [F]"
+            f"plant: rows {rows.shape}, labels {labels.shape} and axis "
+            f"{axis.shape} must be [M, F], [M] and [F]"
         )
-    a = class_codes(num_classes)[np.asarray(labels)]
-    return rows + strength * a[:, None] * (u * np.asarray(scale, np.float64))[None]
+    return rows + offsets(strength, axis, num_classes)[np.asarray(labels)]
 
 
 def episode_means(values: np.ndarray, episodes: np.ndarray) -> np.ndarray:
@@ -128,7 +154,7 @@ def measure(
       train: ``(rows [M, F], labels [M])`` the judged training steps.
       test: ``(rows [M', F], labels [M'], episodes [M'])`` the judged test steps and the
         episode of each (the bootstrap's unit; an episode has one class).
-      strengths: increasing, in standard deviations of the features at these steps.
+      strengths: increasing, in standard deviations of the features along the code.
     """
     x_tr, y_tr = np.asarray(train[0], np.float64), np.asarray(train[1])
     x_te, y_te, ep = np.asarray(test[0], np.float64), np.asarray(test[1]), np.asarray(test[2])
@@ -136,14 +162,13 @@ def measure(
         raise ValueError("sensitivity: no training or test steps to plant a code into")
     if list(strengths) != sorted(strengths) or min(strengths) <= 0:
         raise ValueError(f"sensitivity: strengths must be positive and increasing, got {strengths}")
-    scale = x_tr.std(0)
-    u = direction(x_tr.shape[1], seed)
+    axis = code_axis(covariance(x_tr), seed)
     _, first_row = np.unique(ep, return_index=True)
     base = episode_means(fit(x_tr, y_tr)(x_te, y_te), ep)
     planted = []
     for s in strengths:
-        row_ce = fit(plant(x_tr, y_tr, s, scale, u, num_classes), y_tr)
-        planted.append(episode_means(row_ce(plant(x_te, y_te, s, scale, u, num_classes), y_te), ep))
+        row_ce = fit(plant(x_tr, y_tr, s, axis, num_classes), y_tr)
+        planted.append(episode_means(row_ce(plant(x_te, y_te, s, axis, num_classes), y_te), ep))
     return assemble(
         strengths, chance_ce(y_te[first_row], num_classes), base, planted, num_boot, alpha, seed
     )
@@ -190,9 +215,9 @@ def assemble(
     )
 
 
-def offsets(strength: float, scale: np.ndarray, u: np.ndarray, num_classes: int) -> np.ndarray:
-    """``[C, F]`` the code's offset of each class: ``strength * a_c * u * scale``."""
-    return strength * class_codes(num_classes)[:, None] * (u * np.asarray(scale, np.float64))[None]
+def offsets(strength: float, axis: np.ndarray, num_classes: int) -> np.ndarray:
+    """``[C, F]`` the code's offset of each class: ``strength * a_c * axis``."""
+    return strength * class_codes(num_classes)[:, None] * np.asarray(axis, np.float64)[None]
 
 
 def describe(s: Sensitivity | dict, alpha: float = 0.05) -> str:

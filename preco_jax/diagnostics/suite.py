@@ -246,7 +246,7 @@ def window_inputs(
     inputs: ProbeInputs, preco, preco_params, fit_ds: data.Dataset, settings: ProbeSettings
 ) -> ProbeInputs:
     """``inputs`` with per-group statistics (computed when ``settings`` standardise
-    globally): the positive controls plant in units of the input's spread at the window."""
+    globally): the probes of the positive controls standardise per window."""
     if settings.standardise == "window":
         return inputs
     return probe_inputs(
@@ -304,6 +304,24 @@ def learned_sensitivity(
     return {"sensitivity": s.to_json(), "described": sensitivity.describe(s)}
 
 
+def window_covariance(
+    kind: str, inputs: ProbeInputs, ds: data.Dataset, group: int, state: str, max_episodes=512
+) -> np.ndarray:
+    """``[F, F]`` covariance of what probe ``kind`` reads (the sensors, or the diagnostic's
+    probed PreCo ``state``; raw units, where ``probes.with_plant`` adds the code) over the
+    steps of step group ``group`` of ``ds``'s first ``max_episodes`` episodes."""
+    if kind == "diagnostic":
+        values = probes_lib.probed_states(
+            inputs.preco, inputs.preco_params, ds, max_episodes, state
+        )
+    else:
+        values = np.asarray(ds.observations[:max_episodes])
+    on = probes_lib.step_groups_of(ds)[: len(values)] == group
+    if on.sum() < 2:
+        raise ValueError(f"sensitivity: {on.sum()} steps of step group {group} to plant a code at")
+    return sensitivity.covariance(values[on])
+
+
 def measure_learned(
     kind: str,
     inputs,
@@ -324,9 +342,10 @@ def measure_learned(
     ``window`` (``windows.WINDOWS``), under the suite's budget rule (module docstring).
 
     The code is planted into what the probe reads (the sensors, or the diagnostic's PreCo
-    state: ``probes.with_plant``) at the window's steps of every split, in units of that
-    input's spread there on the fitting episodes (``inputs``: ``suite.ProbeInputs`` of
-    ``fit_ds`` under window standardisation); the unplanted probe and one per strength
+    state: ``probes.with_plant``) at the window's steps of every split, along the whitened
+    axis of that input's covariance there on the fitting episodes (``window_covariance``,
+    ``sensitivity.code_axis``; ``inputs``: ``suite.ProbeInputs`` of ``fit_ds`` under window
+    standardisation); the unplanted probe and one per strength
     train as lanes of one program (``probe_training.train_probe_selected``) from the same
     initial params, each lane's checkpoint chosen on the window's validation steps, and
     are scored on the test split's window steps, one mean CE per episode. With
@@ -348,12 +367,13 @@ def measure_learned(
     std = inputs.state_std if kind == "diagnostic" else inputs.obs_std
     if np.ndim(std) != 2:
         raise ValueError("sensitivity: inputs must carry per-group statistics ([G, F])")
-    scale = np.asarray(std, np.float64)[group]
-    u = sensitivity.direction(scale.shape[0], seed)
+    axis = sensitivity.code_axis(
+        window_covariance(kind, inputs, fit_ds, group, settings.config.state), seed
+    )
     num_classes = settings.config.num_classes
     probe, params = make_probe(kind, inputs, settings, seed)
     lanes = [
-        probes_lib.with_plant(params, sensitivity.offsets(s, scale, u, num_classes), group)
+        probes_lib.with_plant(params, sensitivity.offsets(s, axis, num_classes), group)
         for s in (0.0, *strengths)
     ]
     sel = probe_training.train_probe_selected(

@@ -310,7 +310,8 @@ def _sensitivity(r: Inputs) -> doc.Section | None:
         doc.Paragraph(
             "A class code of known strength (in standard deviations of the probe's input at "
             "the window's steps: the PreCo state for the diagnostic, the sensors for the "
-            "MLP, along one random direction) planted into what the probe reads at the "
+            "MLP, along one random direction of its whitened variation there) planted into "
+            "what the probe reads at the "
             "window's steps, the probe retrained on it under the same budget rule (inputs "
             "standardised per window, the checkpoint of best validation CE on the window); "
             "detected when its test CE lies below the test split's chance in 95% of "
