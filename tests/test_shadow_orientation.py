@@ -80,16 +80,38 @@ def _angle_dataset(n: int, t: int, seed: int) -> data_lib.Dataset:
     )
 
 
-def test_mlp_probe_learns_the_angle():
-    """Through ``train_probe`` with the angle's targets: test error far below a guess."""
+def test_mlp_probe_learns_the_angle_with_its_length_chosen_on_validation():
+    """Through ``train_probe_selected`` with the angle's targets, scored by its squared
+    error: the kept params are the ones whose validation error was recorded (recomputed
+    here), no worse there than the final params, and far below a guess on test episodes."""
     import jax
 
-    train, test = _angle_dataset(64, 5, 0), _angle_dataset(32, 5, 1)
+    from preco_jax.training import seeds as seeds_lib
+
+    train, val, test = (_angle_dataset(n, 5, s) for n, s in ((64, 0), (16, 2), (32, 1)))
     cfg = probes.ProbeConfig(hidden_size=16, batch_size=16, learning_rate=1e-2)
     probe = ori.make_orientation_probe("mlp", cfg)
     init = probe.init(jax.random.PRNGKey(0), obs_mean=np.zeros(2), obs_std=np.ones(2))
     stacked = jax.tree.map(lambda a: np.asarray(a)[None], init)
-    params, losses = probe_training.train_probe(
+    sel = probe_training.train_probe_selected(
+        probe,
+        stacked,
+        train,
+        probe_training.Validation(val, 50, "se"),
+        300,
+        [0],
+        chunk_steps=300,
+        log=lambda m: None,
+        targets=ori.angle_targets,
+    )
+    j = sel.selections.index("all")
+    chosen = seeds_lib.unstack(sel.params["all"], 0)
+    evaluate = probes.make_eval_fn(probe, targets=ori.angle_targets)
+    val_se = evaluate(chosen, val)["se"].mean()
+    assert sel.step[0, j] in range(50, 301, 50)
+    np.testing.assert_allclose(val_se, sel.val_ce[0, j], rtol=1e-5)
+    # The same training without validation ends at step 300, one of the candidates.
+    final, _ = probe_training.train_probe(
         probe,
         stacked,
         train,
@@ -99,9 +121,22 @@ def test_mlp_probe_learns_the_angle():
         log=lambda m: None,
         targets=ori.angle_targets,
     )
-    pred = ori.predict(probe, jax.tree.map(lambda a: a[0], params), test)
+    assert val_se <= evaluate(seeds_lib.unstack(final, 0), val)["se"].mean() * (1 + 1e-5)
+    pred = ori.predict(probe, chosen, test)
     err = ori.angular_error(ori.predicted_angle(pred), test.labels["angle"][:, None])
     assert np.median(np.rad2deg(err)) < 15, np.median(np.rad2deg(err))
+    with pytest.raises(ValueError, match="validation score 'ce' is not one of the mlp"):
+        probe_training.train_probe_selected(
+            probe,
+            stacked,
+            train,
+            probe_training.Validation(val, 50, "ce"),
+            50,
+            [0],
+            chunk_steps=50,
+            log=lambda m: None,
+            targets=ori.angle_targets,
+        )
 
 
 def test_model_view_drops_the_commands():
@@ -194,6 +229,9 @@ def test_smoke_end_to_end(tmp_path):
     assert os.path.getsize(os.path.join(workdir, "seed_0", "fig10.png")) > 10_000
     for name in stages.JOINT_STAGES:
         assert os.path.exists(os.path.join(workdir, "stages", f"{name}.json")), name
+    assert set(metrics["probe_selected_step"]) == set(ori.KINDS)
+    assert all(v[0] in (1, 2) for v in metrics["probe_selected_step"].values())
+    assert "its training length is chosen on validation episodes (20%" in report
     again = stages.run("smoke", workdir, [0], log=lambda m: None)  # every stage skips
     assert again["per_seed"] == metrics["per_seed"]
     with pytest.raises(ValueError, match="different run .*'smoke' there, 'small' now"):

@@ -162,10 +162,13 @@ def masked_episode_mean(ce: np.ndarray, mask: np.ndarray) -> np.ndarray:
 
 
 class Validation(NamedTuple):
-    """Validation episodes of every seed and how often to score them."""
+    """Validation episodes of every seed, how often to score them, and by which of the
+    probe's per-step losses (``probe.loss``'s parts: ``ce`` of the shape probes, ``se`` of
+    the turntable's angle probes)."""
 
     data: Any  # one Dataset for every seed, or S of them
     every: int  # steps between scores (and candidate checkpoints)
+    score: str = "ce"
 
 
 class Selected(NamedTuple):
@@ -173,6 +176,7 @@ class Selected(NamedTuple):
 
     params: dict[str, Any]  # {selection: full params stacked [S, ...]} (host numpy)
     val_ce: np.ndarray  # [S, len(selections)] best validation score (inf: never scored)
+    # (the mean per-step ``Validation.score``: the shape CE unless the probe scores another)
     step: np.ndarray  # [S, len(selections)] the step it was reached at
     selections: tuple[str, ...]
     losses: list[list[float]]  # per call, the S seeds' mean training losses
@@ -286,10 +290,11 @@ def train_probe_selected(
     chunk_steps: int = 100,
     log: Callable[[str], None] = print,
     deadline: budget.Deadline = budget.NO_DEADLINE,
+    targets: Callable[[data_lib.Dataset], dict[str, np.ndarray]] = episode_targets,
 ) -> Selected:
     """``_train`` scoring ``validation`` every ``validation.every`` steps (module docstring):
     for each selection, each seed's params at its best validation score (a selection no
-    validation episode has steps in keeps the final params)."""
+    validation episode has steps in keeps the final params). ``targets``: as ``_train``'s."""
     final, losses, best = _train(
         probe,
         params,
@@ -300,7 +305,7 @@ def train_probe_selected(
         chunk_steps,
         log,
         deadline,
-        episode_targets,
+        targets,
         validation,
     )
     return _selected(final, best, losses)
@@ -336,15 +341,21 @@ def _val_sets(validation: Validation, num_seeds: int):
     return out
 
 
-def _val_scores(probe: Probe, params: Any, val_sets) -> np.ndarray:
-    """``[S, len(SELECTIONS)]`` validation scores of the stacked ``params`` (nan where a
-    seed's validation episodes have no step of a selection)."""
+def _val_scores(probe: Probe, params: Any, val_sets, targets, score: str) -> np.ndarray:
+    """``[S, len(SELECTIONS)]`` validation scores (the per-step loss part ``score``) of the
+    stacked ``params`` (nan where a seed's validation episodes have no step of a selection)."""
     from preco_jax.diagnostics.probes import make_eval_fn
 
-    evaluate = make_eval_fn(probe)
+    evaluate = make_eval_fn(probe, targets=targets)
     scores = np.full((len(val_sets), len(SELECTIONS)), np.nan)
     for i, (ds, masks) in enumerate(val_sets):
-        ce = evaluate(seeds_lib.unstack(params, i), ds)["ce"]
+        parts = evaluate(seeds_lib.unstack(params, i), ds)
+        if score not in parts:
+            raise ValueError(
+                f"validation score {score!r} is not one of the {probe.kind} probe's losses "
+                f"({', '.join(sorted(parts))})"
+            )
+        ce = parts[score]
         for j, sel in enumerate(SELECTIONS):
             if sel in masks and masks[sel].any():
                 scores[i, j] = masked_episode_mean(ce, masks[sel]).mean()
@@ -485,9 +496,11 @@ def _train(
             step = start + n
             val_note = ""
             if val_sets is not None and (step % validation.every == 0 or step == num_steps):
-                scores = _val_scores(probe, p, val_sets)
+                scores = _val_scores(probe, p, val_sets, targets, validation.score)
                 best = _update_best(best, p, scores, step)
-                val_note = " val CE " + "/".join(f"{v:.4f}" for v in scores[:, 0])
+                val_note = f" val {validation.score.upper()} " + "/".join(
+                    f"{v:.4f}" for v in scores[:, 0]
+                )
             if not first:  # the first chunk's time is mostly compilation
                 timed_steps, timed_s = timed_steps + n, timed_s + time.perf_counter() - t0
             eta = (

@@ -405,12 +405,14 @@ def episode_targets(ds: data_lib.Dataset) -> dict[str, np.ndarray]:
 
 
 @functools.lru_cache(maxsize=16)
-def make_eval_fn(probe: Probe, batch_size: int = 64):
-    """``(params, ds) -> dict of [N, T] numpy arrays`` (total, ce, size_se, yaw_se, correct)."""
+def make_eval_fn(probe: Probe, batch_size: int = 64, targets=episode_targets):
+    """``(params, ds) -> dict of [N, T] numpy arrays``: ``total`` and the parts of
+    ``probe.loss`` (the shape probes': ce, size_se, yaw_se, correct) on the targets
+    ``targets(ds)`` (default ``episode_targets``)."""
     fn = jax.jit(jax.vmap(probe.loss, in_axes=(None, 0, 0, 0)))
 
     def evaluate(params, ds: data_lib.Dataset):
-        y = episode_targets(ds)
+        y = targets(ds)
         outs = []
         for s in range(0, ds.num_episodes, batch_size):
             sl = slice(s, s + batch_size)

@@ -129,12 +129,19 @@ def write_outputs(
         sens = os.path.join(workdir, f"seed_{s}", "eval", "sensitivity.json")
         if os.path.exists(sens):
             per[str(s)]["sensitivity"] = io.read_json(sens)
+    # The probes' training steps chosen on validation, per seed (absent in runs before it).
+    selected = {
+        k[len("probe_") :]: v["selected_step"]
+        for k, v in joint.items()
+        if k.startswith("probe_") and "selected_step" in v
+    }
     metrics = {
         "size": size_name,
         "seeds": list(seeds),
         "per_seed": per,
         "preco_test_loss": joint["train_preco"].get("test_loss"),
         "wall_s": {k: v["wall_s"] for k, v in joint.items()},
+        "probe_selected_step": selected,
         "deviations": dict(deviations or {}),
     }
     io.write_json(os.path.join(workdir, "metrics.json"), metrics)
@@ -147,11 +154,22 @@ def write_outputs(
             "median error is not below the sensors'. The LSTM on the sensors is the upper bound."
         )
     ]
+    size = resolve(size_name, deviations)
+    chosen = [f"{_LABELS[k]} {', '.join(map(str, v))}" for k, v in selected.items()]
+    intro.append(
+        doc.Paragraph(
+            f"Each probe trains up to {size.probe_steps} steps; its training length is chosen "
+            f"on validation episodes ({size.probe_val_fraction:.0%} of the training episodes, "
+            f"scored every {size.probe_eval_every} steps by the squared error of (sin, cos) "
+            "over all steps), the same rule for the PreCo states and the sensors"
+            + (f"; steps chosen per seed: {'; '.join(chosen)}." if chosen else ".")
+        )
+    )
     intro.append(
         doc.Paragraph(
             "The turntable slips under a firm grasp (by up to 10-20 degrees, unrecorded: the "
             "labels keep the drawn orientation), as the paper's did."
-            if resolve(size_name, deviations).slip
+            if size.slip
             else "The turntable holds its orientation (slip off)."
         )
     )

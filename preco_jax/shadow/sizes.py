@@ -38,6 +38,12 @@ class ShadowSize:
     # The turntable may slip under a firm grasp (10-20 degrees, unrecorded: the paper's
     # "extra unrecorded source of error"); ``envs/shadow_turntable.py``.
     slip: bool = False
+    # The probes' training length is chosen on validation episodes (whole episodes of the
+    # training split, ``probe_val_fraction`` of them), scored every ``probe_eval_every``
+    # steps by the mean squared error of (sin, cos) over all steps: the budget rule of the
+    # passive probes (``diagnostics/probe_training.py``), so a longer budget cannot overfit.
+    probe_val_fraction: float = 0.2
+    probe_eval_every: int = 100
 
     def preco_config(self) -> PreCoConfig:
         return self.preco
@@ -87,6 +93,7 @@ SIZES: dict[str, ShadowSize] = {
         probe_batch=2,
         probe_lr=1e-3,
         num_boot=40,
+        probe_eval_every=1,
     ),
     "small": ShadowSize(
         data="small",
@@ -112,6 +119,7 @@ SIZES: dict[str, ShadowSize] = {
         probe_lr=1e-3,
         num_boot=1000,
         slip=True,
+        probe_eval_every=250,
     ),
 }
 

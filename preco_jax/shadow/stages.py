@@ -2,7 +2,8 @@
 
   data/          collect      the rig's scripted grasps (shadow_data, data seed 0) -> train/test.npz
   (all seeds)    train_preco  PreCo, the ``shadow`` preset, overshooting loss     -> preco/
-  (all seeds)    probe_<kind> (sin, cos) of the angle from PreCo states, sensors, LSTM -> probes/<kind>/
+  (all seeds)    probe_<kind> (sin, cos) of the angle from PreCo states, sensors, LSTM, its
+                 training length chosen on validation episodes  -> probes/<kind>/
   seed_<s>/      evaluate     per-timestep angular errors on the test set, stats -> eval/
   seed_<s>/      sensitivity  linear readers at step 40 with a planted code   -> eval/sensitivity.json
   seed_<s>/      figures      Fig. 10: median error, P(fail), polar plots at step 40 -> fig10.png
@@ -116,8 +117,15 @@ def _probe_data(kind: str, ds: data.Dataset) -> data.Dataset:
     return model_view(ds) if kind == "diagnostic" else ds
 
 
+def fit_val_split(train_ds: data.Dataset, size: ShadowSize, seed: int):
+    """``(fit, validation)`` whole episodes of the training split for model seed ``seed``'s
+    probes (the passive suite's rule: deterministic in the seed)."""
+    return data.split(train_ds, size.probe_val_fraction, 7919 + seed)
+
+
 def make_probes(kind: str, preco, params: dict, train_ds, size: ShadowSize, seeds):
-    """Probe ``kind`` and its initial params stacked over ``seeds``."""
+    """Probe ``kind`` and its initial params stacked over ``seeds``, each seed's statistics
+    from its fitting episodes (``fit_val_split``)."""
     from preco_jax.diagnostics import probe_training
     from preco_jax.training import seeds as seeds_lib
 
@@ -125,7 +133,8 @@ def make_probes(kind: str, preco, params: dict, train_ds, size: ShadowSize, seed
     k = orientation.KINDS.index(kind)
     made = [
         probe.init(
-            probe_training.init_key(s, k), **probe_init_kwargs(kind, preco, params[s], train_ds)
+            probe_training.init_key(s, k),
+            **probe_init_kwargs(kind, preco, params[s], fit_val_split(train_ds, size, s)[0]),
         )
         for s in seeds
     ]
@@ -147,10 +156,14 @@ def train_probes(
 
     probe, init = make_probes(kind, preco, params, train_ds, size, seeds)
     k = orientation.KINDS.index(kind)
-    _, losses = probe_training.train_probe(
+    splits = [fit_val_split(train_ds, size, s) for s in seeds]
+    sel = probe_training.train_probe_selected(
         probe,
         init,
-        _probe_data(kind, train_ds),
+        [_probe_data(kind, fit) for fit, _ in splits],
+        probe_training.Validation(
+            [_probe_data(kind, val) for _, val in splits], size.probe_eval_every, "se"
+        ),
         size.probe_steps,
         [probe_training.train_seed(s, k) for s in seeds],
         checkpoint_dir=os.path.join(workdir, "probes", kind),
@@ -159,7 +172,13 @@ def train_probes(
         deadline=deadline,
         targets=orientation.angle_targets,
     )
-    return {"steps": size.probe_steps, "train_loss_per_chunk": losses}
+    j = sel.selections.index("all")
+    return {
+        "steps": size.probe_steps,
+        "train_loss_per_chunk": sel.losses,
+        "selected_step": [int(v) for v in sel.step[:, j]],
+        "val_se": [float(v) for v in sel.val_ce[:, j]],
+    }
 
 
 def evaluate(kind_params: dict, i: int, test_ds, root: str, size: ShadowSize, seed: int) -> dict:
@@ -192,10 +211,8 @@ def load_probes(preco, params: dict, train_ds, workdir: str, size: ShadowSize, s
     out = {}
     for kind in orientation.KINDS:
         probe, template = make_probes(kind, preco, params, train_ds, size, seeds)
-        out[kind] = (
-            probe,
-            probe_training.load_params(probe, os.path.join(workdir, "probes", kind), template),
-        )
+        sel = probe_training.load_selected(probe, os.path.join(workdir, "probes", kind), template)
+        out[kind] = (probe, sel.params["all"])  # the checkpoint of best validation error
     return out
 
 
