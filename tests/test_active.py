@@ -107,7 +107,7 @@ def test_buffer_refuses_bad_settings():
 # --- budgets ----------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("name", ["smoke", "small", "paper"])
+@pytest.mark.parametrize("name", ["smoke", "small", "medium", "paper"])
 def test_the_passive_counterpart_has_the_active_run_s_model_and_steps(name):
     """Fig. 6's passive model: the size's model, trained on 3-cycle scripted grasps of the
     awareness test's length, on the run's environment steps (to a whole episode) and for

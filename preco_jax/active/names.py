@@ -13,4 +13,4 @@ DISPLAY = {
     "grasp": "Grasp",
 }
 # The rows of ``sizes.SIZES``, which checks that it defines exactly these.
-SIZE_NAMES = ("smoke", "small", "paper")
+SIZE_NAMES = ("smoke", "small", "medium", "paper")

@@ -8,6 +8,13 @@ the buffer, the run's length, and the evaluation by MPC on fingertip pressure.
   smoke   seconds: the tests' pipeline check
   small   minutes on a 2-core CPU: a 32-unit PreCo, horizon 8; a pipeline check, its
           numbers say nothing about the paper's finding
+  medium  hours on a 2-core CPU (all strategies, 3 seeds, about 4-6 h estimated from
+          ``small``'s wall times): ``small``'s model, actors and planner, run 4x as many
+          iterations with 2x the learner steps each (14,700 environment and 2,400 learner
+          steps), and evaluated on 24 targets. At ``small`` the spread of Fig. 5 rewards is
+          between trained models (AxEnt's seed means 10.6 to 1452.8 on the same targets),
+          so what a comparison needs is models that have converged further, not more
+          evaluation episodes; the planner stays cheap so the budget goes to training
   paper   the paper's planner (horizon 100, 20 Adam iterations) and ``active`` preset
           (128 units, K = 30); a GPU run. The paper does not give its actor count, buffer
           size or run length: these are our choices.
@@ -126,6 +133,21 @@ SIZES: dict[str, ActiveSize] = {
         window=50,
         checkpoint_every=4,
         eval_episodes=12,
+        eval_steps=50,
+        eval_planner=PlannerConfig(horizon=8, iterations=4),
+    ),
+    "medium": ActiveSize(
+        preco=get_preset("active", **_SMALL),
+        num_actors=6,
+        episodes_per_actor=1,
+        episode_length=50,
+        planner=PlannerConfig(horizon=8, iterations=4),
+        learner_steps=50,
+        num_iterations=48,
+        buffer_capacity=294,  # every episode of the run, warm-up included
+        window=50,
+        checkpoint_every=8,
+        eval_episodes=24,
         eval_steps=50,
         eval_planner=PlannerConfig(horizon=8, iterations=4),
     ),
