@@ -93,17 +93,21 @@ def test_mlp_probe_learns_the_angle_with_its_length_chosen_on_validation():
     probe = ori.make_orientation_probe("mlp", cfg)
     init = probe.init(jax.random.PRNGKey(0), obs_mean=np.zeros(2), obs_std=np.ones(2))
     stacked = jax.tree.map(lambda a: np.asarray(a)[None], init)
-    sel = probe_training.train_probe_selected(
-        probe,
-        stacked,
-        train,
-        probe_training.Validation(val, 50, "se"),
-        300,
-        [0],
-        chunk_steps=300,
-        log=lambda m: None,
-        targets=ori.angle_targets,
-    )
+
+    def selected(score, steps):
+        return probe_training.train_probe_selected(
+            probe,
+            stacked,
+            train,
+            probe_training.Validation(val, 50, score),
+            steps,
+            [0],
+            chunk_steps=steps,
+            log=lambda m: None,
+            targets=ori.angle_targets,
+        )
+
+    sel = selected("se", 300)
     j = sel.selections.index("all")
     chosen = seeds_lib.unstack(sel.params["all"], 0)
     evaluate = probes.make_eval_fn(probe, targets=ori.angle_targets)
@@ -126,17 +130,7 @@ def test_mlp_probe_learns_the_angle_with_its_length_chosen_on_validation():
     err = ori.angular_error(ori.predicted_angle(pred), test.labels["angle"][:, None])
     assert np.median(np.rad2deg(err)) < 15, np.median(np.rad2deg(err))
     with pytest.raises(ValueError, match="validation score 'ce' is not one of the mlp"):
-        probe_training.train_probe_selected(
-            probe,
-            stacked,
-            train,
-            probe_training.Validation(val, 50, "ce"),
-            50,
-            [0],
-            chunk_steps=50,
-            log=lambda m: None,
-            targets=ori.angle_targets,
-        )
+        selected("ce", 50)
 
 
 def test_model_view_drops_the_commands():

@@ -128,18 +128,6 @@ AWARENESS_SIZES: dict[str, AwarenessConfig] = {
         num_boot=500,
         probe_chunk=200,
     ),
-    # as ``small``: the same held-out grasps and diagnostic budget for the longer runs
-    "medium": AwarenessConfig(
-        train_episodes=120,
-        test_episodes=60,
-        episode_length=200,
-        probe_hidden=32,
-        probe_steps=400,
-        probe_batch=16,
-        probe_lr=3e-3,
-        num_boot=500,
-        probe_chunk=200,
-    ),
     # the passive experiment's paper-size diagnostic: 5000 / 1000 episodes of 200 steps
     "paper": AwarenessConfig(
         train_episodes=5000,
@@ -152,6 +140,8 @@ AWARENESS_SIZES: dict[str, AwarenessConfig] = {
         num_boot=1000,
     ),
 }
+# ``medium``'s longer runs are read on ``small``'s held-out grasps, with its diagnostic budget.
+AWARENESS_SIZES["medium"] = AWARENESS_SIZES["small"]
 
 
 def collect_episodes(env, config: AwarenessConfig, log: Log = print):
