@@ -87,12 +87,28 @@ class PreCoNet(nn.Module):
 
     def predict(self, carry: tuple[jax.Array, jax.Array], u: jax.Array):
         """Pred: one predictor LSTM step on the embedded (normalised) action ``u: [A]``."""
-        new_carry, _ = self.predictor(carry, self.control_embed(u))
-        return new_carry
+        return self.predict_embedded(carry, self.control_embed(u))
 
     def correct(self, carry: tuple[jax.Array, jax.Array], x: jax.Array):
         """Cor: one corrector LSTM step on the embedded (normalised) observation ``x: [D]``."""
-        new_carry, _ = self.corrector(carry, self.sensor_embed(x))
+        return self.correct_embedded(carry, self.sensor_embed(x))
+
+    # The embeddings apart from the LSTM steps: a sequence's inputs are embedded in one
+    # batched call before a scan, which then holds only the recurrent work.
+    def embed_control(self, u: jax.Array) -> jax.Array:
+        """Normalised actions ``[..., A]`` -> ``[..., control_embed_size]``."""
+        return self.control_embed(u)
+
+    def embed_sensor(self, x: jax.Array) -> jax.Array:
+        """Normalised observations ``[..., D]`` -> ``[..., sensor_embed_size]``."""
+        return self.sensor_embed(x)
+
+    def predict_embedded(self, carry: tuple[jax.Array, jax.Array], e: jax.Array):
+        new_carry, _ = self.predictor(carry, e)
+        return new_carry
+
+    def correct_embedded(self, carry: tuple[jax.Array, jax.Array], e: jax.Array):
+        new_carry, _ = self.corrector(carry, e)
         return new_carry
 
     def decode(self, h: jax.Array):

@@ -97,8 +97,9 @@ def future_windows(xs: jax.Array, us: jax.Array, k: int, starts: jax.Array | Non
     """What each start's K-step rollout consumes and scores, in one gather.
 
     Args:
-      xs: ``[T, D]``; us: ``[T, A]``; starts: ``[M]`` int start indices in 0..T-1, or None
-        for every start (M = T, in order).
+      xs: ``[T, D]``; us: ``[T, A]`` (or any per-step action features, e.g. their
+        embeddings ``[T, E]``); starts: ``[M]`` int start indices in 0..T-1, or None for
+        every start (M = T, in order).
     Returns:
       ``(us_k [M, K, A], xs_k [M, K, D], valid [M, K])``: from start s, horizon k (index
       k-1) applies ``us[s+k-1]`` and predicts ``xs[s+k]``; past the episode's end the
@@ -144,8 +145,8 @@ def make_overshoot(preco: PreCo, num_overshoot_steps: int | None = None) -> Over
     d, a = config.observation_size, config.action_size
 
     def _horizon_step(params, h, inputs):
-        u, x = inputs
-        h = preco.predict(params, h, u)
+        e_u, x = inputs  # the action embedded (once per step, shared by every start)
+        h = preco.predict_embedded(params, h, e_u)
         return h, -jnp.mean(preco.log_prob(params, h, x))
 
     step = jax.checkpoint(_horizon_step) if config.remat else _horizon_step
@@ -168,7 +169,7 @@ def make_overshoot(preco: PreCo, num_overshoot_steps: int | None = None) -> Over
         t = xs.shape[0]
         chex.assert_shape(us, (t, a))
         h_c, h_p = preco.filter(params, xs, us)
-        us_k, xs_k, valid = future_windows(xs, us, k, starts)
+        us_k, xs_k, valid = future_windows(xs, preco.embed_actions(params, us), k, starts)
         h_start = h_c if starts is None else h_c[starts]
         nll = jax.vmap(_one_start, in_axes=(None, 0, 0, 0))(params, h_start, us_k, xs_k)
         prior = -jnp.mean(preco.log_prob(params, h_p[0], xs[0]))

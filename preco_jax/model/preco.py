@@ -64,6 +64,8 @@ class PreCo(NamedTuple):
     rollout: Callable[[Params, jax.Array, jax.Array], jax.Array]
     filter_step: Callable[..., Any]
     rollout_step: Callable[..., Any]
+    embed_actions: Callable[[Params, jax.Array], jax.Array]
+    predict_embedded: Callable[[Params, jax.Array, jax.Array], jax.Array]
     config: PreCoConfig
 
 
@@ -142,23 +144,45 @@ def make_preco(config: PreCoConfig) -> PreCo:
         prior of x_0."""
         return jnp.zeros(s_size, jnp.result_type(*jax.tree.leaves(params["net"])))
 
+    def embed_actions(params: Params, us: jax.Array) -> jax.Array:
+        """Raw actions ``[..., A]`` -> their embeddings ``[..., control_embed_size]``, what
+        ``predict_embedded`` takes: a sequence's in one batched call outside a scan."""
+        chex.assert_axis_dimension(us, -1, a)
+        nz = _norm(params)
+        u = (us - nz["act_mean"]) / nz["act_std"]
+        return net.apply({"params": params["net"]}, u, method=PreCoNet.embed_control)
+
+    def embed_observations(params: Params, xs: jax.Array) -> jax.Array:
+        """Raw observations ``[..., D]`` -> ``[..., sensor_embed_size]``."""
+        chex.assert_axis_dimension(xs, -1, d)
+        nz = _norm(params)
+        x = (xs - nz["obs_mean"]) / nz["obs_std"]
+        return net.apply({"params": params["net"]}, x, method=PreCoNet.embed_sensor)
+
+    def predict_embedded(params: Params, h: jax.Array, e_u: jax.Array) -> jax.Array:
+        """Pred on an embedded action: ``h [S]``, ``e_u [control_embed_size]`` -> ``[S]``."""
+        chex.assert_shape(h, (s_size,))
+        c, o = net.apply(
+            {"params": params["net"]}, _split(h), e_u, method=PreCoNet.predict_embedded
+        )
+        return jnp.concatenate([c, o])
+
+    def correct_embedded(params: Params, h: jax.Array, e_x: jax.Array) -> jax.Array:
+        chex.assert_shape(h, (s_size,))
+        c, o = net.apply(
+            {"params": params["net"]}, _split(h), e_x, method=PreCoNet.correct_embedded
+        )
+        return jnp.concatenate([c, o])
+
     def predict(params: Params, h: jax.Array, u: jax.Array) -> jax.Array:
         """Pred: ``h [S]``, raw action ``u [A]`` -> ``[S]``."""
-        chex.assert_shape(h, (s_size,))
         chex.assert_shape(u, (a,))
-        nz = _norm(params)
-        u = (u - nz["act_mean"]) / nz["act_std"]
-        c, o = net.apply({"params": params["net"]}, _split(h), u, method=PreCoNet.predict)
-        return jnp.concatenate([c, o])
+        return predict_embedded(params, h, embed_actions(params, u))
 
     def correct(params: Params, h: jax.Array, x: jax.Array) -> jax.Array:
         """Cor: ``h [S]``, raw observation ``x [D]`` -> ``[S]``."""
-        chex.assert_shape(h, (s_size,))
         chex.assert_shape(x, (d,))
-        nz = _norm(params)
-        x = (x - nz["obs_mean"]) / nz["obs_std"]
-        c, o = net.apply({"params": params["net"]}, _split(h), x, method=PreCoNet.correct)
-        return jnp.concatenate([c, o])
+        return correct_embedded(params, h, embed_observations(params, x))
 
     def _decode_normalised(params, h):
         chex.assert_shape(h, (s_size,))
@@ -199,9 +223,14 @@ def make_preco(config: PreCoConfig) -> PreCo:
         chex.assert_rank([xs, us], 2)
         chex.assert_shape(xs, (None, d))
         chex.assert_shape(us, (xs.shape[0], a))
-        step = functools.partial(filter_step, params)
+
+        def step(h_p_t, e):  # filter_step on the embedded inputs
+            h_c_t = correct_embedded(params, h_p_t, e[0])
+            return predict_embedded(params, h_c_t, e[1]), (h_c_t, h_p_t)
+
+        embedded = (embed_observations(params, xs), embed_actions(params, us))
         _, (h_c, h_p) = jax.lax.scan(
-            step, initial_state(params), (xs, us), unroll=config.scan_unroll
+            step, initial_state(params), embedded, unroll=config.scan_unroll
         )
         return h_c, h_p
 
@@ -214,9 +243,12 @@ def make_preco(config: PreCoConfig) -> PreCo:
         """Open-loop prediction: ``h [S]``, ``us [k, A]`` -> ``[k, S]`` (entry i after us[i])."""
         chex.assert_shape(h, (s_size,))
         chex.assert_shape(us, (None, a))
-        _, hs_ = jax.lax.scan(
-            functools.partial(rollout_step, params), h, us, unroll=config.scan_unroll
-        )
+
+        def step(h, e_u):
+            h_next = predict_embedded(params, h, e_u)
+            return h_next, h_next
+
+        _, hs_ = jax.lax.scan(step, h, embed_actions(params, us), unroll=config.scan_unroll)
         return hs_
 
     return PreCo(
@@ -231,5 +263,7 @@ def make_preco(config: PreCoConfig) -> PreCo:
         rollout=rollout,
         filter_step=filter_step,
         rollout_step=rollout_step,
+        embed_actions=embed_actions,
+        predict_embedded=predict_embedded,
         config=config,
     )
