@@ -62,8 +62,6 @@ class PreCo(NamedTuple):
     log_prob: Callable[[Params, jax.Array, jax.Array], jax.Array]
     filter: Callable[[Params, jax.Array, jax.Array], tuple[jax.Array, jax.Array]]
     rollout: Callable[[Params, jax.Array, jax.Array], jax.Array]
-    filter_step: Callable[..., Any]
-    rollout_step: Callable[..., Any]
     embed_actions: Callable[[Params, jax.Array], jax.Array]
     predict_embedded: Callable[[Params, jax.Array, jax.Array], jax.Array]
     config: PreCoConfig
@@ -206,12 +204,6 @@ def make_preco(config: PreCoConfig) -> PreCo:
         z = (x - nz["obs_mean"]) / nz["obs_std"]
         return mdn.log_prob(logits, means, stddevs, z) - jnp.log(nz["obs_std"])
 
-    def filter_step(params, h_p_t, inputs):
-        """Scan cell: carry h^p_t, inputs (x_t, u_t) -> (h^p_{t+1}, (h^c_t, h^p_t))."""
-        x_t, u_t = inputs
-        h_c_t = correct(params, h_p_t, x_t)
-        return predict(params, h_c_t, u_t), (h_c_t, h_p_t)
-
     def filter_(params: Params, xs: jax.Array, us: jax.Array) -> tuple[jax.Array, jax.Array]:
         """Runs the filter over one episode (module docstring gives the order).
 
@@ -224,7 +216,7 @@ def make_preco(config: PreCoConfig) -> PreCo:
         chex.assert_shape(xs, (None, d))
         chex.assert_shape(us, (xs.shape[0], a))
 
-        def step(h_p_t, e):  # filter_step on the embedded inputs
+        def step(h_p_t, e):  # carry h^p_t, embedded (x_t, u_t) -> h^p_{t+1}, (h^c_t, h^p_t)
             h_c_t = correct_embedded(params, h_p_t, e[0])
             return predict_embedded(params, h_c_t, e[1]), (h_c_t, h_p_t)
 
@@ -233,11 +225,6 @@ def make_preco(config: PreCoConfig) -> PreCo:
             step, initial_state(params), embedded, unroll=config.scan_unroll
         )
         return h_c, h_p
-
-    def rollout_step(params, h, u):
-        """Scan cell: carry h, input u -> (Pred(h, u), Pred(h, u))."""
-        h_next = predict(params, h, u)
-        return h_next, h_next
 
     def rollout(params: Params, h: jax.Array, us: jax.Array) -> jax.Array:
         """Open-loop prediction: ``h [S]``, ``us [k, A]`` -> ``[k, S]`` (entry i after us[i])."""
@@ -261,8 +248,6 @@ def make_preco(config: PreCoConfig) -> PreCo:
         log_prob=log_prob,
         filter=filter_,
         rollout=rollout,
-        filter_step=filter_step,
-        rollout_step=rollout_step,
         embed_actions=embed_actions,
         predict_embedded=predict_embedded,
         config=config,
